@@ -1,0 +1,41 @@
+# edaq_jax developer targets.  Works on a machine with only python3.11 (or
+# python3) and pip: the first target that needs it creates .venv and installs
+# the project into it; it is reinstalled only when pyproject.toml changes.
+
+PYTHON ?= $(shell command -v python3.11 >/dev/null 2>&1 && echo python3.11 || echo python3)
+VENV := .venv
+VPY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+# Paths ruff checks (those present: git keeps no empty folders in a clean clone).
+LINT_PATHS := $(wildcard edaq_jax tests experiments)
+
+RUN_ARGS ?=
+PYTEST_ARGS ?=
+
+.PHONY: venv run test lint bench clean
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(VPY) || $(PYTHON) -m venv $(VENV)
+	$(VPY) -m pip install -e '.[test,experiments]'
+	touch $(STAMP)
+
+run: venv
+	$(VPY) -m edaq_jax.run $(RUN_ARGS)
+
+lint: venv
+	$(VENV)/bin/ruff check $(LINT_PATHS)
+
+test: venv
+	$(VENV)/bin/ruff check $(LINT_PATHS)
+	$(VPY) -m pytest -q $(PYTEST_ARGS)
+
+bench: venv
+	$(VPY) -m edaq_jax.bench --quick
+
+# Caches and build artefacts only; results under runs/ are kept.
+clean:
+	find . -path ./$(VENV) -prune -o -type d -name __pycache__ -prune -exec rm -rf {} +
+	rm -rf .pytest_cache .ruff_cache .hypothesis build dist *.egg-info

@@ -1,0 +1,61 @@
+"""Shared pytest configuration for edaq_jax.
+
+Nothing here changes JAX's global configuration at import time: float64 and
+strict dtype promotion are opt-in per test through the ``x64`` and
+``strict_promotion`` fixtures, which restore the previous value afterwards.
+
+Hypothesis runs under the "ci" profile (25 examples, no deadline) unless
+``EDAQ_FULL`` is set, in which case the "full" profile (200 examples) is used.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from typing import Any
+
+import jax
+import pytest
+from hypothesis import HealthCheck, settings
+
+
+def _full_size() -> bool:
+    return bool(os.environ.get("EDAQ_FULL"))
+
+
+# The fixtures below only toggle idempotent global flags (or read the
+# environment), so sharing one fixture value across all examples of a
+# Hypothesis test is correct; suppress the health check that warns about it.
+_SHARED = dict(deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+settings.register_profile("ci", max_examples=25, **_SHARED)
+settings.register_profile("full", max_examples=200, **_SHARED)
+settings.load_profile("full" if _full_size() else "ci")
+
+
+def _override_config(name: str, value: Any) -> Iterator[None]:
+    """Set a jax.config flag for the duration of a fixture, then restore it."""
+    previous = getattr(jax.config, name)
+    jax.config.update(name, value)
+    try:
+        yield
+    finally:
+        jax.config.update(name, previous)
+
+
+@pytest.fixture
+def x64() -> Iterator[None]:
+    """Enable float64 in JAX for one test (the installed jax has no
+    ``jax.experimental.enable_x64``, so this uses ``jax.config.update``)."""
+    yield from _override_config("jax_enable_x64", True)
+
+
+@pytest.fixture
+def strict_promotion() -> Iterator[None]:
+    """Use strict dtype promotion (no implicit mixing of dtypes) for one test."""
+    yield from _override_config("jax_numpy_dtype_promotion", "strict")
+
+
+@pytest.fixture
+def full_size() -> bool:
+    """True when EDAQ_FULL is set: slow tests should then run at full size."""
+    return _full_size()
