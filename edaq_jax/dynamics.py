@@ -1,0 +1,347 @@
+"""Kinematics and dynamics of the planar biped (paper section II-A, III).
+
+Pure functions of one sample: absolute body angles ``theta`` (6,) of bodies
+1..6 (stance shank, stance thigh, torso, swing thigh, swing shank, swing
+foot; the stance foot, body 0, is flat on the ground, theta_0 = 0) and their
+rates.  Conventions are in docs/model.md.  Every link centre is a linear
+combination p_i = sum_b A_ib e(theta_b) + B_ib f(theta_b) of the bodies' up
+and forward directions e = (sin, cos), f = (cos, -sin), so positions,
+accelerations and Jacobians share one sin/cos per body.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from edaq_jax._linalg import cho_solve_spd
+from edaq_jax.model import BipedModel
+
+NUM_LINKS = 9
+NUM_BODIES = 7
+# Body of each link: plates and ankle blocks are welded to their feet.
+LINK_BODY = (0, 0, 1, 2, 3, 4, 5, 6, 6)
+LINK_NAMES = (
+    "stance_foot",
+    "stance_ankle_block",
+    "stance_shank",
+    "stance_thigh",
+    "torso",
+    "swing_thigh",
+    "swing_shank",
+    "swing_ankle_block",
+    "swing_foot",
+)
+
+# q = D theta (docs/model.md, "Joint angles").
+JOINT_FROM_ABSOLUTE = np.array(
+    [
+        [1, 0, 0, 0, 0, 0],
+        [1, -1, 0, 0, 0, 0],
+        [0, -1, 1, 0, 0, 0],
+        [0, 0, 1, -1, 0, 0],
+        [0, 0, 0, -1, 1, 0],
+        [0, 0, 0, 0, 1, -1],
+    ],
+    dtype=np.float64,
+)
+ABSOLUTE_FROM_JOINT = np.linalg.inv(JOINT_FROM_ABSOLUTE)
+# tau = D^-T Q_theta.
+TORQUE_FROM_GENERALIZED = np.linalg.inv(JOINT_FROM_ABSOLUTE).T
+
+
+def joint_to_absolute(q):
+    """Joint angles q (..., 6) -> absolute body angles theta (..., 6); also for rates."""
+    return q @ jnp.asarray(ABSOLUTE_FROM_JOINT.T, dtype=q.dtype)
+
+
+def absolute_to_joint(theta):
+    """Absolute body angles theta (..., 6) -> joint angles q (..., 6); also for rates."""
+    return theta @ jnp.asarray(JOINT_FROM_ABSOLUTE.T, dtype=theta.dtype)
+
+
+def _lengths(model: BipedModel):
+    return (
+        model.heel_length_m,
+        model.toe_length_m,
+        model.ankle_height_m,
+        model.shank_length_m,
+        model.thigh_length_m,
+        model.torso_length_m,
+    )
+
+
+def link_coefficients(model: BipedModel, dtype=jnp.float32):
+    """(A, B), each (9, 7): link centre i = sum_b A_ib e(theta_b) + B_ib f(theta_b)."""
+    la, lb, l2, l3, l4, l5 = _lengths(model)
+    z = jnp.zeros((), dtype)
+    off = (lb - la) / 2.0 + z  # plate midpoint ahead of the sole point
+    a_rows = [
+        [z, z, z, z, z, z, z],
+        [l2 / 2 + z, z, z, z, z, z, z],
+        [l2 + z, l3 / 2 + z, z, z, z, z, z],
+        [l2 + z, l3 + z, l4 / 2 + z, z, z, z, z],
+        [l2 + z, l3 + z, l4 + z, l5 / 2 + z, z, z, z],
+        [l2 + z, l3 + z, l4 + z, z, -l4 / 2 + z, z, z],
+        [l2 + z, l3 + z, l4 + z, z, -l4 + z, -l3 / 2 + z, z],
+        [l2 + z, l3 + z, l4 + z, z, -l4 + z, -l3 + z, -l2 / 2 + z],
+        [l2 + z, l3 + z, l4 + z, z, -l4 + z, -l3 + z, -l2 + z],
+    ]
+    b_rows = [[z] * 7 for _ in range(9)]
+    b_rows[0][0] = off
+    b_rows[8][6] = off
+    a = jnp.stack([jnp.stack(r) for r in a_rows])
+    b = jnp.stack([jnp.stack(r) for r in b_rows])
+    return a, b
+
+
+def link_masses(model: BipedModel, dtype=jnp.float32):
+    """(9,) link masses in kg."""
+    m = (
+        model.foot_mass_kg,
+        model.ankle_mass_kg,
+        model.shank_mass_kg,
+        model.thigh_mass_kg,
+        model.torso_mass_kg,
+        model.thigh_mass_kg,
+        model.shank_mass_kg,
+        model.ankle_mass_kg,
+        model.foot_mass_kg,
+    )
+    return jnp.stack([jnp.asarray(x, dtype) for x in m])
+
+
+def link_inertias(model: BipedModel, dtype=jnp.float32):
+    """(9,) rod inertias m L^2 / 12 about each link centre (pitch axis), kg m^2."""
+    la, lb, l2, l3, l4, l5 = _lengths(model)
+    lengths = (la + lb, l2, l3, l4, l5, l4, l3, l2, la + lb)
+    m = link_masses(model, dtype)
+    return m * jnp.stack([jnp.asarray(x, dtype) for x in lengths]) ** 2 / 12.0
+
+
+def _with_base(x):
+    """Prepend body 0 (the stance foot: angle, rate and acceleration 0)."""
+    return jnp.concatenate([jnp.zeros((1,), x.dtype), x])
+
+
+class Kinematics(NamedTuple):
+    """Positions (m) of one configuration, all (2,) as (x, z) unless noted."""
+
+    link_pos: jnp.ndarray  # (9, 2) link centres
+    hip: jnp.ndarray
+    torso_top: jnp.ndarray
+    stance_knee: jnp.ndarray
+    swing_knee: jnp.ndarray
+    swing_ankle: jnp.ndarray
+    swing_sole: jnp.ndarray  # sole point below the swing ankle, C_w
+    swing_heel: jnp.ndarray
+    swing_toe: jnp.ndarray
+
+
+def _directions(theta_all):
+    s, c = jnp.sin(theta_all), jnp.cos(theta_all)
+    e = jnp.stack([s, c], axis=-1)  # up
+    f = jnp.stack([c, -s], axis=-1)  # forward
+    return e, f
+
+
+def landmarks(model: BipedModel, e, f, link_pos) -> Kinematics:
+    """Joint and foot landmarks from the bodies' directions e, f (7, 2)."""
+    la, lb, l2, l3, l4, l5 = _lengths(model)
+    ankle_s = l2 * e[0]
+    knee_s = ankle_s + l3 * e[1]
+    hip = knee_s + l4 * e[2]
+    knee_w = hip - l4 * e[4]
+    ankle_w = knee_w - l3 * e[5]
+    sole_w = ankle_w - l2 * e[6]
+    return Kinematics(
+        link_pos=link_pos,
+        hip=hip,
+        torso_top=hip + l5 * e[3],
+        stance_knee=knee_s,
+        swing_knee=knee_w,
+        swing_ankle=ankle_w,
+        swing_sole=sole_w,
+        swing_heel=sole_w - la * f[6],
+        swing_toe=sole_w + lb * f[6],
+    )
+
+
+def forward_kinematics(model: BipedModel, theta) -> Kinematics:
+    """Link centres and landmarks of one configuration; theta (6,) rad."""
+    e, f = _directions(_with_base(theta))
+    a, b = link_coefficients(model, theta.dtype)
+    return landmarks(model, e, f, a @ e + b @ f)
+
+
+class LinkMotion(NamedTuple):
+    """Second-order kinematics of one sample."""
+
+    pos: jnp.ndarray  # (9, 2) link centres
+    acc: jnp.ndarray  # (9, 2) link-centre accelerations
+    theta_all: jnp.ndarray  # (7,) absolute body angles incl. the stance foot
+    ddtheta_all: jnp.ndarray  # (7,)
+    e: jnp.ndarray  # (7, 2) body up directions
+    f: jnp.ndarray  # (7, 2) body forward directions
+
+
+def link_motion(model: BipedModel, theta, dtheta, ddtheta) -> LinkMotion:
+    """Link-centre positions and accelerations (m, m/s^2) of one sample."""
+    th, dth, ddth = _with_base(theta), _with_base(dtheta), _with_base(ddtheta)
+    e, f = _directions(th)
+    a, b = link_coefficients(model, theta.dtype)
+    # d2/dt2 e = th'' f - th'^2 e ;  d2/dt2 f = -th'' e - th'^2 f
+    w2 = (dth**2)[:, None]
+    dde = ddth[:, None] * f - w2 * e
+    ddf = -ddth[:, None] * e - w2 * f
+    return LinkMotion(a @ e + b @ f, a @ dde + b @ ddf, th, ddth, e, f)
+
+
+def _gravity_vector(model: BipedModel, dtype):
+    return jnp.stack([jnp.zeros((), dtype), jnp.asarray(model.gravity_m_s2, dtype)])
+
+
+def body_inertias(model: BipedModel, dtype=jnp.float32):
+    """(7,) pitch inertia of each body about its link centres, summed over its links."""
+    i_link = link_inertias(model, dtype)
+    onehot = jnp.asarray(np.eye(NUM_BODIES)[list(LINK_BODY)], dtype)  # (9, 7)
+    return i_link @ onehot
+
+
+def generalized_forces_from_motion(model: BipedModel, motion: LinkMotion):
+    """Q_theta (6,) for bodies 1..6 given the link motion (d'Alembert)."""
+    dtype = motion.acc.dtype
+    a, b = link_coefficients(model, dtype)
+    m = link_masses(model, dtype)
+    mw = m[:, None] * (motion.acc + _gravity_vector(model, dtype))  # (9, 2)
+    # dp_i/dtheta_b = A_ib f_b - B_ib e_b
+    q = jnp.sum(motion.f * (a.T @ mw), axis=-1) - jnp.sum(motion.e * (b.T @ mw), axis=-1)
+    q = q + body_inertias(model, dtype) * motion.ddtheta_all
+    return q[1:]
+
+
+def generalized_forces(model: BipedModel, theta, dtheta, ddtheta):
+    """Q_theta (6,) = M theta'' + C theta' + G in absolute coordinates, N m."""
+    return generalized_forces_from_motion(model, link_motion(model, theta, dtheta, ddtheta))
+
+
+def inverse_dynamics(model: BipedModel, theta, dtheta, ddtheta):
+    """Joint torques tau (6,) in N m, single support (stance foot fixed)."""
+    q = generalized_forces(model, theta, dtheta, ddtheta)
+    return q @ jnp.asarray(TORQUE_FROM_GENERALIZED.T, q.dtype)
+
+
+def link_jacobians(model: BipedModel, theta):
+    """(9, 7, 2): d p_i / d theta_b for the link centres (body 0 included)."""
+    e, f = _directions(_with_base(theta))
+    a, b = link_coefficients(model, theta.dtype)
+    return a[:, :, None] * f[None] - b[:, :, None] * e[None]
+
+
+def mass_matrix(model: BipedModel, theta):
+    """(6, 6) mass matrix in absolute coordinates (bodies 1..6), kg m^2."""
+    jac = link_jacobians(model, theta)[:, 1:]  # (9, 6, 2)
+    m = link_masses(model, theta.dtype)
+    mm = jnp.einsum("i,ibk,ick->bc", m, jac, jac)
+    return mm + jnp.diag(body_inertias(model, theta.dtype)[1:])
+
+
+def swing_sole_jacobian(model: BipedModel, theta):
+    """(3, 6): d(C_w,x, C_w,z, theta_6) / d theta, the front-foot contact Jacobian."""
+    _, _, l2, l3, l4, _ = _lengths(model)
+    _, f = _directions(_with_base(theta))
+    dt = theta.dtype
+    z = jnp.zeros((), dt)
+    coef = jnp.stack([jnp.asarray(x, dt) for x in (l3, l4, z, -l4, -l3, -l2)])
+    pos_rows = (coef[:, None] * f[1:]).T  # (2, 6)
+    angle_row = jnp.asarray([[0, 0, 0, 0, 0, 1]], dt)
+    return jnp.concatenate([pos_rows, angle_row], axis=0)
+
+
+class GroundWrench(NamedTuple):
+    """Total ground reaction on the robot and the ZMP of one sample."""
+
+    force: jnp.ndarray  # (2,) Fx, Fz in N
+    zmp_x: jnp.ndarray  # () m
+    zmp_numerator: jnp.ndarray  # () x_zmp * Fz, N m: defined even when Fz -> 0
+
+
+def ground_wrench(model: BipedModel, motion: LinkMotion) -> GroundWrench:
+    """Sum of ground reactions = momentum rate + weight; ZMP by paper eq. (8)."""
+    dtype = motion.acc.dtype
+    m = link_masses(model, dtype)
+    w = motion.acc + _gravity_vector(model, dtype)
+    mw = m[:, None] * w
+    force = jnp.sum(mw, axis=0)
+    i_link = link_inertias(model, dtype)
+    ddth_link = motion.ddtheta_all[jnp.asarray(LINK_BODY)]
+    x, z = motion.pos[:, 0], motion.pos[:, 1]
+    # eq. (8), planar: sum m (z'' + g) x - sum m x'' z - sum I theta''
+    num = jnp.sum(mw[:, 1] * x) - jnp.sum(mw[:, 0] * z) - jnp.sum(i_link * ddth_link)
+    return GroundWrench(force, num / _safe_denominator(force[1]), num)
+
+
+def _safe_denominator(x):
+    """x away from 0 with its sign kept: keeps a free-falling sample finite."""
+    tiny = jnp.asarray(1e-6, x.dtype)
+    return jnp.where(jnp.abs(x) < tiny, jnp.where(x < 0, -tiny, tiny), x)
+
+
+def zmp_x(model: BipedModel, theta, dtheta, ddtheta):
+    """ZMP x (m) of one sample, paper eq. (8)."""
+    return ground_wrench(model, link_motion(model, theta, dtheta, ddtheta)).zmp_x
+
+
+def double_support_torques(model: BipedModel, theta, generalized):
+    """Minimum-norm joint torques and front-foot wrench in double support (FC2).
+
+    Solves D^T tau + J_c^T lambda = Q_theta for the lambda = (Fx, Fz, My) on
+    the front foot at its sole point that minimises |tau|^2.
+
+    Returns:
+      tau: (6,) N m; wrench: (3,) N, N, N m.
+    """
+    t_from_q = jnp.asarray(TORQUE_FROM_GENERALIZED, theta.dtype)
+    jc = swing_sole_jacobian(model, theta)
+    a = t_from_q @ jc.T  # (6, 3)
+    b = t_from_q @ generalized  # (6,)
+    wrench = cho_solve_spd(a.T @ a, a.T @ b)
+    return b - a @ wrench, wrench
+
+
+class Impact(NamedTuple):
+    """Landing impact (Grizzle, Abba, Plestan 2001) at heel strike."""
+
+    dtheta_plus: jnp.ndarray  # (6,) post-impact absolute rates, rad/s
+    impulse: jnp.ndarray  # (3,) on the front foot: N s, N s, N m s
+    energy_loss_j: jnp.ndarray  # () kinetic energy lost, J (>= 0)
+
+
+def impact_map(model: BipedModel, theta, dtheta_minus) -> Impact:
+    """Post-impact velocity with the front foot stopped and the stance foot held.
+
+    Solves [M, -J^T; J, 0] [theta'+; F] = [M theta'-; 0] in closed form:
+    F = -(J M^-1 J^T)^-1 J theta'-, theta'+ = theta'- + M^-1 J^T F.
+    """
+    mm = mass_matrix(model, theta)
+    jc = swing_sole_jacobian(model, theta)
+    minv_jt = cho_solve_spd(mm, jc.T)  # (6, 3)
+    impulse = -cho_solve_spd(jc @ minv_jt, jc @ dtheta_minus)
+    dtheta_plus = dtheta_minus + minv_jt @ impulse
+    ke_minus = 0.5 * dtheta_minus @ mm @ dtheta_minus
+    ke_plus = 0.5 * dtheta_plus @ mm @ dtheta_plus
+    return Impact(dtheta_plus, impulse, ke_minus - ke_plus)
+
+
+def kinetic_energy(model: BipedModel, theta, dtheta):
+    """Kinetic energy (J) of one configuration and rate."""
+    return 0.5 * dtheta @ mass_matrix(model, theta) @ dtheta
+
+
+def potential_energy(model: BipedModel, theta):
+    """Gravitational potential energy (J), zero at the ground."""
+    kin = forward_kinematics(model, theta)
+    m = link_masses(model, theta.dtype)
+    return model.gravity_m_s2 * jnp.sum(m * kin.link_pos[:, 1])

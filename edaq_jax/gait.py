@@ -1,0 +1,271 @@
+"""Key poses to joint trajectories: the leg-swap-periodic C2 cubic spline.
+
+A gait cycle (one step, period T) is sampled at ``num_samples`` instants
+t_k = k T / Ns, k = 0 .. Ns - 1.  Three key poses sit at samples
+``key_pose_samples`` (paper: the 1st, 16th and 18th sample, i.e. 0, 15, 17):
+key pose 1 = the rear foot lifts, 2 = the swing foot at its highest point,
+3 = heel strike.  Between key poses every joint follows a cubic spline of
+class C2 (paper section II-B) that closes on itself up to the leg swap:
+q(T) = S q(0), q'(T) = S q'(0), q''(T) = S q''(0), with S the permutation
+that relabels stance and swing leg.  For fixed timing the map from key poses
+to (q, q', q'') at the samples is linear; ``spline_operator`` precomputes it
+once and a gait is one matmul.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+
+from edaq_jax._pytree import pytree_dataclass, static_field
+from edaq_jax.model import NUM_JOINTS, _check_finite, _from_dict, _is_concrete
+
+NUM_KEY_POSES = 3
+
+# Stance <-> swing relabelling of the joint vector (JOINT_NAMES order is
+# symmetric: ankle, knee, hip of the stance leg, then hip, knee, ankle of the
+# swing leg), so the leg swap reverses it.
+LEG_SWAP = (5, 4, 3, 2, 1, 0)
+
+
+@pytree_dataclass
+class GaitSpec:
+    """Timing and geometry of one step (paper section II-B, VI).
+
+    ``num_samples`` and ``key_pose_samples`` are static: they fix array shapes
+    and the spline operator.
+    """
+
+    period_s: float = 1.0
+    step_length_m: float = 0.15  # half the paper's Ds = 30 cm, read as the stride
+    swing_height_m: float = 0.03  # Dh
+    foothold_tolerance_m: float = 0.01
+    swing_height_tolerance_m: float = 0.01
+    num_samples: int = static_field(default=20)
+    key_pose_samples: tuple[int, ...] = static_field(default=(0, 15, 17))
+
+    _POSITIVE = (
+        "period_s",
+        "step_length_m",
+        "swing_height_m",
+        "foothold_tolerance_m",
+        "swing_height_tolerance_m",
+    )
+
+    def __post_init__(self) -> None:
+        name = type(self).__name__
+        ns = self.num_samples
+        if isinstance(ns, bool) or not isinstance(ns, (int, np.integer)) or ns < 4:
+            raise ValueError(f"{name}.num_samples = {ns!r}: must be an integer >= 4")
+        ks = tuple(self.key_pose_samples)
+        if len(ks) != NUM_KEY_POSES or not all(
+            isinstance(k, (int, np.integer)) and not isinstance(k, bool) for k in ks
+        ):
+            raise ValueError(
+                f"{name}.key_pose_samples = {self.key_pose_samples!r}: must be "
+                f"{NUM_KEY_POSES} integer sample indices"
+            )
+        increasing = all(a < b for a, b in zip(ks[:-1], ks[1:], strict=True))
+        if ks[0] != 0 or not increasing or ks[-1] >= ns:
+            raise ValueError(
+                f"{name}.key_pose_samples = {ks!r}: must start at 0 (the cycle starts "
+                f"at key pose 1), increase strictly and stay below num_samples = {ns}"
+            )
+        object.__setattr__(self, "key_pose_samples", tuple(int(k) for k in ks))
+        values = {f: getattr(self, f) for f in self._POSITIVE}
+        if all(_is_concrete(v) and np.ndim(v) == 0 for v in values.values()):
+            for field, value in values.items():
+                v = _check_finite(name, field, value)
+                if not v > 0.0:
+                    raise ValueError(f"{name}.{field} = {v!r}: must be > 0")
+
+    @classmethod
+    def paper(cls) -> GaitSpec:
+        return cls()
+
+    @classmethod
+    def from_dict(cls, fields: dict[str, Any]) -> GaitSpec:
+        fields = dict(fields)
+        static = {}
+        for key in ("num_samples", "key_pose_samples"):
+            if key in fields:
+                static[key] = fields.pop(key)
+        base = cls.paper()
+        if static:
+            ks = static.get("key_pose_samples", base.key_pose_samples)
+            if isinstance(ks, list):
+                ks = tuple(ks)
+            base = dataclasses.replace(
+                base, num_samples=static.get("num_samples", base.num_samples), key_pose_samples=ks
+            )
+        return _from_dict(cls, base, fields)
+
+    @property
+    def strike_sample(self) -> int:
+        """First double-support sample: heel strike, key pose 3."""
+        return self.key_pose_samples[-1]
+
+    @property
+    def apex_sample(self) -> int:
+        """Swing foot at its highest point, key pose 2."""
+        return self.key_pose_samples[1]
+
+    @property
+    def stride_length_m(self) -> float:
+        """Distance the swing foot travels in one step: the paper's Ds."""
+        return 2.0 * self.step_length_m
+
+    def double_support(self) -> np.ndarray:
+        """(Ns,) bool: True where both feet are on the ground."""
+        return np.arange(self.num_samples) >= self.strike_sample
+
+    def sample_times(self, period_s: Any = None) -> Any:
+        """(Ns,) sample instants in seconds."""
+        period = self.period_s if period_s is None else period_s
+        return jnp.arange(self.num_samples) * (period / self.num_samples)
+
+
+def leg_swap_matrix() -> np.ndarray:
+    """(6, 6) permutation S with q_next_cycle(0) = S q(T)."""
+    s = np.zeros((NUM_JOINTS, NUM_JOINTS))
+    s[np.arange(NUM_JOINTS), LEG_SWAP] = 1.0
+    return s
+
+
+@functools.lru_cache(maxsize=64)
+def spline_operator(num_samples: int, key_pose_samples: tuple[int, ...]) -> np.ndarray:
+    """Linear map from key poses to the sampled trajectory, for period T = 1.
+
+    Returns a float64 array of shape (3, Ns, 6, K, 6): index 0 gives q,
+    1 gives dq/dt, 2 gives d2q/dt2 at the Ns samples, as a linear function
+    of the (K, 6) key poses.  For a period T, scale the rates by 1/T and
+    1/T**2.  The spline is the C2 cubic through the key poses with
+    q(1) = S q(0) and matching first and second derivatives under S.
+    """
+    ks = np.asarray(key_pose_samples, dtype=np.float64)
+    n_key = len(ks)
+    knots = np.concatenate([ks / num_samples, [1.0]])  # t_0 .. t_K, t_K = T
+    h = np.diff(knots)
+    n = NUM_JOINTS
+    s = leg_swap_matrix()
+    eye = np.eye(n)
+
+    # Values y_k and second derivatives m_k at knot k are linear in the key
+    # poses Y (K*n) and the unknown knot second derivatives Mv (K*n);
+    # knot K is the leg-swapped copy of knot 0.
+    def sel(k: int) -> np.ndarray:
+        """(n, K*n) picking knot k's block; knot K maps to S times knot 0."""
+        out = np.zeros((n, n_key * n))
+        if k == n_key:
+            out[:, :n] = s
+        else:
+            out[:, k * n : (k + 1) * n] = eye
+        return out
+
+    # Slopes at the ends of interval i, as (coefficient on Y, coefficient on Mv).
+    def slope_start(i: int) -> tuple[np.ndarray, np.ndarray]:
+        return (sel(i + 1) - sel(i)) / h[i], -h[i] * (2 * sel(i) + sel(i + 1)) / 6.0
+
+    def slope_end(i: int) -> tuple[np.ndarray, np.ndarray]:
+        return (sel(i + 1) - sel(i)) / h[i], h[i] * (sel(i) + 2 * sel(i + 1)) / 6.0
+
+    rows_y, rows_m = [], []
+    for i in range(n_key):
+        # C1 at knot i+1 (the last one wraps: slope at T = S slope at 0).
+        ey, em = slope_end(i)
+        if i + 1 < n_key:
+            sy, sm = slope_start(i + 1)
+        else:
+            sy0, sm0 = slope_start(0)
+            sy, sm = s @ sy0, s @ sm0
+        rows_y.append(ey - sy)
+        rows_m.append(em - sm)
+    a_y = np.concatenate(rows_y)  # A_y Y + A_m Mv = 0
+    a_m = np.concatenate(rows_m)
+    m_of_y = -np.linalg.solve(a_m, a_y)  # (K*n, K*n): Mv = m_of_y @ Y
+
+    t = np.arange(num_samples) / num_samples
+    out = np.zeros((3, num_samples, n, n_key * n))
+    for k, tk in enumerate(t):
+        i = int(np.searchsorted(knots, tk, side="right") - 1)
+        i = min(i, n_key - 1)
+        a, b = knots[i + 1] - tk, tk - knots[i]
+        hi = h[i]
+        y0, y1 = sel(i), sel(i + 1)
+        m0, m1 = sel(i) @ m_of_y, sel(i + 1) @ m_of_y
+        out[0, k] = (
+            m0 * a**3 / (6 * hi)
+            + m1 * b**3 / (6 * hi)
+            + (y0 / hi - m0 * hi / 6) * a
+            + (y1 / hi - m1 * hi / 6) * b
+        )
+        out[1, k] = (
+            -m0 * a**2 / (2 * hi)
+            + m1 * b**2 / (2 * hi)
+            - (y0 / hi - m0 * hi / 6)
+            + (y1 / hi - m1 * hi / 6)
+        )
+        out[2, k] = m0 * a / hi + m1 * b / hi
+    return out.reshape(3, num_samples, n, n_key, n)
+
+
+def joint_trajectory(key_poses: Any, gait: GaitSpec) -> tuple[Any, Any, Any]:
+    """Joint angles, velocities and accelerations at the samples.
+
+    Args:
+      key_poses: (3, 6) joint angles in radians at the key poses.
+      gait: timing.
+
+    Returns:
+      q, dq, ddq: each (Ns, 6), in rad, rad/s, rad/s^2.
+    """
+    op = jnp.asarray(spline_operator(gait.num_samples, gait.key_pose_samples), key_poses.dtype)
+    qs = jnp.einsum("dsjkl,kl->dsj", op, key_poses)
+    inv_t = 1.0 / gait.period_s
+    return qs[0], qs[1] * inv_t, qs[2] * inv_t**2
+
+
+def spline_eval(key_poses: np.ndarray, gait: GaitSpec, times_s: np.ndarray) -> np.ndarray:
+    """Joint angles (len(times), 6) at arbitrary instants in [0, T), NumPy float64.
+
+    Used for servo-rate trajectories and smooth plots; same spline as
+    ``joint_trajectory``.
+    """
+    ks = np.asarray(gait.key_pose_samples, dtype=np.float64)
+    period = float(gait.period_s)
+    knots = np.concatenate([ks / gait.num_samples, [1.0]]) * period
+    op = spline_operator(gait.num_samples, gait.key_pose_samples)
+    y = np.asarray(key_poses, dtype=np.float64)
+    # Recover knot second derivatives from the operator at the key samples.
+    acc = np.einsum("sjkl,kl->sj", op[2], y) / period**2
+    m = acc[list(gait.key_pose_samples)]
+    s = leg_swap_matrix()
+    ys = np.concatenate([y, (s @ y[0])[None]])
+    ms = np.concatenate([m, (s @ m[0])[None]])
+    h = np.diff(knots)
+    out = np.zeros((len(times_s), NUM_JOINTS))
+    for r, tk in enumerate(np.mod(np.asarray(times_s, dtype=np.float64), period)):
+        i = min(int(np.searchsorted(knots, tk, side="right") - 1), len(ks) - 1)
+        a, b, hi = knots[i + 1] - tk, tk - knots[i], h[i]
+        out[r] = (
+            ms[i] * a**3 / (6 * hi)
+            + ms[i + 1] * b**3 / (6 * hi)
+            + (ys[i] / hi - ms[i] * hi / 6) * a
+            + (ys[i + 1] / hi - ms[i + 1] * hi / 6) * b
+        )
+    return out
+
+
+__all__ = [
+    "GaitSpec",
+    "LEG_SWAP",
+    "NUM_KEY_POSES",
+    "joint_trajectory",
+    "leg_swap_matrix",
+    "spline_eval",
+    "spline_operator",
+]

@@ -1,0 +1,358 @@
+"""MJCF (MuJoCo XML) of the planar biped, for cross-checks and gait replay.
+
+The chain is the one of docs/model.md: 7 rigid bodies (stance foot, stance
+shank, stance thigh, torso, swing thigh, swing shank, swing foot), each
+a MuJoCo ``<body>`` with an explicit ``<inertial>``; foot plate and ankle
+block are welded into one body.  Every hinge has axis ``0 1 0`` and every
+body frame is unrotated at qpos = 0, so a MuJoCo hinge coordinate is the
+difference of absolute angles along the chain, u_b = theta_b - theta_parent
+(u = E theta), and the six hinges are the six joints of ``JOINT_NAMES`` up to
+sign: u = P q with P = diag(``MUJOCO_JOINT_SIGN``) (knee and hip flexion are
+measured against the chain direction on alternate joints).
+
+Frames (x forward, z up): the stance foot's frame is at its sole point
+(0, 0, 0), below the ankle; the stance shank's at the ankle (0, 0, l2), the
+stance thigh's at the knee, the torso's at the hip.  The swing thigh hangs
+from the hip (its frame at the hip, the knee at (0, 0, -l4) in it), the
+swing shank's frame is at the swing knee and the swing foot's at the swing
+ankle, its sole point at (0, 0, -l2).
+
+With ``floating_base=True`` the stance foot is not welded to the world but
+carries three planar joints at its frame origin (the sole point): slide x,
+slide z, hinge y (``BASE_JOINT_NAMES``).  With the base held (qpos = qvel =
+qacc = 0 there) ``mj_inverse``'s ``qfrc_inverse`` on them is the ground
+wrench on the robot: (Fx, Fz, My about +y through the sole point).
+
+Inertia: MuJoCo's ``diaginertia`` is about the body's centre of mass in the
+body frame axes.  Its y component is the pitch inertia of docs/model.md (rod
+inertia m L^2 / 12 per link, plus parallel-axis terms for the welded foot
+about the combined centre).  The x and z components do not enter planar
+motion about a principal y axis (the gyroscopic term w x I w vanishes for
+w along y), so they are set equal to the y component: positive, and an
+isotropic inertia satisfies MuJoCo's triangle inequality A + B >= C.
+``inertiafromgeom="false"`` makes the visual geoms massless by construction;
+they do not collide (contype = conaffinity = 0, contacts disabled).  Joint
+limits are not written (an active limit would add constraint forces to
+``mj_inverse``); they live in ``BipedModel``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from edaq_jax.model import JOINT_NAMES, NUM_JOINTS, BipedModel
+
+BODY_NAMES = (
+    "stance_foot",
+    "stance_shank",
+    "stance_thigh",
+    "torso",
+    "swing_thigh",
+    "swing_shank",
+    "swing_foot",
+)
+BASE_JOINT_NAMES = ("base_x", "base_z", "base_pitch")
+NUM_BASE_DOF = len(BASE_JOINT_NAMES)
+
+# u_j = sign_j q_j: the MuJoCo hinge of joint j (named JOINT_NAMES[j]) turns the
+# body below it in the chain about +y relative to its parent, which is q_j for
+# the stance ankle, stance hip and swing knee and -q_j for the others.
+MUJOCO_JOINT_SIGN = (1.0, -1.0, 1.0, -1.0, 1.0, -1.0)
+
+# Visual sizes (m): they do not enter the dynamics.
+_LIMB_RADIUS_M = 0.008
+_PLATE_HALF_THICKNESS_M = 0.003
+
+_USED_FIELDS = (
+    "heel_length_m",
+    "toe_length_m",
+    "ankle_height_m",
+    "shank_length_m",
+    "thigh_length_m",
+    "torso_length_m",
+    "hip_width_m",
+    "foot_mass_kg",
+    "ankle_mass_kg",
+    "shank_mass_kg",
+    "thigh_mass_kg",
+    "torso_mass_kg",
+    "gravity_m_s2",
+)
+
+
+def theta_to_mujoco_matrix() -> np.ndarray:
+    """E (6, 6): MuJoCo hinge coordinates u = E theta (u_b = theta_b - theta_parent).
+
+    theta are the absolute angles of bodies 1..6 (docs/model.md); the parent
+    of the swing thigh is the torso, and theta_0 = 0 for the stance foot.
+    """
+    e = np.eye(NUM_JOINTS)
+    for b in range(1, NUM_JOINTS):
+        e[b, b - 1] = -1.0
+    return e
+
+
+def joint_to_mujoco_matrix() -> np.ndarray:
+    """P (6, 6) = diag(MUJOCO_JOINT_SIGN): MuJoCo hinge coordinates u = P q."""
+    return np.diag(np.asarray(MUJOCO_JOINT_SIGN, dtype=np.float64))
+
+
+def _base_dofs(floating_base: bool) -> int:
+    return NUM_BASE_DOF if floating_base else 0
+
+
+def joint_to_qpos(q: Any, *, floating_base: bool = False) -> np.ndarray:
+    """Joint angles q (..., 6) rad -> MuJoCo qpos (..., nq), base at rest at 0.
+
+    Also maps rates and accelerations to qvel / qacc (the map is linear and
+    nq = nv for this model).
+    """
+    q = np.asarray(q, dtype=np.float64)
+    if q.shape[-1:] != (NUM_JOINTS,):
+        raise ValueError(f"q: expected shape (..., {NUM_JOINTS}), got {q.shape}")
+    u = q * np.asarray(MUJOCO_JOINT_SIGN) + 0.0  # + 0.0: no "-0" in the XML
+    base = np.zeros(q.shape[:-1] + (_base_dofs(floating_base),))
+    return np.concatenate([base, u], axis=-1)
+
+
+def qpos_to_joint(qpos: Any, *, floating_base: bool = False) -> np.ndarray:
+    """MuJoCo qpos (..., nq) -> joint angles q (..., 6) rad (the base is dropped)."""
+    qpos = np.asarray(qpos, dtype=np.float64)
+    n = _base_dofs(floating_base) + NUM_JOINTS
+    if qpos.shape[-1:] != (n,):
+        raise ValueError(f"qpos: expected shape (..., {n}), got {qpos.shape}")
+    return qpos[..., -NUM_JOINTS:] * np.asarray(MUJOCO_JOINT_SIGN)
+
+
+def theta_to_qpos(theta: Any, *, floating_base: bool = False) -> np.ndarray:
+    """Absolute angles theta (..., 6) rad -> MuJoCo qpos (..., nq); also for rates."""
+    theta = np.asarray(theta, dtype=np.float64)
+    if theta.shape[-1:] != (NUM_JOINTS,):
+        raise ValueError(f"theta: expected shape (..., {NUM_JOINTS}), got {theta.shape}")
+    u = theta @ theta_to_mujoco_matrix().T
+    base = np.zeros(theta.shape[:-1] + (_base_dofs(floating_base),))
+    return np.concatenate([base, u], axis=-1)
+
+
+def qpos_to_theta(qpos: Any, *, floating_base: bool = False) -> np.ndarray:
+    """MuJoCo qpos (..., nq) -> absolute angles theta (..., 6) rad (base dropped)."""
+    qpos = np.asarray(qpos, dtype=np.float64)
+    n = _base_dofs(floating_base) + NUM_JOINTS
+    if qpos.shape[-1:] != (n,):
+        raise ValueError(f"qpos: expected shape (..., {n}), got {qpos.shape}")
+    return np.cumsum(qpos[..., -NUM_JOINTS:], axis=-1)
+
+
+def _scalar_fields(model: BipedModel) -> dict[str, float]:
+    """The model fields the MJCF uses, as checked positive Python floats."""
+    name = type(model).__name__
+    out = {}
+    for field in _USED_FIELDS:
+        value = getattr(model, field)
+        if np.ndim(value) != 0:
+            raise ValueError(
+                f"{name}.{field}: to_mjcf needs one robot (a scalar), got shape {np.shape(value)}"
+            )
+        try:
+            v = float(value)
+        except Exception as err:  # a tracer: MJCF text needs concrete numbers
+            raise ValueError(f"{name}.{field}: to_mjcf needs a concrete number") from err
+        if not (math.isfinite(v) and v > 0.0):
+            raise ValueError(f"{name}.{field} = {v!r}: must be a finite number > 0")
+        out[field] = v
+    return out
+
+
+def _fmt(*xs: float) -> str:
+    # 17 significant digits: the XML round-trips float64 exactly.
+    return " ".join(f"{x:.17g}" for x in xs)
+
+
+def _foot_inertial(p: dict[str, float], sole_z: float) -> tuple[float, float, float, float]:
+    """(mass, com x, com z, pitch inertia) of a welded foot in its body frame.
+
+    ``sole_z`` is the sole point's z in the frame (0 for the stance foot,
+    whose frame is at the sole; -l2 for the swing foot, framed at its ankle).
+    The ankle block lies between sole and ankle, so its centre is half way.
+    """
+    la, lb, l2 = p["heel_length_m"], p["toe_length_m"], p["ankle_height_m"]
+    m1, m2 = p["foot_mass_kg"], p["ankle_mass_kg"]
+    ankle_z = sole_z + l2
+    plate = np.array([(lb - la) / 2.0, sole_z])
+    block = np.array([0.0, (sole_z + ankle_z) / 2.0])
+    mass = m1 + m2
+    com = (m1 * plate + m2 * block) / mass
+    inertia = (
+        m1 * (la + lb) ** 2 / 12.0
+        + m2 * l2**2 / 12.0
+        + m1 * float(np.sum((plate - com) ** 2))
+        + m2 * float(np.sum((block - com) ** 2))
+    )
+    return mass, float(com[0]), float(com[1]), inertia
+
+
+def _inertial(mass: float, com_x: float, com_z: float, pitch_inertia: float) -> str:
+    i = pitch_inertia
+    return (
+        f'<inertial pos="{_fmt(com_x, 0.0, com_z)}" mass="{_fmt(mass)}" '
+        f'diaginertia="{_fmt(i, i, i)}"/>'
+    )
+
+
+def _rod(mass: float, length: float, com_z: float) -> str:
+    return _inertial(mass, 0.0, com_z, mass * length**2 / 12.0)
+
+
+def _capsule(name: str, z0: float, z1: float) -> str:
+    return f'<geom name="{name}" type="capsule" fromto="{_fmt(0, 0, z0, 0, 0, z1)}"/>'
+
+
+def _plate(name: str, p: dict[str, float], sole_z: float) -> str:
+    la, lb = p["heel_length_m"], p["toe_length_m"]
+    half_width = p["hip_width_m"] / 4.0
+    centre = _fmt((lb - la) / 2.0, 0.0, sole_z + _PLATE_HALF_THICKNESS_M)
+    size = _fmt((la + lb) / 2.0, half_width, _PLATE_HALF_THICKNESS_M)
+    return f'<geom name="{name}" type="box" pos="{centre}" size="{size}"/>'
+
+
+def _hinge(name: str) -> str:
+    return f'<joint name="{name}" type="hinge" axis="0 1 0" limited="false"/>'
+
+
+def _keyframe_block(keyframes: Any, key_times: Any, floating_base: bool, indent: str) -> list[str]:
+    if keyframes is None:
+        if key_times is not None:
+            raise ValueError("key_times: given without keyframes")
+        return []
+    q = np.asarray(keyframes, dtype=np.float64)
+    if q.ndim != 2 or q.shape[1] != NUM_JOINTS or q.shape[0] < 1:
+        raise ValueError(f"keyframes: expected shape (K, {NUM_JOINTS}) with K >= 1, got {q.shape}")
+    if not np.all(np.isfinite(q)):
+        raise ValueError("keyframes: joint angles must be finite")
+    if key_times is None:
+        times = np.zeros(q.shape[0])
+    else:
+        times = np.asarray(key_times, dtype=np.float64)
+        if times.shape != (q.shape[0],):
+            raise ValueError(
+                f"key_times: expected shape ({q.shape[0]},) to match keyframes, got {times.shape}"
+            )
+        if not np.all(np.isfinite(times)):
+            raise ValueError("key_times: times must be finite")
+    qpos = joint_to_qpos(q, floating_base=floating_base)
+    lines = [f"{indent}<keyframe>"]
+    for k in range(q.shape[0]):
+        lines.append(
+            f'{indent}  <key name="key_{k}" time="{_fmt(times[k])}" qpos="{_fmt(*qpos[k])}"/>'
+        )
+    lines.append(f"{indent}</keyframe>")
+    return lines
+
+
+def to_mjcf(
+    model: BipedModel,
+    *,
+    floating_base: bool = False,
+    keyframes: Any = None,
+    key_times: Any = None,
+) -> str:
+    """MJCF text of the planar chain of ``model`` (loads with ``MjModel.from_xml_string``).
+
+    Args:
+      model: one robot (scalar fields).
+      floating_base: give the stance foot planar joints (slide x, slide z,
+        hinge y at the sole point) instead of welding it to the world.
+      keyframes: optional (K, 6) joint angles q in rad (``JOINT_NAMES`` order),
+        written as ``<key qpos=...>`` (the base, if floating, at 0).
+      key_times: optional (K,) key times in s; default 0.
+
+    Returns:
+      The XML text.  nq = nv = 6 (9 with the floating base, base first).
+    """
+    p = _scalar_fields(model)
+    l2, l3, l4, l5 = (
+        p["ankle_height_m"],
+        p["shank_length_m"],
+        p["thigh_length_m"],
+        p["torso_length_m"],
+    )
+    m3, m4, m5 = p["shank_mass_kg"], p["thigh_mass_kg"], p["torso_mass_kg"]
+    ankle_s, knee_s, hip_s, hip_w, knee_w, ankle_w = JOINT_NAMES
+
+    base_joints = []
+    if floating_base:
+        base_joints += [
+            f'<joint name="{BASE_JOINT_NAMES[0]}" type="slide" axis="1 0 0" limited="false"/>',
+            f'<joint name="{BASE_JOINT_NAMES[1]}" type="slide" axis="0 0 1" limited="false"/>',
+            f'<joint name="{BASE_JOINT_NAMES[2]}" type="hinge" axis="0 1 0" limited="false"/>',
+        ]
+    # (opening tag, contents) per body, nested in chain order.
+    chain = [
+        (
+            f'<body name="{BODY_NAMES[0]}" pos="0 0 0">',
+            base_joints
+            + [
+                _inertial(*_foot_inertial(p, 0.0)),
+                _plate("stance_foot_plate", p, 0.0),
+                _capsule("stance_ankle_block", 0.0, l2),
+            ],
+        ),
+        (
+            f'<body name="{BODY_NAMES[1]}" pos="{_fmt(0, 0, l2)}">',
+            [_hinge(ankle_s), _rod(m3, l3, l3 / 2), _capsule("stance_shank", 0.0, l3)],
+        ),
+        (
+            f'<body name="{BODY_NAMES[2]}" pos="{_fmt(0, 0, l3)}">',
+            [_hinge(knee_s), _rod(m4, l4, l4 / 2), _capsule("stance_thigh", 0.0, l4)],
+        ),
+        (
+            f'<body name="{BODY_NAMES[3]}" pos="{_fmt(0, 0, l4)}">',
+            [_hinge(hip_s), _rod(m5, l5, l5 / 2), _capsule("torso", 0.0, l5)],
+        ),
+        (
+            f'<body name="{BODY_NAMES[4]}" pos="0 0 0">',
+            [_hinge(hip_w), _rod(m4, l4, -l4 / 2), _capsule("swing_thigh", 0.0, -l4)],
+        ),
+        (
+            f'<body name="{BODY_NAMES[5]}" pos="{_fmt(0, 0, -l4)}">',
+            [_hinge(knee_w), _rod(m3, l3, -l3 / 2), _capsule("swing_shank", 0.0, -l3)],
+        ),
+        (
+            f'<body name="{BODY_NAMES[6]}" pos="{_fmt(0, 0, -l3)}">',
+            [
+                _hinge(ankle_w),
+                _inertial(*_foot_inertial(p, -l2)),
+                _capsule("swing_ankle_block", 0.0, -l2),
+                _plate("swing_foot_plate", p, -l2),
+            ],
+        ),
+    ]
+
+    lines = [
+        '<mujoco model="edaq_biped_planar">',
+        '  <compiler angle="radian" inertiafromgeom="false" autolimits="false"/>',
+        f'  <option gravity="{_fmt(0.0, 0.0, -p["gravity_m_s2"])}">',
+        '    <flag contact="disable"/>',
+        "  </option>",
+        "  <default>",
+        f'    <geom contype="0" conaffinity="0" mass="0" size="{_fmt(_LIMB_RADIUS_M)}"'
+        ' rgba="0.6 0.6 0.7 1"/>',
+        "  </default>",
+        "  <worldbody>",
+        '    <geom name="ground" type="plane" size="1 1 0.01" rgba="0.9 0.9 0.9 1"/>',
+    ]
+    indent = "    "
+    for open_tag, contents in chain:
+        lines.append(indent + open_tag)
+        indent += "  "
+        lines += [indent + c for c in contents]
+    for _ in chain:
+        indent = indent[:-2]
+        lines.append(indent + "</body>")
+    lines.append("  </worldbody>")
+    lines += _keyframe_block(keyframes, key_times, floating_base, "  ")
+    lines.append("</mujoco>")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,156 @@
+"""The gait optimisation problem: model + timing + weights + search bounds.
+
+The cost is written for one gait (cost.evaluate_gait); the population cost
+is its ``jax.vmap``, here and nowhere else.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from edaq_jax._pytree import pytree_dataclass, static_field
+from edaq_jax.cost import CostWeights, GaitReport, evaluate_gait, key_pose_aux
+from edaq_jax.gait import NUM_KEY_POSES, GaitSpec
+from edaq_jax.model import NUM_JOINTS, BipedModel, _is_concrete
+
+KEY_POSES_SHAPE = (NUM_KEY_POSES, NUM_JOINTS)
+
+
+def _bounds_of(model: BipedModel) -> tuple:
+    lo = np.broadcast_to(model.joint_lower_rad, KEY_POSES_SHAPE)
+    hi = np.broadcast_to(model.joint_upper_rad, KEY_POSES_SHAPE)
+    return tuple(map(tuple, lo.tolist())), tuple(map(tuple, hi.tolist()))
+
+
+def check_key_poses(key_poses: Any, *, batched: bool) -> jax.Array:
+    """Shape (and, for concrete values, finiteness) check; returns a JAX array."""
+    want = ("N",) + KEY_POSES_SHAPE if batched else KEY_POSES_SHAPE
+    field = "batch" if batched else "key_poses"
+    shape = tuple(np.shape(key_poses))
+    ok = len(shape) == len(want) and shape[-2:] == KEY_POSES_SHAPE
+    if not ok:
+        raise ValueError(
+            f"{field}: shape {shape} given; expected {want} (key poses x joints, radians)"
+        )
+    x = key_poses if isinstance(key_poses, jax.Array) else jnp.asarray(key_poses)
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        x = x.astype(jnp.result_type(float))
+    if _is_concrete(x) and not bool(jnp.isfinite(x).all()):
+        bad = np.argwhere(~np.isfinite(np.asarray(x)))[0].tolist()
+        value = float(np.asarray(x)[tuple(bad)])
+        raise ValueError(
+            f"{field}{bad}: {value!r} is not a finite angle; joint angles must be finite radians"
+        )
+    return x
+
+
+@pytree_dataclass
+class GaitProblem:
+    """A gait optimisation problem.
+
+    Attributes:
+      model: the robot; gait: timing and footholds; weights: cost weights.
+      lower, upper: (3, 6) search bounds = joint limits at each key pose, rad.
+    """
+
+    model: BipedModel
+    gait: GaitSpec
+    weights: CostWeights
+    bounds: tuple = static_field(default=None)
+
+    def __post_init__(self) -> None:
+        if self.bounds is None:
+            if not all(
+                _is_concrete(v) and np.ndim(v) == 0
+                for v in (self.model.ankle_lower_rad, self.model.hip_upper_rad)
+            ):
+                return
+            object.__setattr__(self, "bounds", _bounds_of(self.model))
+        lo, hi = np.asarray(self.bounds[0]), np.asarray(self.bounds[1])
+        if lo.shape != KEY_POSES_SHAPE or hi.shape != KEY_POSES_SHAPE:
+            raise ValueError(f"GaitProblem.bounds: shapes {lo.shape}, {hi.shape}; expected (3, 6)")
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo < hi)):
+            raise ValueError(
+                f"GaitProblem.bounds: lower {lo.tolist()} / upper {hi.tolist()}: "
+                "every lower bound must be finite and below its upper bound"
+            )
+
+    @classmethod
+    def paper(cls) -> GaitProblem:
+        """The paper's problem (section VI) with the documented choices of docs/model.md."""
+        return cls(BipedModel.paper(), GaitSpec.paper(), CostWeights.paper())
+
+    @classmethod
+    def create(
+        cls,
+        model: BipedModel | None = None,
+        gait: GaitSpec | None = None,
+        weights: CostWeights | None = None,
+    ) -> GaitProblem:
+        return cls(
+            model or BipedModel.paper(), gait or GaitSpec.paper(), weights or CostWeights.paper()
+        )
+
+    def replace(self, **changes: Any) -> GaitProblem:
+        if "model" in changes and "bounds" not in changes:
+            changes["bounds"] = None
+        return dataclasses.replace(self, **changes)
+
+    @property
+    def lower(self) -> np.ndarray:
+        return np.asarray(self.bounds[0], dtype=np.float64)
+
+    @property
+    def upper(self) -> np.ndarray:
+        return np.asarray(self.bounds[1], dtype=np.float64)
+
+    @property
+    def num_dims(self) -> int:
+        return math.prod(KEY_POSES_SHAPE)
+
+    # Single gait ----------------------------------------------------------
+
+    def evaluate(self, key_poses) -> GaitReport:
+        """Full report of one gait; key_poses (3, 6) rad."""
+        return _evaluate(self, check_key_poses(key_poses, batched=False))
+
+    def cost(self, key_poses):
+        """Phi (eq. 10 + penalties) of one gait; key_poses (3, 6) rad. Differentiable."""
+        return _cost(self, check_key_poses(key_poses, batched=False))
+
+    def cost_and_aux(self, key_poses):
+        """(cost, aux) of one gait; aux holds the key-pose torques and ZMP errors."""
+        return _cost_and_aux(self, check_key_poses(key_poses, batched=False))
+
+    # Population: one vmap, one jit ----------------------------------------
+
+    def population_cost(self, batch):
+        """(N,) costs of a batch (N, 3, 6) of gaits in one compiled call."""
+        return _population_cost(self, check_key_poses(batch, batched=True))
+
+    def population_cost_and_aux(self, batch):
+        """((N,), aux with leading axis N) for a batch (N, 3, 6)."""
+        return _population_cost_and_aux(self, check_key_poses(batch, batched=True))
+
+
+def gait_report(problem: GaitProblem, key_poses) -> GaitReport:
+    """Unjitted, unchecked single-gait evaluation: the source of truth."""
+    return evaluate_gait(problem.model, problem.gait, problem.weights, key_poses)
+
+
+def gait_cost_and_aux(problem: GaitProblem, key_poses):
+    report = gait_report(problem, key_poses)
+    return report.cost, key_pose_aux(report, problem.gait)
+
+
+_evaluate = jax.jit(gait_report)
+_cost = jax.jit(lambda p, x: gait_report(p, x).cost)
+_cost_and_aux = jax.jit(gait_cost_and_aux)
+_population_cost_and_aux = jax.jit(jax.vmap(gait_cost_and_aux, in_axes=(None, 0)))
+_population_cost = jax.jit(lambda p, x: _population_cost_and_aux(p, x)[0])
