@@ -1,0 +1,510 @@
+"""One suite every strategy passes (EDAQ, UMDA, RandomSearch, GaussianEDA), on ToyProblem,
+plus checks of EDA_Q's equations against a loop-by-loop NumPy reference."""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+from edaq_jax.optimize import (
+    _run_generations_jit,
+    concatenate_histories,
+    finish,
+    init_run,
+    optimize,
+    run_generations,
+    step,
+)
+from edaq_jax.strategies import (
+    EDAQ,
+    METRIC_NAMES,
+    UMDA,
+    EDAQState,
+    GaussianEDA,
+    RandomSearch,
+    edaq_rewards,
+    propagate_marginals,
+)
+
+sys.path.insert(0, str(Path(__file__).parent))
+from toy_problem import ToyProblem  # noqa: E402
+
+# Distributions are float32: sums of 20 probabilities are exact to a few ulp.
+_SUM_TOLERANCE = 1e-5
+# float32 reference comparisons (a few roundings per update).
+_REFERENCE_TOLERANCE = 1e-6
+
+PROBLEM = ToyProblem()
+EVALUATE = jax.jit(PROBLEM.population_cost_and_aux)
+N, NB, ND = 16, 4, 20
+STRATEGY_NAMES = ("edaq", "umda", "random_search", "gaussian")
+
+
+def make_strategy(name: str, problem=PROBLEM):
+    if name == "edaq":
+        return EDAQ.from_problem(problem, population_size=N, num_elites=NB, num_levels=ND)
+    if name == "umda":
+        return UMDA.from_problem(problem, population_size=N, num_elites=NB, num_levels=ND)
+    if name == "random_search":
+        return RandomSearch.from_problem(problem, population_size=N)
+    if name == "gaussian":
+        return GaussianEDA.from_problem(problem, population_size=N, num_elites=NB)
+    raise KeyError(name)
+
+
+STRATEGIES = {name: make_strategy(name) for name in STRATEGY_NAMES}
+# One generation count for the fused runs, so each strategy's scan compiles once.
+G = 6
+
+
+@pytest.fixture(autouse=True)
+def _strict(strict_promotion):
+    """Every test here runs under strict dtype promotion (no silent mixing)."""
+    yield
+
+
+_JITTED: dict[str, tuple] = {}
+
+
+def jitted(name: str):
+    """(init, ask, tell) jitted once per strategy for the property tests."""
+    if name not in _JITTED:
+        s = STRATEGIES[name]
+        _JITTED[name] = (jax.jit(s.init), jax.jit(s.ask), jax.jit(s.tell))
+    return _JITTED[name]
+
+
+def distributions(state) -> list[np.ndarray]:
+    """The arrays of a state whose last axis must be a probability distribution."""
+    names = ("first_pose_marginal", "transfer_table", "marginals")
+    return [np.asarray(getattr(state, n)) for n in names if hasattr(state, n)]
+
+
+def assert_valid_state(name: str, state, population=None) -> None:
+    s = STRATEGIES[name]
+    lower, upper = (np.asarray(b) for b in s.bounds())
+    for p in distributions(state):
+        assert np.all(np.isfinite(p))
+        assert np.all(p > 0), "the exploration floor keeps every level possible"
+        np.testing.assert_allclose(p.sum(axis=-1), 1.0, atol=_SUM_TOLERANCE)
+    if isinstance(state, EDAQState):
+        np.testing.assert_allclose(
+            state.marginals,
+            propagate_marginals(state.first_pose_marginal, state.transfer_table),
+            atol=_REFERENCE_TOLERANCE,
+        )
+    if name == "gaussian":
+        assert np.all(np.isfinite(state.mean)) and np.all(np.isfinite(state.std))
+        assert np.all(state.std > 0)
+        assert np.all((state.mean >= lower) & (state.mean <= upper))
+    assert not np.isnan(state.best_cost)
+    best = np.asarray(state.best_key_poses)
+    assert np.all(np.isfinite(best)) and np.all((best >= lower) & (best <= upper))
+    if population is not None:
+        pop = np.asarray(population)
+        assert pop.shape == (N, 3, 6)
+        assert np.all(np.isfinite(pop)) and np.all((pop >= lower) & (pop <= upper))
+
+
+# --------------------------------------------------------------------------- shared suite
+
+_any_float = st.floats(width=32, allow_nan=True, allow_infinity=True)
+
+
+@pytest.mark.parametrize("name", STRATEGY_NAMES)
+@settings(max_examples=15)
+@given(
+    fitness=hnp.arrays(np.float32, (N,), elements=_any_float),
+    torque=hnp.arrays(np.float32, (N, 3, 6), elements=_any_float),
+    zmp=hnp.arrays(np.float32, (N, 3), elements=_any_float),
+    feasible=hnp.arrays(np.bool_, (N,)),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_state_valid_after_tell_with_any_values(name, fitness, torque, zmp, feasible, seed):
+    """NaN, inf, huge and tiny fitness and aux keep every table a distribution."""
+    s = STRATEGIES[name]
+    init, ask, tell = jitted(name)
+    params = s.default_params()
+    keys = jax.random.split(jax.random.key(seed), 5)
+    state = init(keys[0], params)
+    aux = {"key_pose_torque_nm": torque, "key_pose_zmp_error_m": zmp, "feasible": feasible}
+    population, state = ask(keys[1], state, params)
+    state, metrics = tell(keys[2], population, fitness, aux, state, params)
+    assert_valid_state(name, state, population)
+    assert set(METRIC_NAMES) <= set(metrics)
+    # A second generation from that state still samples inside the box.
+    population, state = ask(keys[3], state, params)
+    state, _ = tell(keys[4], population, fitness[::-1], aux, state, params)
+    assert_valid_state(name, state, population)
+    assert int(state.generation) == 2
+
+
+@pytest.mark.parametrize("name", STRATEGY_NAMES)
+def test_state_valid_after_tell_with_random_fitness(name):
+    s = STRATEGIES[name]
+    init, ask, tell = jitted(name)
+    params = s.default_params()
+    key = jax.random.key(0)
+    state = init(key, params)
+    for _ in range(5):
+        key, k_ask, k_fit, k_tell = jax.random.split(key, 4)
+        population, state = ask(k_ask, state, params)
+        _, aux = EVALUATE(population)
+        fitness = jax.random.normal(k_fit, (N,))
+        state, metrics = tell(k_tell, population, fitness, aux, state, params)
+        assert_valid_state(name, state, population)
+    assert float(metrics["best_cost"]) == pytest.approx(float(state.best_cost))
+
+
+@pytest.mark.parametrize("name", STRATEGY_NAMES)
+def test_same_key_same_result(name):
+    s = STRATEGIES[name]
+    a = optimize(s, PROBLEM, jax.random.key(3), num_generations=G)
+    b = optimize(s, PROBLEM, jax.random.key(3), num_generations=G)
+    c = optimize(s, PROBLEM, jax.random.key(4), num_generations=G)
+    leaves_a, leaves_b = jax.tree.leaves(a), jax.tree.leaves(b)
+    assert len(leaves_a) == len(leaves_b)
+    for x, y in zip(leaves_a, leaves_b, strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert not np.array_equal(a.best_key_poses, c.best_key_poses)
+
+
+@pytest.mark.parametrize("name", STRATEGY_NAMES)
+def test_history_shapes_and_best_so_far_never_increases(name):
+    s = STRATEGIES[name]
+    result = optimize(s, PROBLEM, jax.random.key(1), num_generations=G)
+    assert set(METRIC_NAMES) <= set(result.history)
+    for value in result.history.values():
+        assert value.shape == (G,)
+    best = np.asarray(result.history["best_cost"])
+    assert np.all(np.diff(best) <= 0)
+    assert best[-1] == float(result.best_cost)
+    assert np.all(best <= np.asarray(result.history["gen_best"]))
+    np.testing.assert_allclose(
+        PROBLEM.population_cost(result.best_key_poses[None])[0], result.best_cost, rtol=1e-6
+    )
+    np.testing.assert_array_equal(
+        result.report["cost"], PROBLEM.evaluate(result.best_key_poses)["cost"]
+    )
+
+
+@pytest.mark.parametrize("name", STRATEGY_NAMES)
+def test_fused_scan_equals_python_loop(name):
+    """Bitwise on CPU: one scan, and a Python loop over the jitted generation.
+
+    The loop compiles ``step`` (ask, evaluate, tell) once and calls it G times
+    with the carry's key schedule. An op-by-op (unjitted) loop draws the same
+    samples but may differ in the last float32 bit, because XLA fuses the
+    cost's arithmetic differently when it compiles it alone.
+    """
+    s = STRATEGIES[name]
+    params = s.default_params()
+    fused = optimize(s, PROBLEM, jax.random.key(7), params, num_generations=G)
+
+    one_generation = jax.jit(step, static_argnums=(0, 1))
+    carry = init_run(s, PROBLEM, jax.random.key(7), params)
+    history = []
+    for _ in range(G):
+        carry, metrics = one_generation(s, PROBLEM, carry, params)
+        history.append(metrics)
+    for metric in fused.history:
+        np.testing.assert_array_equal(
+            fused.history[metric], np.stack([m[metric] for m in history]), err_msg=metric
+        )
+    for x, y in zip(jax.tree.leaves(fused.final_state), jax.tree.leaves(carry.state), strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
+@pytest.mark.parametrize("name", STRATEGY_NAMES)
+def test_chunked_scan_equals_one_scan(name):
+    s = STRATEGIES[name]
+    params = s.default_params()
+    whole = optimize(s, PROBLEM, jax.random.key(11), params, num_generations=G)
+    carry = init_run(s, PROBLEM, jax.random.key(11), params)
+    chunks = []
+    for _ in range(2):
+        carry, chunk = run_generations(s, PROBLEM, carry, params, G // 2)
+        chunks.append(chunk)
+    chunked = finish(PROBLEM, carry, chunks)
+    for x, y in zip(jax.tree.leaves(whole), jax.tree.leaves(chunked), strict=True):
+        np.testing.assert_array_equal(x, y)
+    joined = concatenate_histories(chunks)
+    np.testing.assert_array_equal(joined["best_cost"], whole.history["best_cost"])
+
+
+@pytest.mark.parametrize("name", ["edaq", "umda"])
+def test_discrete_edas_beat_random_search(name):
+    """Median best cost over 5 seeds at equal budget, 16 x 60 evaluations.
+
+    The 60 generations run as 10 chunks of G, reusing the compiled scan.
+    """
+
+    def median_best(strategy):
+        best = []
+        for seed in range(5):
+            carry = init_run(strategy, PROBLEM, jax.random.key(seed))
+            for _ in range(60 // G):
+                carry, _ = run_generations(strategy, PROBLEM, carry, None, G)
+            best.append(float(carry.state.best_cost))
+        return np.median(best)
+
+    eda = median_best(STRATEGIES[name])
+    random = median_best(STRATEGIES["random_search"])
+    # Random search stays around 3e-2 on this 18-D quadratic; the EDAs reach ~1e-3.
+    assert eda < 0.25 * random, (eda, random)
+
+
+@pytest.mark.parametrize("name", STRATEGY_NAMES)
+def test_no_recompile_on_second_call(name):
+    s = STRATEGIES[name]
+    optimize(s, PROBLEM, jax.random.key(0), num_generations=G)
+    size = _run_generations_jit._cache_size()
+
+    records: list[logging.LogRecord] = []
+
+    class _Collect(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            if "Compiling" in record.getMessage():
+                records.append(record)
+
+    handler = _Collect(level=logging.DEBUG)
+    logger = logging.getLogger("jax")
+    logger.addHandler(handler)
+    try:
+        with jax.log_compiles():
+            optimize(s, PROBLEM, jax.random.key(1), num_generations=G)
+    finally:
+        logger.removeHandler(handler)
+    assert _run_generations_jit._cache_size() == size
+    assert not records, [r.getMessage() for r in records]
+
+
+@pytest.mark.parametrize("name", STRATEGY_NAMES)
+def test_float64_run(name, x64):
+    """With x64 every state array is float64 and strict promotion still holds."""
+    s = make_strategy(name)
+    carry = init_run(s, PROBLEM, jax.random.key(0))
+    carry, metrics = jax.jit(step, static_argnums=(0, 1))(s, PROBLEM, carry, s.default_params())
+    for leaf in jax.tree.leaves(carry.state):
+        assert leaf.dtype in (jnp.float64, jnp.int32), leaf.dtype
+    assert metrics["best_cost"].dtype == jnp.float64
+    assert np.isfinite(carry.state.best_cost)
+
+
+def test_sweep_lane_equals_single_run():
+    """vmap over seeds and alpha: each lane reproduces the run it stands for."""
+    s = STRATEGIES["edaq"]
+    base = s.default_params()
+    alphas = jnp.asarray([0.1, 0.3], dtype=base.alpha.dtype)
+    keys = jax.random.split(jax.random.key(5), 2)
+
+    def one(key, alpha):
+        params = type(base)(**{**vars(base), "alpha": alpha})
+        carry = init_run(s, PROBLEM, key, params)
+        return run_generations(s, PROBLEM, carry, params, G)
+
+    carries, histories = jax.jit(jax.vmap(one))(keys, alphas)
+    for lane in range(2):
+        params = type(base)(**{**vars(base), "alpha": alphas[lane]})
+        single = optimize(s, PROBLEM, keys[lane], params, num_generations=G)
+        np.testing.assert_allclose(
+            histories["best_cost"][lane], single.history["best_cost"], rtol=1e-6
+        )
+        np.testing.assert_allclose(
+            carries.state.best_key_poses[lane], single.best_key_poses, rtol=1e-6
+        )
+
+
+# --------------------------------------------------------------------------- validation
+
+
+@pytest.mark.parametrize(
+    ("cls", "kwargs", "field"),
+    [
+        (EDAQ, {"population_size": 1}, "population_size = 1"),
+        (EDAQ, {"num_elites": 0}, "num_elites = 0"),
+        (EDAQ, {"num_elites": 16}, "num_elites = 16"),
+        (EDAQ, {"num_levels": 1}, "num_levels = 1"),
+        (EDAQ, {"population_size": 2.5}, "population_size = 2.5"),
+        (UMDA, {"num_levels": 0}, "num_levels = 0"),
+        (UMDA, {"population_size": 4, "num_elites": 4}, "num_elites = 4"),
+        (RandomSearch, {"population_size": 0}, "population_size = 0"),
+        (GaussianEDA, {"num_elites": -1}, "num_elites = -1"),
+    ],
+)
+def test_constructor_rejects_bad_sizes(cls, kwargs, field):
+    with pytest.raises(ValueError, match=field.replace(".", r"\.")) as info:
+        cls.from_problem(PROBLEM, **kwargs)
+    assert cls.__name__ in str(info.value) and "must" in str(info.value)
+
+
+def test_constructor_rejects_bad_bounds():
+    lower = np.zeros((3, 6))
+    with pytest.raises(ValueError, match="lower < upper"):
+        EDAQ(lower, lower)
+    with pytest.raises(ValueError, match="shape"):
+        UMDA(np.zeros(6), np.ones(6))
+    with pytest.raises(ValueError, match="finite"):
+        GaussianEDA(lower, np.full((3, 6), np.inf))
+
+
+def test_strategies_are_hashable_static_config():
+    a = EDAQ.from_problem(PROBLEM)
+    b = EDAQ.from_problem(PROBLEM)
+    assert a == b and hash(a) == hash(b)
+    assert a != EDAQ.from_problem(PROBLEM, num_levels=10)
+    with pytest.raises(AttributeError):
+        a.num_levels = 3  # frozen
+
+
+def test_mismatched_problem_shape_is_rejected():
+    s = EDAQ(np.zeros((2, 6)), np.ones((2, 6)))
+    with pytest.raises(ValueError, match="shape"):
+        optimize(s, PROBLEM, jax.random.key(0), num_generations=1)
+
+
+# --------------------------------------------------------------------------- EDA_Q specifics
+
+
+def reference_edaq_tell(state, fitness, torque, zmp, params):
+    """Eq. (12)-(17) with loops, independent of the vectorised code."""
+    alpha, gamma = float(params.alpha), float(params.gamma)
+    w_f, w_g, eps = float(params.w_f), float(params.w_g), float(params.epsilon)
+    p1 = np.asarray(state.first_pose_marginal, dtype=np.float64).copy()
+    t = np.asarray(state.transfer_table, dtype=np.float64).copy()
+    p_old = np.asarray(state.marginals, dtype=np.float64)
+    levels = np.asarray(state.levels)
+    nm, nq, nd = p_old.shape
+    elite = np.argsort(np.where(np.isfinite(fitness), fitness, np.inf), kind="stable")[:NB]
+
+    def norm(values):
+        lo, hi = values.min(), values.max()
+        return np.ones_like(values) if hi == lo else (values - lo) / (hi - lo)
+
+    r = np.zeros((NB, nm, nq))
+    for i in range(nm):
+        r_global = norm(1.0 / (np.abs(zmp[elite, i]) + 1e-12))
+        for j in range(nq):
+            r_local = norm(1.0 / (np.abs(torque[elite, i, j]) + 1e-12))
+            r[:, i, j] = w_f * r_local + w_g * r_global
+    for j in range(nq):
+        hist = np.zeros(nd)
+        for b, e in enumerate(elite):
+            hist[levels[e, 0, j]] += r[b, 0, j]
+        p1[j] = (1 - alpha) * p1[j] + alpha * hist / hist.sum()
+        p1[j] = (1 - eps) * p1[j] / p1[j].sum() + eps / nd
+    for b, e in enumerate(elite):
+        for i in range(nm - 1):
+            for j in range(nq):
+                s_, a_ = levels[e, i, j], levels[e, i + 1, j]
+                target = r[b, i + 1, j] + gamma * p_old[i + 1, j].max()
+                t[i, j, s_, a_] += alpha * (target - t[i, j, s_, a_])
+    t = (1 - eps) * t / t.sum(axis=-1, keepdims=True) + eps / nd
+    p = [p1]
+    for i in range(nm - 1):
+        nxt = np.zeros((nq, nd))
+        for j in range(nq):
+            nxt[j] = t[i, j].T @ p[-1][j]
+        p.append(nxt / nxt.sum(axis=-1, keepdims=True))
+    return p1, t, np.stack(p)
+
+
+def test_edaq_tell_matches_loop_reference():
+    s = STRATEGIES["edaq"]
+    init, ask, tell = jitted("edaq")
+    params = s.default_params()
+    key = jax.random.key(2)
+    state = init(key, params)
+    for _ in range(3):  # non-uniform tables before the checked step
+        key, k_ask, k_tell = jax.random.split(key, 3)
+        population, state = ask(k_ask, state, params)
+        fitness, aux = EVALUATE(population)
+        checked = state
+        state, _ = tell(k_tell, population, fitness, aux, state, params)
+    p1, t, p = reference_edaq_tell(
+        checked,
+        np.asarray(fitness),
+        np.asarray(aux["key_pose_torque_nm"]),
+        np.asarray(aux["key_pose_zmp_error_m"]),
+        params,
+    )
+    np.testing.assert_allclose(state.first_pose_marginal, p1, atol=_REFERENCE_TOLERANCE)
+    np.testing.assert_allclose(state.transfer_table, t, atol=_REFERENCE_TOLERANCE)
+    np.testing.assert_allclose(state.marginals, p, atol=_REFERENCE_TOLERANCE)
+
+
+def test_edaq_rewards_normalisation():
+    rewards = jax.jit(edaq_rewards)
+    params = STRATEGIES["edaq"].default_params()
+    torque = jnp.asarray(np.random.default_rng(0).normal(size=(NB, 3, 6)), dtype=jnp.float32)
+    zmp = jnp.asarray([[0.01, 0.02, 0.0], [0.02, 0.02, 0.1], [0.03, 0.02, 0.2], [0.04, 0.02, 0.3]])
+    valid = jnp.ones(NB, dtype=bool)
+    r = np.asarray(rewards(torque, zmp, valid, params))
+    assert np.all((r >= 0) & (r <= 1))
+    # Equal torques and equal ZMP errors at pose 2: both terms are 1 (degenerate case).
+    equal = rewards(jnp.ones((NB, 3, 6)), zmp, valid, params)
+    np.testing.assert_allclose(equal[:, 1, :], 1.0)
+    # The sample with the smallest |tau| gets the full local reward.
+    best = np.argmin(np.abs(np.asarray(torque)), axis=0)
+    local_only = type(params)(**{**vars(params), "w_f": jnp.float32(1.0), "w_g": jnp.float32(0.0)})
+    r_local = np.asarray(rewards(torque, zmp, valid, local_only))
+    np.testing.assert_allclose(np.take_along_axis(r_local, best[None], axis=0), 1.0)
+    # Invalid samples and non-finite aux get no reward.
+    torque_nan = torque.at[0].set(jnp.nan)
+    r_nan = rewards(torque_nan, zmp, valid.at[1].set(False), local_only)
+    np.testing.assert_array_equal(r_nan[:2], 0.0)
+
+
+def test_edaq_ancestral_sampling_follows_the_tables():
+    s = EDAQ.from_problem(PROBLEM, population_size=64, num_elites=4, num_levels=5)
+    params = s.default_params()
+    nd = s.num_levels
+    sharp = 1e-6
+    first = jnp.full((6, nd), sharp).at[:, 2].set(1.0 - sharp * (nd - 1))
+    shift = jnp.roll(jnp.eye(nd), 1, axis=1) * (1.0 - sharp * nd) + sharp  # s -> s + 1
+    transfer = jnp.broadcast_to(shift, (2, 6, nd, nd))
+    state = EDAQState(
+        first_pose_marginal=first,
+        transfer_table=transfer,
+        marginals=propagate_marginals(first, transfer),
+        levels=jnp.zeros((64, 3, 6), dtype=jnp.int32),
+        best_cost=jnp.float32(jnp.inf),
+        best_key_poses=jnp.zeros((3, 6)),
+        generation=jnp.int32(0),
+    )
+    population, state = jax.jit(s.ask)(jax.random.key(1), state, params)
+    levels = np.asarray(state.levels)
+    assert np.all(levels[:, 0] == 2) and np.all(levels[:, 1] == 3) and np.all(levels[:, 2] == 4)
+    # Level 4 of 5 is exactly the upper limit, level 2 the middle of the range.
+    np.testing.assert_array_equal(
+        population[:, 2], np.float32(PROBLEM.upper[2])[None].repeat(64, 0)
+    )
+    middle = np.float32((PROBLEM.lower[0] + PROBLEM.upper[0]) / 2)
+    np.testing.assert_allclose(population[:, 0], middle[None].repeat(64, 0), atol=1e-6)
+
+
+def test_umda_moves_towards_elite_histogram():
+    s = STRATEGIES["umda"]
+    init, ask, tell = jitted("umda")
+    params = s.default_params()
+    state = init(jax.random.key(0), params)
+    population, state = ask(jax.random.key(1), state, params)
+    _, aux = EVALUATE(population)
+    fitness = jnp.arange(N, dtype=jnp.float32)[::-1]  # the last four are the elites
+    new, _ = tell(jax.random.key(2), population, fitness, aux, state, params)
+    levels = np.asarray(state.levels)[N - NB :]
+    hist = np.zeros((3, 6, ND))
+    for lv in levels:
+        np.put_along_axis(hist, lv[..., None], np.take_along_axis(hist, lv[..., None], -1) + 1, -1)
+    expected = 0.9 / ND + 0.1 * hist / NB
+    expected = 0.999 * expected + 0.001 / ND
+    np.testing.assert_allclose(new.marginals, expected, atol=_REFERENCE_TOLERANCE)
