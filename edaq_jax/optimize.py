@@ -1,0 +1,220 @@
+"""Run a strategy on a problem: one generation, a fused scan, chunks.
+
+The key schedule makes every path give the same numbers::
+
+    init_key, key = split(key)           # init_run
+    state = strategy.init(init_key, params)
+    per generation (step):
+        key, ask_key, tell_key = split(key, 3)
+        population, state = strategy.ask(ask_key, state, params)
+        fitness, aux = problem.population_cost_and_aux(population)
+        state, metrics = strategy.tell(tell_key, population, fitness, aux, state, params)
+
+so ``optimize(..., num_generations=G)``, ``run_generations`` called on chunks
+that add up to G, and a Python loop over ``step`` agree.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from edaq_jax._pytree import pytree_dataclass
+from edaq_jax.strategies.base import Strategy, problem_bounds
+
+__all__ = [
+    "OptimizeResult",
+    "RunCarry",
+    "concatenate_histories",
+    "finish",
+    "init_run",
+    "optimize",
+    "run_generations",
+    "step",
+]
+
+
+@pytree_dataclass
+class RunCarry:
+    """What passes from one generation to the next.
+
+    Attributes:
+      state: the strategy's state.
+      key: the PRNG key the next generation splits.
+    """
+
+    state: Any
+    key: jax.Array
+
+
+@pytree_dataclass
+class OptimizeResult:
+    """Outcome of a run.
+
+    Attributes:
+      history: dict of (G,) arrays, one entry per ``tell`` metric:
+        ``best_cost`` (best so far, never increasing), ``gen_best``,
+        ``gen_mean``, ``entropy``, ``feasible_fraction`` (and any
+        strategy-specific extras).
+      best_key_poses: (Nm, Nq) radians, the best sample seen.
+      best_cost: () its cost (+inf if no evaluation was finite).
+      final_state: the strategy state after the last generation.
+      report: ``problem.evaluate(best_key_poses)``.
+    """
+
+    history: dict
+    best_key_poses: jax.Array
+    best_cost: jax.Array
+    final_state: Any
+    report: Any
+
+
+class _ByIdentity:
+    """Hashable handle on a problem for ``jax.jit`` static arguments.
+
+    Problems hold arrays and need not be hashable; the compiled run is cached
+    per problem object (a new, equal problem object compiles again).
+    """
+
+    __slots__ = ("value",)
+
+    def __init__(self, value: Any) -> None:
+        self.value = value
+
+    def __hash__(self) -> int:
+        return id(self.value)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, _ByIdentity) and other.value is self.value
+
+
+def _check_shapes(strategy: Strategy, problem: Any) -> None:
+    lower, _ = problem_bounds(problem)
+    shape = getattr(strategy, "shape", None)
+    if shape is not None and tuple(shape) != lower.shape:
+        raise ValueError(
+            f"strategy {type(strategy).__name__} has key-pose shape {tuple(shape)}: must equal "
+            f"the problem's bounds shape {lower.shape}"
+        )
+
+
+def _check_num(num: Any) -> int:
+    if isinstance(num, bool) or not isinstance(num, (int, np.integer)) or num < 0:
+        raise ValueError(f"num_generations = {num!r}: must be an integer >= 0")
+    return int(num)
+
+
+def init_run(strategy: Strategy, problem: Any, key: jax.Array, params: Any = None) -> RunCarry:
+    """Initial carry: ``strategy.init`` on the first half of ``key``.
+
+    Args:
+      key: PRNG key of the whole run.
+      params: strategy params; ``None`` means ``strategy.default_params()``.
+    """
+    _check_shapes(strategy, problem)
+    if params is None:
+        params = strategy.default_params()
+    init_key, run_key = jax.random.split(key)
+    return RunCarry(state=strategy.init(init_key, params), key=run_key)
+
+
+def step(
+    strategy: Strategy, problem: Any, carry: RunCarry, params: Any
+) -> tuple[RunCarry, dict[str, jax.Array]]:
+    """One generation: ask, evaluate the population in one call, tell.
+
+    Returns:
+      the next carry and the generation's metrics (scalars).
+    """
+    next_key, ask_key, tell_key = jax.random.split(carry.key, 3)
+    population, state = strategy.ask(ask_key, carry.state, params)
+    fitness, aux = problem.population_cost_and_aux(population)
+    state, metrics = strategy.tell(tell_key, population, fitness, aux, state, params)
+    return RunCarry(state=state, key=next_key), metrics
+
+
+@functools.partial(jax.jit, static_argnames=("strategy", "problem_ref", "num"))
+def _run_generations_jit(
+    strategy: Strategy, problem_ref: _ByIdentity, carry: RunCarry, params: Any, num: int
+) -> tuple[RunCarry, dict[str, jax.Array]]:
+    def body(c: RunCarry, _: None) -> tuple[RunCarry, dict[str, jax.Array]]:
+        return step(strategy, problem_ref.value, c, params)
+
+    return jax.lax.scan(body, carry, None, length=num)
+
+
+def run_generations(
+    strategy: Strategy, problem: Any, carry: RunCarry, params: Any, num: int
+) -> tuple[RunCarry, dict[str, jax.Array]]:
+    """``num`` generations in one jitted ``lax.scan``.
+
+    Compiles once per (strategy, problem object, num, input shapes); call it
+    repeatedly with the same chunk length to run, report and checkpoint
+    between chunks.
+
+    Returns:
+      the carry after the chunk and the history chunk, a dict of (num,) arrays.
+    """
+    num = _check_num(num)
+    if params is None:
+        params = strategy.default_params()
+    return _run_generations_jit(strategy, _ByIdentity(problem), carry, params, num)
+
+
+def concatenate_histories(chunks: Sequence[Mapping[str, jax.Array]]) -> dict[str, jax.Array]:
+    """Join history chunks along the generation axis."""
+    if not chunks:
+        raise ValueError("chunks = []: must hold at least one history chunk")
+    return {name: jnp.concatenate([c[name] for c in chunks]) for name in chunks[0]}
+
+
+def finish(
+    problem: Any,
+    carry: RunCarry,
+    history: Mapping[str, jax.Array] | Sequence[Mapping[str, jax.Array]],
+) -> OptimizeResult:
+    """Assemble the result; evaluates the best gait with ``problem.evaluate``.
+
+    Args:
+      history: one history dict, or a sequence of chunks in run order.
+    """
+    if not isinstance(history, Mapping):
+        history = concatenate_histories(history)
+    state = carry.state
+    return OptimizeResult(
+        history=dict(history),
+        best_key_poses=state.best_key_poses,
+        best_cost=state.best_cost,
+        final_state=state,
+        report=problem.evaluate(state.best_key_poses),
+    )
+
+
+def optimize(
+    strategy: Strategy,
+    problem: Any,
+    key: jax.Array,
+    params: Any = None,
+    num_generations: int = 100,
+) -> OptimizeResult:
+    """Run ``strategy`` on ``problem`` for ``num_generations`` in one fused scan.
+
+    Args:
+      strategy: e.g. ``EDAQ.from_problem(problem)``.
+      problem: has ``lower``, ``upper``, ``population_cost_and_aux`` and
+        ``evaluate``.
+      key: PRNG key; the same key gives the same result.
+      params: strategy params; ``None`` means the strategy's defaults.
+      num_generations: G (paper: 100).
+    """
+    num_generations = _check_num(num_generations)
+    if params is None:
+        params = strategy.default_params()
+    carry = init_run(strategy, problem, key, params)
+    carry, history = run_generations(strategy, problem, carry, params, num_generations)
+    return finish(problem, carry, history)

@@ -1,0 +1,40 @@
+"""Search strategies: EDA_Q (the paper's method) and its baselines.
+
+All share the evosax-style functional shape ``init / ask / tell`` on
+immutable configuration (see ``base.Strategy``).
+"""
+
+from edaq_jax.strategies.base import METRIC_NAMES, Strategy
+from edaq_jax.strategies.edaq import (
+    EDAQ,
+    EDAQParams,
+    EDAQState,
+    edaq_rewards,
+    propagate_marginals,
+)
+from edaq_jax.strategies.gaussian import GaussianEDA, GaussianEDAParams, GaussianEDAState
+from edaq_jax.strategies.random_search import (
+    RandomSearch,
+    RandomSearchParams,
+    RandomSearchState,
+)
+from edaq_jax.strategies.umda import UMDA, UMDAParams, UMDAState
+
+__all__ = [
+    "EDAQ",
+    "EDAQParams",
+    "EDAQState",
+    "GaussianEDA",
+    "GaussianEDAParams",
+    "GaussianEDAState",
+    "METRIC_NAMES",
+    "RandomSearch",
+    "RandomSearchParams",
+    "RandomSearchState",
+    "Strategy",
+    "UMDA",
+    "UMDAParams",
+    "UMDAState",
+    "edaq_rewards",
+    "propagate_marginals",
+]

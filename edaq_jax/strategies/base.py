@@ -1,0 +1,303 @@
+"""The strategy protocol and the pieces every strategy shares.
+
+A strategy is immutable configuration (a frozen, hashable dataclass: sizes and
+the joint-limit box as tuples), so it can be closed over or passed as a static
+argument to ``jax.jit``. Its methods are pure functions of explicit ``State``
+and ``Params`` pytrees, in the evosax shape::
+
+    params = strategy.default_params()
+    state = strategy.init(key, params)
+    population, state = strategy.ask(key, state, params)   # (N, Nm, Nq) radians
+    state, metrics = strategy.tell(key, population, fitness, aux, state, params)
+
+Fitness is minimised. A non-finite fitness value (NaN, +inf or -inf) marks a
+failed evaluation: it ranks worst, never becomes the best so far and gives no
+reward.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from typing import Any, Protocol
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+# Added to |tau| and f before taking the inverse in the rewards (eq. 16, 17),
+# so a zero torque or a zero ZMP error gives a large finite value, not inf.
+INVERSE_EPSILON = 1e-12
+
+METRIC_NAMES = ("best_cost", "gen_best", "gen_mean", "entropy", "feasible_fraction")
+
+
+class Strategy(Protocol):
+    """What ``edaq_jax.optimize`` needs from a strategy."""
+
+    population_size: int
+
+    def default_params(self) -> Any: ...
+
+    def init(self, key: jax.Array, params: Any) -> Any: ...
+
+    def ask(self, key: jax.Array, state: Any, params: Any) -> tuple[jax.Array, Any]: ...
+
+    def tell(
+        self,
+        key: jax.Array,
+        population: jax.Array,
+        fitness: jax.Array,
+        aux: Mapping[str, jax.Array] | None,
+        state: Any,
+        params: Any,
+    ) -> tuple[Any, dict[str, jax.Array]]: ...
+
+
+def float_dtype() -> np.dtype:
+    """The default JAX float dtype: float32, or float64 when x64 is enabled."""
+    return jax.dtypes.canonicalize_dtype(jnp.float64)
+
+
+def check_config(
+    cls_name: str,
+    population_size: int,
+    num_elites: int | None = None,
+    num_levels: int | None = None,
+) -> None:
+    """Raise ``ValueError`` naming the field when a size is out of range."""
+
+    def _int(name: str, value: Any) -> int:
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+            raise ValueError(f"{cls_name}.{name} = {value!r}: must be an integer")
+        return int(value)
+
+    n = _int("population_size", population_size)
+    if n < 2:
+        raise ValueError(f"{cls_name}.population_size = {n}: must be >= 2")
+    if num_elites is not None:
+        nb = _int("num_elites", num_elites)
+        if not 1 <= nb < n:
+            raise ValueError(
+                f"{cls_name}.num_elites = {nb}: must satisfy 1 <= num_elites < "
+                f"population_size = {n}"
+            )
+    if num_levels is not None:
+        nd = _int("num_levels", num_levels)
+        if nd < 2:
+            raise ValueError(f"{cls_name}.num_levels = {nd}: must be >= 2")
+
+
+def bounds_to_tuples(cls_name: str, lower: Any, upper: Any) -> tuple[tuple, tuple]:
+    """Validate a joint-limit box and return it as hashable tuples of tuples.
+
+    Args:
+      lower, upper: (Nm, Nq) joint limits in radians (key poses x joints).
+    """
+    lo = np.asarray(lower, dtype=np.float64)
+    hi = np.asarray(upper, dtype=np.float64)
+    if lo.ndim != 2:
+        raise ValueError(f"{cls_name}.lower has shape {lo.shape}: must be 2-D (key poses, joints)")
+    if hi.shape != lo.shape:
+        raise ValueError(
+            f"{cls_name}.upper has shape {hi.shape}: must equal lower's shape {lo.shape}"
+        )
+    if lo.shape[0] < 1 or lo.shape[1] < 1:
+        raise ValueError(f"{cls_name}.lower has shape {lo.shape}: must be non-empty")
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        raise ValueError(f"{cls_name}.lower/upper: must be finite, got {lo!r}, {hi!r}")
+    if not np.all(lo < hi):
+        bad = tuple(int(i) for i in np.argwhere(~(lo < hi))[0])
+        raise ValueError(
+            f"{cls_name}.lower{list(bad)} = {lo[bad]!r} >= upper{list(bad)} = {hi[bad]!r}: "
+            "must have lower < upper everywhere"
+        )
+    as_tuple = lambda a: tuple(tuple(float(v) for v in row) for row in a)  # noqa: E731
+    return as_tuple(lo), as_tuple(hi)
+
+
+@dataclasses.dataclass(frozen=True)
+class BoxStrategy:
+    """Configuration shared by all strategies: the joint-limit box and N.
+
+    Attributes:
+      lower, upper: (Nm, Nq) joint limits in radians, stored as tuples so the
+        strategy is hashable (arrays are accepted and converted).
+      population_size: N, samples per generation.
+    """
+
+    lower: tuple
+    upper: tuple
+    population_size: int = 16
+
+    def __post_init__(self) -> None:
+        name = type(self).__name__
+        lo, hi = bounds_to_tuples(name, self.lower, self.upper)
+        object.__setattr__(self, "lower", lo)
+        object.__setattr__(self, "upper", hi)
+        self._check()
+
+    def _check(self) -> None:
+        check_config(type(self).__name__, self.population_size)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(Nm, Nq): key poses x joints."""
+        return len(self.lower), len(self.lower[0])
+
+    def bounds(self) -> tuple[jax.Array, jax.Array]:
+        """(lower, upper) as (Nm, Nq) arrays of the default float dtype."""
+        dtype = float_dtype()
+        return jnp.asarray(self.lower, dtype=dtype), jnp.asarray(self.upper, dtype=dtype)
+
+
+def problem_bounds(problem: Any) -> tuple[np.ndarray, np.ndarray]:
+    """``problem.lower`` and ``problem.upper`` as float64 numpy arrays."""
+    return np.asarray(problem.lower, dtype=np.float64), np.asarray(problem.upper, dtype=np.float64)
+
+
+def level_grid(lower: tuple, upper: tuple, num_levels: int) -> jax.Array:
+    """The Nd evenly spaced values of every variable, both limits included.
+
+    Returns:
+      (Nm, Nq, Nd) angles in radians; [..., 0] is exactly lower and [..., -1]
+      exactly upper.
+    """
+    lo = np.asarray(lower, dtype=np.float64)[..., None]
+    hi = np.asarray(upper, dtype=np.float64)[..., None]
+    t = np.linspace(0.0, 1.0, num_levels)
+    grid = lo + (hi - lo) * t
+    grid[..., 0] = lo[..., 0]
+    grid[..., -1] = hi[..., 0]
+    return jnp.asarray(grid, dtype=float_dtype())
+
+
+def levels_to_angles(levels: jax.Array, grid: jax.Array) -> jax.Array:
+    """Map integer levels (N, Nm, Nq) to angles (N, Nm, Nq) through ``grid``."""
+    values = jnp.broadcast_to(grid, levels.shape + grid.shape[-1:])
+    return jnp.take_along_axis(values, levels[..., None], axis=-1)[..., 0]
+
+
+def sanitize_fitness(fitness: jax.Array, population_size: int) -> tuple[jax.Array, jax.Array]:
+    """Cast fitness to the default float dtype; return it and its finite mask."""
+    fitness = jnp.asarray(fitness).astype(float_dtype())
+    if fitness.shape != (population_size,):
+        raise ValueError(
+            f"fitness has shape {fitness.shape}: must be (population_size,) = ({population_size},)"
+        )
+    return fitness, jnp.isfinite(fitness)
+
+
+def select_elites(
+    fitness: jax.Array, finite: jax.Array, num_elites: int
+) -> tuple[jax.Array, jax.Array]:
+    """Indices of the Nb lowest finite fitness values, best first.
+
+    Non-finite values rank worst; ties keep population order (stable sort).
+
+    Returns:
+      (Nb,) int indices and (Nb,) bool mask, True where the elite's fitness is
+      finite (fewer than Nb finite values leave failed samples in the set).
+    """
+    ranked = jnp.where(finite, fitness, jnp.inf)
+    order = jnp.argsort(ranked, stable=True)[:num_elites]
+    return order, finite[order]
+
+
+def update_best(
+    best_cost: jax.Array,
+    best_key_poses: jax.Array,
+    population: jax.Array,
+    fitness: jax.Array,
+    finite: jax.Array,
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Best-so-far bookkeeping.
+
+    Returns:
+      (best_cost, best_key_poses (Nm, Nq), gen_best); gen_best is +inf when
+      no fitness value of the generation is finite.
+    """
+    ranked = jnp.where(finite, fitness, jnp.inf)
+    i = jnp.argmin(ranked)
+    gen_best = ranked[i]
+    improved = gen_best < best_cost
+    best_cost = jnp.where(improved, gen_best, best_cost)
+    candidate = population[i].astype(best_key_poses.dtype)
+    best_key_poses = jnp.where(improved, candidate, best_key_poses)
+    return best_cost, best_key_poses, gen_best
+
+
+def generation_metrics(
+    fitness: jax.Array,
+    finite: jax.Array,
+    aux: Mapping[str, jax.Array] | None,
+    best_cost: jax.Array,
+    gen_best: jax.Array,
+    entropy: jax.Array,
+) -> dict[str, jax.Array]:
+    """The metrics every ``tell`` returns (keys ``METRIC_NAMES``).
+
+    gen_mean is the mean over finite fitness values (NaN when there are none);
+    feasible_fraction is ``aux["feasible"].mean()`` (NaN when aux has none).
+    """
+    dtype = float_dtype()
+    count = jnp.sum(finite)
+    total = jnp.sum(jnp.where(finite, fitness, 0.0))
+    gen_mean = jnp.where(count > 0, total / jnp.maximum(count, 1).astype(dtype), jnp.nan)
+    if aux is not None and "feasible" in aux:
+        feasible_fraction = jnp.mean(jnp.asarray(aux["feasible"]).astype(dtype))
+    else:
+        feasible_fraction = jnp.asarray(jnp.nan, dtype=dtype)
+    return {
+        "best_cost": best_cost,
+        "gen_best": gen_best,
+        "gen_mean": gen_mean.astype(dtype),
+        "entropy": jnp.asarray(entropy).astype(dtype),
+        "feasible_fraction": feasible_fraction,
+    }
+
+
+def normalize_distribution(p: jax.Array, epsilon: Any = 0.0) -> jax.Array:
+    """Make every slice along the last axis a distribution with a floor.
+
+    Negative and non-finite entries become 0; a slice summing to 0 becomes
+    uniform; then ``(1 - epsilon) p + epsilon / Nd`` mixes in the exploration
+    floor (``epsilon`` clipped to [0, 1]), so no level has probability 0 when
+    ``epsilon > 0``.
+    """
+    num_levels = p.shape[-1]
+    p = jnp.where(jnp.isfinite(p) & (p > 0), p, 0.0)
+    total = jnp.sum(p, axis=-1, keepdims=True)
+    p = jnp.where(total > 0, p / jnp.where(total > 0, total, 1.0), 1.0 / num_levels)
+    eps = jnp.clip(jnp.asarray(epsilon).astype(p.dtype), 0.0, 1.0)
+    return (1.0 - eps) * p + eps / num_levels
+
+
+def mean_entropy(p: jax.Array) -> jax.Array:
+    """Mean entropy in nats of the distributions along the last axis."""
+    plogp = jnp.where(p > 0, p * jnp.log(jnp.where(p > 0, p, 1.0)), 0.0)
+    return jnp.mean(-jnp.sum(plogp, axis=-1))
+
+
+def minmax_normalize(x: jax.Array, valid: jax.Array, axis: int = 0) -> jax.Array:
+    """The paper's normalisation operator N over a set of samples.
+
+    Min-max scaling into [0, 1] along ``axis`` (the selected samples), using
+    only entries that are finite and ``valid``. Where all those entries are
+    equal (or there is one) they map to 1. Invalid or non-finite entries map
+    to 0.
+    """
+    ok = valid & jnp.isfinite(x)
+    lo = jnp.min(jnp.where(ok, x, jnp.inf), axis=axis, keepdims=True)
+    hi = jnp.max(jnp.where(ok, x, -jnp.inf), axis=axis, keepdims=True)
+    span = hi - lo
+    spread = jnp.isfinite(span) & (span > 0)
+    scaled = (jnp.where(ok, x, lo) - lo) / jnp.where(spread, span, 1.0)
+    scaled = jnp.where(spread, scaled, 1.0)
+    return jnp.where(ok, jnp.clip(scaled, 0.0, 1.0), 0.0)
+
+
+def gaussian_entropy(std: jax.Array) -> jax.Array:
+    """Mean differential entropy in nats of 1-D Gaussians with these std."""
+    return jnp.mean(0.5 * math.log(2.0 * math.pi * math.e) + jnp.log(std))

@@ -1,0 +1,157 @@
+"""The paper's "classic EDA": independent discrete marginals, PBIL/UMDA update.
+
+Every (key pose, joint) variable has its own distribution over the same Nd
+levels EDA_Q uses; the variables are sampled independently and each
+distribution moves towards the histogram of the selected samples:
+P <- (1 - alpha) P + alpha H (Baluja's PBIL; UMDA is alpha = 1).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from edaq_jax._pytree import pytree_dataclass
+from edaq_jax.strategies.base import (
+    BoxStrategy,
+    check_config,
+    float_dtype,
+    generation_metrics,
+    level_grid,
+    levels_to_angles,
+    mean_entropy,
+    normalize_distribution,
+    problem_bounds,
+    sanitize_fitness,
+    select_elites,
+    update_best,
+)
+
+
+@pytree_dataclass
+class UMDAParams:
+    """Attributes:
+    alpha: learning rate towards the elite histogram (default 0.1, as EDA_Q).
+    epsilon: exploration floor, ``(1 - epsilon) p + epsilon / Nd``.
+    """
+
+    alpha: jax.Array
+    epsilon: jax.Array
+
+
+@pytree_dataclass
+class UMDAState:
+    """Attributes:
+    marginals: (Nm, Nq, Nd) one distribution per key pose and joint.
+    levels: (N, Nm, Nq) int32 levels of the last ``ask``.
+    best_cost, best_key_poses (Nm, Nq), generation: as in ``EDAQState``.
+    """
+
+    marginals: jax.Array
+    levels: jax.Array
+    best_cost: jax.Array
+    best_key_poses: jax.Array
+    generation: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class UMDA(BoxStrategy):
+    """Discrete univariate EDA on the EDA_Q level grid (immutable config).
+
+    Attributes:
+      lower, upper: (Nm, Nq) joint limits in radians (stored as tuples).
+      population_size, num_elites, num_levels: N, Nb, Nd as for ``EDAQ``.
+    """
+
+    num_elites: int = 4
+    num_levels: int = 20
+
+    def _check(self) -> None:
+        check_config(type(self).__name__, self.population_size, self.num_elites, self.num_levels)
+
+    @classmethod
+    def from_problem(
+        cls, problem: Any, population_size: int = 16, num_elites: int = 4, num_levels: int = 20
+    ) -> UMDA:
+        """UMDA over ``problem.lower`` .. ``problem.upper``."""
+        lower, upper = problem_bounds(problem)
+        return cls(lower, upper, population_size, num_elites, num_levels)
+
+    def default_params(self) -> UMDAParams:
+        dtype = float_dtype()
+        return UMDAParams(
+            alpha=jnp.asarray(0.1, dtype=dtype), epsilon=jnp.asarray(1e-3, dtype=dtype)
+        )
+
+    def init(self, key: jax.Array, params: UMDAParams) -> UMDAState:
+        """Uniform marginals. ``key`` is unused."""
+        del key, params
+        dtype = float_dtype()
+        nm, nq = self.shape
+        lower, upper = self.bounds()
+        return UMDAState(
+            marginals=jnp.full((nm, nq, self.num_levels), 1.0 / self.num_levels, dtype=dtype),
+            levels=jnp.zeros((self.population_size, nm, nq), dtype=jnp.int32),
+            best_cost=jnp.asarray(jnp.inf, dtype=dtype),
+            best_key_poses=0.5 * (lower + upper),
+            generation=jnp.asarray(0, dtype=jnp.int32),
+        )
+
+    def ask(
+        self, key: jax.Array, state: UMDAState, params: UMDAParams
+    ) -> tuple[jax.Array, UMDAState]:
+        """Independent categorical samples: population (N, Nm, Nq) radians."""
+        del params
+        nm, nq = self.shape
+        tiny = jnp.finfo(state.marginals.dtype).tiny
+        logits = jnp.log(jnp.maximum(state.marginals, tiny))
+        levels = jax.random.categorical(key, logits, shape=(self.population_size, nm, nq))
+        levels = levels.astype(jnp.int32)
+        grid = level_grid(self.lower, self.upper, self.num_levels)
+        return levels_to_angles(levels, grid), dataclasses.replace(state, levels=levels)
+
+    def tell(
+        self,
+        key: jax.Array,
+        population: jax.Array,
+        fitness: jax.Array,
+        aux: Mapping[str, jax.Array] | None,
+        state: UMDAState,
+        params: UMDAParams,
+    ) -> tuple[UMDAState, dict[str, jax.Array]]:
+        """PBIL step towards the histogram of the Nb best (finite) samples.
+
+        With no finite fitness among the selected samples the marginals keep
+        their values (only the floor is re-applied).
+        """
+        del key
+        fitness, finite = sanitize_fitness(fitness, self.population_size)
+        dtype = fitness.dtype
+        alpha = jnp.asarray(params.alpha).astype(dtype)
+        elite, valid = select_elites(fitness, finite, self.num_elites)
+        onehot = jax.nn.one_hot(state.levels[elite], self.num_levels, dtype=dtype)
+        counts = jnp.sum(valid.astype(dtype)[:, None, None, None] * onehot, axis=0)
+        total = jnp.sum(counts, axis=-1, keepdims=True)
+        hist = counts / jnp.where(total > 0, total, 1.0)
+        marginals = jnp.where(
+            total > 0, (1.0 - alpha) * state.marginals + alpha * hist, state.marginals
+        )
+        marginals = normalize_distribution(marginals, params.epsilon)
+        best_cost, best_key_poses, gen_best = update_best(
+            state.best_cost, state.best_key_poses, population, fitness, finite
+        )
+        new_state = UMDAState(
+            marginals=marginals,
+            levels=state.levels,
+            best_cost=best_cost,
+            best_key_poses=best_key_poses,
+            generation=state.generation + 1,
+        )
+        metrics = generation_metrics(
+            fitness, finite, aux, best_cost, gen_best, mean_entropy(marginals)
+        )
+        return new_state, metrics
