@@ -1,17 +1,31 @@
-"""edaq_jax: EDA_Q biped gait generation and optimisation in JAX."""
+"""edaq_jax: EDA_Q biped gait generation and optimisation in JAX.
+
+Stages, each importing only from the ones before: model -> gait -> dynamics
+-> cost -> problem -> strategies -> optimization (fused runs) -> outputs.
+"""
 
 from edaq_jax.cost import CONSTRAINTS, CostWeights, GaitReport, evaluate_gait
 from edaq_jax.gait import GaitSpec
+from edaq_jax.mjcf import to_mjcf
 from edaq_jax.model import JOINT_NAMES, BipedModel
+from edaq_jax.optimization import OptimizeResult, optimize
 from edaq_jax.problem import GaitProblem
+from edaq_jax.strategies import EDAQ, UMDA, GaussianEDA, RandomSearch
 
 __all__ = [
     "CONSTRAINTS",
+    "EDAQ",
+    "UMDA",
     "BipedModel",
     "CostWeights",
     "GaitProblem",
     "GaitReport",
     "GaitSpec",
+    "GaussianEDA",
     "JOINT_NAMES",
+    "OptimizeResult",
+    "RandomSearch",
     "evaluate_gait",
+    "optimize",
+    "to_mjcf",
 ]
