@@ -121,26 +121,21 @@ def evaluate_gait(model: BipedModel, gait: GaitSpec, weights: CostWeights, key_p
     q, dq, ddq = joint_trajectory(key_poses, gait)
     theta, dtheta, ddtheta = (dyn.joint_to_absolute(x) for x in (q, dq, ddq))
 
-    motion = jax.vmap(lambda a, b, c: dyn.link_motion(model, a, b, c))(theta, dtheta, ddtheta)
-    kin = jax.vmap(lambda e, f, p: dyn.landmarks(model, e, f, p))(motion.e, motion.f, motion.pos)
-    gen = jax.vmap(lambda m: dyn.generalized_forces_from_motion(model, m))(motion)
-    wrench = jax.vmap(lambda m: dyn.ground_wrench(model, m))(motion)
-    t_from_q = jnp.asarray(dyn.TORQUE_FROM_GENERALIZED, dtype)
-
+    chain = dyn.chain_dynamics(model, theta, dtheta, ddtheta)
+    kin = chain.kinematics
     # Single support (samples before heel strike): open chain on the stance foot.
-    tau_ss = gen[:ks] @ t_from_q.T
     # Double support: least internal force, FC2 (docs/model.md).
-    tau_ds, front = jax.vmap(lambda th, g: dyn.double_support_torques(model, th, g))(
-        theta[ks:], gen[ks:]
+    tau_ds, front = dyn.double_support_from_chain(
+        model, chain.tau[ks:], chain.sin[ks:], chain.cos[ks:]
     )
-    tau = jnp.concatenate([tau_ss, tau_ds])
+    tau = jnp.concatenate([chain.tau[:ks], tau_ds])
     front_wrench = jnp.concatenate([jnp.zeros((ks, 3), dtype), front])
-    force = wrench.force  # (Ns, 2) total
+    force = chain.force  # (Ns, 2) total
     front_f = front_wrench[:, :2]
     stance_f = force - front_f
     sole = kin.swing_sole
     x_front = sole[:, 0] * front_f[:, 1] - (front_wrench[:, 2] + sole[:, 1] * front_f[:, 0])
-    x_stance = wrench.zmp_numerator - x_front  # x_cop * Fz of the stance foot
+    x_stance = chain.zmp_numerator - x_front  # x_cop * Fz of the stance foot
     foot_force = jnp.stack([stance_f, front_f], axis=1)
     cop_front = jnp.where(
         jnp.arange(ns) >= ks, x_front / _safe(front_f[:, 1]), jnp.zeros((), dtype)
@@ -156,7 +151,7 @@ def evaluate_gait(model: BipedModel, gait: GaitSpec, weights: CostWeights, key_p
     lo = jnp.where(ds, jnp.minimum(-la, heel_x), -la + jnp.zeros((), dtype))
     hi = jnp.where(ds, jnp.maximum(lb, toe_x), lb + jnp.zeros((), dtype))
     mid, half = (lo + hi) / 2.0, (hi - lo) / 2.0
-    x_zmp = wrench.zmp_x
+    x_zmp = chain.zmp_x
 
     # Constraint violations per sample.
     tol = gait.foothold_tolerance_m
@@ -227,7 +222,7 @@ def evaluate_gait(model: BipedModel, gait: GaitSpec, weights: CostWeights, key_p
         theta=theta,
         dtheta=dtheta,
         ddtheta=ddtheta,
-        link_pos=motion.pos,
+        link_pos=kin.link_pos,
         hip=kin.hip,
         torso_top=kin.torso_top,
         swing_ankle=kin.swing_ankle,

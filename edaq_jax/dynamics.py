@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -345,3 +346,242 @@ def potential_energy(model: BipedModel, theta):
     kin = forward_kinematics(model, theta)
     m = link_masses(model, theta.dtype)
     return model.gravity_m_s2 * jnp.sum(m * kin.link_pos[:, 1])
+
+
+class ChainDynamics(NamedTuple):
+    """Open-chain inverse dynamics of samples, written out link by link.
+
+    Every field has the sample shape ``...`` of the inputs in front.
+    """
+
+    kinematics: Kinematics  # landmarks, link_pos (..., 9, 2)
+    generalized: jnp.ndarray  # (..., 6) Q_theta, N m
+    tau: jnp.ndarray  # (..., 6) single-support joint torques, N m
+    force: jnp.ndarray  # (..., 2) total ground reaction (Fx, Fz), N
+    zmp_numerator: jnp.ndarray  # (...,) x_zmp * Fz, N m
+    zmp_x: jnp.ndarray  # (...,) m
+    sin: jnp.ndarray  # (..., 6) sin theta_b, reused by the contact terms
+    cos: jnp.ndarray  # (..., 6)
+
+
+def chain_dynamics(model: BipedModel, theta, dtheta, ddtheta) -> ChainDynamics:
+    """Inverse dynamics, ground reaction and ZMP of any number of samples.
+
+    Same physics as ``generalized_forces`` / ``ground_wrench`` (d'Alembert
+    over the nine links), but with the chain sums written out so that each
+    quantity is one elementwise expression over the samples: no small
+    matrix products, one sin and cos per body.  This is the hot path of the
+    cost; tests check it against the matrix form and MuJoCo.
+
+    Args:
+      theta, dtheta, ddtheta: (..., 6) absolute angles of bodies 1..6 and rates.
+    """
+    la, lb, l2, l3, l4, l5 = _lengths(model)
+    g = model.gravity_m_s2
+    off = (lb - la) / 2.0
+    s, c = jnp.sin(theta), jnp.cos(theta)
+    w2 = dtheta**2
+    # per body b = 1..6 (index b-1): e = (s, c), f = (c, -s),
+    # e'' = th'' f - th'^2 e, f'' = -th'' e - th'^2 f
+    ex, ez = s, c
+    fx, fz = c, -s
+    eax = ddtheta * c - w2 * s
+    eaz = -ddtheta * s - w2 * c
+    fax = -ddtheta * s - w2 * c
+    faz = -ddtheta * c + w2 * s
+
+    def body(k):
+        return ex[..., k], ez[..., k], fx[..., k], fz[..., k], eax[..., k], eaz[..., k]
+
+    e1x, e1z, _, _, a1x, a1z = body(0)
+    e2x, e2z, _, _, a2x, a2z = body(1)
+    e3x, e3z, _, _, a3x, a3z = body(2)
+    e4x, e4z, _, _, a4x, a4z = body(3)
+    e5x, e5z, _, _, a5x, a5z = body(4)
+    e6x, e6z, f6x, f6z, a6x, a6z = body(5)
+    f6ax, f6az = fax[..., 5], faz[..., 5]
+    zero = jnp.zeros_like(e1x)
+
+    # Landmarks (positions) and their accelerations along the chain.
+    ks_x, ks_z = l3 * e1x, l2 + l3 * e1z
+    ks_ax, ks_az = l3 * a1x, l3 * a1z
+    h_x, h_z = ks_x + l4 * e2x, ks_z + l4 * e2z
+    h_ax, h_az = ks_ax + l4 * a2x, ks_az + l4 * a2z
+    kw_x, kw_z = h_x - l4 * e4x, h_z - l4 * e4z
+    kw_ax, kw_az = h_ax - l4 * a4x, h_az - l4 * a4z
+    aw_x, aw_z = kw_x - l3 * e5x, kw_z - l3 * e5z
+    aw_ax, aw_az = kw_ax - l3 * a5x, kw_az - l3 * a5z
+    cw_x, cw_z = aw_x - l2 * e6x, aw_z - l2 * e6z
+    cw_ax, cw_az = aw_ax - l2 * a6x, aw_az - l2 * a6z
+
+    # Link centres (x, z) and accelerations, links 0..8 (docs/model.md).
+    px = [
+        zero + off,
+        zero,
+        l3 / 2 * e1x,
+        ks_x + l4 / 2 * e2x,
+        h_x + l5 / 2 * e3x,
+        h_x - l4 / 2 * e4x,
+        kw_x - l3 / 2 * e5x,
+        aw_x - l2 / 2 * e6x,
+        cw_x + off * f6x,
+    ]
+    pz = [
+        zero,
+        zero + l2 / 2,
+        l2 + l3 / 2 * e1z,
+        ks_z + l4 / 2 * e2z,
+        h_z + l5 / 2 * e3z,
+        h_z - l4 / 2 * e4z,
+        kw_z - l3 / 2 * e5z,
+        aw_z - l2 / 2 * e6z,
+        cw_z + off * f6z,
+    ]
+    ax = [
+        zero,
+        zero,
+        l3 / 2 * a1x,
+        ks_ax + l4 / 2 * a2x,
+        h_ax + l5 / 2 * a3x,
+        h_ax - l4 / 2 * a4x,
+        kw_ax - l3 / 2 * a5x,
+        aw_ax - l2 / 2 * a6x,
+        cw_ax + off * f6ax,
+    ]
+    az = [
+        zero,
+        zero,
+        l3 / 2 * a1z,
+        ks_az + l4 / 2 * a2z,
+        h_az + l5 / 2 * a3z,
+        h_az - l4 / 2 * a4z,
+        kw_az - l3 / 2 * a5z,
+        aw_az - l2 / 2 * a6z,
+        cw_az + off * f6az,
+    ]
+    m = (
+        model.foot_mass_kg,
+        model.ankle_mass_kg,
+        model.shank_mass_kg,
+        model.thigh_mass_kg,
+        model.torso_mass_kg,
+        model.thigh_mass_kg,
+        model.shank_mass_kg,
+        model.ankle_mass_kg,
+        model.foot_mass_kg,
+    )
+    lengths = (la + lb, l2, l3, l4, l5, l4, l3, l2, la + lb)
+    inertia = [mi * li**2 / 12.0 for mi, li in zip(m, lengths, strict=True)]
+    gx = [mi * a for mi, a in zip(m, ax, strict=True)]  # m_i w_i, x
+    gz = [mi * (a + g) for mi, a in zip(m, az, strict=True)]  # m_i w_i, z
+
+    def dot_f(k, vx, vz):
+        return fx[..., k] * vx + fz[..., k] * vz
+
+    # Suffix sums of m_i w_i along the chain (the torso, link 4, is a branch).
+    sw_x, sw_z = gx[8], gz[8]
+    s7x, s7z = gx[7] + sw_x, gz[7] + sw_z  # swing foot body
+    s6x, s6z = gx[6] + s7x, gz[6] + s7z
+    s5x, s5z = gx[5] + s6x, gz[5] + s6z  # whole swing leg
+    s3x, s3z = gx[3] + gx[4] + s5x, gz[3] + gz[4] + s5z
+    dd = ddtheta
+    q1 = dot_f(0, l3 / 2 * gx[2] + l3 * s3x, l3 / 2 * gz[2] + l3 * s3z) + inertia[2] * dd[..., 0]
+    q2 = (
+        dot_f(1, l4 / 2 * gx[3] + l4 * (gx[4] + s5x), l4 / 2 * gz[3] + l4 * (gz[4] + s5z))
+        + inertia[3] * dd[..., 1]
+    )
+    q3 = dot_f(2, l5 / 2 * gx[4], l5 / 2 * gz[4]) + inertia[4] * dd[..., 2]
+    q4 = -dot_f(3, l4 / 2 * gx[5] + l4 * s6x, l4 / 2 * gz[5] + l4 * s6z) + inertia[5] * dd[..., 3]
+    q5 = -dot_f(4, l3 / 2 * gx[6] + l3 * s7x, l3 / 2 * gz[6] + l3 * s7z) + inertia[6] * dd[..., 4]
+    q6 = (
+        -dot_f(5, l2 / 2 * gx[7] + l2 * sw_x, l2 / 2 * gz[7] + l2 * sw_z)
+        - off * (e6x * sw_x + e6z * sw_z)
+        + (inertia[7] + inertia[8]) * dd[..., 5]
+    )
+    generalized = jnp.stack([q1, q2, q3, q4, q5, q6], axis=-1)
+    # tau = D^-T Q: tau_j = sign_j * sum_{b >= j} Q_b, sign = (+, -, +, -, +, -).
+    t6 = q6
+    t5 = q5 + t6
+    t4 = q4 + t5
+    t3 = q3 + t4
+    t2 = q2 + t3
+    t1 = q1 + t2
+    tau = jnp.stack([t1, -t2, t3, -t4, t5, -t6], axis=-1)
+
+    fx_tot = sum(gx[1:], gx[0])
+    fz_tot = sum(gz[1:], gz[0])
+    ang = (
+        inertia[2] * dd[..., 0]
+        + inertia[3] * dd[..., 1]
+        + inertia[4] * dd[..., 2]
+        + inertia[5] * dd[..., 3]
+        + inertia[6] * dd[..., 4]
+        + (inertia[7] + inertia[8]) * dd[..., 5]
+    )
+    num = sum((gz[i] * px[i] - gx[i] * pz[i] for i in range(1, 9)), gz[0] * px[0] - gx[0] * pz[0])
+    num = num - ang  # paper eq. (8), planar
+    link_pos = jnp.stack([jnp.stack(px, -1), jnp.stack(pz, -1)], -1)
+
+    def pt(x, z):
+        return jnp.stack([x, z], -1)
+
+    kin = Kinematics(
+        link_pos=link_pos,
+        hip=pt(h_x, h_z),
+        torso_top=pt(h_x + l5 * e3x, h_z + l5 * e3z),
+        stance_knee=pt(ks_x, ks_z),
+        swing_knee=pt(kw_x, kw_z),
+        swing_ankle=pt(aw_x, aw_z),
+        swing_sole=pt(cw_x, cw_z),
+        swing_heel=pt(cw_x - la * f6x, cw_z - la * f6z),
+        swing_toe=pt(cw_x + lb * f6x, cw_z + lb * f6z),
+    )
+    return ChainDynamics(
+        kinematics=kin,
+        generalized=generalized,
+        tau=tau,
+        force=jnp.stack([fx_tot, fz_tot], -1),
+        zmp_numerator=num,
+        zmp_x=num / _safe_denominator(fz_tot),
+        sin=s,
+        cos=c,
+    )
+
+
+def contact_torque_map(model: BipedModel, sin, cos):
+    """(..., 6, 3): A = D^-T J_c^T, joint torques per unit front-foot wrench.
+
+    J_c = d(C_w,x, C_w,z, theta_6)/d theta: the sole point moves with
+    coefficient (l3, l4, 0, -l4, -l3, -l2) along each body's forward
+    direction f = (cos, -sin); the foot angle is theta_6.
+    """
+    _, _, l2, l3, l4, _ = _lengths(model)
+    coef = (l3, l4, 0.0, -l4, -l3, -l2)
+    jx = [coef[b] * cos[..., b] for b in range(6)]
+    jz = [-coef[b] * sin[..., b] for b in range(6)]
+    ja = [jnp.zeros_like(sin[..., 0])] * 5 + [jnp.ones_like(sin[..., 0])]
+    sign = (1.0, -1.0, 1.0, -1.0, 1.0, -1.0)
+
+    def torques(row):
+        acc, out = None, [None] * 6
+        for b in reversed(range(6)):
+            acc = row[b] if acc is None else acc + row[b]
+            out[b] = sign[b] * acc
+        return jnp.stack(out, -1)
+
+    return jnp.stack([torques(jx), torques(jz), torques(ja)], -1)
+
+
+def double_support_from_chain(model: BipedModel, tau_open, sin, cos):
+    """Minimum-norm torques and front-foot wrench from open-chain torques (FC2).
+
+    tau = tau_open - A lambda with A = D^-T J_c^T and lambda minimising |tau|^2.
+    Shapes: tau_open (..., 6), sin/cos (..., 6) -> tau (..., 6), wrench (..., 3).
+    """
+    a = contact_torque_map(model, sin, cos)
+    ata = jnp.einsum("...jk,...jl->...kl", a, a)
+    atb = jnp.einsum("...jk,...j->...k", a, tau_open)
+    flat = ata.reshape((-1, 3, 3))
+    rhs = atb.reshape((-1, 3))
+    lam = jax.vmap(cho_solve_spd)(flat, rhs).reshape(atb.shape)
+    return tau_open - jnp.einsum("...jk,...k->...j", a, lam), lam
