@@ -1,0 +1,26 @@
+"""Full-size benchmark: ``python experiments/bench.py [--out DIR]``.
+
+Populations up to 65,536 in float32 and float64, sweeps of 1,000 and 10,000
+paper-size runs.  ``run_bench_small`` is the importable small version the
+tests call.  The numbers go into docs/performance.md.
+"""
+
+from __future__ import annotations
+
+import sys
+
+from edaq_jax import bench
+
+
+def run_bench_small(out_dir: str) -> dict:
+    """Every measurement at tiny sizes (seconds, not minutes): for tests."""
+    result = bench.run_bench(quick=True, repeats=1, populations=(16, 64), sweep_sizes=(4,))
+    bench.write_outputs(result, out_dir)
+    return result
+
+
+if __name__ == "__main__":
+    argv = sys.argv[1:]
+    if "--out" not in argv:
+        argv += ["--out", "bench_out/full"]
+    raise SystemExit(bench.main(argv))

@@ -1,0 +1,53 @@
+"""The benchmark runs and writes every key the docs quote (no timing assertions)."""
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(ROOT, "experiments"))
+
+KEYS = (
+    "evals_per_s",
+    "floor_evals_per_s",
+    "numpy_ratio",
+    "paper_run_s",
+    "compile_s",
+    "sweep_runs_per_s",
+    "edaq_vs_cmaes_overhead_ratio",
+)
+
+
+def test_small_bench_writes_all_keys(tmp_path):
+    from bench import run_bench_small  # experiments/bench.py
+
+    run_bench_small(str(tmp_path))
+    result = json.loads((tmp_path / "bench.json").read_text())
+    for key in KEYS:
+        assert key in result, key
+    assert set(result["evals_per_s"]) == {"float32", "float64"}
+    for rates in result["evals_per_s"].values():
+        assert all(r > 0 and math.isfinite(r) for r in rates.values())
+    assert result["transcendentals_per_gait"] > 0
+    assert 0 < result["sweep_ask_tell_share"] <= 1
+    assert (tmp_path / "bench.md").read_text().startswith("| measurement |")
+    assert (tmp_path / "throughput.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize("bad", ["0", "-3"])
+def test_bad_repeats_is_one_line_exit_2(tmp_path, bad):
+    out = tmp_path / "o"
+    proc = subprocess.run(
+        [sys.executable, "-m", "edaq_jax.bench", "--repeats", bad, "--out", str(out)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
+    assert proc.returncode == 2
+    assert len(proc.stderr.strip().splitlines()) == 1
+    assert "--repeats" in proc.stderr
+    assert not out.exists()
