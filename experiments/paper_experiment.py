@@ -1,0 +1,98 @@
+"""The paper's experiment over many seeds: ``python experiments/paper_experiment.py``.
+
+EDA_Q with the paper preset (population 16, 4 elites, 20 levels,
+alpha = gamma = 0.1, w_f = w_g = 0.5, 100 generations) and the classic EDA
+(UMDA) at the same budget, over ``num_seeds`` seeds.  Reports the median
+best-so-far cost at generations 1, 10 and 100 beside the paper's claim
+(Fig. 7: the objective halves within the first 10 iterations and converges
+by 100) and writes a markdown table into docs/edaq.md between the markers
+``<!-- paper:start -->`` and ``<!-- paper:end -->``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import jax
+import numpy as np
+
+import edaq_jax as e
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+DOC = os.path.join(ROOT, "docs", "edaq.md")
+COMMAND = "python experiments/paper_experiment.py --seeds 20"
+
+
+def run_paper_experiment(num_seeds: int = 3, num_generations: int = 100) -> dict:
+    """Best-so-far histories of EDA_Q and UMDA, (seeds, G) each, plus feasibility."""
+    problem = e.GaitProblem.paper()
+    out = {}
+    for name, cls in (("EDA_Q", e.EDAQ), ("UMDA", e.UMDA)):
+        strategy = cls.from_problem(problem)
+        hist, feasible = [], []
+        for seed in range(num_seeds):
+            r = e.optimize(strategy, problem, jax.random.key(seed), None, num_generations)
+            hist.append(np.asarray(r.history["best_cost"], dtype=np.float64))
+            feasible.append(bool(r.report.feasible))
+        out[name] = {"best_cost": np.stack(hist), "feasible": np.asarray(feasible)}
+    return out
+
+
+def summary_table(results: dict) -> str:
+    """Markdown: median (IQR) best cost at generations 1, 10 and last, per strategy."""
+    num_gen = next(iter(results.values()))["best_cost"].shape[1]
+    gens = [g for g in (1, 10, num_gen) if g <= num_gen]
+    head = "| strategy | seeds | " + " | ".join(f"best at gen {g}" for g in gens)
+    head += " | gen 10 / gen 1 | feasible |"
+    lines = [head, "|" + "---|" * (len(gens) + 4)]
+    for name, r in results.items():
+        h = r["best_cost"]
+        cells = []
+        for g in gens:
+            col = h[:, g - 1]
+            q1, med, q3 = np.percentile(col, [25, 50, 75])
+            cells.append(f"{med:.4g} ({q1:.4g}-{q3:.4g})")
+        ratio = np.median(h[:, min(9, num_gen - 1)] / h[:, 0])
+        lines.append(
+            f"| {name} | {h.shape[0]} | "
+            + " | ".join(cells)
+            + f" | {ratio:.3f} | {r['feasible'].mean():.0%} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def write_block(path: str, marker: str, text: str) -> None:
+    """Replace the block between ``<!-- marker:start -->`` and ``<!-- marker:end -->``."""
+    start, end = f"<!-- {marker}:start -->", f"<!-- {marker}:end -->"
+    doc = open(path).read() if os.path.exists(path) else ""
+    block = f"{start}\n{text}{end}"
+    if start in doc and end in doc:
+        doc = doc[: doc.index(start)] + block + doc[doc.index(end) + len(end) :]
+    else:
+        doc = doc.rstrip("\n") + "\n\n" + block + "\n"
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        f.write(doc)
+    os.replace(tmp, path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--seeds", type=int, default=20)
+    parser.add_argument("--generations", type=int, default=100)
+    parser.add_argument("--doc", default=DOC)
+    args = parser.parse_args(argv)
+    if args.seeds < 1 or args.generations < 1:
+        print("paper_experiment: error: --seeds and --generations must be >= 1", file=sys.stderr)
+        return 2
+    results = run_paper_experiment(args.seeds, args.generations)
+    table = summary_table(results)
+    write_block(args.doc, "paper", f"Made by `{COMMAND}`:\n\n{table}")
+    print(table)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
