@@ -66,7 +66,10 @@ def summary_table(results: dict) -> str:
 def write_block(path: str, marker: str, text: str) -> None:
     """Replace the block between ``<!-- marker:start -->`` and ``<!-- marker:end -->``."""
     start, end = f"<!-- {marker}:start -->", f"<!-- {marker}:end -->"
-    doc = open(path).read() if os.path.exists(path) else ""
+    doc = ""
+    if os.path.exists(path):
+        with open(path) as f:
+            doc = f.read()
     block = f"{start}\n{text}{end}"
     if start in doc and end in doc:
         doc = doc[: doc.index(start)] + block + doc[doc.index(end) + len(end) :]
