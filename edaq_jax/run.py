@@ -1,14 +1,136 @@
-"""Command line: ``python -m edaq_jax.run`` (interim: evaluates the paper preset)."""
+"""Command line: ``python -m edaq_jax.run`` runs the paper's experiment.
+
+Thin by design: it parses the flags and calls ``edaq_jax.experiment``
+(``prepare_run`` validates everything and writes nothing, ``execute`` runs
+and writes the outputs, ``format_summary`` gives the closing table).
+"""
 
 from __future__ import annotations
 
-import edaq_jax as e
+import argparse
+import sys
+from collections.abc import Sequence
+from typing import NoReturn
+
+from edaq_jax import experiment
+
+PROG = "edaq_jax.run"
+
+EPILOG = """\
+config file (--config FILE, TOML or JSON): keys are the flag names with
+underscores (strategy, population_size, num_elites, num_levels, alpha, gamma,
+w_f, w_g, generations, seed, checkpoint_every, compare, servo_hz, model, out,
+quiet); paths in it are relative to the file; flags on the command line win.
+
+model file (--model FILE, TOML or JSON): the robot, the gait timing and the
+cost weights, each field overriding the paper preset (docs/model.md):
+  [model]     BipedModel fields, e.g. torso_mass_kg = 1.5, thigh_length_m = 0.1,
+              torque_limit_nm = 4.0, knee_upper_rad = 1.2
+  [gait]      GaitSpec fields, e.g. period_s = 0.8, step_length_m = 0.12,
+              swing_height_m = 0.03, num_samples = 20, key_pose_samples = [0, 15, 17]
+  [weights]   CostWeights fields (eq. 10 and penalties), e.g. w_f = 0.5, impact = 1.0
+A field may also stand at the top level. Unknown names are refused.
+--w-f/--w-g are EDA_Q's reward weights (eq. 15); the cost's are in [weights].
+
+outputs in --out: result.json (written last), zmp.png, torques.png,
+convergence.png, gait.png, gait.xml (MJCF with keyframes), trajectory.csv
+(servo angles in degrees, two steps), checkpoints/ (the last 2 chunks).
+--resume DIR continues an interrupted run from its latest complete checkpoint
+with the stored settings; the result is bit-identical to an uninterrupted run.
+Bad input: one line on stderr, exit status 2, nothing written.
+"""
 
 
-def main() -> int:
-    problem = e.GaitProblem.paper()
-    mid = (problem.lower + problem.upper) / 2
-    print(f"paper preset, mid-range key poses: cost = {float(problem.cost(mid)):.6g}")
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (the usage hint folded in), exit status 2."""
+
+    def error(self, message: str) -> NoReturn:
+        text = " ".join(str(message).split())
+        self.exit(2, f"{self.prog}: error: {text} (usage: {self.prog} [options]; see --help)\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The parser; a flag not given is absent from the namespace (so it can be
+    told apart from a default and a --config file can fill it)."""
+    d = experiment.RunConfig()
+    p = _Parser(
+        prog=PROG,
+        description="EDA_Q biped gait optimisation (Hu, Zhou, Sun, IROS 2006):\n"
+        "the paper's experiment, with its preset by default.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        argument_default=argparse.SUPPRESS,
+    )
+    g = p.add_argument_group("strategy (paper preset by default)")
+    g.add_argument(
+        "--strategy",
+        choices=experiment.STRATEGIES,
+        help=f"optimiser (default: {d.strategy}; umda is the paper's classic EDA)",
+    )
+    g.add_argument(
+        "--population-size", type=int, metavar="N", help=f"N (default {d.population_size})"
+    )
+    g.add_argument("--num-elites", type=int, metavar="NB", help=f"Nb < N (default {d.num_elites})")
+    g.add_argument("--num-levels", type=int, metavar="ND", help=f"Nd >= 2 (default {d.num_levels})")
+    g.add_argument("--alpha", type=float, help=f"learning rate in (0, 1] (default {d.alpha})")
+    g.add_argument("--gamma", type=float, help=f"EDA_Q discount in [0, 1] (default {d.gamma})")
+    g.add_argument("--w-f", type=float, help=f"EDA_Q torque reward weight (default {d.w_f})")
+    g.add_argument("--w-g", type=float, help=f"EDA_Q ZMP reward weight (default {d.w_g})")
+    g.add_argument("--generations", type=int, metavar="G", help=f"budget (default {d.generations})")
+    g.add_argument("--seed", type=int, help=f"PRNG seed (default {d.seed})")
+    g.add_argument(
+        "--compare",
+        action=argparse.BooleanOptionalAction,
+        help="also run UMDA with the same budget and seed",
+    )
+    r = p.add_argument_group("input and output")
+    r.add_argument("--config", metavar="FILE", help="TOML or JSON file of settings (see below)")
+    r.add_argument("--model", metavar="FILE", help="TOML or JSON robot/gait file (see below)")
+    r.add_argument("--out", metavar="DIR", help="output folder (default: runs/<UTC timestamp>/)")
+    r.add_argument(
+        "--overwrite", action="store_true", help="replace the results of an earlier run in --out"
+    )
+    r.add_argument(
+        "--checkpoint-every",
+        type=int,
+        metavar="N",
+        help=f"generations per chunk and checkpoint (default {d.checkpoint_every})",
+    )
+    r.add_argument("--resume", metavar="DIR", help="continue the interrupted run in DIR")
+    r.add_argument("--servo-hz", type=float, help=f"trajectory.csv rate (default {d.servo_hz:g})")
+    r.add_argument(
+        "--quiet",
+        action=argparse.BooleanOptionalAction,
+        help="no progress bar and no summary table",
+    )
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    values = vars(parser.parse_args(argv))
+    config_file = values.pop("config", None)
+    resume = values.pop("resume", None)
+    overwrite = values.pop("overwrite", False)
+    try:
+        plan = experiment.prepare_run(
+            values, config_file=config_file, resume=resume, overwrite=overwrite
+        )
+    except ValueError as exc:  # ConfigError, or a library check naming its field
+        parser.error(str(exc))
+    try:
+        result = experiment.execute(plan)
+    except experiment.ConfigError as exc:
+        parser.error(str(exc))
+    except KeyboardInterrupt:
+        print(
+            f"{PROG}: interrupted; continue with: python -m edaq_jax.run --resume {plan.out_dir}",
+            file=sys.stderr,
+        )
+        return 130
+    if not plan.quiet:
+        print(experiment.format_summary(result))
+        print(f"outputs in {plan.out_dir}")
     return 0
 
 

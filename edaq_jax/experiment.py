@@ -1,0 +1,1182 @@
+"""The paper's experiment as library functions: config, chunked run, checkpoints, outputs.
+
+``python -m edaq_jax.run`` is a thin parser over this module; sweeps and
+notebooks call the same pieces::
+
+    plan = prepare_run({"generations": 20}, out="runs/demo")   # validates, writes nothing
+    result = run_experiment(plan.config, plan.out_dir)          # checkpoints every chunk
+    write_outputs(plan.out_dir, result)                         # figures, CSV, MJCF, result.json
+    print(format_summary(result))
+
+A run is a sequence of chunks of ``checkpoint_every`` generations (the last
+one shorter when the budget is not a multiple), each one jitted
+``lax.scan`` compiled once per chunk length and reused. Chunk boundaries are
+the multiples of ``checkpoint_every``; a resumed run takes the same chunks
+from its checkpoint on, and the key schedule of ``edaq_jax.optimization``
+makes the result bit-identical to an uninterrupted run (and to
+``edaq_jax.optimize`` with the same key).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import datetime
+import functools
+import importlib.metadata
+import json
+import math
+import os
+import re
+import shutil
+import sys
+import time
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from edaq_jax.cost import CONSTRAINTS, CostWeights, GaitReport
+from edaq_jax.gait import GaitSpec
+from edaq_jax.model import BipedModel
+from edaq_jax.optimization import RunCarry, _ByIdentity, init_run, step
+from edaq_jax.problem import KEY_POSES_SHAPE, GaitProblem
+from edaq_jax.strategies import EDAQ, UMDA, GaussianEDA, RandomSearch
+
+__all__ = [
+    "CONFIG_KEYS",
+    "STRATEGIES",
+    "ConfigError",
+    "ExperimentResult",
+    "RunConfig",
+    "RunOutcome",
+    "RunPlan",
+    "RunSetup",
+    "build_problem",
+    "build_runs",
+    "build_strategy",
+    "chunk_lengths",
+    "default_out_dir",
+    "execute",
+    "format_summary",
+    "latest_checkpoint",
+    "load_config_file",
+    "load_model_file",
+    "load_run_config",
+    "prepare_run",
+    "result_json",
+    "run_experiment",
+    "write_outputs",
+]
+
+STRATEGIES = ("edaq", "umda", "random", "gaussian")
+STRATEGY_NAMES = {
+    "edaq": "EDA_Q",
+    "umda": "UMDA",
+    "random": "random search",
+    "gaussian": "Gaussian EDA",
+}
+COMPARE_STRATEGY = "umda"
+ROBOT_TABLES = ("model", "gait", "weights")
+CHECKPOINT_SUBDIR = "checkpoints"
+CHECKPOINTS_KEPT = 2
+RESULT_FILE = "result.json"
+OUTPUT_FILES = (
+    "zmp.png",
+    "torques.png",
+    "convergence.png",
+    "gait.png",
+    "gait.xml",
+    "trajectory.csv",
+    RESULT_FILE,
+)
+# Written into checkpoint metadata; a checkpoint of another layout is refused.
+CHECKPOINT_FORMAT = 1
+MAX_SEED = 2**32 - 1  # jax.random.key keeps 32 bits of the seed in float32 mode
+
+
+_NO_VALUE = object()  # a ConfigError that names no single value
+
+
+class ConfigError(ValueError):
+    """Bad user input: names the field, the value given and what is allowed.
+
+    ``str(error)`` is one line: ``"<field>: <value> (<reason>); allowed: <allowed>"``.
+    """
+
+    def __init__(self, field: str, value: Any, allowed: str, reason: str | None = None) -> None:
+        self.field, self.value, self.allowed, self.reason = field, value, allowed, reason
+        shown = value.tolist() if isinstance(value, (np.ndarray, np.generic)) else value
+        text = field if value is _NO_VALUE else f"{field}: {shown!r}"
+        if reason:
+            text += f" ({reason})"
+        super().__init__(" ".join(f"{text}; allowed: {allowed}".split()))
+
+
+# Configuration -------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    """Everything that determines a run's result (paper preset by default).
+
+    Attributes:
+      strategy: one of ``STRATEGIES``.
+      population_size, num_elites, num_levels: N, Nb, Nd (paper: 16, 4, 20).
+      alpha: learning rate, in (0, 1] (EDA_Q eq. 12-13, UMDA, Gaussian EDA).
+      gamma: EDA_Q discount of eq. (12), in [0, 1].
+      w_f, w_g: EDA_Q reward weights of eq. (15), >= 0 (the cost weights of
+        eq. 10 are set in the model file's ``[weights]`` table).
+      generations: G, the budget (paper: 100).
+      seed: PRNG seed, 0 <= seed < 2**32.
+      checkpoint_every: generations per chunk (one checkpoint per chunk).
+      compare: also run UMDA with the same budget and seed.
+      servo_hz: sampling rate of trajectory.csv.
+      model: the model file's path as given (informational; ``robot`` holds
+        what it said).
+      robot: ``{"model": {...}, "gait": {...}, "weights": {...}}``, field
+        overrides of BipedModel, GaitSpec and CostWeights.
+    """
+
+    strategy: str = "edaq"
+    population_size: int = 16
+    num_elites: int = 4
+    num_levels: int = 20
+    alpha: float = 0.1
+    gamma: float = 0.1
+    w_f: float = 0.5
+    w_g: float = 0.5
+    generations: int = 100
+    seed: int = 0
+    checkpoint_every: int = 10
+    compare: bool = False
+    servo_hz: float = 100.0
+    model: str | None = None
+    robot: Mapping[str, Mapping[str, Any]] = dataclasses.field(
+        default_factory=lambda: {name: {} for name in ROBOT_TABLES}
+    )
+
+    def __post_init__(self) -> None:
+        _validate(self)
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any]) -> RunConfig:
+        """Defaults overridden by ``values`` (keys: field names); validates."""
+        allowed = tuple(f.name for f in dataclasses.fields(cls))
+        for key in values:
+            if key not in allowed:
+                raise ConfigError(key, values[key], ", ".join(allowed), reason="unknown key")
+        values = dict(values)
+        if "robot" in values:
+            values["robot"] = _robot_tables(values["robot"], "robot")
+        return cls(**values)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready copy (``from_dict(to_dict())`` gives an equal config)."""
+        d = dataclasses.asdict(self)
+        d["robot"] = {k: dict(v) for k, v in self.robot.items()}
+        return d
+
+    def replace(self, **changes: Any) -> RunConfig:
+        return dataclasses.replace(self, **changes)
+
+
+_INT_FIELDS = (
+    "population_size",
+    "num_elites",
+    "num_levels",
+    "generations",
+    "seed",
+    "checkpoint_every",
+)
+_FLOAT_FIELDS = ("alpha", "gamma", "w_f", "w_g", "servo_hz")
+_BOOL_FIELDS = ("compare",)
+# Keys of a --config file: RunConfig's user-facing fields plus where and how to write.
+CONFIG_KEYS = tuple(f.name for f in dataclasses.fields(RunConfig) if f.name != "robot") + (
+    "out",
+    "quiet",
+)
+
+
+def _validate(c: RunConfig) -> None:
+    for name in _INT_FIELDS:
+        v = getattr(c, name)
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+            raise ConfigError(name, v, "an integer")
+        object.__setattr__(c, name, int(v))
+    for name in _FLOAT_FIELDS:
+        v = getattr(c, name)
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+            raise ConfigError(name, v, "a number")
+        object.__setattr__(c, name, float(v))
+    for name in _BOOL_FIELDS:
+        if not isinstance(getattr(c, name), bool):
+            raise ConfigError(name, getattr(c, name), "true or false")
+    if c.strategy not in STRATEGIES:
+        raise ConfigError("strategy", c.strategy, f"one of {', '.join(STRATEGIES)}")
+    if c.population_size < 2:
+        raise ConfigError("population_size", c.population_size, "an integer >= 2")
+    if not 1 <= c.num_elites < c.population_size:
+        raise ConfigError(
+            "num_elites",
+            c.num_elites,
+            f"1 <= num_elites < population_size (= {c.population_size})",
+        )
+    if c.num_levels < 2:
+        raise ConfigError("num_levels", c.num_levels, "an integer >= 2")
+    if c.generations < 1:
+        raise ConfigError("generations", c.generations, "an integer >= 1")
+    if c.checkpoint_every < 1:
+        raise ConfigError("checkpoint_every", c.checkpoint_every, "an integer >= 1")
+    if not 0 <= c.seed <= MAX_SEED:
+        raise ConfigError("seed", c.seed, f"an integer in [0, {MAX_SEED}]")
+    if not 0.0 < c.alpha <= 1.0:
+        raise ConfigError("alpha", c.alpha, "0 < alpha <= 1")
+    if not 0.0 <= c.gamma <= 1.0:
+        raise ConfigError("gamma", c.gamma, "0 <= gamma <= 1")
+    for name in ("w_f", "w_g"):
+        v = getattr(c, name)
+        if not (math.isfinite(v) and v >= 0.0):
+            raise ConfigError(name, v, f"a finite number >= 0 ({name} of eq. 15)")
+    if not (math.isfinite(c.servo_hz) and c.servo_hz > 0.0):
+        raise ConfigError("servo_hz", c.servo_hz, "a finite rate > 0 (Hz)")
+    if c.compare and c.strategy == COMPARE_STRATEGY:
+        raise ConfigError(
+            "compare", True, f"only with a strategy other than {COMPARE_STRATEGY} (it runs UMDA)"
+        )
+    if c.model is not None and not isinstance(c.model, str):
+        raise ConfigError("model", c.model, "a file path")
+    object.__setattr__(c, "robot", _robot_tables(c.robot, "robot"))
+
+
+def _robot_tables(robot: Any, field: str) -> dict[str, dict[str, Any]]:
+    if not isinstance(robot, Mapping):
+        raise ConfigError(field, robot, f"a table with the tables {', '.join(ROBOT_TABLES)}")
+    for key in robot:
+        if key not in ROBOT_TABLES:
+            raise ConfigError(
+                f"{field}.{key}", robot[key], ", ".join(ROBOT_TABLES), reason="unknown table"
+            )
+    tables = {}
+    for name in ROBOT_TABLES:
+        table = robot.get(name, {})
+        if not isinstance(table, Mapping):
+            raise ConfigError(f"{field}.{name}", table, "a table of field = value")
+        tables[name] = dict(table)
+    return tables
+
+
+def _read_table(path: str | os.PathLike, field: str) -> dict[str, Any]:
+    """Parse a TOML or JSON file into a dict; ``ConfigError`` on any failure."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        reason = getattr(exc, "strerror", None) or str(exc)
+        raise ConfigError(field, str(path), "a readable TOML or JSON file", reason=reason) from None
+    suffix = p.suffix.lower()
+    parsers = {".json": ("JSON",), ".toml": ("TOML",)}.get(suffix, ("TOML", "JSON"))
+    errors = []
+    for kind in parsers:
+        try:
+            data = json.loads(text) if kind == "JSON" else tomllib.loads(text)
+        except (json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:
+            errors.append(f"{kind}: {exc}")
+            continue
+        if not isinstance(data, dict):
+            raise ConfigError(
+                field, str(path), "a file whose top level is a table", reason="not a table"
+            )
+        return data
+    raise ConfigError(field, str(path), "valid TOML or JSON", reason="; ".join(errors))
+
+
+def load_config_file(path: str | os.PathLike) -> dict[str, Any]:
+    """Read a ``--config`` file: keys are the flag names with underscores.
+
+    ``model`` and ``out`` (paths) are taken relative to the config file's
+    folder. Returns the keys as given; ``RunConfig`` checks the values.
+    """
+    data = _read_table(path, "config")
+    for key, value in data.items():
+        if key not in CONFIG_KEYS:
+            raise ConfigError(
+                f"config.{key}", value, ", ".join(CONFIG_KEYS), reason=f"unknown key in {path}"
+            )
+    for key in ("model", "out"):
+        if key in data:
+            if not isinstance(data[key], str):
+                raise ConfigError(f"config.{key}", data[key], "a path (a string)")
+            p = Path(data[key]).expanduser()
+            data[key] = str(p if p.is_absolute() else Path(path).parent / p)
+    if "quiet" in data and not isinstance(data["quiet"], bool):
+        raise ConfigError("config.quiet", data["quiet"], "true or false")
+    return data
+
+
+_ROBOT_CLASSES = {"model": BipedModel, "gait": GaitSpec, "weights": CostWeights}
+# "BipedModel.torso_mass_kg = -1.0: must be > 0" and the like (model.py, gait.py, cost.py).
+_LIBRARY_ERROR = re.compile(r"^(\w+)\.([\w/]+)(?: = (.*?))?: (.*)$")
+
+
+def load_model_file(path: str | os.PathLike) -> dict[str, dict[str, Any]]:
+    """Read a ``--model`` file into ``{"model": ..., "gait": ..., "weights": ...}``.
+
+    The file holds the tables ``[model]`` (BipedModel fields), ``[gait]``
+    (GaitSpec fields) and ``[weights]`` (CostWeights fields), each optional;
+    a field may also stand at the top level, outside any table. The values
+    are checked by building the problem, so an error names the field.
+    """
+    data = _read_table(path, "model")
+    owner = {f.name: t for t, cls in _ROBOT_CLASSES.items() for f in dataclasses.fields(cls)}
+    tables: dict[str, dict[str, Any]] = {name: {} for name in ROBOT_TABLES}
+    for key, value in data.items():
+        if key in ROBOT_TABLES:
+            if not isinstance(value, dict):
+                raise ConfigError(f"model.{key}", value, "a table of field = value")
+            tables[key].update(value)
+        elif key in owner:
+            tables[owner[key]][key] = value
+        else:
+            raise ConfigError(
+                f"model.{key}",
+                value,
+                f"the tables {', '.join(ROBOT_TABLES)} or a field of one of them",
+                reason=f"unknown key in {path}",
+            )
+    try:
+        build_problem(RunConfig(robot=tables))
+    except ConfigError as exc:
+        raise ConfigError(exc.field, exc.value, exc.allowed, reason=f"in {path}") from None
+    return tables
+
+
+def build_problem(config: RunConfig) -> GaitProblem:
+    """The paper's problem with the config's robot overrides; ``ConfigError`` if invalid.
+
+    Equal robot descriptions give the same problem object, so compiled chunks
+    (cached per problem object) are reused by later runs in one process.
+    """
+    try:
+        return _problem(json.dumps(config.robot, sort_keys=True))
+    except (ValueError, TypeError) as exc:
+        if isinstance(exc, ConfigError):
+            raise
+        raise _robot_error(exc, config.robot) from None
+
+
+@functools.lru_cache(maxsize=16)
+def _problem(robot_json: str) -> GaitProblem:
+    robot = json.loads(robot_json)
+    model = BipedModel.from_dict(robot["model"])
+    gait = GaitSpec.from_dict(robot["gait"])
+    weights = CostWeights.from_dict(robot["weights"])
+    return GaitProblem.create(model, gait, weights)
+
+
+def _robot_error(exc: Exception, robot: Mapping[str, Mapping[str, Any]]) -> ConfigError:
+    """Turn a model/gait/weights ``ValueError`` into a ``ConfigError`` on its field."""
+    tables = {cls.__name__: table for table, cls in _ROBOT_CLASSES.items()}
+    m = _LIBRARY_ERROR.match(str(exc))
+    if m is None or m.group(1) not in tables:
+        return ConfigError("model", _NO_VALUE, "a consistent robot description", reason=str(exc))
+    table, name, value, text = tables[m.group(1)], m.group(2), m.group(3), m.group(4)
+    given = robot.get(table, {}).get(name, value)
+    reason, sep, allowed = text.partition("; allowed: ")
+    if not sep:
+        reason, allowed = None, re.sub(r"^must (be )?", "", text)
+    return ConfigError(f"{table}.{name}", _NO_VALUE if given is None else given, allowed, reason)
+
+
+def build_strategy(name: str, problem: GaitProblem, config: RunConfig) -> tuple[Any, Any]:
+    """(strategy, params) for ``name`` with the config's sizes and hyperparameters.
+
+    ``alpha`` sets every strategy's learning rate that has one; ``gamma``,
+    ``w_f`` and ``w_g`` are EDA_Q's.
+    """
+    n, nb, nd = config.population_size, config.num_elites, config.num_levels
+    try:
+        if name == "edaq":
+            strategy = EDAQ.from_problem(problem, n, nb, nd)
+        elif name == "umda":
+            strategy = UMDA.from_problem(problem, n, nb, nd)
+        elif name == "gaussian":
+            strategy = GaussianEDA.from_problem(problem, n, nb)
+        elif name == "random":
+            strategy = RandomSearch.from_problem(problem, n)
+        else:
+            raise ConfigError("strategy", name, f"one of {', '.join(STRATEGIES)}")
+    except ConfigError:
+        raise
+    except ValueError as exc:
+        raise ConfigError("strategy", name, "valid sizes", reason=str(exc)) from None
+    params = strategy.default_params()
+    changes = {}
+    for field in ("alpha", "gamma", "w_f", "w_g"):
+        if hasattr(params, field):
+            old = getattr(params, field)
+            changes[field] = jnp.asarray(getattr(config, field), dtype=jnp.asarray(old).dtype)
+    return strategy, dataclasses.replace(params, **changes) if changes else params
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSetup:
+    """One strategy run of an experiment: what ``run_experiment`` iterates.
+
+    Attributes:
+      name: the strategy's key in ``STRATEGIES``.
+      strategy, params: from ``build_strategy``.
+      problem: shared by all runs of the experiment.
+    """
+
+    name: str
+    strategy: Any
+    params: Any
+    problem: GaitProblem
+
+
+def build_runs(config: RunConfig) -> dict[str, RunSetup]:
+    """The main run and, with ``compare``, the UMDA run; all on one problem object."""
+    problem = build_problem(config)
+    names = [config.strategy] + ([COMPARE_STRATEGY] if config.compare else [])
+    return {name: RunSetup(name, *build_strategy(name, problem, config), problem) for name in names}
+
+
+def load_run_config(
+    overrides: Mapping[str, Any],
+    config_file: str | os.PathLike | None = None,
+    base: RunConfig | None = None,
+) -> tuple[RunConfig, dict[str, Any], set[str]]:
+    """Merge ``base`` (default: the paper preset) < ``config_file`` < ``overrides``.
+
+    Args:
+      overrides: keys of ``CONFIG_KEYS`` (the command-line flags given).
+      config_file: a ``--config`` file, or None.
+      base: the config to start from (a resumed run's).
+
+    Returns:
+      (config, extras, explicit): extras holds ``out`` and ``quiet`` where
+      given; explicit is the set of keys the file or the overrides set.
+    """
+    given = load_config_file(config_file) if config_file is not None else {}
+    for key, value in overrides.items():
+        if key not in CONFIG_KEYS:
+            raise ConfigError(key, value, ", ".join(CONFIG_KEYS), reason="unknown key")
+        given[key] = value
+    extras = {k: given.pop(k) for k in ("out", "quiet") if k in given}
+    merged = (base or RunConfig()).to_dict()
+    merged.update(given)
+    if given.get("model") is not None:
+        merged["robot"] = load_model_file(given["model"])
+    elif "model" in given:
+        merged["robot"] = {}
+    return RunConfig.from_dict(merged), extras, set(given) | set(extras)
+
+
+# Output folder and plan ---------------------------------------------------
+
+
+def default_out_dir(now: datetime.datetime | None = None, root: str = "runs") -> Path:
+    """``runs/<UTC timestamp>``; a suffix ``-1``, ``-2``, ... if that exists."""
+    now = now or datetime.datetime.now(datetime.UTC)
+    base = Path(root) / now.strftime("%Y%m%dT%H%M%SZ")
+    path, i = base, 0
+    while path.exists():
+        i += 1
+        path = base.with_name(f"{base.name}-{i}")
+    return path
+
+
+def _check_writable(path: Path, field: str) -> None:
+    parent = path
+    while not parent.exists():
+        if parent.parent == parent:
+            break
+        parent = parent.parent
+    if parent.exists() and not parent.is_dir():
+        raise ConfigError(field, str(path), "a directory path", reason=f"{parent} is a file")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ConfigError(
+            field, str(path), "a directory you can write to", reason=f"{parent} is not writable"
+        )
+
+
+def latest_checkpoint(out_dir: str | os.PathLike) -> int | None:
+    """Generation of the newest complete checkpoint in ``out_dir/checkpoints``.
+
+    Orbax writes a step into a temporary folder and renames it when it is
+    complete, so half-written steps (killed mid-save) are not counted.
+    """
+    steps = _complete_steps(Path(out_dir) / CHECKPOINT_SUBDIR)
+    return steps[-1] if steps else None
+
+
+def _complete_steps(directory: Path) -> list[int]:
+    if not directory.is_dir():
+        return []
+    steps = []
+    for child in directory.iterdir():
+        # Finalised steps are plain integers; orbax's temporaries carry a suffix.
+        if child.is_dir() and child.name.isdigit() and (child / "meta").is_dir():
+            steps.append(int(child.name))
+    return sorted(steps)
+
+
+@dataclasses.dataclass(frozen=True)
+class RunPlan:
+    """A validated invocation: nothing has been written yet.
+
+    Attributes:
+      config: the run's configuration.
+      out_dir: where outputs and checkpoints go.
+      resume: True to continue from ``out_dir``'s latest checkpoint.
+      overwrite: True to replace earlier outputs in ``out_dir``.
+      quiet: no progress bar and no summary.
+    """
+
+    config: RunConfig
+    out_dir: Path
+    resume: bool = False
+    overwrite: bool = False
+    quiet: bool = False
+
+
+def prepare_run(
+    overrides: Mapping[str, Any],
+    *,
+    config_file: str | os.PathLike | None = None,
+    resume: str | os.PathLike | None = None,
+    overwrite: bool = False,
+) -> RunPlan:
+    """Validate an invocation completely; raise ``ConfigError``; write nothing.
+
+    Args:
+      overrides: values given on the command line (keys of ``CONFIG_KEYS``).
+      config_file: optional ``--config`` file (overrides win over it).
+      resume: an earlier run's folder to continue; its stored config is used
+        and any key given explicitly must equal it.
+      overwrite: allow replacing the outputs of an earlier run in ``out``.
+    """
+    if resume is not None:
+        out_dir = Path(resume).expanduser()
+        stored = _stored_config(out_dir)
+        config, extras, _ = load_run_config(overrides, config_file, base=stored)
+        if config.robot == stored.robot:
+            config = config.replace(model=stored.model)
+        for f in dataclasses.fields(RunConfig):
+            given, was = getattr(config, f.name), getattr(stored, f.name)
+            if f.name == "model" or given == was:
+                continue  # the model path is informational: the robot it gave is compared
+            if f.name == "robot":
+                raise ConfigError(
+                    "model",
+                    config.model,
+                    "omit it or give a file describing the same robot",
+                    reason=f"{out_dir} was run with another robot; --resume continues that run",
+                )
+            raise ConfigError(
+                f.name,
+                given,
+                f"omit it or give {was!r}",
+                reason=f"{out_dir} was run with {was!r}; --resume continues that run",
+            )
+        if "out" in extras and Path(extras["out"]).resolve() != out_dir.resolve():
+            raise ConfigError("out", extras["out"], f"omitted or the --resume folder ({out_dir})")
+    else:
+        config, extras, _ = load_run_config(overrides, config_file)
+        out_dir = Path(extras["out"]) if extras.get("out") is not None else default_out_dir()
+    quiet = bool(extras.get("quiet", False))
+    out_dir = out_dir.expanduser()
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ConfigError("out", str(out_dir), "a directory", reason="it is a file")
+    if (out_dir / RESULT_FILE).exists() and not overwrite:
+        raise ConfigError(
+            "out", str(out_dir), f"a folder without {RESULT_FILE} (or give --overwrite)"
+        )
+    if resume is None and latest_checkpoint(out_dir) is not None and not overwrite:
+        raise ConfigError(
+            "out",
+            str(out_dir),
+            "a folder without an earlier run's checkpoints (continue it with --resume "
+            f"{out_dir}, replace it with --overwrite, or choose another --out)",
+        )
+    _check_writable(out_dir, "out")
+    return RunPlan(config, out_dir, resume is not None, overwrite, quiet)
+
+
+def _stored_config(out_dir: Path) -> RunConfig:
+    step = latest_checkpoint(out_dir)
+    if step is None:
+        raise ConfigError(
+            "resume",
+            str(out_dir),
+            f"a folder holding a complete checkpoint in {CHECKPOINT_SUBDIR}/ "
+            "(the --out of an interrupted run)",
+        )
+    meta = _read_meta(Path(out_dir) / CHECKPOINT_SUBDIR, step)
+    if meta.get("format") != CHECKPOINT_FORMAT:
+        raise ConfigError(
+            "resume", str(out_dir), f"a checkpoint of format {CHECKPOINT_FORMAT} (edaq_jax.run)"
+        )
+    try:
+        return RunConfig.from_dict(meta["config"])
+    except (ConfigError, KeyError, TypeError) as exc:
+        raise ConfigError(
+            "resume", str(out_dir), "a readable checkpoint config", reason=str(exc)
+        ) from None
+
+
+# Checkpoints ---------------------------------------------------------------
+
+
+def _manager(directory: Path, *, create: bool = True):
+    """Orbax manager keeping the latest ``CHECKPOINTS_KEPT`` steps; saves are
+    synchronous (a step is complete when ``save`` returns). With
+    ``create=False`` it only reads (orbax's read-only mode logs warnings)."""
+    import orbax.checkpoint as ocp
+
+    options = ocp.CheckpointManagerOptions(
+        preservation_policy=ocp.checkpoint_managers.LatestN(n=CHECKPOINTS_KEPT),
+        enable_async_checkpointing=False,
+        create=create,
+        cleanup_tmp_directories=create,  # a step half-written by a killed run
+    )
+    return ocp.CheckpointManager(directory.resolve(), options=options)
+
+
+def _read_meta(directory: Path, step: int) -> dict[str, Any]:
+    import orbax.checkpoint as ocp
+
+    manager = _manager(directory, create=False)
+    try:
+        restored = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
+        return dict(restored["meta"])
+    except Exception as exc:  # noqa: BLE001 - any unreadable checkpoint is a user error
+        raise ConfigError(
+            "resume",
+            str(directory.parent),
+            "a folder with a readable checkpoint",
+            reason=f"step {step}: {type(exc).__name__}",
+        ) from None
+    finally:
+        manager.close()
+
+
+# The chunked run ----------------------------------------------------------
+
+
+def chunk_lengths(start: int, generations: int, checkpoint_every: int) -> list[int]:
+    """Chunks from generation ``start`` to ``generations``, ending on multiples of
+    ``checkpoint_every`` (and at ``generations``)."""
+    lengths, g = [], start
+    while g < generations:
+        nxt = min((g // checkpoint_every + 1) * checkpoint_every, generations)
+        lengths.append(nxt - g)
+        g = nxt
+    return lengths
+
+
+@functools.partial(jax.jit, static_argnames=("strategy", "problem_ref", "num"))
+def _chunk(
+    strategy: Any, problem_ref: _ByIdentity, carry: RunCarry, params: Any, num: int
+) -> tuple[RunCarry, tuple[dict[str, jax.Array], jax.Array]]:
+    """``optimization.run_generations`` that also records the best-so-far key
+    poses after each generation (the first of them is generation 1's best)."""
+
+    def body(c: RunCarry, _: None) -> tuple[RunCarry, tuple[dict[str, jax.Array], jax.Array]]:
+        c, metrics = step(strategy, problem_ref.value, c, params)
+        return c, (metrics, c.state.best_key_poses)
+
+    return jax.lax.scan(body, carry, None, length=num)
+
+
+class _Runner:
+    """One run's compiled chunks: one executable per chunk length, compiled once."""
+
+    def __init__(self, setup: RunSetup, carry: RunCarry, first_length: int) -> None:
+        self.setup = setup
+        self.ref = _ByIdentity(setup.problem)
+        self.lowered = {first_length: self._lower(first_length, carry)}
+        self.compiled: dict[int, Any] = {}
+        self.compile_time_s = 0.0
+        self.run_time_s = 0.0
+        self.metric_shapes = self.lowered[first_length].out_info[1][0]
+
+    def _lower(self, num: int, carry: RunCarry) -> Any:
+        s = self.setup
+        return _chunk.lower(s.strategy, self.ref, carry, s.params, num=num)
+
+    def compile(self, num: int, carry: RunCarry) -> None:
+        """Compile the chunk of ``num`` generations unless done."""
+        if num not in self.compiled:
+            t0 = time.perf_counter()
+            lowered = self.lowered.pop(num, None) or self._lower(num, carry)
+            self.compiled[num] = lowered.compile()
+            self.compile_time_s += time.perf_counter() - t0
+
+    def run(self, carry: RunCarry, num: int) -> tuple[RunCarry, dict[str, np.ndarray], np.ndarray]:
+        """``num`` generations: (carry, metrics (num,), best key poses (num, 3, 6))."""
+        self.compile(num, carry)
+        t0 = time.perf_counter()
+        carry, (metrics, best_key_poses) = self.compiled[num](carry, self.setup.params)
+        metrics = {k: np.asarray(v) for k, v in metrics.items()}
+        best_key_poses = np.asarray(best_key_poses)
+        self.run_time_s += time.perf_counter() - t0
+        return carry, metrics, best_key_poses
+
+
+@dataclasses.dataclass
+class RunOutcome:
+    """One strategy's finished run.
+
+    Attributes:
+      name: strategy key; history: dict of (G,) numpy arrays (the ``tell``
+        metrics); best_key_poses: (3, 6) rad; best_cost: float;
+      first_best_key_poses: (3, 6) rad, generation 1's best sample;
+      report, first_report: ``GaitReport`` of the two;
+      evaluations: population size x generations;
+      compile_time_s, run_time_s: seconds compiling chunks and running them
+        (summed over resumed sessions).
+    """
+
+    name: str
+    history: dict[str, np.ndarray]
+    best_key_poses: np.ndarray
+    best_cost: float
+    first_best_key_poses: np.ndarray
+    report: GaitReport
+    first_report: GaitReport
+    evaluations: int
+    compile_time_s: float
+    run_time_s: float
+
+
+@dataclasses.dataclass
+class ExperimentResult:
+    """What ``run_experiment`` returns.
+
+    Attributes:
+      config: the run's configuration; problem: the problem solved;
+      runs: name -> ``RunOutcome``, the main strategy first;
+      resumed_from: the checkpoint generation a resumed run started at, or None;
+      checkpoint_time_s: seconds spent writing checkpoints in this session.
+      report_compile_time_s: seconds compiling ``problem.evaluate``.
+    """
+
+    config: RunConfig
+    problem: GaitProblem
+    runs: dict[str, RunOutcome]
+    resumed_from: int | None
+    checkpoint_time_s: float
+    report_compile_time_s: float = 0.0
+
+    @property
+    def main(self) -> RunOutcome:
+        return self.runs[self.config.strategy]
+
+
+def _checkpoint_tree(
+    carries: Mapping[str, RunCarry],
+    histories: Mapping[str, Mapping[str, np.ndarray]],
+    first_best: Mapping[str, np.ndarray],
+) -> dict[str, Any]:
+    return {
+        name: {
+            "state": carries[name].state,
+            "key_data": jax.random.key_data(carries[name].key),
+            "history": dict(histories[name]),
+            "first_best_key_poses": first_best[name],
+        }
+        for name in carries
+    }
+
+
+def _abstract(tree: Any) -> Any:
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype), tree)
+
+
+def run_experiment(
+    config: RunConfig,
+    out_dir: str | os.PathLike | None,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+) -> ExperimentResult:
+    """Run the experiment in chunks, checkpointing after every chunk.
+
+    Args:
+      config: what to run.
+      out_dir: the run's folder; checkpoints go into ``out_dir/checkpoints``
+        (the latest ``CHECKPOINTS_KEPT`` are kept). None: no checkpoints.
+      resume: continue from the latest complete checkpoint in ``out_dir``
+        (its generation, carries, history and first-generation best).
+      progress: a tqdm bar over generations on stderr.
+
+    Returns:
+      ``ExperimentResult``; histories, best cost and key poses are
+      bit-identical whether or not the run was interrupted and resumed.
+    """
+    setups = build_runs(config)
+    problem = next(iter(setups.values())).problem
+    total = config.generations
+    key = jax.random.key(config.seed)
+    carries = {n: init_run(s.strategy, problem, key, s.params) for n, s in setups.items()}
+    first_length = min(config.checkpoint_every, total)
+    runners = {n: _Runner(s, carries[n], first_length) for n, s in setups.items()}
+    histories = {n: _empty_history(r.metric_shapes, total) for n, r in runners.items()}
+    first_best = {
+        n: np.full(KEY_POSES_SHAPE, np.nan, np.asarray(c.state.best_key_poses).dtype)
+        for n, c in carries.items()
+    }
+    generation, resumed_from, manager = 0, None, None
+    if out_dir is not None:
+        directory = Path(out_dir) / CHECKPOINT_SUBDIR
+        if resume:
+            generation, carries, histories, first_best, timings = _restore(
+                directory, config, carries, histories, first_best
+            )
+            resumed_from = generation
+            for name, (compile_s, run_s) in timings.items():
+                runners[name].compile_time_s, runners[name].run_time_s = compile_s, run_s
+        manager = _manager(directory)
+    lengths = chunk_lengths(generation, total, config.checkpoint_every)
+    if progress:
+        print(
+            f"compiling {' and '.join(STRATEGY_NAMES[n] for n in setups)} "
+            f"({lengths[0] if lengths else 0} generations per chunk) and the gait report ...",
+            file=sys.stderr,
+            flush=True,
+        )
+    for name, runner in runners.items():
+        if lengths:
+            runner.compile(lengths[0], carries[name])
+    # Compile the full report now, not after the bar (same shapes as the best gait's).
+    t0 = time.perf_counter()
+    middle = ((problem.lower + problem.upper) / 2).astype(first_best[config.strategy].dtype)
+    jax.block_until_ready(problem.evaluate(middle))
+    report_compile_time_s = time.perf_counter() - t0
+    checkpoint_time_s = 0.0
+    bar = _progress_bar(config, generation) if progress else None
+    try:
+        for num in lengths:
+            for name, runner in runners.items():
+                carries[name], metrics, best_key_poses = runner.run(carries[name], num)
+                for k, v in metrics.items():
+                    histories[name][k][generation : generation + num] = v
+                if generation == 0:
+                    first_best[name] = best_key_poses[0]
+            generation += num
+            if manager is not None:
+                t0 = time.perf_counter()
+                _save(manager, generation, config, carries, histories, first_best, runners)
+                checkpoint_time_s += time.perf_counter() - t0
+            if bar is not None:
+                best = ", ".join(
+                    f"{n} {histories[n]['best_cost'][generation - 1]:.6g}" for n in runners
+                )
+                bar.set_postfix_str(f"best {best}")
+                bar.update(num)
+    finally:
+        if bar is not None:
+            bar.close()
+        if manager is not None:
+            manager.close()
+    outcomes = {}
+    for name, setup in setups.items():
+        state = carries[name].state
+        best = np.asarray(state.best_key_poses)
+        outcomes[name] = RunOutcome(
+            name=name,
+            history=histories[name],
+            best_key_poses=best,
+            best_cost=float(np.asarray(state.best_cost)),
+            first_best_key_poses=first_best[name],
+            report=_numpy_report(problem.evaluate(best)),
+            first_report=_numpy_report(problem.evaluate(first_best[name])),
+            evaluations=setup.strategy.population_size * total,
+            compile_time_s=runners[name].compile_time_s,
+            run_time_s=runners[name].run_time_s,
+        )
+    return ExperimentResult(
+        config, problem, outcomes, resumed_from, checkpoint_time_s, report_compile_time_s
+    )
+
+
+def _empty_history(shapes: Mapping[str, Any], total: int) -> dict[str, np.ndarray]:
+    """(total,) arrays per metric: NaN (or 0 for non-float metrics) until run."""
+    out = {}
+    for name, shape in shapes.items():
+        dtype = np.dtype(shape.dtype)
+        fill = np.nan if np.issubdtype(dtype, np.floating) else 0
+        out[name] = np.full((total,), fill, dtype)
+    return out
+
+
+def _numpy_report(report: GaitReport) -> GaitReport:
+    return jax.tree.map(np.asarray, report)
+
+
+def _progress_bar(config: RunConfig, start: int) -> Any:
+    from tqdm import tqdm
+
+    names = " + ".join(
+        STRATEGY_NAMES[n] for n in [config.strategy] + ([COMPARE_STRATEGY] * config.compare)
+    )
+    return tqdm(
+        total=config.generations,
+        initial=start,
+        unit="gen",
+        desc=names,
+        file=sys.stderr,
+        dynamic_ncols=True,
+    )
+
+
+def _save(manager, generation, config, carries, histories, first_best, runners) -> None:
+    import orbax.checkpoint as ocp
+
+    tree = _checkpoint_tree(carries, histories, first_best)
+    meta = {
+        "format": CHECKPOINT_FORMAT,
+        "generation": generation,
+        "config": config.to_dict(),
+        "key_impl": str(jax.random.key_impl(next(iter(carries.values())).key)),
+        "timings": {n: [r.compile_time_s, r.run_time_s] for n, r in runners.items()},
+        "edaq_jax": _version("edaq_jax"),
+    }
+    manager.save(
+        generation,
+        args=ocp.args.Composite(state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta)),
+        force=True,
+    )
+    manager.wait_until_finished()
+
+
+def _restore(directory, config, carries, histories, first_best):
+    """Latest complete checkpoint (an older one if the latest cannot be read)."""
+    import orbax.checkpoint as ocp
+
+    target = _abstract(_checkpoint_tree(carries, histories, first_best))
+    manager = _manager(directory, create=False)
+    try:
+        failures = []
+        for step_ in reversed(_complete_steps(directory)):
+            try:
+                restored = manager.restore(
+                    step_,
+                    args=ocp.args.Composite(
+                        state=ocp.args.StandardRestore(target), meta=ocp.args.JsonRestore()
+                    ),
+                )
+            except Exception as exc:  # noqa: BLE001 - fall back to an older step
+                failures.append(f"{step_}: {type(exc).__name__}")
+                continue
+            meta = restored["meta"]
+            impl = str(jax.random.key_impl(next(iter(carries.values())).key))
+            if RunConfig.from_dict(meta["config"]) != config or meta.get("key_impl") != impl:
+                raise ConfigError(
+                    "resume",
+                    str(directory.parent),
+                    "a checkpoint of this configuration and PRNG implementation",
+                    reason=f"checkpoint {step_} differs",
+                )
+            tree = restored["state"]
+            new_carries = {}
+            for name, carry in carries.items():
+                leaves = jax.tree.map(jnp.asarray, tree[name]["state"])
+                key = jax.random.wrap_key_data(
+                    jnp.asarray(tree[name]["key_data"]), impl=jax.random.key_impl(carry.key)
+                )
+                new_carries[name] = RunCarry(state=leaves, key=key)
+            hist = {n: {k: np.array(v) for k, v in tree[n]["history"].items()} for n in carries}
+            fb = {n: np.array(tree[n]["first_best_key_poses"]) for n in carries}
+            timings = {n: tuple(v) for n, v in meta.get("timings", {}).items()}
+            return int(meta["generation"]), new_carries, hist, fb, timings
+        raise ConfigError(
+            "resume",
+            str(directory.parent),
+            "a folder with a readable checkpoint",
+            reason=f"unreadable steps: {', '.join(failures) or 'none found'}",
+        )
+    finally:
+        manager.close()
+
+
+# Outputs ------------------------------------------------------------------
+
+
+def _version(package: str) -> str:
+    try:
+        return importlib.metadata.version(package)
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def _fields(obj: Any) -> dict[str, Any]:
+    return {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
+
+
+def _run_json(run: RunOutcome) -> dict[str, Any]:
+    r = run.report
+    history = {"best_cost": run.history["best_cost"], "mean_cost": run.history["gen_mean"]}
+    history.update({k: v for k, v in run.history.items() if k not in ("best_cost", "gen_mean")})
+    return {
+        "strategy": run.name,
+        "best_cost": run.best_cost,
+        "history": history,
+        "best_key_poses_rad": run.best_key_poses,
+        "best_key_poses_deg": np.degrees(run.best_key_poses.astype(np.float64)),
+        "feasible": bool(r.feasible),
+        "constraints": {
+            name: {
+                "max_violation": float(r.max_violation[name]),
+                "satisfied": bool(r.satisfied[name]),
+            }
+            for name in CONSTRAINTS
+        },
+        "zmp_margin_min_m": float(np.min(r.zmp_margin_m)),
+        "peak_torque_nm": float(np.max(np.abs(r.tau))),
+        "impact_energy_loss_j": float(r.impact_energy_loss_j),
+        "cost_terms": {
+            "zmp": float(r.zmp_term),
+            "torque": float(r.torque_term),
+            "impact": float(r.impact_term),
+            "penalties": {k: float(v) for k, v in r.penalty_terms.items()},
+        },
+        "first_generation": {
+            "best_cost": float(run.first_report.cost),
+            "best_key_poses_rad": run.first_best_key_poses,
+            "feasible": bool(run.first_report.feasible),
+            "peak_torque_nm": float(np.max(np.abs(run.first_report.tau))),
+        },
+        "evaluations": run.evaluations,
+        "compile_time_s": run.compile_time_s,
+        "run_time_s": run.run_time_s,
+    }
+
+
+def result_json(result: ExperimentResult) -> dict[str, Any]:
+    """The content of result.json (JSON-ready: lists, floats, None for non-finite)."""
+    c, p = result.config, result.problem
+    out = {
+        "config": c.to_dict(),
+        "seed": c.seed,
+        "generations": c.generations,
+        "population_size": c.population_size,
+        **_run_json(result.main),
+        "model": _fields(p.model),
+        "gait": _fields(p.gait),
+        "weights": _fields(p.weights),
+        "resumed_from_generation": result.resumed_from,
+        "checkpoint_time_s": result.checkpoint_time_s,
+        "report_compile_time_s": result.report_compile_time_s,
+        "versions": {
+            "edaq_jax": _version("edaq_jax"),
+            "jax": jax.__version__,
+            "jaxlib": _version("jaxlib"),
+            "numpy": np.__version__,
+            "orbax-checkpoint": _version("orbax-checkpoint"),
+            "python": sys.version.split()[0],
+        },
+    }
+    compare = [r for n, r in result.runs.items() if n != c.strategy]
+    if compare:
+        out["compare"] = _run_json(compare[0])
+    from edaq_jax.export import to_strict_json
+
+    return to_strict_json(out)
+
+
+def write_outputs(out_dir: str | os.PathLike, result: ExperimentResult) -> dict[str, Path]:
+    """Write the figures, gait.xml, trajectory.csv and, last, result.json.
+
+    Every writer of ``edaq_jax.export`` and ``edaq_jax.figures`` writes to a
+    temporary file and renames it, so no file is ever half-written; a
+    result.json present means every other output is complete.
+
+    Returns:
+      name -> path of every file written.
+    """
+    from edaq_jax import export, figures
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    main, problem, config = result.main, result.problem, result.config
+    paths = {name: out / name for name in OUTPUT_FILES}
+    title = f"{STRATEGY_NAMES[main.name]}: best gait of {config.generations} generations"
+    figures.plot_zmp(main.report, paths["zmp.png"], title=title)
+    figures.plot_torques(
+        main.first_report, main.report, paths["torques.png"], float(problem.model.torque_limit_nm)
+    )
+    histories = {STRATEGY_NAMES[n]: r.history for n, r in result.runs.items()}
+    figures.plot_convergence(histories, paths["convergence.png"])
+    figures.plot_gait(main.report, problem.model, paths["gait.png"])
+    export.write_replay_mjcf(paths["gait.xml"], problem.model, main.best_key_poses, problem.gait)
+    times_s, table = export.servo_trajectory(main.best_key_poses, problem.gait, config.servo_hz)
+    export.write_trajectory_csv(paths["trajectory.csv"], times_s, table)
+    export.write_json_atomic(paths[RESULT_FILE], result_json(result))
+    return paths
+
+
+def execute(plan: RunPlan) -> ExperimentResult:
+    """Carry out a validated plan: create the folder, run, write every output.
+
+    With ``plan.overwrite`` an earlier run's result.json goes first (and, for
+    a fresh run, its checkpoints), so a crash cannot leave old results beside
+    new checkpoints.
+    """
+    out = plan.out_dir
+    out.mkdir(parents=True, exist_ok=True)
+    if plan.overwrite:
+        with contextlib.suppress(FileNotFoundError):
+            (out / RESULT_FILE).unlink()
+        if not plan.resume:
+            shutil.rmtree(out / CHECKPOINT_SUBDIR, ignore_errors=True)
+    result = run_experiment(plan.config, out, resume=plan.resume, progress=not plan.quiet)
+    write_outputs(out, result)
+    return result
+
+
+def format_summary(result: ExperimentResult) -> str:
+    """The closing table: one column per strategy run."""
+    runs = list(result.runs.values())
+    rows: list[tuple[str, list[str]]] = []
+
+    def row(label: str, values: list[Any], fmt: str = "{:.6g}") -> None:
+        rows.append((label, [v if isinstance(v, str) else fmt.format(v) for v in values]))
+
+    row("best cost", [r.best_cost for r in runs])
+    row("first generation best", [float(r.first_report.cost) for r in runs])
+    row("feasible", ["yes" if bool(r.report.feasible) else "no" for r in runs])
+    for name in CONSTRAINTS:
+        row(
+            f"{name} max violation",
+            [
+                f"{float(r.report.max_violation[name]):.3g}"
+                + ("" if bool(r.report.satisfied[name]) else " !")
+                for r in runs
+            ],
+        )
+    row("ZMP margin min (m)", [float(np.min(r.report.zmp_margin_m)) for r in runs], "{:.4g}")
+    row("peak torque (N m)", [float(np.max(np.abs(r.report.tau))) for r in runs], "{:.4g}")
+    row("impact energy loss (J)", [float(r.report.impact_energy_loss_j) for r in runs], "{:.4g}")
+    row("evaluations", [r.evaluations for r in runs], "{:d}")
+    row("compile time (s)", [r.compile_time_s for r in runs], "{:.2f}")
+    row("run time (s)", [r.run_time_s for r in runs], "{:.3f}")
+    header = ("", [STRATEGY_NAMES[r.name] for r in runs])
+    width = max(len(label) for label, _ in rows)
+    cols = [max(len(header[1][i]), *(len(vals[i]) for _, vals in rows)) for i in range(len(runs))]
+    lines = []
+    for label, vals in [header, *rows]:
+        cells = "  ".join(v.rjust(w) for v, w in zip(vals, cols, strict=True))
+        lines.append(f"{label.ljust(width)}  {cells}")
+    c = result.config
+    lines.append(
+        f"({c.generations} generations x {c.population_size} samples, seed {c.seed}; "
+        "'!' marks a violated constraint)"
+    )
+    return "\n".join(lines)

@@ -1,0 +1,416 @@
+"""``python -m edaq_jax.run`` and ``edaq_jax.experiment``: outputs, bad input, kill and resume.
+
+In-process runs (``run.main``) share compiled chunks: equal robot
+descriptions give the same problem object, so only the first run of each
+(strategy, robot, chunk length) compiles. Subprocesses share a persistent
+XLA compilation cache in a temporary folder, so only the first of them
+compiles.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from edaq_jax import experiment, run
+from edaq_jax.cost import CONSTRAINTS
+
+SMALL = ["--generations", "6", "--checkpoint-every", "2"]
+CLI = [sys.executable, "-m", "edaq_jax.run"]
+PNGS = ("zmp.png", "torques.png", "convergence.png", "gait.png")
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+# Long enough that a SIGKILL lands well inside the run; chunks of 20
+# generations take about as long as one checkpoint write.
+KILL_ARGS = ["--generations", "300", "--checkpoint-every", "20", "--quiet"]
+WAIT_S = 240.0
+
+
+@pytest.fixture(scope="module")
+def cache_env(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
+    """Environment for CLI subprocesses: one persistent compilation cache."""
+    cache = tmp_path_factory.mktemp("xla_cache")
+    return dict(
+        os.environ,
+        JAX_COMPILATION_CACHE_DIR=str(cache),
+        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+    )
+
+
+@pytest.fixture(scope="module")
+def paper_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    """One small in-process run of the paper preset: (out dir, result.json)."""
+    out = tmp_path_factory.mktemp("paper") / "out"
+    assert run.main([*SMALL, "--out", str(out), "--quiet"]) == 0
+    return out, json.loads((out / "result.json").read_text())
+
+
+def _main_error(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
+    """Run the CLI in-process, expect exit status 2, return its one stderr line."""
+    with pytest.raises(SystemExit) as info:
+        run.main(argv)
+    assert info.value.code == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    lines = captured.err.splitlines()
+    assert len(lines) == 1, captured.err
+    assert lines[0].startswith("edaq_jax.run: error: ")
+    assert "Traceback" not in captured.err
+    return lines[0]
+
+
+def _non_increasing(values: list) -> bool:
+    x = np.array([math.inf if v is None else v for v in values])
+    return bool(np.all(np.diff(x) <= 0))
+
+
+# Outputs -----------------------------------------------------------------
+
+
+def test_outputs_and_result_fields(paper_run: tuple[Path, dict]) -> None:
+    out, r = paper_run
+    for name in PNGS:
+        assert (out / name).read_bytes()[:8] == PNG_MAGIC, name
+    assert "<key" in (out / "gait.xml").read_text()
+    for key in ("config", "strategy", "seed", "best_cost", "history", "best_key_poses_rad"):
+        assert key in r
+    assert r["strategy"] == "edaq" and r["seed"] == 0
+    assert r["config"]["population_size"] == 16 and r["config"]["generations"] == 6
+    h = r["history"]
+    for key in ("best_cost", "mean_cost", "gen_best", "entropy", "feasible_fraction"):
+        assert len(h[key]) == 6, key
+    assert _non_increasing(h["best_cost"])
+    assert r["best_cost"] == h["best_cost"][-1] == min(v for v in h["gen_best"] if v is not None)
+    assert np.shape(r["best_key_poses_rad"]) == (3, 6)
+    np.testing.assert_allclose(
+        r["best_key_poses_deg"], np.degrees(r["best_key_poses_rad"]), rtol=1e-12
+    )
+    assert isinstance(r["feasible"], bool)
+    assert set(r["constraints"]) == set(CONSTRAINTS)
+    for c in r["constraints"].values():
+        assert c["max_violation"] >= 0 and isinstance(c["satisfied"], bool)
+    for key in ("zmp_margin_min_m", "peak_torque_nm", "impact_energy_loss_j"):
+        assert math.isfinite(r[key]), key
+    assert r["evaluations"] == 16 * 6
+    assert r["compile_time_s"] > 0 and r["run_time_s"] > 0
+    assert r["versions"]["jax"] and r["versions"]["edaq_jax"]
+    assert r["model"]["torso_mass_kg"] == 1.0 and r["gait"]["key_pose_samples"] == [0, 15, 17]
+    assert np.shape(r["first_generation"]["best_key_poses_rad"]) == (3, 6)
+    assert "compare" not in r
+    # trajectory.csv: two steps at 100 Hz of the 1 s paper gait, time + 6 joints.
+    rows = (out / "trajectory.csv").read_text().splitlines()
+    assert rows[0].split(",")[0] == "time_s" and len(rows[0].split(",")) == 7
+    assert len(rows) == 1 + 200
+    # Checkpoints: the last two chunks (generations 4 and 6), nothing half-written.
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["4", "6"]
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]
+
+
+def test_config_file_flag_override_and_overwrite(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], paper_run: tuple[Path, dict]
+) -> None:
+    config = tmp_path / "run.toml"
+    config.write_text('strategy = "edaq"\ngenerations = 4\ncheckpoint_every = 2\nseed = 5\n')
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "result.json").write_text("earlier")
+    argv = ["--config", str(config), "--seed", "0", "--out", str(out), "--overwrite"]
+    assert run.main(argv) == 0
+    captured = capsys.readouterr()
+    for label in ("best cost", "feasible", "ZMP margin", "peak torque", "evaluations"):
+        assert label in captured.out
+    assert "EDA_Q" in captured.err  # the progress bar
+    r = json.loads((out / "result.json").read_text())
+    assert r["config"]["seed"] == 0 and r["config"]["generations"] == 4
+    # Same seed and sizes: the first 4 generations equal those of the 6-generation run.
+    assert r["history"]["best_cost"] == paper_run[1]["history"]["best_cost"][:4]
+
+
+def test_model_file_and_compare(tmp_path: Path, paper_run: tuple[Path, dict]) -> None:
+    model = tmp_path / "robot.toml"
+    model.write_text("[model]\ntorso_mass_kg = 2.0\n")
+    out = tmp_path / "out"
+    argv = ["--model", str(model), "--compare", "--generations", "4", "--checkpoint-every", "2"]
+    assert run.main([*argv, "--quiet", "--out", str(out)]) == 0
+    r = json.loads((out / "result.json").read_text())
+    assert r["model"]["torso_mass_kg"] == 2.0
+    assert r["config"]["robot"]["model"] == {"torso_mass_kg": 2.0}
+    # Same seed and bounds: the same first population, a different cost.
+    assert r["history"]["gen_best"][0] != paper_run[1]["history"]["gen_best"][0]
+    assert r["strategy"] == "edaq" and r["compare"]["strategy"] == "umda"
+    assert len(r["compare"]["history"]["best_cost"]) == 4
+    assert r["compare"]["evaluations"] == r["evaluations"] == 64
+    assert _non_increasing(r["compare"]["history"]["best_cost"])
+    assert r["compare"]["history"]["best_cost"] != r["history"]["best_cost"]
+    assert (out / "convergence.png").read_bytes()[:8] == PNG_MAGIC
+
+
+# Bad input -----------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("argv", "field"),
+    [
+        (["--population-size", "16", "--num-elites", "16"], "num_elites"),
+        (["--population-size", "0"], "population_size"),
+        (["--population-size", "1", "--num-elites", "1"], "population_size"),
+        (["--num-elites", "0"], "num_elites"),
+        (["--num-levels", "1"], "num_levels"),
+        (["--generations", "0"], "generations"),
+        (["--checkpoint-every", "0"], "checkpoint_every"),
+        (["--alpha", "0"], "alpha"),
+        (["--alpha", "1.5"], "alpha"),
+        (["--alpha", "nan"], "alpha"),
+        (["--gamma", "-0.1"], "gamma"),
+        (["--gamma", "1.01"], "gamma"),
+        (["--w-f", "-1"], "w_f"),
+        (["--w-g", "-0.5"], "w_g"),
+        (["--seed", "-1"], "seed"),
+        (["--servo-hz", "0"], "servo_hz"),
+        (["--strategy", "cmaes"], "--strategy"),
+        (["--population-size", "sixteen"], "--population-size"),
+        (["--no-such-flag"], "--no-such-flag"),
+        (["--compare", "--strategy", "umda"], "compare"),
+    ],
+)
+def test_bad_flag_values(
+    argv: list[str], field: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "out"
+    line = _main_error([*argv, "--out", str(out)], capsys)
+    assert f" {field}" in line
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("text", "field"),
+    [
+        ("generations = [", "config"),  # malformed TOML
+        ("generations = 5\nbogus = 1\n", "config.bogus"),
+        ('population_size = "16"\n', "population_size"),
+        ("population_size = 16.0\n", "population_size"),
+        ("alpha = 2.0\n", "alpha"),
+        ('strategy = "cmaes"\n', "strategy"),
+        ("compare = 1\n", "compare"),
+    ],
+)
+def test_bad_config_files(
+    text: str, field: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    config = tmp_path / "run.toml"
+    config.write_text(text)
+    out = tmp_path / "out"
+    line = _main_error(["--config", str(config), "--out", str(out)], capsys)
+    assert f"error: {field}:" in line
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("name", "text", "field"),
+    [
+        ("robot.json", '{"model": {"torso_mass_kg": 2.0', "model"),  # malformed JSON
+        ("robot.json", '{"model": {"torso_mass_kg": -1.0}}', "model.torso_mass_kg"),
+        ("robot.json", '{"model": {"torso_mass_kg": "heavy"}}', "model.torso_mass_kg"),
+        ("robot.toml", "[model]\nwings = 2\n", "model.wings"),
+        ("robot.toml", "[gait]\nperiod_s = 0.0\n", "gait.period_s"),
+        ("robot.toml", "[gait]\nkey_pose_samples = [0, 15, 25]\n", "gait.key_pose_samples"),
+        ("robot.toml", "[weights]\nimpact = -1.0\n", "weights.impact"),
+        ("robot.toml", "[arms]\nlength_m = 0.1\n", "model.arms"),
+        ("robot.toml", "knee_upper_rad = 0.0\n", "model.knee_lower_rad"),
+    ],
+)
+def test_bad_model_files(
+    name: str, text: str, field: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    model = tmp_path / name
+    model.write_text(text)
+    out = tmp_path / "out"
+    line = _main_error(["--model", str(model), "--out", str(out)], capsys)
+    assert f"error: {field}" in line
+    assert not out.exists()
+
+
+def test_unreadable_files(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "out"
+    missing = str(tmp_path / "missing.toml")
+    assert "config: " in _main_error(["--config", missing, "--out", str(out)], capsys)
+    assert "model: " in _main_error(["--model", missing, "--out", str(out)], capsys)
+    assert "model: " in _main_error(["--model", str(tmp_path), "--out", str(out)], capsys)
+    assert not out.exists()
+
+
+def test_existing_result_is_refused_and_kept(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "result.json").write_text("earlier")
+    assert "out: " in _main_error(["--out", str(out)], capsys)
+    assert (out / "result.json").read_text() == "earlier"
+    assert [p.name for p in out.iterdir()] == ["result.json"]
+    # An interrupted run's folder is refused too: --resume continues it.
+    interrupted = tmp_path / "interrupted"
+    (interrupted / "checkpoints" / "20" / "meta").mkdir(parents=True)
+    assert "--resume" in _main_error(["--out", str(interrupted)], capsys)
+
+
+def test_resume_refusals(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], paper_run: tuple[Path, dict]
+) -> None:
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert "resume: " in _main_error(["--resume", str(empty)], capsys)
+    assert "resume: " in _main_error(["--resume", str(tmp_path / "none")], capsys)
+    assert list(empty.iterdir()) == []
+    done = paper_run[0]
+    # A finished run holds result.json; an explicit config that differs is refused too.
+    assert "out: " in _main_error(["--resume", str(done)], capsys)
+    line = _main_error(["--resume", str(done), "--seed", "3", "--overwrite"], capsys)
+    assert "seed: 3" in line and "allowed" in line
+    other = tmp_path / "other"
+    assert "out: " in _main_error(["--resume", str(done), "--out", str(other)], capsys)
+    # Values equal to the stored ones are accepted.
+    plan = experiment.prepare_run({"seed": 0, "generations": 6}, resume=done, overwrite=True)
+    assert plan.resume and plan.config.generations == 6 and plan.config.checkpoint_every == 2
+
+
+def test_one_line_error_in_a_subprocess(tmp_path: Path, cache_env: dict[str, str]) -> None:
+    out = tmp_path / "r2"
+    proc = subprocess.run(
+        [*CLI, "--population-size", "16", "--num-elites", "16", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        env=cache_env,
+        timeout=WAIT_S,
+    )
+    assert proc.returncode == 2
+    assert proc.stdout == ""
+    assert proc.stderr.count("\n") == 1 and proc.stderr.startswith("edaq_jax.run: error: ")
+    assert "num_elites: 16" in proc.stderr and "allowed" in proc.stderr
+    assert not out.exists()
+
+
+# Library pieces ------------------------------------------------------------
+
+
+def test_config_merging_and_paths(tmp_path: Path) -> None:
+    (tmp_path / "robot.toml").write_text("torso_mass_kg = 1.5\nperiod_s = 0.8\n")
+    config = tmp_path / "run.json"
+    config.write_text(json.dumps({"model": "robot.toml", "generations": 7, "alpha": 0.2}))
+    plan = experiment.prepare_run({"alpha": 0.3, "out": str(tmp_path / "o")}, config_file=config)
+    c = plan.config
+    assert (c.generations, c.alpha, c.gamma) == (7, 0.3, 0.1)
+    assert c.robot["model"] == {"torso_mass_kg": 1.5} and c.robot["gait"] == {"period_s": 0.8}
+    assert experiment.build_problem(c).gait.period_s == 0.8
+    assert experiment.RunConfig.from_dict(c.to_dict()) == c
+    assert not (tmp_path / "o").exists()
+
+
+def test_chunk_lengths() -> None:
+    assert experiment.chunk_lengths(0, 100, 10) == [10] * 10
+    assert experiment.chunk_lengths(0, 25, 10) == [10, 10, 5]
+    assert experiment.chunk_lengths(20, 25, 10) == [5]
+    assert experiment.chunk_lengths(0, 3, 10) == [3]
+    assert experiment.chunk_lengths(25, 25, 10) == []
+
+
+def test_half_written_steps_are_not_checkpoints(tmp_path: Path) -> None:
+    ckpt = tmp_path / "checkpoints"
+    (ckpt / "20").mkdir(parents=True)
+    (ckpt / "20" / "meta").mkdir()
+    (ckpt / "40.orbax-checkpoint-tmp").mkdir()
+    (ckpt / "40.orbax-checkpoint-tmp" / "meta").mkdir()
+    assert experiment.latest_checkpoint(tmp_path) == 20
+
+
+# Kill and resume -------------------------------------------------------------
+
+
+def _steps(directory: Path) -> tuple[list[int], list[str]]:
+    """(complete steps, names of half-written ones) in a checkpoint folder."""
+    try:
+        names = os.listdir(directory)
+    except FileNotFoundError:
+        return [], []
+    return sorted(int(n) for n in names if n.isdigit()), [n for n in names if "tmp" in n]
+
+
+def _wait_for(proc: subprocess.Popen, condition, what: str) -> None:
+    deadline = time.monotonic() + WAIT_S
+    while not condition():
+        if proc.poll() is not None:
+            pytest.fail(f"the run ended (status {proc.returncode}) before {what}")
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out waiting for {what}")
+        time.sleep(0.0005)
+
+
+def test_kill_and_resume_is_bit_identical(tmp_path: Path, cache_env: dict[str, str]) -> None:
+    ref_dir, dir_ = tmp_path / "uninterrupted", tmp_path / "killed"
+    ckpt = dir_ / "checkpoints"
+    devnull = subprocess.DEVNULL
+    procs = []
+    try:
+        victim = subprocess.Popen(
+            [*CLI, *KILL_ARGS, "--out", str(dir_)], env=cache_env, stderr=devnull
+        )
+        procs.append(victim)
+        _wait_for(victim, lambda: _steps(ckpt)[0], "a first checkpoint")
+        # The victim has filled the compilation cache: the uninterrupted run
+        # starts now and compiles nothing.
+        reference = subprocess.Popen(
+            [*CLI, *KILL_ARGS, "--out", str(ref_dir)], env=cache_env, stderr=devnull
+        )
+        procs.append(reference)
+        # 1. Kill while a checkpoint is being written (orbax's temporary step exists).
+        _wait_for(victim, lambda: _steps(ckpt)[1], "a checkpoint write")
+        victim.send_signal(signal.SIGKILL)
+        assert victim.wait() == -signal.SIGKILL
+        done_at_kill = _steps(ckpt)[0][-1]
+        # 2. Resume, and kill again while a chunk runs (no write in progress).
+        resumed = subprocess.Popen(
+            [*CLI, "--resume", str(dir_), "--quiet"], env=cache_env, stderr=devnull
+        )
+        procs.append(resumed)
+
+        def computing() -> bool:
+            steps, writing = _steps(ckpt)
+            return bool(steps) and steps[-1] > done_at_kill and not writing
+
+        _wait_for(resumed, computing, "a checkpoint of the resumed run")
+        time.sleep(0.005)  # inside the next chunk
+        resumed.send_signal(signal.SIGKILL)
+        assert resumed.wait() == -signal.SIGKILL
+        assert not (dir_ / "result.json").exists()
+        # 3. Resume to the end.
+        final = subprocess.run(
+            [*CLI, "--resume", str(dir_), "--quiet"],
+            env=cache_env,
+            capture_output=True,
+            text=True,
+            timeout=WAIT_S,
+        )
+        assert final.returncode == 0, final.stderr
+        assert reference.wait(timeout=WAIT_S) == 0
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    a = json.loads((dir_ / "result.json").read_text())
+    b = json.loads((ref_dir / "result.json").read_text())
+    assert 0 < a["resumed_from_generation"] < 300 and b["resumed_from_generation"] is None
+    assert a["best_cost"] == b["best_cost"]
+    assert a["best_key_poses_rad"] == b["best_key_poses_rad"]
+    assert a["history"] == b["history"]
+    assert a["first_generation"] == b["first_generation"]
+    assert len(a["history"]["best_cost"]) == 300 and _non_increasing(a["history"]["best_cost"])
+    assert len(_steps(ckpt)[0]) == 2 and not _steps(ckpt)[1]
