@@ -18,9 +18,15 @@ def cho_solve_spd(a, b):
     vec = b.ndim == 1
     rhs = b[:, None] if vec else b
     lower = [[None] * n for _ in range(n)]
+    eps = jnp.finfo(a.dtype).eps
+    tiny = jnp.finfo(a.dtype).tiny
     for j in range(n):
         s = a[j, j] - sum((lower[j][k] ** 2 for k in range(j)), jnp.zeros((), a.dtype))
-        d = jnp.sqrt(s)
+        # A pivot at round-off level means a (numerically) singular matrix, e.g.
+        # the contact Jacobian losing rank with straight parallel legs: floor it
+        # at eps |a_jj| so the solve stays finite.  Pivots of any matrix with a
+        # condition number below 1/eps are untouched.
+        d = jnp.sqrt(jnp.maximum(s, eps * jnp.abs(a[j, j]) + tiny))
         lower[j][j] = d
         inv_d = 1.0 / d
         for i in range(j + 1, n):

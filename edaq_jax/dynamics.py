@@ -21,6 +21,13 @@ from edaq_jax._linalg import cho_solve_spd
 from edaq_jax.model import BipedModel
 
 NUM_LINKS = 9
+# The ZMP divides by the total normal force Fz, floored at this fraction of
+# the robot's weight.  Below it the feet are all but unloaded (FC1 reports a
+# lift-off when Fz < 0) and the true ZMP runs off towards infinity, which
+# would make the cost ill-conditioned (float32 loses every digit) and its
+# gradient explode; with the floor x_zmp stays finite and N / Fz well
+# conditioned.  Realistic gaits have Fz near the weight and never reach it.
+ZMP_FORCE_FLOOR_FRACTION = 0.01
 NUM_BODIES = 7
 # Body of each link: plates and ankle blocks are welded to their feet.
 LINK_BODY = (0, 0, 1, 2, 3, 4, 5, 6, 6)
@@ -281,7 +288,13 @@ def ground_wrench(model: BipedModel, motion: LinkMotion) -> GroundWrench:
     x, z = motion.pos[:, 0], motion.pos[:, 1]
     # eq. (8), planar: sum m (z'' + g) x - sum m x'' z - sum I theta''
     num = jnp.sum(mw[:, 1] * x) - jnp.sum(mw[:, 0] * z) - jnp.sum(i_link * ddth_link)
-    return GroundWrench(force, num / _safe_denominator(force[1]), num)
+    return GroundWrench(force, num / _zmp_denominator(model, force[1]), num)
+
+
+def _zmp_denominator(model: BipedModel, fz):
+    """Fz floored at ZMP_FORCE_FLOOR_FRACTION of the weight (see the constant)."""
+    weight = model.gravity_m_s2 * model.total_mass_kg
+    return jnp.maximum(fz, ZMP_FORCE_FLOOR_FRACTION * weight)
 
 
 def _safe_denominator(x):
@@ -542,7 +555,7 @@ def chain_dynamics(model: BipedModel, theta, dtheta, ddtheta) -> ChainDynamics:
         tau=tau,
         force=jnp.stack([fx_tot, fz_tot], -1),
         zmp_numerator=num,
-        zmp_x=num / _safe_denominator(fz_tot),
+        zmp_x=num / _zmp_denominator(model, fz_tot),
         sin=s,
         cos=c,
     )

@@ -89,6 +89,10 @@ class GaitSpec:
 
     @classmethod
     def from_dict(cls, fields: dict[str, Any]) -> GaitSpec:
+        if not isinstance(fields, dict):  # as _from_dict does for the other tables
+            raise ValueError(
+                f"{cls.__name__}: expected a table of fields, got {type(fields).__name__}"
+            )
         fields = dict(fields)
         static = {}
         for key in ("num_samples", "key_pose_samples"):

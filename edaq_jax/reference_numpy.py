@@ -36,6 +36,8 @@ from typing import Any
 
 import numpy as np
 
+ZMP_FORCE_FLOOR_FRACTION = 0.01  # an independent copy of the documented constant
+
 NJ = 6  # joints = moving bodies
 NL = 9  # links
 LEG_SWAP_REF = (5, 4, 3, 2, 1, 0)
@@ -459,8 +461,8 @@ def swing_sole_jacobian(model: Any, theta: np.ndarray) -> np.ndarray:
     return J
 
 
-def zmp_and_force(model: Any, kin: dict) -> tuple[float, np.ndarray]:
-    """(x_zmp, F) from paper eq. 8 and F = sum m_i (a_i + g z)."""
+def zmp_and_force(model: Any, kin: dict) -> tuple[float, np.ndarray, float]:
+    """(x_zmp, F, x_zmp numerator) from paper eq. 8 and F = sum m_i (a_i + g z)."""
     P = _Params(model)
     num = 0.0
     den = 0.0
@@ -473,7 +475,9 @@ def zmp_and_force(model: Any, kin: dict) -> tuple[float, np.ndarray]:
         num += m * x * wz - m * zz * wx - P.inertia[i] * kin["link_alpha"][i]
         den += m * wz
         F += m * np.array([wx, wz])
-    return num / den, F
+    # docs/model.md: the ZMP divides by Fz floored at 1 % of the robot's weight.
+    weight = P.g * float(np.sum(P.mass))
+    return num / max(den, ZMP_FORCE_FLOOR_FRACTION * weight), F, num
 
 
 # --------------------------------------------------------------------------
@@ -540,7 +544,7 @@ def reference_evaluate(key_poses: Any, model: Any, gait: Any, weights: Any = Non
         ddth = joint_to_absolute(ddq)
         kin = chain_kinematics(model, th, dth, ddth)
         Q = generalized_forces(model, th, dth, ddth)
-        x_zmp, F = zmp_and_force(model, kin)
+        x_zmp, F, num = zmp_and_force(model, kin)
         ds = k >= k_strike
         heel, toe, sole = kin["heel_w"], kin["toe_w"], kin["sole_w"]
 
@@ -554,9 +558,9 @@ def reference_evaluate(key_poses: Any, model: Any, gait: Any, weights: Any = Non
             Ff = lam[:2]
             x_f = sole[0] - (lam[2] + sole[1] * lam[0]) / lam[1]
             Fr = F - Ff
-            x_r = (x_zmp * F[1] - x_f * Ff[1]) / Fr[1]
+            x_r = (num - x_f * Ff[1]) / Fr[1]
             X_f = sole[0] * Ff[1] - (lam[2] + sole[1] * lam[0])  # x_f Fz_f, no division
-            X_r = x_zmp * F[1] - X_f  # x_r Fz_r
+            X_r = num - X_f  # x_r Fz_r
             lo = min(-P.la, heel[0])
             hi = max(P.lb, toe[0])
             out["front_wrench"][k] = lam
@@ -565,7 +569,7 @@ def reference_evaluate(key_poses: Any, model: Any, gait: Any, weights: Any = Non
         else:
             tau = np.linalg.solve(D.T, Q)
             Fr = F
-            x_r = x_zmp
+            x_r = num / Fr[1]  # the true centre of pressure (x_zmp floors Fz)
             lo, hi = -P.la, P.lb
 
         # --- constraints

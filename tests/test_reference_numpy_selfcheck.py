@@ -231,7 +231,7 @@ def test_static_pose_torques_and_zmp(model, seed):
     tau = np.linalg.solve(ref.d_matrix().T, Q)
     np.testing.assert_allclose(tau, _static_torques_direct(model, th), atol=STATIC_TORQUE_ATOL)
     kin = ref.chain_kinematics(model, th, z, z)
-    x_zmp, F = ref.zmp_and_force(model, kin)
+    x_zmp, F, _ = ref.zmp_and_force(model, kin)
     com_x = float(P.mass @ kin["link_pos"][:, 0]) / P.m_total
     assert abs(x_zmp - com_x) < STATIC_ZMP_ATOL
     np.testing.assert_allclose(F, [0.0, P.m_total * P.g], atol=1e-12)
@@ -332,7 +332,7 @@ def test_zmp_and_force_from_momentum_balance(model, seed):
     for t in (0.11, 0.5, 0.8, 0.9):
         th, dth, ddth, _ = _state_at(coeffs, knots, t)
         kin = ref.chain_kinematics(model, th, dth, ddth)
-        x_zmp, F = ref.zmp_and_force(model, kin)
+        x_zmp, F, _ = ref.zmp_and_force(model, kin)
         thp, dthp, _, _ = _state_at(coeffs, knots, t + ENERGY_DT)
         thm, dthm, _, _ = _state_at(coeffs, knots, t - ENERGY_DT)
         pp, Lp = _momenta_direct(model, thp, dthp)
