@@ -16,7 +16,6 @@ import pytest
 sys.path.insert(0, os.path.dirname(__file__))
 
 import edaq_jax.reference_numpy as ref  # noqa: E402
-
 from edaq_jax.cost import CostWeights  # noqa: E402
 from edaq_jax.gait import GaitSpec  # noqa: E402
 from edaq_jax.model import BipedModel  # noqa: E402
