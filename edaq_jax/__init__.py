@@ -25,7 +25,12 @@ __all__ = [
     "JOINT_NAMES",
     "OptimizeResult",
     "RandomSearch",
+    "SweepResult",
     "evaluate_gait",
+    "merge_results",
     "optimize",
+    "optimize_sweep",
+    "plan_sweep",
+    "process_runs",
     "to_mjcf",
 ]

@@ -1,0 +1,947 @@
+"""Command line: ``python -m edaq_jax.sweep``, many runs over seeds x hyperparameters.
+
+Parses the grid (flags, or a TOML/JSON ``--config`` file that the flags
+override), runs it with ``edaq_jax.sweeps`` chunk by chunk (a checkpoint
+after each), and writes sweep.csv, history.npz, summary.json,
+convergence.png and heatmap.png into ``--out``. docs/sweeps.md describes
+the files; ``--help`` the flags.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import dataclasses
+import datetime
+import functools
+import itertools
+import json
+import math
+import os
+import shutil
+import sys
+import tomllib
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any, NoReturn
+
+import numpy as np
+
+PROG = "edaq_jax.sweep"
+
+PLAN_FILE = "plan.json"
+CSV_FILE = "sweep.csv"
+HISTORY_FILE = "history.npz"
+SUMMARY_FILE = "summary.json"
+CONVERGENCE_FILE = "convergence.png"
+HEATMAP_FILE = "heatmap.png"
+CHECKPOINT_DIR = "checkpoints"
+OUTPUT_FILES = (PLAN_FILE, CSV_FILE, HISTORY_FILE, SUMMARY_FILE, CONVERGENCE_FILE, HEATMAP_FILE)
+PLAN_FORMAT = 1
+
+# Every float Params field of the known strategies (EDAQParams, UMDAParams,
+# GaussianEDAParams); a flag --name-with-dashes each. Kept here, not derived
+# from the strategies, so ``--help`` needs no JAX import.
+HYPERPARAMETERS = ("alpha", "gamma", "w_f", "w_g", "epsilon", "init_std", "std_floor")
+SIZE_FIELDS = ("population_size", "num_elites", "num_levels")
+METRICS = ("best_cost", "gen_best", "gen_mean", "entropy", "feasible_fraction")
+STRATEGIES = ("edaq", "umda", "random", "gaussian")
+STRATEGY_LABELS = {
+    "edaq": "EDA_Q",
+    "umda": "UMDA",
+    "random": "random search",
+    "gaussian": "Gaussian EDA",
+}
+DEFAULTS: dict[str, Any] = {
+    "strategies": ["edaq"],
+    "seeds": 32,
+    "population_size": [16],
+    "num_elites": [4],
+    "num_levels": [20],
+    "generations": 100,
+    "chunk_size": None,
+    "batch_size": None,
+    "max_memory_gb": None,
+    "heatmap": None,
+    "out": None,
+    "quiet": False,
+}
+CONFIG_KEYS = tuple(DEFAULTS) + HYPERPARAMETERS + ("grid",)
+
+EPILOG = """\
+grid: every hyperparameter flag takes a comma list; the runs of a strategy are
+the Cartesian product of the lists of the hyperparameters it has, each with
+every seed. A hyperparameter a strategy lacks (umda has no gamma) does not
+multiply its runs; its column is empty in sweep.csv. --population-size,
+--num-elites and --num-levels take lists too: each combination is a group,
+one compiled program (a strategy without elites or levels ignores them).
+seeds: a count (32: seeds 0..31), a range (10:20: seeds 10..19) or a list (1,5,9).
+
+config file (--config FILE, TOML or JSON): keys are the flag names with
+underscores; hyperparameter lists at the top level or in a [grid] table, e.g.
+  strategies = ["edaq", "umda"]
+  seeds = 32
+  [grid]
+  alpha = [0.05, 0.1, 0.2]
+flags on the command line win.
+
+outputs in --out (default sweeps/<timestamp>/): plan.json (the resolved sweep),
+checkpoints/ (one .npz per finished chunk), then history.npz, summary.json,
+convergence.png, heatmap.png and, last, sweep.csv. --resume DIR continues a
+killed sweep from its checkpoints with identical results. Bad input: one line
+on stderr, exit status 2, nothing written.
+"""
+
+
+class SweepInputError(ValueError):
+    """Bad user input; ``str(error)`` is one line naming the field and value."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors and exit status 2."""
+
+    def error(self, message: str) -> NoReturn:
+        text = " ".join(str(message).split())
+        self.exit(2, f"{self.prog}: error: {text}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The parser; flags not given stay out of the namespace (so --config can fill them)."""
+    p = _Parser(
+        prog=PROG,
+        description="Hyperparameter sweeps of EDA_Q and its baselines on the paper's biped "
+        "gait problem: many seeds and values in one compiled call per group.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        argument_default=argparse.SUPPRESS,
+    )
+    p.add_argument("--strategies", help=f"comma list of {', '.join(STRATEGIES)} (default edaq)")
+    p.add_argument("--seeds", help="count, range a:b, or list (default 32)")
+    for name in HYPERPARAMETERS:
+        p.add_argument("--" + name.replace("_", "-"), dest=name, metavar="VALUES")
+    p.add_argument("--population-size", dest="population_size", metavar="N[,N...]")
+    p.add_argument("--num-elites", dest="num_elites", metavar="NB[,NB...]")
+    p.add_argument("--num-levels", dest="num_levels", metavar="ND[,ND...]")
+    p.add_argument("--generations", metavar="G", help="generations per run (default 100)")
+    p.add_argument("--config", metavar="FILE", help="TOML or JSON file of the same keys")
+    p.add_argument("--out", metavar="DIR", help="output folder (default sweeps/<timestamp>/)")
+    p.add_argument("--chunk-size", dest="chunk_size", metavar="RUNS", help="runs per call")
+    p.add_argument("--batch-size", dest="batch_size", metavar="LANES", help="runs vmapped per step")
+    p.add_argument("--max-memory-gb", dest="max_memory_gb", metavar="GB")
+    p.add_argument("--heatmap", metavar="A,B", help="two hyperparameters for heatmap.png")
+    p.add_argument("--resume", metavar="DIR", help="continue the sweep in DIR")
+    p.add_argument("--overwrite", action="store_true", help="replace a sweep in --out")
+    p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+    return p
+
+
+# Parsing values -----------------------------------------------------------
+
+
+def _items(field: str, value: Any) -> list[Any]:
+    """A comma string, a list or a scalar as a list of items."""
+    if isinstance(value, str):
+        items = [v.strip() for v in value.split(",")]
+        if not value.strip() or any(v == "" for v in items):
+            raise SweepInputError(f"{field} = {value!r}: must be a comma list with no empty item")
+        return items
+    if isinstance(value, (list, tuple)):
+        if not value:
+            raise SweepInputError(f"{field} = []: must hold at least one value")
+        return list(value)
+    return [value]
+
+
+def _float_list(field: str, value: Any) -> list[float]:
+    out = []
+    for item in _items(field, value):
+        if isinstance(item, bool):
+            raise SweepInputError(f"{field} = {item!r}: must be a number")
+        try:
+            out.append(float(item))
+        except (TypeError, ValueError):
+            raise SweepInputError(f"{field} = {item!r}: must be a number") from None
+    return out
+
+
+def _int(field: str, value: Any, minimum: int = 1) -> int:
+    if isinstance(value, bool):
+        raise SweepInputError(f"{field} = {value!r}: must be an integer >= {minimum}")
+    try:
+        x = int(value) if isinstance(value, str) else value
+    except ValueError:
+        raise SweepInputError(f"{field} = {value!r}: must be an integer >= {minimum}") from None
+    if not isinstance(x, int) or x < minimum:
+        raise SweepInputError(f"{field} = {value!r}: must be an integer >= {minimum}")
+    return x
+
+
+def _int_list(field: str, value: Any) -> list[int]:
+    out = []
+    for item in _items(field, value):
+        x = _int(field, item)
+        if x not in out:
+            out.append(x)
+    return out
+
+
+def parse_seeds(value: Any) -> range | tuple[int, ...]:
+    """``32`` (seeds 0..31), ``"10:20"`` (10..19), ``"1,5,9"`` or a list.
+
+    Counts and ranges stay ``range`` objects (never enumerated here).
+    """
+    allowed = "a count (32), a range a:b (10:20) or a list (1,5,9) of integers in [0, 2**32)"
+
+    def bad() -> SweepInputError:
+        return SweepInputError(f"seeds = {value!r}: must be {allowed}")
+
+    def as_int(item: Any) -> int:
+        if isinstance(item, bool):
+            raise bad()
+        try:
+            x = int(item) if isinstance(item, str) else item
+        except ValueError:
+            raise bad() from None
+        if not isinstance(x, int):
+            raise bad()
+        return x
+
+    if isinstance(value, str) and ":" in value:
+        parts = value.split(":")
+        if len(parts) not in (2, 3):
+            raise bad()
+        nums = [as_int(p) for p in parts]
+        if len(nums) == 3 and nums[2] == 0:
+            raise bad()
+        seeds: range | tuple[int, ...] = range(*nums)
+    elif isinstance(value, (list, tuple)) or (isinstance(value, str) and "," in value):
+        seeds = tuple(dict.fromkeys(as_int(item) for item in _items("seeds", value)))
+    else:
+        count = as_int(value)
+        if count < 1:
+            raise bad()
+        seeds = range(count)
+    # The end points bound a range (min/max would walk through it).
+    if len(seeds) == 0 or not all(0 <= s < 2**32 for s in (seeds[0], seeds[-1])):
+        raise bad()
+    if isinstance(seeds, tuple) and not all(0 <= s < 2**32 for s in seeds):
+        raise bad()
+    return seeds
+
+
+def _seeds_json(seeds: range | tuple[int, ...]) -> Any:
+    if isinstance(seeds, range):
+        return {"range": [seeds.start, seeds.stop, seeds.step]}
+    return list(seeds)
+
+
+def _seeds_from_json(data: Any) -> range | tuple[int, ...]:
+    if isinstance(data, dict):
+        return range(*(int(x) for x in data["range"]))
+    return tuple(int(s) for s in data)
+
+
+# The sweep specification ------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepSpec:
+    """A resolved sweep: what plan.json stores.
+
+    Attributes:
+      strategies: names in order; seeds: the seed list; grid: hyperparameter
+        -> values, in the order given; sizes: population_size, num_elites,
+        num_levels -> value lists; generations: G; chunk_size, batch_size,
+        max_memory_gb: as ``edaq_jax.sweeps.plan_sweep``; heatmap: two names
+        or None.
+    """
+
+    strategies: tuple[str, ...]
+    seeds: range | tuple[int, ...]
+    grid: dict[str, list[float]]
+    sizes: dict[str, list[int]]
+    generations: int
+    chunk_size: int | None
+    batch_size: int | None
+    max_memory_gb: float | None
+    heatmap: tuple[str, ...] | None
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "format": PLAN_FORMAT,
+            "strategies": list(self.strategies),
+            "seeds": _seeds_json(self.seeds),
+            "grid": self.grid,
+            "sizes": self.sizes,
+            "generations": self.generations,
+            "chunk_size": self.chunk_size,
+            "batch_size": self.batch_size,
+            "max_memory_gb": self.max_memory_gb,
+            "heatmap": list(self.heatmap) if self.heatmap else None,
+        }
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> SweepSpec:
+        if data.get("format") != PLAN_FORMAT:
+            raise SweepInputError(
+                f"{PLAN_FILE}: format = {data.get('format')!r}; allowed: {PLAN_FORMAT}"
+            )
+        return cls(
+            strategies=tuple(data["strategies"]),
+            seeds=_seeds_from_json(data["seeds"]),
+            grid={k: [float(v) for v in vs] for k, vs in data["grid"].items()},
+            sizes={k: [int(v) for v in vs] for k, vs in data["sizes"].items()},
+            generations=int(data["generations"]),
+            chunk_size=data["chunk_size"],
+            batch_size=data["batch_size"],
+            max_memory_gb=data["max_memory_gb"],
+            heatmap=tuple(data["heatmap"]) if data["heatmap"] else None,
+        )
+
+
+def load_config_file(path: str | os.PathLike) -> dict[str, Any]:
+    """Keys of a TOML or JSON ``--config`` file (the [grid] table flattened)."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise SweepInputError(f"config = {str(path)!r}: cannot be read ({exc.strerror})") from None
+    errors = []
+    data = None
+    for loads in (tomllib.loads, json.loads):
+        try:
+            data = loads(text)
+            break
+        except ValueError as exc:
+            errors.append(" ".join(str(exc).split()))
+    if data is None:
+        raise SweepInputError(f"config = {str(path)!r}: must be TOML or JSON ({'; '.join(errors)})")
+    if not isinstance(data, dict):
+        raise SweepInputError(f"config = {str(path)!r}: must hold a table of keys")
+    out = {}
+    for key, value in data.items():
+        if key not in CONFIG_KEYS:
+            raise SweepInputError(
+                f"config.{key} = {value!r}: unknown key; allowed: {', '.join(CONFIG_KEYS)}"
+            )
+        if key == "grid":
+            if not isinstance(value, dict):
+                raise SweepInputError(f"config.grid = {value!r}: must be a table")
+            for name, values in value.items():
+                if name not in HYPERPARAMETERS:
+                    raise SweepInputError(
+                        f"config.grid.{name} = {values!r}: unknown hyperparameter; "
+                        f"allowed: {', '.join(HYPERPARAMETERS)}"
+                    )
+                out[name] = values
+        else:
+            out[key] = value
+    if "out" in out and isinstance(out["out"], str):
+        p = Path(out["out"]).expanduser()
+        out["out"] = str(p if p.is_absolute() else path.parent / p)
+    return out
+
+
+def resolve_spec(values: Mapping[str, Any]) -> tuple[SweepSpec, dict[str, Any]]:
+    """(spec, options) from flag/config values; validates the syntax of every field."""
+    v = {**DEFAULTS, **values}
+    strategies = []
+    for name in _items("strategies", v["strategies"]):
+        if name not in STRATEGIES:
+            raise SweepInputError(
+                f"strategies: {name!r} is not a strategy; allowed: {', '.join(STRATEGIES)}"
+            )
+        if name not in strategies:
+            strategies.append(name)
+    grid = {name: _float_list(name, v[name]) for name in HYPERPARAMETERS if name in v}
+    sizes = {name: _int_list(name, v[name]) for name in SIZE_FIELDS}
+    heatmap = None
+    if v["heatmap"] is not None:
+        heatmap = tuple(_items("heatmap", v["heatmap"]))
+        if len(heatmap) != 2 or heatmap[0] == heatmap[1]:
+            raise SweepInputError(
+                f"heatmap = {v['heatmap']!r}: must name two different hyperparameters"
+            )
+        for name in heatmap:
+            if name not in HYPERPARAMETERS:
+                raise SweepInputError(
+                    f"heatmap: {name!r} is not a hyperparameter; allowed: "
+                    f"{', '.join(HYPERPARAMETERS)}"
+                )
+    max_memory_gb = None
+    if v["max_memory_gb"] is not None:
+        max_memory_gb = _float_list("max_memory_gb", v["max_memory_gb"])[0]
+        if not (math.isfinite(max_memory_gb) and max_memory_gb > 0):
+            raise SweepInputError(f"max_memory_gb = {max_memory_gb!r}: must be > 0")
+    spec = SweepSpec(
+        strategies=tuple(strategies),
+        seeds=parse_seeds(v["seeds"]),
+        grid=grid,
+        sizes=sizes,
+        generations=_int("generations", v["generations"]),
+        chunk_size=None if v["chunk_size"] is None else _int("chunk_size", v["chunk_size"]),
+        batch_size=None if v["batch_size"] is None else _int("batch_size", v["batch_size"]),
+        max_memory_gb=max_memory_gb,
+        heatmap=heatmap,
+    )
+    options = {"out": v["out"], "quiet": bool(v["quiet"])}
+    return spec, options
+
+
+# Groups and plans -------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Group:
+    """One strategy at one combination of sizes: one compiled program.
+
+    Attributes:
+      strategy_name; sizes: the sizes the strategy has (others absent);
+      plan: its ``SweepPlan``; offset: its first row in the sweep.
+    """
+
+    strategy_name: str
+    sizes: dict[str, int]
+    plan: Any
+    offset: int
+
+
+@functools.lru_cache(maxsize=1)
+def paper_problem() -> Any:
+    """The paper's gait problem, one object per process (so compiled programs are reused)."""
+    from edaq_jax.problem import GaitProblem
+
+    return GaitProblem.paper()
+
+
+def build_groups(spec: SweepSpec) -> list[Group]:
+    """Validate the spec against the strategies and plan every group (computes nothing)."""
+    from edaq_jax import sweeps
+
+    problem = paper_problem()
+    members = []  # (name, sizes, strategy, its hyperparameters)
+    for name in spec.strategies:
+        has = [f for f in SIZE_FIELDS if f == "population_size" or _has_size(name, f)]
+        for combo in itertools.product(*[spec.sizes[f] for f in has]):
+            sizes = dict(zip(has, combo, strict=True))
+            try:
+                strategy = sweeps.make_strategy(
+                    name,
+                    problem,
+                    sizes["population_size"],
+                    sizes.get("num_elites", 4),
+                    sizes.get("num_levels", 20),
+                )
+            except ValueError as exc:
+                raise SweepInputError(f"{name}: {exc}") from None
+            members.append((name, sizes, strategy, sweeps.hyperparameter_names(strategy)))
+    known = {name: fields for name, _, _, fields in members}
+    all_fields = {f for fields in known.values() for f in fields}
+    for name in spec.grid:
+        if name not in all_fields:
+            have = "; ".join(f"{s} has {', '.join(fs) or 'none'}" for s, fs in known.items())
+            raise SweepInputError(f"{name}: not a hyperparameter of any selected strategy ({have})")
+    for name in spec.heatmap or ():
+        if name not in all_fields:
+            raise SweepInputError(
+                f"heatmap: {name!r} is not a hyperparameter of any selected strategy"
+            )
+    limit = None if spec.max_memory_gb is None else int(spec.max_memory_gb * 2**30)
+    groups: list[Group] = []
+    offset = 0
+    for name, sizes, strategy, fields in members:
+        grid = {k: vs for k, vs in spec.grid.items() if k in fields}
+        try:
+            plan = sweeps.plan_sweep(
+                strategy,
+                problem,
+                spec.seeds,
+                grid,
+                spec.generations,
+                spec.chunk_size,
+                batch_size=spec.batch_size,
+                max_memory_bytes=limit,
+            )
+        except ValueError as exc:
+            text = str(exc).replace("params_grid", "grid").replace("chunk_size", "--chunk-size")
+            raise SweepInputError(f"{name}: {text}") from None
+        groups.append(Group(name, sizes, plan, offset))
+        offset += plan.num_runs
+    return groups
+
+
+def _has_size(strategy_name: str, field: str) -> bool:
+    if field == "num_elites":
+        return strategy_name in ("edaq", "umda", "gaussian")
+    if field == "num_levels":
+        return strategy_name in ("edaq", "umda")
+    return True
+
+
+def hyperparameter_columns(groups: Sequence[Group]) -> tuple[str, ...]:
+    """Every hyperparameter of the selected strategies, in the canonical order."""
+    names = {f for g in groups for f in g.plan.table.fields}
+    return tuple(n for n in HYPERPARAMETERS if n in names) + tuple(
+        sorted(names - set(HYPERPARAMETERS))
+    )
+
+
+# Output folder ----------------------------------------------------------------
+
+
+def default_out_dir(now: datetime.datetime | None = None) -> Path:
+    now = now or datetime.datetime.now()
+    return Path("sweeps") / now.strftime("%Y%m%d-%H%M%S")
+
+
+def _holds_sweep(out: Path) -> bool:
+    return out.is_dir() and (
+        any((out / f).exists() for f in OUTPUT_FILES) or (out / CHECKPOINT_DIR).exists()
+    )
+
+
+def _check_out(out: Path, overwrite: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise SweepInputError(f"out = {str(out)!r}: exists and is not a folder")
+    if _holds_sweep(out) and not overwrite:
+        raise SweepInputError(
+            f"out = {str(out)!r}: already holds a sweep; pass --overwrite to replace it "
+            "or --resume to continue it"
+        )
+    parent = out if out.exists() else next((p for p in out.parents if p.exists()), Path("."))
+    if not os.access(parent, os.W_OK):
+        raise SweepInputError(f"out = {str(out)!r}: {str(parent)!r} is not writable")
+
+
+def _clear(out: Path) -> None:
+    for f in OUTPUT_FILES:
+        with contextlib.suppress(FileNotFoundError):
+            (out / f).unlink()
+    shutil.rmtree(out / CHECKPOINT_DIR, ignore_errors=True)
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", newline="") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _chunk_path(out: Path, group: int, chunk: int) -> Path:
+    return out / CHECKPOINT_DIR / f"group{group:03d}-chunk{chunk:05d}.npz"
+
+
+# Running ------------------------------------------------------------------------
+
+
+def run_sweep(spec: SweepSpec, groups: Sequence[Group], out: Path, quiet: bool = True) -> list[Any]:
+    """Run every chunk not yet checkpointed in ``out``; return each group's result.
+
+    A chunk's results are written to checkpoints/ atomically (temporary file,
+    fsync, rename) as soon as it finishes; a finished chunk is never rerun.
+    """
+    from tqdm import tqdm
+
+    from edaq_jax import sweeps
+
+    (out / CHECKPOINT_DIR).mkdir(parents=True, exist_ok=True)
+    todo = [
+        (gi, ci)
+        for gi, g in enumerate(groups)
+        for ci in range(g.plan.num_chunks)
+        if not _chunk_path(out, gi, ci).exists()
+    ]
+    total = sum(g.plan.num_chunks for g in groups)
+    bar = tqdm(
+        total=total,
+        initial=total - len(todo),
+        unit="chunk",
+        desc="sweep",
+        file=sys.stderr,
+        disable=quiet,
+        dynamic_ncols=True,
+    )
+    with bar:
+        for gi, ci in todo:
+            g = groups[gi]
+            bar.set_postfix_str(f"{g.strategy_name} {_sizes_text(g.sizes)}")
+            g.plan.run_chunk(ci).save(_chunk_path(out, gi, ci))
+            bar.update(1)
+    results = []
+    for gi, g in enumerate(groups):
+        parts = [
+            sweeps.SweepResult.load(_chunk_path(out, gi, ci)) for ci in range(g.plan.num_chunks)
+        ]
+        result = sweeps.merge_results(parts)
+        if not np.array_equal(result.table.seeds, g.plan.table.seeds):
+            raise SweepInputError(
+                f"{CHECKPOINT_DIR}: group {gi} does not match {PLAN_FILE}; start a new sweep"
+            )
+        results.append(result)
+    return results
+
+
+def _sizes_text(sizes: Mapping[str, int]) -> str:
+    short = {"population_size": "N", "num_elites": "Nb", "num_levels": "Nd"}
+    return " ".join(f"{short[k]}={v}" for k, v in sizes.items())
+
+
+# Outputs ------------------------------------------------------------------------
+
+
+def _num(x: Any) -> str:
+    """A float at full precision (repr of the float64 value); '' for missing."""
+    x = float(x)
+    return "" if math.isnan(x) else repr(x)
+
+
+def sweep_rows(
+    spec: SweepSpec, groups: Sequence[Group], results: Sequence[Any]
+) -> tuple[list[str], list[list[str]]]:
+    """Header and rows of sweep.csv, one row per run."""
+    hp = hyperparameter_columns(groups)
+    header = ["run", "strategy", "seed", *SIZE_FIELDS, "generations", *hp]
+    header += ["best_cost", "feasible", "zmp_margin_min_m", "peak_torque_nm", "evaluations"]
+    rows = []
+    for g, res in zip(groups, results, strict=True):
+        t = res.table
+        for r in range(len(res)):
+            row = [str(g.offset + int(t.run_index[r])), g.strategy_name, str(int(t.seeds[r]))]
+            row += [str(g.sizes[f]) if f in g.sizes else "" for f in SIZE_FIELDS]
+            row.append(str(res.num_generations))
+            row += [_num(t.values[f][r]) if f in t.values else "" for f in hp]
+            row += [
+                _num(res.best_cost[r]),
+                str(bool(res.feasible[r])),
+                _num(res.zmp_margin_min_m[r]),
+                _num(res.peak_torque_nm[r]),
+                str(res.evaluations),
+            ]
+            rows.append(row)
+    return header, rows
+
+
+def _configurations(groups: Sequence[Group], results: Sequence[Any]) -> list[dict[str, Any]]:
+    """One entry per (group, grid point): the rows it covers and its labels."""
+    out = []
+    for g, res in zip(groups, results, strict=True):
+        for c in np.unique(res.table.configuration):
+            idx = np.flatnonzero(res.table.configuration == c)
+            values = {f: float(res.table.values[f][idx[0]]) for f in res.table.fields}
+            out.append({"group": g, "result": res, "index": idx, "hyperparameters": values})
+    return out
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def summary(spec: SweepSpec, groups: Sequence[Group], results: Sequence[Any]) -> dict[str, Any]:
+    """summary.json: per configuration the median, quartiles, IQR and feasible fraction."""
+    entries = []
+    for c in _configurations(groups, results):
+        res, idx, g = c["result"], c["index"], c["group"]
+        cost = res.best_cost[idx].astype(np.float64)
+        q25, med, q75 = (
+            np.percentile(cost, [25, 50, 75])
+            if np.isfinite(cost).all()
+            else (
+                np.nan,
+                np.median(cost),
+                np.nan,
+            )
+        )
+        entries.append(
+            {
+                "strategy": g.strategy_name,
+                **{f: g.sizes.get(f) for f in SIZE_FIELDS},
+                "generations": res.num_generations,
+                "hyperparameters": c["hyperparameters"],
+                "n": int(idx.size),
+                "median": _finite_or_none(med),
+                "q25": _finite_or_none(q25),
+                "q75": _finite_or_none(q75),
+                "iqr": _finite_or_none(q75 - q25),
+                "min": _finite_or_none(np.min(cost)),
+                "feasible_fraction": float(np.mean(res.feasible[idx])),
+                "median_zmp_margin_min_m": _finite_or_none(np.median(res.zmp_margin_min_m[idx])),
+                "median_peak_torque_nm": _finite_or_none(np.median(res.peak_torque_nm[idx])),
+                "evaluations": res.evaluations,
+            }
+        )
+    return {"seeds": len(spec.seeds), "generations": spec.generations, "configurations": entries}
+
+
+def _label(c: Mapping[str, Any], swept: Sequence[str], show_sizes: bool) -> str:
+    """Legend text of a configuration: its swept values (and sizes, if they vary)."""
+    parts = [f"{k}={v:g}" for k, v in c["hyperparameters"].items() if k in swept]
+    if show_sizes:
+        parts.append(_sizes_text(c["group"].sizes))
+    return ", ".join(parts)
+
+
+def draw_convergence(
+    path: Path, spec: SweepSpec, groups: Sequence[Group], results: Sequence[Any]
+) -> None:
+    """convergence.png: median best-so-far with the IQR band across seeds, per configuration."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    swept = [k for k, vs in spec.grid.items() if len(vs) > 1]
+    show_sizes = any(len(vs) > 1 for vs in spec.sizes.values())
+    configs = _configurations(groups, results)
+    names = list(dict.fromkeys(g.strategy_name for g in groups))
+    fig = Figure(figsize=(5.0 * len(names), 4.0), constrained_layout=True)
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, len(names), squeeze=False)[0]
+    gens = np.arange(1, spec.generations + 1)
+    for ax, name in zip(axes, names, strict=True):
+        mine = [c for c in configs if c["group"].strategy_name == name]
+        for c in mine:
+            h = c["result"].history["best_cost"][c["index"]].astype(np.float64)
+            h = np.where(np.isfinite(h), h, np.nan)
+            q25, med, q75 = np.nanpercentile(h, [25, 50, 75], axis=0)
+            label = _label(c, swept, show_sizes) or STRATEGY_LABELS[name]
+            (line,) = ax.plot(gens, med, lw=1.5, label=label)
+            ax.fill_between(gens, q25, q75, color=line.get_color(), alpha=0.2, lw=0)
+        ax.set_title(f"{STRATEGY_LABELS[name]} (median, IQR over {len(spec.seeds)} seeds)")
+        ax.set_xlabel("generation")
+        ax.set_ylabel("best cost so far")
+        if all(np.all(c["result"].best_cost > 0) for c in mine):
+            ax.set_yscale("log")
+        if len(mine) <= 12:
+            ax.legend(fontsize=7)
+    fig.savefig(path, dpi=110)
+
+
+def heatmap_axes(spec: SweepSpec) -> tuple[str, ...]:
+    """The hyperparameters of heatmap.png: --heatmap, or the first two swept ones."""
+    if spec.heatmap:
+        return spec.heatmap
+    return tuple(k for k, vs in spec.grid.items() if len(vs) > 1)[:2]
+
+
+def draw_heatmap(
+    path: Path, spec: SweepSpec, groups: Sequence[Group], results: Sequence[Any]
+) -> bool:
+    """heatmap.png: median final cost over two hyperparameters, a panel per strategy.
+
+    With one swept hyperparameter the rows are the strategies. Medians are
+    over seeds and every other swept dimension. Returns False (and writes
+    nothing) when no hyperparameter is swept.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    axes_names = heatmap_axes(spec)
+    if not axes_names:
+        return False
+    names = list(dict.fromkeys(g.strategy_name for g in groups))
+
+    def cells(name: str, x_name: str, y_name: str | None) -> tuple[list, list, np.ndarray]:
+        xs_all, ys_all, cost = [], [], []
+        for g, res in zip(groups, results, strict=True):
+            if g.strategy_name != name or x_name not in res.table.values:
+                continue
+            xs_all.append(res.table.values[x_name])
+            ys_all.append(res.table.values[y_name] if y_name else np.zeros(len(res), np.float64))
+            cost.append(res.best_cost.astype(np.float64))
+        if not xs_all:
+            return [], [], np.zeros((0, 0))
+        x, y, c = np.concatenate(xs_all), np.concatenate(ys_all), np.concatenate(cost)
+        xv, yv = sorted(set(x.tolist())), sorted(set(y.tolist()))
+        grid = np.full((len(yv), len(xv)), np.nan)
+        for i, b in enumerate(yv):
+            for j, a in enumerate(xv):
+                sel = (x == a) & (y == b)
+                if sel.any():
+                    grid[i, j] = np.median(c[sel])
+        return xv, yv, grid
+
+    x_name = axes_names[0]
+    y_name = axes_names[1] if len(axes_names) > 1 else None
+    panels = []
+    if y_name is None:
+        rows, labels = [], []
+        for name in names:
+            xv, _, grid = cells(name, x_name, None)
+            if len(xv):
+                rows.append((xv, grid[0]))
+                labels.append(STRATEGY_LABELS[name])
+        xv = sorted({v for r in rows for v in r[0]})
+        grid = np.full((len(rows), len(xv)), np.nan)
+        for i, (xs, vals) in enumerate(rows):
+            for a, val in zip(xs, vals, strict=True):
+                grid[i, xv.index(a)] = val
+        panels.append(("median final cost", xv, labels, grid, x_name, "strategy"))
+    else:
+        for name in names:
+            xv, yv, grid = cells(name, x_name, y_name)
+            has_y = any(
+                y_name in res.table.values
+                for g, res in zip(groups, results, strict=True)
+                if g.strategy_name == name
+            )
+            if not len(xv):
+                continue
+            if not has_y:
+                panels.append((STRATEGY_LABELS[name], xv, ["-"], grid, x_name, f"({y_name} n/a)"))
+            else:
+                panels.append((STRATEGY_LABELS[name], xv, yv, grid, x_name, y_name))
+    if not panels:
+        return False
+    fig = Figure(figsize=(4.6 * len(panels), 3.8), constrained_layout=True)
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, len(panels), squeeze=False)[0]
+    for ax, (title, xv, yv, grid, xlab, ylab) in zip(axes, panels, strict=True):
+        im = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis")
+        ax.set_xticks(range(len(xv)), [f"{v:g}" for v in xv])
+        ax.set_yticks(range(len(yv)), [v if isinstance(v, str) else f"{v:g}" for v in yv])
+        ax.set_xlabel(xlab)
+        ax.set_ylabel(ylab)
+        ax.set_title(title)
+        for i in range(grid.shape[0]):
+            for j in range(grid.shape[1]):
+                if np.isfinite(grid[i, j]):
+                    ax.text(
+                        j, i, f"{grid[i, j]:.4g}", ha="center", va="center", fontsize=7, color="w"
+                    )
+        fig.colorbar(im, ax=ax, label="median best cost")
+    fig.savefig(path, dpi=110)
+    return True
+
+
+def write_outputs(
+    out: Path, spec: SweepSpec, groups: Sequence[Group], results: Sequence[Any]
+) -> dict[str, Path]:
+    """history.npz, summary.json, the figures, and sweep.csv last."""
+    written = {}
+    header, rows = sweep_rows(spec, groups, results)
+    strategy_col = np.concatenate(
+        [np.full(len(r), g.strategy_name) for g, r in zip(groups, results, strict=True)]
+    )
+    history = {
+        "run": np.concatenate(
+            [g.offset + r.table.run_index for g, r in zip(groups, results, strict=True)]
+        ),
+        "strategy": strategy_col.astype(str),
+        "seed": np.concatenate([r.table.seeds for r in results]).astype(np.int64),
+    }
+    for m in METRICS:
+        history[m] = np.concatenate([r.history[m] for r in results])
+    tmp = out / (HISTORY_FILE + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, **history)
+    os.replace(tmp, out / HISTORY_FILE)
+    written["history"] = out / HISTORY_FILE
+    _write_atomic(out / SUMMARY_FILE, json.dumps(summary(spec, groups, results), indent=2) + "\n")
+    written["summary"] = out / SUMMARY_FILE
+    draw_convergence(out / CONVERGENCE_FILE, spec, groups, results)
+    written["convergence"] = out / CONVERGENCE_FILE
+    if draw_heatmap(out / HEATMAP_FILE, spec, groups, results):
+        written["heatmap"] = out / HEATMAP_FILE
+    lines = []
+
+    class _Sink:
+        def write(self, s: str) -> None:
+            lines.append(s)
+
+    writer = csv.writer(_Sink(), lineterminator="\n")
+    writer.writerow(header)
+    writer.writerows(rows)
+    _write_atomic(out / CSV_FILE, "".join(lines))
+    written["csv"] = out / CSV_FILE
+    return written
+
+
+def format_summary(summary_json: Mapping[str, Any], shown: Sequence[str] = ()) -> str:
+    """A closing table: one line per configuration, labelled by the ``shown`` fields."""
+    lines = [
+        f"{'strategy':<14} {'configuration':<34} {'n':>4} {'median':>12} {'IQR':>12} "
+        f"{'feasible':>8}"
+    ]
+    for e in summary_json["configurations"]:
+        hp = ", ".join(f"{k}={v:g}" for k, v in e["hyperparameters"].items() if k in shown)
+        fmt = lambda x: "-" if x is None else f"{x:.6g}"  # noqa: E731
+        lines.append(
+            f"{STRATEGY_LABELS[e['strategy']]:<14} {hp[:34]:<34} {e['n']:>4} "
+            f"{fmt(e['median']):>12} {fmt(e['iqr']):>12} {e['feasible_fraction']:>8.2f}"
+        )
+    return "\n".join(lines)
+
+
+# main ---------------------------------------------------------------------------
+
+
+def prepare(
+    values: Mapping[str, Any],
+    config_file: str | None = None,
+    resume: str | None = None,
+    overwrite: bool = False,
+) -> tuple[SweepSpec, list[Group], Path, bool]:
+    """Validate everything and write nothing: (spec, groups, out dir, quiet)."""
+    if resume is not None:
+        extra = sorted(set(values) - {"quiet"})
+        if extra or config_file is not None:
+            given = ", ".join("--" + k.replace("_", "-") for k in extra) or "--config"
+            raise SweepInputError(
+                f"resume = {resume!r}: takes the stored sweep of {PLAN_FILE}; remove {given}"
+            )
+        out = Path(resume)
+        try:
+            stored = json.loads((out / PLAN_FILE).read_text())
+        except (OSError, ValueError) as exc:
+            raise SweepInputError(
+                f"resume = {resume!r}: holds no readable {PLAN_FILE} ({exc})"
+            ) from None
+        spec = SweepSpec.from_json(stored)
+        quiet = bool(values.get("quiet", False))
+    else:
+        merged = dict(load_config_file(config_file)) if config_file is not None else {}
+        merged.update(values)
+        spec, options = resolve_spec(merged)
+        out = Path(options["out"]) if options["out"] else default_out_dir()
+        quiet = options["quiet"]
+    groups = build_groups(spec)
+    if resume is None:
+        _check_out(out, overwrite)
+    return spec, groups, out, quiet
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    values = vars(parser.parse_args(argv))
+    config_file = values.pop("config", None)
+    resume = values.pop("resume", None)
+    overwrite = values.pop("overwrite", False)
+    try:
+        spec, groups, out, quiet = prepare(values, config_file, resume, overwrite)
+    except ValueError as exc:
+        parser.error(str(exc))
+    if resume is None:
+        if overwrite:
+            _clear(out)
+        out.mkdir(parents=True, exist_ok=True)
+        _write_atomic(out / PLAN_FILE, json.dumps(spec.to_json(), indent=2) + "\n")
+    try:
+        results = run_sweep(spec, groups, out, quiet)
+    except KeyboardInterrupt:
+        print(
+            f"{PROG}: interrupted; continue with: python -m {PROG} --resume {out}",
+            file=sys.stderr,
+        )
+        return 130
+    except SweepInputError as exc:
+        parser.error(str(exc))
+    write_outputs(out, spec, groups, results)
+    if not quiet:
+        print(format_summary(summary(spec, groups, results), list(spec.grid)))
+        print(f"outputs in {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,607 @@
+"""The paper's comparison at an equal budget: EDA_Q against four baselines.
+
+    python experiments/compare_strategies.py
+
+runs EDA_Q, UMDA (the paper's "classic EDA"), random search, the diagonal
+Gaussian EDA and CMA-ES (evosax) on the paper's gait problem, each with
+population 16 for 100 generations (1,600 cost evaluations) over 30 seeds, and,
+when ``edaq_jax.gradient`` is present, "edaq+refine" (EDA_Q then gradient
+refinement, at the same budget in evaluation equivalents). It writes the
+table between ``<!-- compare:start -->`` and ``<!-- compare:end -->`` in
+docs/results.md and figures into docs/figures/.
+
+``run_compare`` is the importable entry point (small defaults for tests).
+The strategy list is open: ``STRATEGY_RUNNERS`` maps a name to a function
+``(problem, seeds, population_size, num_generations) -> StrategyOutcome``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import importlib.util
+import math
+import platform
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from edaq_jax import sweeps
+from edaq_jax._pytree import pytree_dataclass
+from edaq_jax.problem import GaitProblem
+from edaq_jax.strategies.base import (
+    BoxStrategy,
+    float_dtype,
+    gaussian_entropy,
+    generation_metrics,
+    problem_bounds,
+    sanitize_fitness,
+    update_best,
+)
+
+REPO = Path(__file__).resolve().parent.parent
+RESULTS_MD = REPO / "docs" / "results.md"
+FIGURES = REPO / "docs" / "figures"
+START, END = "<!-- compare:start -->", "<!-- compare:end -->"
+COMMAND = "python experiments/compare_strategies.py"
+
+LABELS = {
+    "edaq": "EDA_Q",
+    "umda": "UMDA (classic EDA)",
+    "random": "random search",
+    "gaussian": "Gaussian EDA",
+    "cmaes": "CMA-ES (evosax)",
+    "edaq+refine": "EDA_Q + gradient refine",
+}
+
+
+# CMA-ES as an edaq_jax strategy ----------------------------------------------
+
+
+@pytree_dataclass
+class CMAESParams:
+    """Attributes:
+    std_init: initial step size in the unit box (a fraction of each joint's range).
+    """
+
+    std_init: jax.Array
+
+
+@pytree_dataclass
+class CMAESState:
+    """Attributes:
+    es_state: evosax's CMA-ES state (in the unit box [0, 1]^(Nm Nq)).
+    unit_population: (N, Nm Nq) the last ``ask``'s samples before clipping.
+    best_cost, best_key_poses (Nm, Nq), generation: as in ``EDAQState``.
+    """
+
+    es_state: Any
+    unit_population: jax.Array
+    best_cost: jax.Array
+    best_key_poses: jax.Array
+    generation: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class CMAES(BoxStrategy):
+    """evosax 0.3.2's ``CMA_ES`` behind the edaq_jax init/ask/tell shape.
+
+    CMA-ES searches u in the unit box (mean 0.5, step ``std_init``); a sample
+    is evaluated at x = lower + (upper - lower) clip(u, 0, 1), and CMA-ES is
+    told the fitness of its unclipped u (clipping for evaluation only, as the
+    Gaussian EDA clips). A non-finite fitness is told as the largest float.
+    evosax is imported here, not at module import (an experiments extra).
+    """
+
+    es: Any = dataclasses.field(default=None, compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        from evosax.algorithms import CMA_ES
+
+        nm, nq = self.shape
+        es = CMA_ES(population_size=self.population_size, solution=jnp.zeros(nm * nq))
+        object.__setattr__(self, "es", es)
+
+    @classmethod
+    def from_problem(cls, problem: Any, population_size: int = 16) -> CMAES:
+        lower, upper = problem_bounds(problem)
+        return cls(lower, upper, population_size)
+
+    def default_params(self) -> CMAESParams:
+        return CMAESParams(std_init=jnp.asarray(0.25, dtype=float_dtype()))
+
+    def _es_params(self, params: CMAESParams) -> Any:
+        return self.es.default_params.replace(std_init=jnp.asarray(params.std_init))
+
+    def init(self, key: jax.Array, params: CMAESParams) -> CMAESState:
+        nm, nq = self.shape
+        lower, upper = self.bounds()
+        mean = jnp.full((nm * nq,), 0.5, dtype=lower.dtype)
+        return CMAESState(
+            es_state=self.es.init(key, mean, self._es_params(params)),
+            unit_population=jnp.zeros((self.population_size, nm * nq), dtype=lower.dtype),
+            best_cost=jnp.asarray(jnp.inf, dtype=lower.dtype),
+            best_key_poses=0.5 * (lower + upper),
+            generation=jnp.asarray(0, dtype=jnp.int32),
+        )
+
+    def ask(
+        self, key: jax.Array, state: CMAESState, params: CMAESParams
+    ) -> tuple[jax.Array, CMAESState]:
+        u, es_state = self.es.ask(key, state.es_state, self._es_params(params))
+        lower, upper = self.bounds()
+        unit = jnp.clip(u.reshape(self.population_size, *self.shape), 0.0, 1.0)
+        population = lower + (upper - lower) * unit.astype(lower.dtype)
+        return population, dataclasses.replace(state, es_state=es_state, unit_population=u)
+
+    def tell(
+        self,
+        key: jax.Array,
+        population: jax.Array,
+        fitness: jax.Array,
+        aux: Mapping[str, jax.Array] | None,
+        state: CMAESState,
+        params: CMAESParams,
+    ) -> tuple[CMAESState, dict[str, jax.Array]]:
+        fitness, finite = sanitize_fitness(fitness, self.population_size)
+        told = jnp.where(finite, fitness, jnp.finfo(fitness.dtype).max)
+        es_state, _ = self.es.tell(
+            key, state.unit_population, told, state.es_state, self._es_params(params)
+        )
+        best_cost, best_key_poses, gen_best = update_best(
+            state.best_cost, state.best_key_poses, population, fitness, finite
+        )
+        lower, upper = self.bounds()
+        # Per-variable std in radians: step x sqrt(diag C) x joint range.
+        std = es_state.std * jnp.sqrt(jnp.diag(es_state.C)).reshape(self.shape) * (upper - lower)
+        metrics = generation_metrics(
+            fitness, finite, aux, best_cost, gen_best, gaussian_entropy(std)
+        )
+        new_state = CMAESState(
+            es_state=es_state,
+            unit_population=state.unit_population,
+            best_cost=best_cost,
+            best_key_poses=best_key_poses,
+            generation=state.generation + 1,
+        )
+        return new_state, metrics
+
+
+# Runners ------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class StrategyOutcome:
+    """One strategy over all seeds.
+
+    Attributes:
+      best_cost: (S,) final best cost per seed; feasible: (S,) bool;
+      history: (S, G) best cost so far per generation (G the strategy's own
+        number of generations; the Fig. 7 statistic reads generations 1 and 10);
+      evaluations: per run, in cost-evaluation equivalents;
+      note: how the budget was spent, for the table;
+      tail_evaluations, tail_history: (T,) and (S, T), best so far after the
+        generations (a hybrid's refinement steps), None for plain strategies.
+    """
+
+    best_cost: np.ndarray
+    feasible: np.ndarray
+    history: np.ndarray
+    evaluations: float
+    note: str = ""
+    tail_evaluations: np.ndarray | None = None
+    tail_history: np.ndarray | None = None
+
+
+def _sweep_runner(name: str) -> Callable[..., StrategyOutcome]:
+    def run(problem: Any, seeds: Sequence[int], population_size: int, num_generations: int):
+        if name == "cmaes":
+            strategy = CMAES.from_problem(problem, population_size)
+        else:
+            strategy = sweeps.make_strategy(name, problem, population_size)
+        result = sweeps.optimize_sweep(strategy, problem, list(seeds), None, num_generations)
+        return StrategyOutcome(
+            best_cost=result.best_cost.astype(np.float64),
+            feasible=result.feasible,
+            history=result.history["best_cost"].astype(np.float64),
+            evaluations=float(result.evaluations),
+        )
+
+    return run
+
+
+def _hybrid_runner(
+    problem: Any, seeds: Sequence[int], population_size: int, num_generations: int
+) -> StrategyOutcome:
+    """EDA_Q for half the generations, then gradient refinement of its elites.
+
+    The budget, population x generations, is split: EDA_Q gets half the
+    generations, ranking the final population costs N evaluations, and the
+    rest buys value-and-gradient steps at ``gradient_cost_ratio`` evaluations
+    each (measured on this machine), shared by the best so far and the Nb
+    elites.
+    """
+    from edaq_jax import gradient
+
+    budget = population_size * num_generations
+    eda_generations = max(1, num_generations // 2)
+    strategy = sweeps.make_strategy("edaq", problem, population_size)
+    starts = strategy.num_elites + 1
+    ratio = gradient.gradient_cost_ratio(problem)
+    left = budget - eda_generations * population_size - population_size
+    steps = max(0, int(left // (starts * ratio)))
+    keys = jax.vmap(jax.random.key)(jnp.asarray(list(seeds), dtype=jnp.uint32))
+    out = gradient.hybrid(
+        problem,
+        keys,
+        strategy,
+        None,
+        eda_generations,
+        refine_steps=steps,
+        num_refine=strategy.num_elites,
+        ratio=ratio,
+    )
+    best = np.asarray(out.best_cost, dtype=np.float64)
+    summary = sweeps.best_gait_summary(problem, np.asarray(out.best_key_poses))
+    history = np.asarray(out.eda.history["best_cost"], dtype=np.float64)
+    tail = tail_x = None
+    if steps > 0 and "best_cost" in out.refined.history:
+        # (S, K, steps): best over the starts, and never above the EDA_Q part.
+        refined = np.asarray(out.refined.history["best_cost"], dtype=np.float64)
+        tail = np.minimum(np.min(refined, axis=1), history[:, -1:])
+        tail_x = (
+            eda_generations * population_size
+            + population_size
+            + ratio * starts * np.arange(1, tail.shape[1] + 1)
+        )
+    return StrategyOutcome(
+        best_cost=best,
+        feasible=summary["feasible"] & np.isfinite(best),
+        history=history,
+        evaluations=float(out.budget.total_equivalents),
+        note=(
+            f"{eda_generations} EDA_Q generations, {steps} gradient steps x {starts} starts "
+            f"(1 gradient = {ratio:.2f} evaluations, measured)"
+        ),
+        tail_evaluations=tail_x,
+        tail_history=tail,
+    )
+
+
+STRATEGY_RUNNERS: dict[str, Callable[..., StrategyOutcome]] = {
+    name: _sweep_runner(name) for name in ("edaq", "umda", "random", "gaussian", "cmaes")
+}
+
+
+def hybrid_available() -> bool:
+    """True when edaq_jax.gradient (with ``hybrid``) is installed beside this script."""
+    if importlib.util.find_spec("edaq_jax.gradient") is None:
+        return False
+    from edaq_jax import gradient
+
+    return hasattr(gradient, "hybrid") and hasattr(gradient, "gradient_cost_ratio")
+
+
+if hybrid_available():
+    STRATEGY_RUNNERS["edaq+refine"] = _hybrid_runner
+
+DEFAULT_STRATEGIES = tuple(STRATEGY_RUNNERS)
+
+
+# Statistics ---------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class CompareResult:
+    """What ``run_compare`` returns.
+
+    Attributes:
+      outcomes: strategy -> ``StrategyOutcome``.
+      stats: strategy -> dict of the table's numbers.
+      markdown: the block written between the markers.
+      figures: paths written (empty without ``out_dir``).
+    """
+
+    outcomes: dict[str, StrategyOutcome]
+    stats: dict[str, dict[str, Any]]
+    markdown: str
+    figures: list[Path]
+
+
+def _fig7_ratio(history: np.ndarray) -> np.ndarray:
+    """Best at generation 10 over best at generation 1 (the last one if G < 10)."""
+    g = min(10, history.shape[1]) - 1
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return history[:, g] / history[:, 0]
+
+
+def statistics(outcomes: Mapping[str, StrategyOutcome], reference: str = "edaq") -> dict:
+    """Per strategy: medians, IQR, feasible fraction, Fig. 7 ratio, Mann-Whitney vs EDA_Q."""
+    from scipy.stats import mannwhitneyu
+
+    stats = {}
+    ref = outcomes.get(reference)
+    for name, o in outcomes.items():
+        q25, med, q75 = np.percentile(o.best_cost, [25, 50, 75])
+        entry = {
+            "n": int(o.best_cost.size),
+            "evaluations": o.evaluations,
+            "median": float(med),
+            "q25": float(q25),
+            "q75": float(q75),
+            "iqr": float(q75 - q25),
+            "feasible_fraction": float(np.mean(o.feasible)),
+            "gen1_median": float(np.median(o.history[:, 0])),
+            "gen10_median": float(np.median(o.history[:, min(10, o.history.shape[1]) - 1])),
+            "fig7_ratio_median": float(np.median(_fig7_ratio(o.history))),
+            "mannwhitney_u": None,
+            "mannwhitney_p": None,
+            "note": o.note,
+        }
+        if ref is not None and name != reference:
+            test = mannwhitneyu(ref.best_cost, o.best_cost, alternative="less")
+            entry["mannwhitney_u"] = float(test.statistic)
+            entry["mannwhitney_p"] = float(test.pvalue)
+        stats[name] = entry
+    return stats
+
+
+def _environment() -> str:
+    try:
+        commit = subprocess.run(
+            ["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(REPO), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
+        commit += " (with uncommitted changes)" if dirty else ""
+    except (OSError, subprocess.CalledProcessError):
+        commit = "unknown"
+    device = jax.devices()[0]
+    return (
+        f"{datetime.date.today().isoformat()}, commit {commit}, jax {jax.__version__}, "
+        f"{device.platform} ({device.device_kind}), {platform.machine()}"
+    )
+
+
+def _g(x: float | None, digits: int = 4) -> str:
+    if x is None or not math.isfinite(x):
+        return "-"
+    return f"{x:.{digits}g}"
+
+
+def describe_problem(problem: Any) -> str:
+    """How the tables name the problem."""
+    if isinstance(problem, GaitProblem):
+        return "Paper problem (`GaitProblem.paper()`)"
+    return f"Problem `{type(problem).__name__}`"
+
+
+def markdown_table(
+    stats: Mapping[str, Mapping[str, Any]],
+    *,
+    problem: str,
+    num_seeds: int,
+    population_size: int,
+    num_generations: int,
+    command: str,
+    seconds: float,
+) -> str:
+    """The block for docs/results.md: command, setting, table, notes."""
+    budget = population_size * num_generations
+    lines = [
+        "Made by:",
+        "",
+        "```",
+        command,
+        "```",
+        "",
+        f"{problem}, budget {budget:,} cost evaluations per run "
+        f"(population {population_size} x {num_generations} generations), seeds 0..{num_seeds - 1}"
+        f" (`jax.random.key(seed)`); {_environment()}; {seconds:.0f} s wall time.",
+        "",
+        "| strategy | evaluations | median best cost | IQR [q25, q75] | feasible | "
+        "median gen 1 | median gen 10 | Fig. 7 ratio (gen 10 / gen 1) | "
+        "Mann-Whitney p (EDA_Q < row) |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for name, s in stats.items():
+        p = "-" if s["mannwhitney_p"] is None else f"{s['mannwhitney_p']:.3g}"
+        lines.append(
+            f"| {LABELS.get(name, name)} | {s['evaluations']:,.0f} | {_g(s['median'])} | "
+            f"{_g(s['iqr'])} [{_g(s['q25'])}, {_g(s['q75'])}] | "
+            f"{s['feasible_fraction']:.2f} | {_g(s['gen1_median'])} | {_g(s['gen10_median'])} | "
+            f"{_g(s['fig7_ratio_median'], 3)} | {p} |"
+        )
+    lines += [
+        "",
+        "Best cost: the best of all evaluations of a run (lower is better); IQR over seeds. "
+        "Feasible: fraction of seeds whose best gait satisfies every constraint. Fig. 7 ratio: "
+        "per seed, best so far after generation 10 over generation 1, then the median (the "
+        "paper reports about 1/2). Mann-Whitney: one-sided U test (scipy `mannwhitneyu`, "
+        "`alternative='less'`) that EDA_Q's final costs are stochastically smaller than the "
+        "row's.",
+    ]
+    notes = [f"{LABELS.get(n, n)}: {s['note']}." for n, s in stats.items() if s["note"]]
+    if "cmaes" in stats:
+        notes.append(
+            "CMA-ES (evosax 0.3.2 `CMA_ES`, default weights and rates) searches the unit box, "
+            "mean 0.5, initial step 0.25 of each joint's range; samples are clipped to the "
+            "joint limits for evaluation, and CMA-ES is told the fitness of the unclipped "
+            "sample. Its first generation is the Gaussian EDA's (same key, same initial "
+            "distribution N(middle, (0.25 range)^2), clipped)."
+        )
+    if notes:
+        lines += [""] + notes
+    return "\n".join(lines) + "\n"
+
+
+def write_block(path: Path, start: str, end: str, block: str, title: str) -> None:
+    """Replace the text between ``start`` and ``end`` in ``path`` (create it if needed)."""
+    path = Path(path)
+    text = path.read_text() if path.exists() else "# Results\n"
+    new = f"{start}\n{block}{end}"
+    if start in text and end in text and text.index(start) < text.index(end):
+        i, j = text.index(start), text.index(end) + len(end)
+        text = text[:i] + new + text[j:]
+    else:
+        text = text.rstrip("\n") + f"\n\n## {title}\n\n{new}\n"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+def draw_figures(
+    out_dir: Path, outcomes: Mapping[str, StrategyOutcome], population_size: int
+) -> list[Path]:
+    """compare_convergence.png (median, IQR) and compare_final.png (box plots)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fig = Figure(figsize=(7.5, 4.5), constrained_layout=True)
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    for name, o in outcomes.items():
+        h = np.where(np.isfinite(o.history), o.history, np.nan)
+        q25, med, q75 = np.nanpercentile(h, [25, 50, 75], axis=0)
+        x = population_size * np.arange(1, h.shape[1] + 1)
+        if o.tail_history is not None:  # a hybrid: the refinement steps after the generations
+            h = np.concatenate([h, o.tail_history], axis=1)
+            x = np.concatenate([x, o.tail_evaluations])
+            q25, med, q75 = np.nanpercentile(h, [25, 50, 75], axis=0)
+        (line,) = ax.plot(x, med, label=LABELS.get(name, name))
+        ax.fill_between(x, q25, q75, color=line.get_color(), alpha=0.2, lw=0)
+    ax.set_xlabel("cost evaluations")
+    ax.set_ylabel("best cost so far (median, IQR over seeds)")
+    if all(np.all(o.best_cost > 0) for o in outcomes.values()):
+        ax.set_yscale("log")
+    ax.legend(fontsize=8)
+    convergence = out_dir / "compare_convergence.png"
+    fig.savefig(convergence, dpi=120)
+
+    fig = Figure(figsize=(7.5, 4.0), constrained_layout=True)
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    ax.boxplot([o.best_cost for o in outcomes.values()])
+    ax.set_xticks(
+        range(1, len(outcomes) + 1), [LABELS.get(n, n) for n in outcomes], rotation=15, fontsize=8
+    )
+    ax.set_ylabel("final best cost")
+    if all(np.all(o.best_cost > 0) for o in outcomes.values()):
+        ax.set_yscale("log")
+    final = out_dir / "compare_final.png"
+    fig.savefig(final, dpi=120)
+    return [convergence, final]
+
+
+def run_compare(
+    num_seeds: int = 4,
+    num_generations: int = 10,
+    population_size: int = 16,
+    out_dir: str | Path | None = None,
+    strategies: Sequence[str] = DEFAULT_STRATEGIES,
+    *,
+    problem: Any = None,
+    results_md: str | Path | None = None,
+    command: str | None = None,
+) -> CompareResult:
+    """Run every strategy on seeds 0 .. num_seeds - 1 at the same budget.
+
+    Args:
+      num_seeds, num_generations, population_size: the setting (full size:
+        30, 100, 16).
+      out_dir: where the figures go (None: no figures).
+      strategies: names in ``STRATEGY_RUNNERS``; "edaq" is the reference of
+        the Mann-Whitney tests.
+      problem: default ``GaitProblem.paper()``.
+      results_md: the markdown file whose compare block is replaced (None:
+        none is written).
+      command: the command line shown above the table.
+
+    Returns:
+      ``CompareResult``.
+    """
+    unknown = [s for s in strategies if s not in STRATEGY_RUNNERS]
+    if unknown or not strategies:
+        raise ValueError(
+            f"strategies = {tuple(strategies)!r}: must be a non-empty selection of "
+            f"{', '.join(STRATEGY_RUNNERS)}"
+        )
+    for field, value in (
+        ("num_seeds", num_seeds),
+        ("num_generations", num_generations),
+        ("population_size", population_size),
+    ):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{field} = {value!r}: must be an integer >= 1")
+    problem = GaitProblem.paper() if problem is None else problem
+    seeds = list(range(num_seeds))
+    t0 = time.perf_counter()
+    outcomes = {
+        name: STRATEGY_RUNNERS[name](problem, seeds, population_size, num_generations)
+        for name in strategies
+    }
+    seconds = time.perf_counter() - t0
+    stats = statistics(outcomes)
+    if command is None:
+        command = (
+            f"python -c 'from compare_strategies import run_compare; run_compare({num_seeds}, "
+            f"{num_generations}, {population_size})'"
+        )
+    block = markdown_table(
+        stats,
+        problem=describe_problem(problem),
+        num_seeds=num_seeds,
+        population_size=population_size,
+        num_generations=num_generations,
+        command=command,
+        seconds=seconds,
+    )
+    figures = [] if out_dir is None else draw_figures(Path(out_dir), outcomes, population_size)
+    if figures and results_md is not None:
+        rel = [Path(_relative(f, Path(results_md).parent)) for f in figures]
+        block += "\n" + " ".join(f"![{f.stem}]({f.as_posix()})" for f in rel) + "\n"
+    if results_md is not None:
+        write_block(Path(results_md), START, END, block, "EDA_Q against the baselines")
+    return CompareResult(outcomes=outcomes, stats=stats, markdown=block, figures=figures)
+
+
+def _relative(path: Path, base: Path) -> str:
+    try:
+        return str(path.resolve().relative_to(base.resolve()))
+    except ValueError:
+        return str(path.resolve())
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    del argv
+    result = run_compare(
+        num_seeds=30,
+        num_generations=100,
+        population_size=16,
+        out_dir=FIGURES,
+        results_md=RESULTS_MD,
+        command=COMMAND,
+    )
+    print(result.markdown)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

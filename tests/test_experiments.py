@@ -1,0 +1,143 @@
+"""experiments/compare_strategies.py and experiments/sensitivity.py at tiny sizes.
+
+The comparison runs on the toy problem (every strategy compiles in seconds);
+one sensitivity run uses the paper's gait problem, the full-size default.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+TESTS = Path(__file__).parent
+sys.path.insert(0, str(TESTS))
+sys.path.insert(0, str(TESTS.parent / "experiments"))
+import compare_strategies  # noqa: E402
+import sensitivity  # noqa: E402
+from toy_problem import ToyProblem  # noqa: E402
+
+TOY = ToyProblem()
+BASELINES = ("edaq", "umda", "random", "gaussian", "cmaes")
+OUTSIDE = "# Results\n\nText another engineer wrote.\n"
+
+
+def _block(text: str, start: str, end: str) -> str:
+    assert text.count(start) == 1 and text.count(end) == 1
+    return text[text.index(start) + len(start) : text.index(end)]
+
+
+@pytest.fixture(scope="module")
+def compare(tmp_path_factory):
+    out = tmp_path_factory.mktemp("compare")
+    md = out / "results.md"
+    md.write_text(OUTSIDE)
+    result = compare_strategies.run_compare(
+        num_seeds=4,
+        num_generations=10,
+        population_size=16,
+        out_dir=out,
+        strategies=BASELINES,
+        problem=TOY,
+        results_md=md,
+    )
+    return result, md
+
+
+def test_compare_stats(compare):
+    result, _ = compare
+    assert list(result.stats) == list(BASELINES)
+    for name, s in result.stats.items():
+        assert s["n"] == 4 and s["evaluations"] == 160
+        assert s["q25"] <= s["median"] <= s["q75"]
+        assert 0.0 <= s["feasible_fraction"] <= 1.0
+        assert 0.0 < s["fig7_ratio_median"] <= 1.0  # best so far never increases
+        o = result.outcomes[name]
+        assert o.history.shape == (4, 10) and np.all(np.diff(o.history, axis=1) <= 0)
+        np.testing.assert_array_equal(o.history[:, -1], o.best_cost)
+        if name == "edaq":
+            assert s["mannwhitney_p"] is None
+        else:
+            assert 0.0 <= s["mannwhitney_p"] <= 1.0
+
+
+def test_compare_table_and_figures(compare, tmp_path):
+    result, md = compare
+    text = md.read_text()
+    assert text.startswith(OUTSIDE)
+    block = _block(text, compare_strategies.START, compare_strategies.END)
+    assert block.strip() == result.markdown.strip()
+    assert "run_compare(4, 10, 16)" in block
+    for name in BASELINES:
+        assert f"| {compare_strategies.LABELS[name]} |" in block
+    assert all(f.stat().st_size > 0 for f in result.figures) and len(result.figures) == 2
+    # A second write replaces the block only.
+    compare_strategies.write_block(
+        md, compare_strategies.START, compare_strategies.END, "new\n", "unused"
+    )
+    again = md.read_text()
+    assert (
+        again.startswith(OUTSIDE)
+        and _block(again, compare_strategies.START, compare_strategies.END) == "\nnew\n"
+    )
+
+
+def test_cmaes_adapter_is_reproducible():
+    """CMA-ES through optimize_sweep: the same seed gives the same run; samples in bounds."""
+    from edaq_jax.sweeps import optimize_sweep
+
+    s = compare_strategies.CMAES.from_problem(TOY)
+    a = optimize_sweep(s, TOY, [3, 3], None, 10)
+    np.testing.assert_array_equal(a.best_cost[0], a.best_cost[1])
+    assert np.all(a.best_key_poses >= TOY.lower) and np.all(a.best_key_poses <= TOY.upper)
+    assert np.all(np.isfinite(a.history["entropy"]))
+
+
+def test_compare_rejects_unknown_strategy():
+    with pytest.raises(ValueError, match="strategies"):
+        compare_strategies.run_compare(strategies=("edaq", "nope"), problem=TOY)
+
+
+def test_strategy_list_is_extensible():
+    assert set(BASELINES) <= set(compare_strategies.STRATEGY_RUNNERS)
+    assert ("edaq+refine" in compare_strategies.STRATEGY_RUNNERS) == (
+        compare_strategies.hybrid_available()
+    )
+
+
+def test_sensitivity_toy(tmp_path):
+    md = tmp_path / "results.md"
+    md.write_text(OUTSIDE)
+    result = sensitivity.run_sensitivity(
+        num_seeds=4,
+        alphas=(0.05, 0.2),
+        gammas=(0.0, 0.5),
+        weights=((0.5, 0.5), (0.8, 0.2)),
+        num_generations=5,
+        out_dir=tmp_path,
+        problem=TOY,
+        results_md=md,
+    )
+    assert len(result.cells) == 8 and all(c["n"] == 4 for c in result.cells)
+    assert len(result.sweep) == 32
+    stats = result.stats
+    assert stats["cells"] == 8 and stats["seeds_per_cell"] == 4
+    assert 0.0 <= stats["kruskal_cells"]["p"] <= 1.0
+    assert set(stats["factors"]) == {"alpha", "gamma", "weights"}
+    assert stats["cell_median_min"] <= stats["median_of_cell_medians"] <= stats["cell_median_max"]
+    text = md.read_text()
+    assert text.startswith(OUTSIDE)
+    block = _block(text, sensitivity.START, sensitivity.END)
+    assert "run_sensitivity(4" in block and "Kruskal-Wallis" in block
+    assert block.count("\n| 0.") >= 8  # one row per cell
+    assert result.figures[0].stat().st_size > 0
+
+
+def test_sensitivity_paper_problem_smoke():
+    """The default problem (the paper's gait), the smallest size."""
+    result = sensitivity.run_sensitivity(num_seeds=2, num_generations=2)
+    assert len(result.cells) == 2
+    assert np.all(np.isfinite(result.sweep.best_cost))
+    assert "paper problem" in result.markdown
