@@ -11,6 +11,7 @@ from edaq_jax.model import JOINT_NAMES, BipedModel
 from edaq_jax.optimization import OptimizeResult, optimize
 from edaq_jax.problem import GaitProblem
 from edaq_jax.strategies import EDAQ, UMDA, GaussianEDA, RandomSearch
+from edaq_jax.sweeps import SweepResult, merge_results, optimize_sweep, plan_sweep, process_runs
 
 __all__ = [
     "CONSTRAINTS",
