@@ -6,6 +6,15 @@ Stages, each importing only from the ones before: model -> gait -> dynamics
 
 from edaq_jax.cost import CONSTRAINTS, CostWeights, GaitReport, evaluate_gait
 from edaq_jax.gait import GaitSpec
+from edaq_jax.gradient import (
+    Budget,
+    HybridResult,
+    RefineResult,
+    count_budget,
+    gradient_cost_ratio,
+    hybrid,
+    refine,
+)
 from edaq_jax.mjcf import to_mjcf
 from edaq_jax.model import JOINT_NAMES, BipedModel
 from edaq_jax.optimization import OptimizeResult, optimize
@@ -18,6 +27,9 @@ __all__ = [
     "EDAQ",
     "UMDA",
     "BipedModel",
+    "Budget",
+    "HybridResult",
+    "RefineResult",
     "CostWeights",
     "GaitProblem",
     "GaitReport",
@@ -27,11 +39,15 @@ __all__ = [
     "OptimizeResult",
     "RandomSearch",
     "SweepResult",
+    "count_budget",
     "evaluate_gait",
+    "gradient_cost_ratio",
+    "hybrid",
     "merge_results",
     "optimize",
     "optimize_sweep",
     "plan_sweep",
     "process_runs",
+    "refine",
     "to_mjcf",
 ]

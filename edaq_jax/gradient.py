@@ -1,0 +1,589 @@
+"""Gradient refinement of key poses with optax, and the EDA_Q -> gradient hybrid.
+
+The cost (``cost.evaluate_gait``) is a pure JAX function of the (3, 6) key
+poses, differentiable almost everywhere (docs/differentiable.md lists every
+non-smooth point). ``refine`` runs an optax optimiser on it, keeping the key
+poses inside the joint limits, as one jitted ``lax.scan`` vmapped over any
+number of starting gaits. ``hybrid`` runs EDA_Q (``edaq_jax.optimize``) and
+refines its elites, and accounts for the whole budget in cost-evaluation
+equivalents (one value-and-gradient = ``gradient_cost_ratio`` evaluations,
+measured).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from edaq_jax._pytree import pytree_dataclass, static_field
+from edaq_jax.optimization import OptimizeResult, _ByIdentity, optimize
+from edaq_jax.problem import KEY_POSES_SHAPE, GaitProblem, gait_report
+from edaq_jax.strategies.base import level_grid, levels_to_angles
+from edaq_jax.strategies.edaq import EDAQ
+
+__all__ = [
+    "Budget",
+    "HybridResult",
+    "PARAMETERIZATIONS",
+    "RefineResult",
+    "count_budget",
+    "default_optimizer",
+    "final_population",
+    "gradient_cost_ratio",
+    "hybrid",
+    "refine",
+]
+
+# "clip": projected descent, x <- clip(x + update, lower, upper).
+# "sigmoid": x = lower + (upper - lower) * sigmoid(z), descent on z.
+PARAMETERIZATIONS = ("clip", "sigmoid")
+DEFAULT_PARAMETERIZATION = "clip"
+DEFAULT_LEARNING_RATE = 0.02
+# Penalty continuation: the penalty weights start at this fraction of their
+# value and rise geometrically to it over the steps. Measured on the EDA_Q
+# best gaits of 30 seeds, 200 steps (docs/differentiable.md): median refined
+# cost 0.149 against 0.605 without continuation.
+DEFAULT_PENALTY_SCHEDULE = 1e-3
+
+# A start on a joint limit has logit +-inf; the sigmoid map starts it this
+# fraction of the range inside instead (the best-so-far still begins at the
+# exact start, so refine never returns a worse gait than it was given).
+_SIGMOID_MARGIN = 1e-3
+
+_DEFAULT_OPTIMIZER: optax.GradientTransformation | None = None
+
+
+def default_optimizer() -> optax.GradientTransformation:
+    """``optax.adam(0.02)``, one object per process (so its jit is reused)."""
+    global _DEFAULT_OPTIMIZER
+    if _DEFAULT_OPTIMIZER is None:
+        _DEFAULT_OPTIMIZER = optax.adam(DEFAULT_LEARNING_RATE)
+    return _DEFAULT_OPTIMIZER
+
+
+@pytree_dataclass
+class RefineResult:
+    """Outcome of ``refine``; leading axes ``...`` are those of the starts.
+
+    Attributes:
+      key_poses: (..., 3, 6) rad, the best gait seen (the start included).
+      cost: (...) its cost.
+      initial_cost: (...) the cost of the start (clipped into the limits).
+      history: dict of (..., steps) arrays: ``cost`` (true cost of the
+        iterate evaluated at each step, before its update; step 0 is the
+        start), ``best_cost`` (best so far, never increasing) and
+        ``penalty_scale`` (the continuation factor on the penalties).
+      final_key_poses: (..., 3, 6) the iterate after the last update (not
+        evaluated: ``steps`` value-and-gradient calls evaluate the start and
+        the first ``steps - 1`` updates).
+    """
+
+    key_poses: jax.Array
+    cost: jax.Array
+    initial_cost: jax.Array
+    history: dict
+    final_key_poses: jax.Array
+
+
+def _check_parameterization(name: str) -> str:
+    if name not in PARAMETERIZATIONS:
+        raise ValueError(
+            f"parameterization = {name!r}: must be one of {', '.join(map(repr, PARAMETERIZATIONS))}"
+        )
+    return name
+
+
+def _check_steps(steps: Any, field: str = "steps") -> int:
+    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
+        raise ValueError(f"{field} = {steps!r}: must be an integer >= 1")
+    return int(steps)
+
+
+def _penalty_scales(schedule: Any, steps: int, dtype: Any) -> jax.Array:
+    """The (steps,) continuation factors on the penalties.
+
+    They are an input of the compiled scan, so every schedule shares one
+    program.
+    """
+    if schedule is None:
+        return jnp.ones((steps,), dtype)
+    if callable(schedule):
+        scales = jnp.asarray(jax.vmap(schedule)(jnp.arange(steps))).astype(dtype)
+        if scales.shape != (steps,) or not bool(jnp.all(jnp.isfinite(scales) & (scales >= 0))):
+            raise ValueError(
+                f"penalty_schedule: the callable gave {np.asarray(scales)!r} for steps "
+                f"0..{steps - 1}: must give one finite scale >= 0 per step"
+            )
+        return scales
+    try:
+        s0 = float(schedule)
+    except (TypeError, ValueError):
+        s0 = math.nan
+    if not (math.isfinite(s0) and 0.0 < s0 <= 1.0):
+        raise ValueError(
+            f"penalty_schedule = {schedule!r}: must be None, a float in (0, 1] (the initial "
+            "penalty scale, ramped geometrically to 1) or a callable step -> scale"
+        )
+    frac = np.arange(steps) / max(steps - 1, 1)
+    return jnp.asarray(s0 ** (1.0 - frac), dtype)  # geometric: s0 at step 0, 1 at the last
+
+
+def _split_cost(problem: GaitProblem, key_poses: jax.Array, scale: jax.Array):
+    """(objective with the penalties scaled by ``scale``, true cost) from one evaluation.
+
+    The penalties are linear in their weights, so the continuation objective
+    and the true cost come from the same report.
+    """
+    report = gait_report(problem, key_poses)
+    penalties = sum(report.penalty_terms.values())
+    smooth = report.zmp_term + report.torque_term + report.impact_term
+    return smooth + scale * penalties, report.cost
+
+
+@functools.partial(jax.jit, static_argnames=("optimizer",))
+def _refine_batch(
+    problem: GaitProblem,
+    starts: jax.Array,
+    penalty_scales: jax.Array,
+    sigmoid: jax.Array,
+    optimizer: optax.GradientTransformation,
+) -> RefineResult:
+    """``refine`` on a flat batch (B, 3, 6): one vmapped ``lax.scan`` of len(penalty_scales).
+
+    ``sigmoid`` is a traced bool that picks the parameterisation, so both
+    share one compiled program (the elementwise maps cost nothing next to
+    the cost).
+    """
+    dtype = starts.dtype
+    lower = jnp.asarray(problem.lower, dtype)
+    upper = jnp.asarray(problem.upper, dtype)
+    span = upper - lower
+
+    def to_x(z: jax.Array) -> jax.Array:
+        return jnp.where(sigmoid, lower + span * jax.nn.sigmoid(z), z)
+
+    def to_z(x: jax.Array) -> jax.Array:
+        u = jnp.clip((x - lower) / span, _SIGMOID_MARGIN, 1.0 - _SIGMOID_MARGIN)
+        return jnp.where(sigmoid, jnp.log(u) - jnp.log1p(-u), x)
+
+    value_and_grad = jax.value_and_grad(
+        lambda x, scale: _split_cost(problem, x, scale), has_aux=True
+    )
+
+    def run_one(start: jax.Array) -> RefineResult:
+        start = jnp.clip(start, lower, upper)
+
+        def body(carry, step):
+            z, opt_state, best_x, best_cost = carry
+            count, scale = step
+            x_of_z, pullback = jax.vjp(to_x, z)
+            # Step 0 evaluates the start itself (the sigmoid map moves a start
+            # on a limit slightly inside), so the best is never worse than it.
+            x = jnp.where(count == 0, start, x_of_z)
+            (_, cost), grad_x = value_and_grad(x, scale)
+            (grad,) = pullback(grad_x)
+            improved = jnp.isfinite(cost) & (cost < best_cost)
+            best_x = jnp.where(improved, x, best_x)
+            best_cost = jnp.where(improved, cost, best_cost)
+            # A non-finite gradient (none seen in bounds; it guards the scan) is a zero step.
+            grad = jnp.where(jnp.isfinite(grad), grad, 0.0)
+            updates, opt_state = optimizer.update(grad, opt_state, z)
+            z = optax.apply_updates(z, updates)
+            z = jnp.where(sigmoid, z, jnp.clip(z, lower, upper))  # "clip": the projection
+            return (z, opt_state, best_x, best_cost), (cost, best_cost)
+
+        z0 = to_z(start)
+        carry0 = (z0, optimizer.init(z0), start, jnp.asarray(jnp.inf, dtype))
+        counts = jnp.arange(penalty_scales.shape[0])
+        (z, _, best_x, best_cost), (costs, bests) = jax.lax.scan(
+            body, carry0, (counts, penalty_scales)
+        )
+        return RefineResult(
+            key_poses=best_x,
+            cost=best_cost,
+            initial_cost=costs[0],
+            history={"cost": costs, "best_cost": bests, "penalty_scale": penalty_scales},
+            final_key_poses=to_x(z),
+        )
+
+    return jax.vmap(run_one)(starts)
+
+
+def refine(
+    problem: GaitProblem,
+    key_poses: Any,
+    optimizer: optax.GradientTransformation | None = None,
+    steps: int = 200,
+    *,
+    parameterization: str = DEFAULT_PARAMETERIZATION,
+    penalty_schedule: float | Callable[[jax.Array], jax.Array] | None = DEFAULT_PENALTY_SCHEDULE,
+) -> RefineResult:
+    """Gradient descent on the key poses, kept within the joint limits.
+
+    Args:
+      problem: the gait problem; its ``lower``/``upper`` are the joint limits.
+      key_poses: (3, 6) or (..., 3, 6) starting key poses, rad; a start
+        outside the limits is first clipped into them. All starts run in one
+        compiled, vmapped ``lax.scan``; it compiles once per optimizer
+        object, number of starts, steps and dtype (reuse the optimizer).
+      optimizer: an optax transformation (default ``optax.adam(0.02)``).
+      steps: value-and-gradient evaluations per start (step 0 evaluates the
+        start itself).
+      parameterization: ``"clip"`` (default: projected descent, the iterate
+        is clipped to the limits after each step) or ``"sigmoid"`` (descent
+        on z with x = lower + (upper - lower) sigmoid(z)). docs/differentiable.md
+        gives the measurement behind the default.
+      penalty_schedule: continuation of the penalty weights: a float s0 in
+        (0, 1] (the penalties are scaled by s0 at step 0, rising
+        geometrically to their full weight at the last step; default 1e-3),
+        None (full weights throughout) or a callable step -> scale (e.g. an
+        optax schedule). The best gait is always chosen by the true cost.
+
+    Returns:
+      ``RefineResult``: the best gait seen (never worse than the start), its
+      cost and the histories, with the leading axes of ``key_poses``.
+    """
+    steps = _check_steps(steps)
+    parameterization = _check_parameterization(parameterization)
+    shape = tuple(np.shape(key_poses))
+    if len(shape) < 2 or shape[-2:] != KEY_POSES_SHAPE:
+        raise ValueError(
+            f"key_poses: shape {shape} given; expected (3, 6) or (..., 3, 6) "
+            "(key poses x joints, radians)"
+        )
+    x = jnp.asarray(key_poses)
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        x = x.astype(jnp.result_type(float))
+    lead = shape[:-2]
+    flat = x.reshape((-1,) + KEY_POSES_SHAPE)
+    if optimizer is None:
+        optimizer = default_optimizer()
+    scales = _penalty_scales(penalty_schedule, steps, flat.dtype)
+    sigmoid = jnp.asarray(parameterization == "sigmoid")
+    out = _refine_batch(problem, flat, scales, sigmoid, optimizer)
+    return jax.tree_util.tree_map(lambda a: a.reshape(lead + a.shape[1:]), out)
+
+
+# Budget -------------------------------------------------------------------
+
+_RATIO_CACHE: dict[tuple, float] = {}
+
+
+def _gait_cost(problem: GaitProblem, key_poses: jax.Array) -> jax.Array:
+    return gait_report(problem, key_poses).cost
+
+
+_batch_cost = jax.jit(jax.vmap(_gait_cost, in_axes=(None, 0)))
+_batch_value_and_grad = jax.jit(
+    jax.vmap(jax.value_and_grad(_gait_cost, argnums=1), in_axes=(None, 0))
+)
+
+
+def _seconds(fn: Callable, *args: Any) -> float:
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    return time.perf_counter() - t0
+
+
+def gradient_cost_ratio(
+    problem: GaitProblem, batch_size: int = 64, repeats: int = 20, *, refresh: bool = False
+) -> float:
+    """Measured time of one value-and-gradient over one cost evaluation.
+
+    Times ``jax.vmap(jax.value_and_grad(cost))`` against ``jax.vmap(cost)``
+    on one batch of ``batch_size`` random in-bounds gaits: both jitted and
+    warmed up, then called alternately ``repeats`` times, the ratio of the
+    fastest calls (alternating and taking minima keeps a busy machine from
+    biasing one side). The ratio is a property of the compiled program, not
+    of the problem's numbers, so it is measured once per process, backend,
+    dtype and batch size; ``refresh=True`` measures again.
+
+    Returns:
+      the ratio (> 0): cost-evaluation equivalents of one gradient step.
+    """
+    batch_size = _check_steps(batch_size, "batch_size")
+    repeats = _check_steps(repeats, "repeats")
+    dtype = jnp.result_type(float)
+    cache_key = (jax.default_backend(), str(dtype), batch_size)
+    if not refresh and cache_key in _RATIO_CACHE:
+        return _RATIO_CACHE[cache_key]
+    lower = jnp.asarray(problem.lower, dtype)
+    upper = jnp.asarray(problem.upper, dtype)
+    u = jax.random.uniform(jax.random.key(0), (batch_size,) + KEY_POSES_SHAPE, dtype)
+    batch = lower + (upper - lower) * u
+    _seconds(_batch_cost, problem, batch)  # compile and warm up
+    _seconds(_batch_value_and_grad, problem, batch)
+    t_cost = t_grad = math.inf
+    for _ in range(repeats):
+        t_cost = min(t_cost, _seconds(_batch_cost, problem, batch))
+        t_grad = min(t_grad, _seconds(_batch_value_and_grad, problem, batch))
+    ratio = float(t_grad / t_cost)
+    _RATIO_CACHE[cache_key] = ratio
+    return ratio
+
+
+@dataclasses.dataclass(frozen=True)
+class Budget:
+    """Evaluation budget of a hybrid run, in cost-evaluation equivalents.
+
+    Attributes:
+      eda_evaluations: num_generations * population_size (per run).
+      rank_evaluations: cost evaluations to rank the final population
+        (population_size when it is re-derived, else 0).
+      gradient_steps: refine_steps * num_refined value-and-gradient calls.
+      gradient_cost_ratio: one value-and-gradient in evaluations (measured).
+      gradient_equivalents: gradient_steps * gradient_cost_ratio.
+      total_equivalents: eda_evaluations + rank_evaluations +
+        gradient_equivalents (refine's step 0 evaluates each start with the
+        gradient, so it adds no plain cost evaluations).
+      num_runs: how many independent runs (seeds) this budget is for; the
+        counts above are per run.
+    """
+
+    eda_evaluations: int
+    rank_evaluations: int
+    gradient_steps: int
+    gradient_cost_ratio: float
+    gradient_equivalents: float
+    total_equivalents: float
+    num_runs: int = 1
+
+    def as_dict(self) -> dict[str, float]:
+        return dataclasses.asdict(self)
+
+
+def count_budget(
+    num_generations: int,
+    population_size: int,
+    refine_steps: int,
+    num_refined: int,
+    ratio: float,
+    *,
+    rank_evaluations: int = 0,
+    num_runs: int = 1,
+) -> Budget:
+    """The budget of EDA_Q then refinement, in cost-evaluation equivalents.
+
+    Args:
+      num_generations, population_size: the EDA run.
+      refine_steps: gradient steps per refined gait; num_refined: how many.
+      ratio: ``gradient_cost_ratio(problem)``.
+      rank_evaluations: evaluations to rank the final population (hybrid:
+        population_size when it refines final-population elites, else 0).
+    """
+    for name, v in (
+        ("num_generations", num_generations),
+        ("population_size", population_size),
+        ("refine_steps", refine_steps),
+        ("num_refined", num_refined),
+    ):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+            raise ValueError(f"{name} = {v!r}: must be an integer >= 0")
+    if not (math.isfinite(ratio) and ratio > 0):
+        raise ValueError(f"ratio = {ratio!r}: must be a finite number > 0")
+    eda = int(num_generations) * int(population_size)
+    grad_steps = int(refine_steps) * int(num_refined)
+    grad_eq = grad_steps * float(ratio)
+    return Budget(
+        eda_evaluations=eda,
+        rank_evaluations=int(rank_evaluations),
+        gradient_steps=grad_steps,
+        gradient_cost_ratio=float(ratio),
+        gradient_equivalents=grad_eq,
+        total_equivalents=eda + int(rank_evaluations) + grad_eq,
+        num_runs=int(num_runs),
+    )
+
+
+# Hybrid -------------------------------------------------------------------
+
+
+def final_population(strategy: EDAQ, state: Any) -> jax.Array:
+    """The last generation's population, re-derived from the levels in the state.
+
+    Args:
+      strategy: EDA_Q (or any strategy with ``lower``, ``upper`` and
+        ``num_levels``); state: its state, holding ``levels`` (..., N, 3, 6).
+
+    Returns:
+      (..., N, 3, 6) key poses, rad.
+    """
+    grid = level_grid(strategy.lower, strategy.upper, strategy.num_levels)
+    return levels_to_angles(state.levels, grid)
+
+
+@functools.partial(
+    jax.jit, static_argnames=("strategy", "problem_ref", "num_generations", "num_refine")
+)
+def _eda_and_starts(
+    strategy: Any,
+    problem_ref: _ByIdentity,
+    keys: jax.Array,
+    params: Any,
+    num_generations: int,
+    num_refine: int,
+) -> tuple[OptimizeResult, jax.Array, jax.Array]:
+    """EDA_Q over a batch of keys (one vmap) and the starts to refine, in one compile."""
+    problem = problem_ref.value
+
+    def one(key: jax.Array) -> tuple[OptimizeResult, jax.Array, jax.Array]:
+        eda = optimize(strategy, problem, key, params, num_generations)
+        best = eda.best_key_poses[None]
+        best_cost = eda.best_cost[None]
+        if num_refine == 0:
+            return eda, best, best_cost
+        population = final_population(strategy, eda.final_state).astype(best.dtype)
+        pop_cost = jax.vmap(lambda x: gait_report(problem, x).cost)(population)
+        order = jnp.argsort(jnp.where(jnp.isfinite(pop_cost), pop_cost, jnp.inf))[:num_refine]
+        starts = jnp.concatenate([best, population[order]])
+        return eda, starts, jnp.concatenate([best_cost, pop_cost[order]])
+
+    return jax.vmap(one)(keys)
+
+
+@pytree_dataclass
+class HybridResult:
+    """Outcome of ``hybrid``; with a batch of keys every array has a leading seed axis.
+
+    Attributes:
+      best_key_poses: (..., 3, 6) the best refined gait.
+      best_cost: (...) its cost.
+      eda: the ``OptimizeResult`` of EDA_Q (``eda.best_cost`` is the cost
+        before refinement).
+      starts: (..., K, 3, 6) the refined starting gaits: the best so far,
+        then the best ``num_refine`` of the final population.
+      start_costs: (..., K) their costs.
+      refined: ``RefineResult`` with leading axes (..., K).
+      budget: ``Budget`` (per run), static.
+    """
+
+    best_key_poses: jax.Array
+    best_cost: jax.Array
+    eda: OptimizeResult
+    starts: jax.Array
+    start_costs: jax.Array
+    refined: RefineResult
+    budget: Budget = static_field()
+
+    @property
+    def history(self) -> dict:
+        """EDA_Q's per-generation history and the refinement's per-step history."""
+        return {"eda": self.eda.history, "refine": self.refined.history}
+
+
+def hybrid(
+    problem: GaitProblem,
+    key: jax.Array,
+    strategy: EDAQ | None = None,
+    params: Any = None,
+    num_generations: int = 100,
+    refine_steps: int = 100,
+    num_refine: int | None = None,
+    *,
+    optimizer: optax.GradientTransformation | None = None,
+    parameterization: str = DEFAULT_PARAMETERIZATION,
+    penalty_schedule: float | Callable[[jax.Array], jax.Array] | None = DEFAULT_PENALTY_SCHEDULE,
+    ratio: float | None = None,
+) -> HybridResult:
+    """EDA_Q, then gradient refinement of its elites.
+
+    The refined starts are the best gait so far and the ``num_refine`` best of
+    the final population (default: the strategy's ``num_elites``, the paper's
+    Nb; 0 refines the best so far only). The final population is re-derived
+    from the levels in EDA_Q's state and evaluated once to rank it.
+
+    Args:
+      key: one PRNG key, or a batch (S,) of keys: the S EDA_Q runs are one
+        vmapped call and all their starts one ``refine`` call.
+      strategy: default ``EDAQ.from_problem(problem)``; params: its params.
+      refine_steps: gradient steps per start (0: EDA_Q only).
+      ratio: gradient-to-cost time ratio for the budget (default: measured by
+        ``gradient_cost_ratio``, once per process).
+
+    Returns:
+      ``HybridResult``, whose ``budget`` counts per run in evaluation
+      equivalents.
+    """
+    if strategy is None:
+        strategy = EDAQ.from_problem(problem)
+    if refine_steps != 0:
+        refine_steps = _check_steps(refine_steps, "refine_steps")
+    derive = hasattr(strategy, "num_levels")
+    if num_refine is None:
+        num_refine = getattr(strategy, "num_elites", 0) if derive else 0
+    if isinstance(num_refine, bool) or not isinstance(num_refine, (int, np.integer)):
+        raise ValueError(f"num_refine = {num_refine!r}: must be an integer >= 0")
+    if not 0 <= num_refine <= strategy.population_size:
+        raise ValueError(
+            f"num_refine = {num_refine}: must be in [0, population_size = "
+            f"{strategy.population_size}]"
+        )
+    if num_refine > 0 and not derive:
+        raise ValueError(
+            f"num_refine = {num_refine}: strategy {type(strategy).__name__} keeps no "
+            "population levels in its state; use num_refine=0 (refine the best so far)"
+        )
+    key = jnp.asarray(key)
+    typed = jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
+    batched = key.ndim == (1 if typed else 2)
+    keys = key if batched else key[None]
+    if params is None:
+        params = strategy.default_params()
+    eda, starts, start_costs = _eda_and_starts(
+        strategy, _ByIdentity(problem), keys, params, num_generations, num_refine
+    )
+    if not batched:
+        eda, starts, start_costs = jax.tree_util.tree_map(
+            lambda a: a[0], (eda, starts, start_costs)
+        )
+
+    if refine_steps > 0:
+        refined = refine(
+            problem,
+            starts,
+            optimizer,
+            refine_steps,
+            parameterization=parameterization,
+            penalty_schedule=penalty_schedule,
+        )
+        if ratio is None:
+            ratio = gradient_cost_ratio(problem)
+    else:
+        refined = RefineResult(
+            key_poses=starts,
+            cost=start_costs,
+            initial_cost=start_costs,
+            history={},
+            final_key_poses=starts,
+        )
+        ratio = 1.0 if ratio is None else ratio
+    costs = jnp.where(jnp.isfinite(refined.cost), refined.cost, jnp.inf)
+    i = jnp.argmin(costs, axis=-1)
+    best_key_poses = jnp.take_along_axis(refined.key_poses, i[..., None, None, None], axis=-3)
+    budget = count_budget(
+        num_generations,
+        strategy.population_size,
+        refine_steps,
+        starts.shape[-3] if refine_steps > 0 else 0,
+        ratio,
+        rank_evaluations=strategy.population_size if num_refine > 0 else 0,
+        num_runs=int(keys.shape[0]),
+    )
+    return HybridResult(
+        best_key_poses=best_key_poses[..., 0, :, :],
+        best_cost=jnp.take_along_axis(costs, i[..., None], axis=-1)[..., 0],
+        eda=eda,
+        starts=starts,
+        start_costs=start_costs,
+        refined=refined,
+        budget=budget,
+    )

@@ -1,0 +1,187 @@
+"""Does gradient refinement lower the cost of the EDA_Q best gait?
+
+For each seed: EDA_Q at the paper's budget (population 16, 100 generations),
+then ``edaq_jax.gradient.hybrid``'s refinement (200 steps, the default Adam
+and penalty continuation) of its best gait and of the Nb = 4 best of its
+final population. The check is on the best gait's own refinement
+(``refined.cost[:, 0]``); the hybrid's best over all five is reported too.
+All seeds run as one vmapped EDA_Q call and one refine call. Full size
+(docs/differentiable.md)::
+
+    .venv/bin/python experiments/refine_check.py --num-seeds 30
+
+``--choices`` also measures the design choices of ``refine`` on the same
+EDA_Q best gaits (the parameterisation and the penalty continuation)::
+
+    .venv/bin/python experiments/refine_check.py --num-seeds 30 --choices
+
+Importable: ``run_refine_check(num_seeds=4, ...)`` and
+``run_choice_table(num_seeds=4, ...)`` with small defaults.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from typing import Any
+
+import jax
+import numpy as np
+
+from edaq_jax.gradient import PARAMETERIZATIONS, hybrid, refine
+from edaq_jax.problem import GaitProblem, gait_report
+
+CHOICE_SCHEDULES = (None, 1e-1, 1e-2, 1e-3, 1e-4)
+
+
+def run_refine_check(
+    num_seeds: int = 4,
+    num_generations: int = 100,
+    refine_steps: int = 200,
+    seed: int = 0,
+    problem: GaitProblem | None = None,
+    ratio: float | None = None,
+) -> dict[str, Any]:
+    """EDA_Q then refinement of its best gait, over ``num_seeds`` seeds.
+
+    Args:
+      num_seeds: independent EDA_Q runs (keys split from ``seed``).
+      num_generations: EDA_Q generations (paper: 100).
+      refine_steps: gradient steps on each run's best gait.
+      problem: default ``GaitProblem.paper()``.
+      ratio: gradient-to-cost ratio for the budget (default: measured).
+
+    Returns:
+      a JSON-ready dict: per seed ``eda_cost`` (EDA_Q's best),
+      ``refined_cost`` (that gait refined) and ``hybrid_cost`` (the best of
+      the refined elites); ``num_lowered`` (seeds where refinement strictly
+      lowered the cost of the EDA_Q best gait), feasibility counts and the
+      budget per seed.
+    """
+    problem = GaitProblem.paper() if problem is None else problem
+    keys = jax.random.split(jax.random.key(seed), num_seeds)
+    result = hybrid(
+        problem, keys, num_generations=num_generations, refine_steps=refine_steps, ratio=ratio
+    )
+    eda_cost = np.asarray(result.eda.best_cost, dtype=np.float64)
+    refined_cost = np.asarray(result.refined.cost[:, 0], dtype=np.float64)
+    hybrid_cost = np.asarray(result.best_cost, dtype=np.float64)
+    feasible = jax.jit(jax.vmap(lambda x: gait_report(problem, x).feasible))
+    lowered = refined_cost < eda_cost
+    return {
+        "num_seeds": int(num_seeds),
+        "num_generations": int(num_generations),
+        "refine_steps": int(refine_steps),
+        "seed": int(seed),
+        "eda_cost": eda_cost.tolist(),
+        "refined_cost": refined_cost.tolist(),
+        "hybrid_cost": hybrid_cost.tolist(),
+        "num_lowered": int(lowered.sum()),
+        "fraction_lowered": float(lowered.mean()),
+        "eda_median_cost": float(np.median(eda_cost)),
+        "refined_median_cost": float(np.median(refined_cost)),
+        "hybrid_median_cost": float(np.median(hybrid_cost)),
+        "eda_num_feasible": int(np.sum(feasible(result.eda.best_key_poses))),
+        "refined_num_feasible": int(np.sum(feasible(result.refined.key_poses[:, 0]))),
+        "hybrid_num_feasible": int(np.sum(feasible(result.best_key_poses))),
+        "budget_per_seed": result.budget.as_dict(),
+    }
+
+
+def run_choice_table(
+    num_seeds: int = 4,
+    num_generations: int = 100,
+    refine_steps: int = 200,
+    seed: int = 0,
+    problem: GaitProblem | None = None,
+    schedules: tuple = CHOICE_SCHEDULES,
+    starts: Any = None,
+) -> list[dict[str, Any]]:
+    """``refine`` of the EDA_Q best gaits of ``num_seeds`` seeds under each
+    parameterisation x penalty schedule (default Adam, ``refine_steps`` steps).
+
+    Args:
+      starts: (S, 3, 6) gaits to refine instead of running EDA_Q.
+
+    Returns:
+      one JSON-ready row per choice: median / mean / max refined cost, the
+      number of seeds lowered and of feasible refined gaits.
+    """
+    problem = GaitProblem.paper() if problem is None else problem
+    if starts is None:
+        keys = jax.random.split(jax.random.key(seed), num_seeds)
+        eda = hybrid(problem, keys, num_generations=num_generations, refine_steps=0, num_refine=0)
+        starts = eda.eda.best_key_poses
+    feasible = jax.jit(jax.vmap(lambda x: gait_report(problem, x).feasible))
+    rows = []
+    for parameterization in PARAMETERIZATIONS:
+        for schedule in schedules:
+            out = refine(
+                problem,
+                starts,
+                steps=refine_steps,
+                parameterization=parameterization,
+                penalty_schedule=schedule,
+            )
+            cost = np.asarray(out.cost, dtype=np.float64)
+            rows.append(
+                {
+                    "parameterization": parameterization,
+                    "penalty_schedule": schedule,
+                    "median_cost": float(np.median(cost)),
+                    "mean_cost": float(np.mean(cost)),
+                    "max_cost": float(np.max(cost)),
+                    "num_lowered": int(np.sum(cost < np.asarray(out.initial_cost))),
+                    "num_feasible": int(np.sum(feasible(out.key_poses))),
+                }
+            )
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--num-seeds", type=int, default=30)
+    parser.add_argument("--num-generations", type=int, default=100)
+    parser.add_argument("--refine-steps", type=int, default=200)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--choices", action="store_true", help="also run the choice table")
+    parser.add_argument("--json", default=None, help="also write the result to this file")
+    args = parser.parse_args(argv)
+    t0 = time.perf_counter()
+    out = run_refine_check(args.num_seeds, args.num_generations, args.refine_steps, args.seed)
+    out["wall_s"] = time.perf_counter() - t0
+    out["backend"] = jax.default_backend()
+    rows = zip(out["eda_cost"], out["refined_cost"], out["hybrid_cost"], strict=True)
+    for i, (a, b, c) in enumerate(rows):
+        print(f"seed {i:3d}: EDA_Q {a:12.4f} -> refined {b:10.4f}; hybrid best {c:10.4f}")
+    budget = out["budget_per_seed"]
+    print(
+        f"refinement lowered the cost on {out['num_lowered']} of {out['num_seeds']} seeds; "
+        f"median {out['eda_median_cost']:.4g} -> {out['refined_median_cost']:.4g} "
+        f"(hybrid {out['hybrid_median_cost']:.4g}); feasible {out['eda_num_feasible']} -> "
+        f"{out['refined_num_feasible']} (hybrid {out['hybrid_num_feasible']}); "
+        f"budget per seed {budget['eda_evaluations']} evaluations + "
+        f"{budget['gradient_equivalents']:.0f} gradient equivalents "
+        f"(ratio {budget['gradient_cost_ratio']:.2f}); {out['wall_s']:.1f} s on {out['backend']}"
+    )
+    if args.choices:
+        out["choices"] = run_choice_table(
+            args.num_seeds, args.num_generations, args.refine_steps, args.seed
+        )
+        print("parameterization  s0      median     mean       max  lowered feasible")
+        for r in out["choices"]:
+            print(
+                f"{r['parameterization']:16s} {r['penalty_schedule']!s:6s} {r['median_cost']:8.4g} "
+                f"{r['mean_cost']:9.4g} {r['max_cost']:9.4g} {r['num_lowered']:6d} "
+                f"{r['num_feasible']:6d}"
+            )
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

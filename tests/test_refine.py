@@ -1,0 +1,211 @@
+"""refine and hybrid at small sizes (default float32), and the hybrid's budget account.
+
+Compiles are the cost here, so the tests share one problem object and a few
+shapes: every refine call below has 5 starts (the hybrid's best so far plus
+Nb = 4 elites), and the hybrid and the refine check use the same EDA_Q
+configuration.
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib.util
+import math
+import pathlib
+
+import jax
+import numpy as np
+import optax
+import pytest
+
+import edaq_jax as e
+from edaq_jax import gradient
+
+NUM_GENERATIONS = 4
+REFINE_STEPS = 12
+NUM_STARTS = 5  # best so far + Nb = 4 elites
+# float32 cost recomputed by a differently fused program (vmapped vs not).
+COST_RTOL = 1e-5
+
+
+@functools.cache
+def _problem() -> e.GaitProblem:
+    return e.GaitProblem.paper()
+
+
+@functools.cache
+def _hybrid() -> gradient.HybridResult:
+    return gradient.hybrid(
+        _problem(), jax.random.key(3), num_generations=NUM_GENERATIONS, refine_steps=REFINE_STEPS
+    )
+
+
+def _starts(seed: int = 0) -> np.ndarray:
+    p = _problem()
+    u = np.random.default_rng(seed).uniform(size=(NUM_STARTS, 3, 6))
+    return (p.lower + (p.upper - p.lower) * u).astype(np.float32)
+
+
+def test_refine_shapes_with_leading_axes():
+    starts = _starts().reshape(1, NUM_STARTS, 3, 6)
+    out = gradient.refine(_problem(), starts, steps=REFINE_STEPS)
+    assert out.key_poses.shape == (1, NUM_STARTS, 3, 6)
+    assert out.cost.shape == out.initial_cost.shape == (1, NUM_STARTS)
+    for name in ("cost", "best_cost", "penalty_scale"):
+        assert out.history[name].shape == (1, NUM_STARTS, REFINE_STEPS)
+    # Geometric continuation from the default 1e-3 to the full penalty weight.
+    scale = np.asarray(out.history["penalty_scale"][0, 0])
+    np.testing.assert_allclose(scale[[0, -1]], [gradient.DEFAULT_PENALTY_SCHEDULE, 1.0], rtol=1e-5)
+    assert np.all(np.diff(scale) > 0)
+    assert np.all(np.asarray(out.cost) < np.asarray(out.initial_cost))
+
+
+def test_refine_clips_starts_outside_the_limits():
+    p = _problem()
+    starts = _starts()
+    starts[0] = p.upper + 0.5
+    out = gradient.refine(p, starts, steps=REFINE_STEPS)
+    x = np.asarray(out.key_poses)
+    assert np.all(x >= p.lower - 1e-7) and np.all(x <= p.upper + 1e-7)
+    clipped = gradient.refine(p, np.clip(starts, p.lower, p.upper), steps=REFINE_STEPS)
+    np.testing.assert_array_equal(out.initial_cost, clipped.initial_cost)
+    np.testing.assert_array_equal(out.key_poses, clipped.key_poses)
+
+
+def test_sigmoid_parameterization_and_callable_schedule():
+    p = _problem()
+    schedule = optax.linear_schedule(0.01, 1.0, REFINE_STEPS - 1)
+    out = gradient.refine(
+        p, _starts(1), steps=REFINE_STEPS, parameterization="sigmoid", penalty_schedule=schedule
+    )
+    x = np.asarray(out.key_poses)
+    assert np.all(x >= p.lower - 1e-7) and np.all(x <= p.upper + 1e-7)
+    scale = np.asarray(out.history["penalty_scale"][0])
+    np.testing.assert_allclose(scale[[0, -1]], [0.01, 1.0], rtol=1e-5)
+    assert np.all(np.asarray(out.cost) <= np.asarray(out.initial_cost))
+    assert np.all(np.asarray(out.cost) < np.asarray(out.initial_cost))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"parameterization": "tanh"}, "parameterization"),
+        ({"penalty_schedule": 0.0}, "penalty_schedule"),
+        ({"penalty_schedule": 2.0}, "penalty_schedule"),
+        ({"penalty_schedule": "x"}, "penalty_schedule"),
+    ],
+)
+def test_refine_rejects_bad_options(kwargs, match):
+    p = _problem()
+    with pytest.raises(ValueError, match=match):
+        gradient.refine(p, (p.lower + p.upper) / 2, steps=3, **kwargs)
+
+
+def test_refine_rejects_bad_shape():
+    with pytest.raises(ValueError, match="key_poses"):
+        gradient.refine(_problem(), np.zeros((3, 5)))
+
+
+# hybrid ------------------------------------------------------------------
+
+
+def test_hybrid_refines_the_elites_and_returns_the_best():
+    h = _hybrid()
+    p = _problem()
+    assert h.starts.shape == (NUM_STARTS, 3, 6)
+    np.testing.assert_array_equal(h.starts[0], h.eda.best_key_poses)
+    np.testing.assert_allclose(h.start_costs[0], h.eda.best_cost, rtol=COST_RTOL)
+    # The elites are the best of the final population, best first.
+    population = gradient.final_population(e.EDAQ.from_problem(p), h.eda.final_state)
+    pop_cost = np.sort(np.asarray(p.population_cost(population)))
+    np.testing.assert_allclose(h.start_costs[1:], pop_cost[: NUM_STARTS - 1], rtol=COST_RTOL)
+    # Refinement: each start gets better, and the hybrid returns the best.
+    refined = np.asarray(h.refined.cost)
+    assert np.all(refined < np.asarray(h.start_costs))
+    assert float(h.best_cost) == pytest.approx(refined.min())
+    assert float(h.best_cost) < float(h.eda.best_cost)
+    assert float(p.cost(h.best_key_poses)) == pytest.approx(float(h.best_cost), rel=COST_RTOL)
+    x = np.asarray(h.best_key_poses)
+    assert np.all(x >= p.lower - 1e-7) and np.all(x <= p.upper + 1e-7)
+    assert set(h.history) == {"eda", "refine"}
+    assert h.history["eda"]["best_cost"].shape == (NUM_GENERATIONS,)
+
+
+def test_hybrid_budget_account_is_consistent():
+    h = _hybrid()
+    b = h.budget
+    ratio = gradient.gradient_cost_ratio(_problem())  # cached: the one hybrid used
+    assert b.gradient_cost_ratio == ratio
+    assert b.eda_evaluations == NUM_GENERATIONS * 16
+    assert b.rank_evaluations == 16  # the final population, ranked once
+    assert b.gradient_steps == REFINE_STEPS * NUM_STARTS
+    assert b.gradient_equivalents == pytest.approx(REFINE_STEPS * NUM_STARTS * ratio)
+    assert b.total_equivalents == pytest.approx(
+        b.eda_evaluations + b.rank_evaluations + b.gradient_equivalents
+    )
+    assert b.num_runs == 1
+    again = gradient.count_budget(
+        NUM_GENERATIONS, 16, REFINE_STEPS, NUM_STARTS, ratio, rank_evaluations=16
+    )
+    assert again == b
+    assert set(b.as_dict()) >= {"total_equivalents", "gradient_cost_ratio"}
+
+
+def test_gradient_cost_ratio_is_measured_once():
+    p = _problem()
+    r1 = gradient.gradient_cost_ratio(p)
+    assert math.isfinite(r1) and 0.2 < r1 < 50.0
+    assert gradient.gradient_cost_ratio(p) == r1
+
+
+def test_count_budget_without_refinement_and_bad_input():
+    b = gradient.count_budget(100, 16, 0, 0, 2.0)
+    assert b.total_equivalents == 1600 and b.gradient_equivalents == 0
+    with pytest.raises(ValueError, match="ratio"):
+        gradient.count_budget(100, 16, 10, 1, -1.0)
+    with pytest.raises(ValueError, match="num_generations"):
+        gradient.count_budget(-1, 16, 10, 1, 2.0)
+
+
+def test_hybrid_rejects_bad_num_refine():
+    p = _problem()
+    with pytest.raises(ValueError, match="num_refine"):
+        gradient.hybrid(p, jax.random.key(0), num_generations=1, num_refine=17)
+
+
+# experiments/refine_check.py ---------------------------------------------
+
+
+def _load_refine_check():
+    path = pathlib.Path(__file__).resolve().parents[1] / "experiments" / "refine_check.py"
+    spec = importlib.util.spec_from_file_location("refine_check", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_refine_check_at_tiny_size():
+    rc = _load_refine_check()
+    out = rc.run_refine_check(
+        num_seeds=1, num_generations=NUM_GENERATIONS, refine_steps=REFINE_STEPS, problem=_problem()
+    )
+    assert out["num_seeds"] == 1 and len(out["eda_cost"]) == 1
+    assert out["num_lowered"] == int(out["refined_cost"][0] < out["eda_cost"][0])
+    assert out["num_lowered"] == 1
+    assert out["hybrid_cost"][0] <= out["refined_cost"][0]
+    assert out["budget_per_seed"]["eda_evaluations"] == NUM_GENERATIONS * 16
+
+
+def test_refine_choice_table_at_tiny_size():
+    rc = _load_refine_check()
+    rows = rc.run_choice_table(
+        refine_steps=REFINE_STEPS, problem=_problem(), schedules=(None, 1e-3), starts=_starts(2)
+    )
+    assert [(r["parameterization"], r["penalty_schedule"]) for r in rows] == [
+        ("clip", None),
+        ("clip", 1e-3),
+        ("sigmoid", None),
+        ("sigmoid", 1e-3),
+    ]
+    for r in rows:
+        assert r["num_lowered"] == NUM_STARTS and r["median_cost"] <= r["max_cost"]
