@@ -136,6 +136,9 @@ class RunConfig:
       checkpoint_every: generations per chunk (one checkpoint per chunk).
       compare: also run UMDA with the same budget and seed.
       servo_hz: sampling rate of trajectory.csv.
+      refine_steps: gradient steps (edaq_jax.refine) on the best gait so far and
+        the num_elites best of the final population after the run: the
+        EDA_Q -> gradient hybrid; 0 (the paper) refines nothing.
       model: the model file's path as given (informational; ``robot`` holds
         what it said).
       robot: ``{"model": {...}, "gait": {...}, "weights": {...}}``, field
@@ -155,6 +158,7 @@ class RunConfig:
     checkpoint_every: int = 10
     compare: bool = False
     servo_hz: float = 100.0
+    refine_steps: int = 0
     model: str | None = None
     robot: Mapping[str, Mapping[str, Any]] = dataclasses.field(
         default_factory=lambda: {name: {} for name in ROBOT_TABLES}
@@ -192,6 +196,7 @@ _INT_FIELDS = (
     "generations",
     "seed",
     "checkpoint_every",
+    "refine_steps",
 )
 _FLOAT_FIELDS = ("alpha", "gamma", "w_f", "w_g", "servo_hz")
 _BOOL_FIELDS = ("compare",)
@@ -230,6 +235,8 @@ def _validate(c: RunConfig) -> None:
         raise ConfigError("num_levels", c.num_levels, "an integer >= 2")
     if c.generations < 1:
         raise ConfigError("generations", c.generations, "an integer >= 1")
+    if c.refine_steps < 0:
+        raise ConfigError("refine_steps", c.refine_steps, "an integer >= 0 (0: no refinement)")
     if c.checkpoint_every < 1:
         raise ConfigError("checkpoint_every", c.checkpoint_every, "an integer >= 1")
     if not 0 <= c.seed <= MAX_SEED:
@@ -753,6 +760,7 @@ class RunOutcome:
     evaluations: int
     compile_time_s: float
     run_time_s: float
+    refine: dict[str, Any] | None = None
 
 
 @dataclasses.dataclass
@@ -901,8 +909,66 @@ def run_experiment(
             compile_time_s=runners[name].compile_time_s,
             run_time_s=runners[name].run_time_s,
         )
+    if config.refine_steps > 0:
+        main = config.strategy
+        outcomes[main] = _refined(
+            outcomes[main], setups[main], carries[main].state, problem, config
+        )
     return ExperimentResult(
         config, problem, outcomes, resumed_from, checkpoint_time_s, report_compile_time_s
+    )
+
+
+def _refined(
+    run: RunOutcome, setup: RunSetup, state: Any, problem: GaitProblem, config: RunConfig
+) -> RunOutcome:
+    """The hybrid: gradient refinement of the best gait and the final elites.
+
+    Starts: the best so far, plus the ``num_elites`` best of the final
+    population for strategies that keep its levels (EDA_Q, UMDA).  The
+    budget is counted in evaluation equivalents with the measured ratio of
+    one value-and-gradient to one cost evaluation.
+    """
+    from edaq_jax import gradient
+
+    strategy = setup.strategy
+    starts = [np.asarray(run.best_key_poses)[None]]
+    ranking = 0
+    if hasattr(strategy, "num_levels") and hasattr(state, "levels"):
+        population = gradient.final_population(strategy, state)
+        costs = np.asarray(problem.population_cost(population))
+        order = np.argsort(np.where(np.isfinite(costs), costs, np.inf), kind="stable")
+        starts.append(np.asarray(population)[order[: strategy.num_elites]])
+        ranking = len(costs)
+    starts = jnp.asarray(np.concatenate(starts), dtype=jnp.asarray(run.best_key_poses).dtype)
+    t0 = time.perf_counter()
+    refined = gradient.refine(problem, starts, steps=config.refine_steps)
+    jax.block_until_ready(refined.cost)
+    refine_time_s = time.perf_counter() - t0
+    costs = np.asarray(refined.cost)
+    i = int(np.argmin(np.where(np.isfinite(costs), costs, np.inf)))
+    ratio = gradient.gradient_cost_ratio(problem)
+    best = np.asarray(refined.key_poses[i])
+    info = {
+        "steps": config.refine_steps,
+        "num_starts": int(starts.shape[0]),
+        "eda_best_cost": run.best_cost,
+        "refined_best_cost": float(costs[i]),
+        "gradient_cost_ratio": ratio,
+        "ranking_evaluations": ranking,
+        "evaluation_equivalents": run.evaluations
+        + ranking
+        + config.refine_steps * int(starts.shape[0]) * ratio,
+        "run_time_s": refine_time_s,
+    }
+    if not costs[i] < run.best_cost:
+        return dataclasses.replace(run, refine=info)
+    return dataclasses.replace(
+        run,
+        best_key_poses=best,
+        best_cost=float(costs[i]),
+        report=_numpy_report(problem.evaluate(best)),
+        refine=info,
     )
 
 
@@ -1054,6 +1120,7 @@ def _run_json(run: RunOutcome) -> dict[str, Any]:
             "peak_torque_nm": float(np.max(np.abs(run.first_report.tau))),
         },
         "evaluations": run.evaluations,
+        "refine": run.refine,
         "compile_time_s": run.compile_time_s,
         "run_time_s": run.run_time_s,
     }

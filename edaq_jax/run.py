@@ -99,6 +99,13 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--resume", metavar="DIR", help="continue the interrupted run in DIR")
     r.add_argument("--servo-hz", type=float, help=f"trajectory.csv rate (default {d.servo_hz:g})")
     r.add_argument(
+        "--refine-steps",
+        type=int,
+        metavar="N",
+        help="after the run, N gradient steps on the best gait and the final elites "
+        "(the EDA_Q -> gradient hybrid; default 0, the paper)",
+    )
+    r.add_argument(
         "--quiet",
         action=argparse.BooleanOptionalAction,
         help="no progress bar and no summary table",

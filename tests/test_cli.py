@@ -414,3 +414,21 @@ def test_kill_and_resume_is_bit_identical(tmp_path: Path, cache_env: dict[str, s
     assert a["first_generation"] == b["first_generation"]
     assert len(a["history"]["best_cost"]) == 300 and _non_increasing(a["history"]["best_cost"])
     assert len(_steps(ckpt)[0]) == 2 and not _steps(ckpt)[1]
+
+
+def test_refine_steps_hybrid(tmp_path: Path) -> None:
+    """--refine-steps refines the EDA_Q result and counts the budget honestly."""
+    out = tmp_path / "hybrid"
+    argv = ["--generations", "4", "--refine-steps", "30", "--quiet", "--out", str(out)]
+    assert run.main(argv) == 0
+    result = json.loads((out / "result.json").read_text())
+    info = result["refine"]
+    assert info["steps"] == 30 and info["num_starts"] == 1 + 4  # best + Nb elites
+    assert info["refined_best_cost"] <= info["eda_best_cost"]
+    assert result["best_cost"] == pytest.approx(
+        min(info["refined_best_cost"], info["eda_best_cost"])
+    )
+    assert result["best_cost"] < result["history"]["best_cost"][-1]  # refinement helped
+    want = 16 * 4 + info["ranking_evaluations"] + 30 * 5 * info["gradient_cost_ratio"]
+    assert info["evaluation_equivalents"] == pytest.approx(want)
+    assert _non_increasing(result["history"]["best_cost"])
