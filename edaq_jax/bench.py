@@ -301,9 +301,17 @@ def run_bench(
     """
     import jax
 
+    previous_x64 = jax.config.jax_enable_x64
+    jax.config.update("jax_enable_x64", True)  # float64 on request; inputs pick the dtype
+    try:
+        return _run_bench(quick, repeats, populations, sweep_sizes)
+    finally:
+        jax.config.update("jax_enable_x64", previous_x64)
+
+
+def _run_bench(quick, repeats, populations, sweep_sizes) -> dict:
     import edaq_jax as e
 
-    jax.config.update("jax_enable_x64", True)  # float64 on request; inputs pick the dtype
     repeats = repeats or (3 if quick else 7)
     problem = e.GaitProblem.paper()
     pops = populations or (POPULATIONS_QUICK if quick else POPULATIONS_FULL)
