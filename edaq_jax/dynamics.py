@@ -377,6 +377,51 @@ class ChainDynamics(NamedTuple):
     cos: jnp.ndarray  # (..., 6)
 
 
+def _chain_points(lens, u, f6, ankle, plate, block):
+    """One coordinate (x or z) of the landmarks and the nine link centres.
+
+    Positions and accelerations are the same linear map of the bodies'
+    direction components: pass that component of each body's e (and of the
+    swing foot's f) with the stance foot's fixed points for positions, or
+    e'' and f'' with zeros for accelerations.
+
+    Args:
+      lens: (l2, l3, l4, l5, plate offset (lb - la) / 2).
+      u: six arrays, that component of each body's e (or e'').
+      f6: that component of the swing foot's f (or f'').
+      ankle, plate, block: the stance ankle, plate centre and block centre.
+
+    Returns:
+      (landmark name -> coordinate, list of the nine link-centre coordinates).
+    """
+    l2, l3, l4, l5, off = lens
+    knee_s = ankle + l3 * u[0]
+    hip = knee_s + l4 * u[1]
+    knee_w = hip - l4 * u[3]
+    ankle_w = knee_w - l3 * u[4]
+    sole_w = ankle_w - l2 * u[5]
+    centres = [
+        plate,
+        block,
+        ankle + l3 / 2 * u[0],
+        knee_s + l4 / 2 * u[1],
+        hip + l5 / 2 * u[2],
+        hip - l4 / 2 * u[3],
+        knee_w - l3 / 2 * u[4],
+        ankle_w - l2 / 2 * u[5],
+        sole_w + off * f6,
+    ]
+    marks = {
+        "hip": hip,
+        "torso_top": hip + l5 * u[2],
+        "stance_knee": knee_s,
+        "swing_knee": knee_w,
+        "swing_ankle": ankle_w,
+        "swing_sole": sole_w,
+    }
+    return marks, centres
+
+
 def chain_dynamics(model: BipedModel, theta, dtheta, ddtheta) -> ChainDynamics:
     """Inverse dynamics, ground reaction and ZMP of any number of samples.
 
@@ -403,75 +448,19 @@ def chain_dynamics(model: BipedModel, theta, dtheta, ddtheta) -> ChainDynamics:
     fax = -ddtheta * s - w2 * c
     faz = -ddtheta * c + w2 * s
 
-    def body(k):
-        return ex[..., k], ez[..., k], fx[..., k], fz[..., k], eax[..., k], eaz[..., k]
+    def comp(x):
+        return [x[..., k] for k in range(6)]
 
-    e1x, e1z, _, _, a1x, a1z = body(0)
-    e2x, e2z, _, _, a2x, a2z = body(1)
-    e3x, e3z, _, _, a3x, a3z = body(2)
-    e4x, e4z, _, _, a4x, a4z = body(3)
-    e5x, e5z, _, _, a5x, a5z = body(4)
-    e6x, e6z, f6x, f6z, a6x, a6z = body(5)
-    f6ax, f6az = fax[..., 5], faz[..., 5]
-    zero = jnp.zeros_like(e1x)
-
-    # Landmarks (positions) and their accelerations along the chain.
-    ks_x, ks_z = l3 * e1x, l2 + l3 * e1z
-    ks_ax, ks_az = l3 * a1x, l3 * a1z
-    h_x, h_z = ks_x + l4 * e2x, ks_z + l4 * e2z
-    h_ax, h_az = ks_ax + l4 * a2x, ks_az + l4 * a2z
-    kw_x, kw_z = h_x - l4 * e4x, h_z - l4 * e4z
-    kw_ax, kw_az = h_ax - l4 * a4x, h_az - l4 * a4z
-    aw_x, aw_z = kw_x - l3 * e5x, kw_z - l3 * e5z
-    aw_ax, aw_az = kw_ax - l3 * a5x, kw_az - l3 * a5z
-    cw_x, cw_z = aw_x - l2 * e6x, aw_z - l2 * e6z
-    cw_ax, cw_az = aw_ax - l2 * a6x, aw_az - l2 * a6z
-
-    # Link centres (x, z) and accelerations, links 0..8 (docs/model.md).
-    px = [
-        zero + off,
-        zero,
-        l3 / 2 * e1x,
-        ks_x + l4 / 2 * e2x,
-        h_x + l5 / 2 * e3x,
-        h_x - l4 / 2 * e4x,
-        kw_x - l3 / 2 * e5x,
-        aw_x - l2 / 2 * e6x,
-        cw_x + off * f6x,
-    ]
-    pz = [
-        zero,
-        zero + l2 / 2,
-        l2 + l3 / 2 * e1z,
-        ks_z + l4 / 2 * e2z,
-        h_z + l5 / 2 * e3z,
-        h_z - l4 / 2 * e4z,
-        kw_z - l3 / 2 * e5z,
-        aw_z - l2 / 2 * e6z,
-        cw_z + off * f6z,
-    ]
-    ax = [
-        zero,
-        zero,
-        l3 / 2 * a1x,
-        ks_ax + l4 / 2 * a2x,
-        h_ax + l5 / 2 * a3x,
-        h_ax - l4 / 2 * a4x,
-        kw_ax - l3 / 2 * a5x,
-        aw_ax - l2 / 2 * a6x,
-        cw_ax + off * f6ax,
-    ]
-    az = [
-        zero,
-        zero,
-        l3 / 2 * a1z,
-        ks_az + l4 / 2 * a2z,
-        h_az + l5 / 2 * a3z,
-        h_az - l4 / 2 * a4z,
-        kw_az - l3 / 2 * a5z,
-        aw_az - l2 / 2 * a6z,
-        cw_az + off * f6az,
-    ]
+    zero = jnp.zeros_like(theta[..., 0])
+    lens = (l2, l3, l4, l5, off)
+    # Positions: the stance ankle at (0, l2), plate and block centres fixed.
+    pos_x, px = _chain_points(lens, comp(ex), fx[..., 5], zero, zero + off, zero)
+    pos_z, pz = _chain_points(lens, comp(ez), fz[..., 5], zero + l2, zero, zero + l2 / 2)
+    # Accelerations: the same linear map applied to e'' and f'', no constants.
+    _, ax = _chain_points(lens, comp(eax), fax[..., 5], zero, zero, zero)
+    _, az = _chain_points(lens, comp(eaz), faz[..., 5], zero, zero, zero)
+    e6x, e6z = ex[..., 5], ez[..., 5]
+    f6x, f6z = fx[..., 5], fz[..., 5]
     m = (
         model.foot_mass_kg,
         model.ankle_mass_kg,
@@ -538,14 +527,10 @@ def chain_dynamics(model: BipedModel, theta, dtheta, ddtheta) -> ChainDynamics:
     def pt(x, z):
         return jnp.stack([x, z], -1)
 
+    cw_x, cw_z = pos_x["swing_sole"], pos_z["swing_sole"]
     kin = Kinematics(
         link_pos=link_pos,
-        hip=pt(h_x, h_z),
-        torso_top=pt(h_x + l5 * e3x, h_z + l5 * e3z),
-        stance_knee=pt(ks_x, ks_z),
-        swing_knee=pt(kw_x, kw_z),
-        swing_ankle=pt(aw_x, aw_z),
-        swing_sole=pt(cw_x, cw_z),
+        **{name: pt(pos_x[name], pos_z[name]) for name in pos_x},
         swing_heel=pt(cw_x - la * f6x, cw_z - la * f6z),
         swing_toe=pt(cw_x + lb * f6x, cw_z + lb * f6z),
     )
