@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -65,20 +66,10 @@ def summary_table(results: dict) -> str:
 
 def write_block(path: str, marker: str, text: str) -> None:
     """Replace the block between ``<!-- marker:start -->`` and ``<!-- marker:end -->``."""
+    from compare_strategies import write_block as write_marked  # experiments/, beside this file
+
     start, end = f"<!-- {marker}:start -->", f"<!-- {marker}:end -->"
-    doc = ""
-    if os.path.exists(path):
-        with open(path) as f:
-            doc = f.read()
-    block = f"{start}\n{text}{end}"
-    if start in doc and end in doc:
-        doc = doc[: doc.index(start)] + block + doc[doc.index(end) + len(end) :]
-    else:
-        doc = doc.rstrip("\n") + "\n\n" + block + "\n"
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        f.write(doc)
-    os.replace(tmp, path)
+    write_marked(Path(path), start, end, text, "Results on the paper experiment")
 
 
 def main(argv: list[str] | None = None) -> int:
