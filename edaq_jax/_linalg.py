@@ -5,45 +5,94 @@ matrix).  Writing the Cholesky factorisation out element by element keeps
 them as plain fused arithmetic under vmap (no LAPACK custom call per
 gait), which is faster for batches of tiny matrices and avoids a
 thread-pool stall we hit with batched LAPACK calls on the CPU backend.
+
+Two interfaces share one factorisation: ``cho_solve_spd`` on arrays
+(n, n), and ``cho_factor_rows`` / ``cho_solve_rows`` on nested lists of
+same-shaped arrays, where every matrix entry is an array over samples.
+The list form is what the cost's hot path uses: each entry stays its own
+elementwise expression, which XLA fuses into one loop.
 """
 
 from __future__ import annotations
 
 import jax.numpy as jnp
+from jax import lax
 
 
-def cho_solve_spd(a, b):
-    """Solve a x = b for symmetric positive-definite a (n, n); b (n,) or (n, k)."""
-    n = a.shape[-1]
-    vec = b.ndim == 1
-    rhs = b[:, None] if vec else b
+def fusible(x):
+    """Identity that lets XLA fuse an expensive result into all of its users.
+
+    XLA's CPU fusion refuses to fuse a divide or square root that has more
+    than one user (it would not duplicate an expensive op), so such a value
+    becomes its own loop, and everything it depends on is recomputed in
+    every other loop that needs it.  Routing the value through one cheap op
+    gives the expensive op a single user; a reduce-precision to the type's
+    own precision is an exact identity (NaN and infinities included) that
+    XLA keeps and fuses.  Measured effect: docs/performance.md.
+    """
+    info = jnp.finfo(x.dtype)
+    return lax.reduce_precision(x, exponent_bits=info.nexp, mantissa_bits=info.nmant)
+
+
+def cho_factor_rows(a):
+    """Lower Cholesky factor of a symmetric positive-definite matrix given entrywise.
+
+    Args:
+      a: n x n nested list; ``a[i][j]`` for j <= i is read (the lower
+        triangle), each an array of the same shape (or a scalar).
+
+    Returns:
+      ``(lower, inv_diag)``: ``lower[i][j]`` for j <= i, and 1 / lower[i][i].
+    """
+    n = len(a)
+    dtype = jnp.result_type(a[0][0])
+    eps = jnp.finfo(dtype).eps
+    tiny = jnp.finfo(dtype).tiny
     lower = [[None] * n for _ in range(n)]
-    eps = jnp.finfo(a.dtype).eps
-    tiny = jnp.finfo(a.dtype).tiny
+    inv_diag = [None] * n
     for j in range(n):
-        s = a[j, j] - sum((lower[j][k] ** 2 for k in range(j)), jnp.zeros((), a.dtype))
+        s = a[j][j]
+        for k in range(j):
+            s = s - lower[j][k] ** 2
         # A pivot at round-off level means a (numerically) singular matrix, e.g.
         # the contact Jacobian losing rank with straight parallel legs: floor it
         # at eps |a_jj| so the solve stays finite.  Pivots of any matrix with a
         # condition number below 1/eps are untouched.
-        d = jnp.sqrt(jnp.maximum(s, eps * jnp.abs(a[j, j]) + tiny))
+        d = fusible(jnp.sqrt(jnp.maximum(s, eps * jnp.abs(a[j][j]) + tiny)))
         lower[j][j] = d
-        inv_d = 1.0 / d
+        inv_diag[j] = fusible(1.0 / d)
         for i in range(j + 1, n):
-            t = a[i, j] - sum((lower[i][k] * lower[j][k] for k in range(j)), jnp.zeros((), a.dtype))
-            lower[i][j] = t * inv_d
-    # L y = b, then L^T x = y
+            t = a[i][j]
+            for k in range(j):
+                t = t - lower[i][k] * lower[j][k]
+            lower[i][j] = t * inv_diag[j]
+    return lower, inv_diag
+
+
+def cho_solve_rows(factor, b):
+    """Solve a x = b with ``factor = cho_factor_rows(a)``; b and x are lists of n arrays."""
+    lower, inv_diag = factor
+    n = len(b)
     y = [None] * n
     for i in range(n):
-        acc = rhs[i]
+        acc = b[i]
         for k in range(i):
             acc = acc - lower[i][k] * y[k]
-        y[i] = acc / lower[i][i]
+        y[i] = acc * inv_diag[i]
     x = [None] * n
     for i in reversed(range(n)):
         acc = y[i]
         for k in range(i + 1, n):
             acc = acc - lower[k][i] * x[k]
-        x[i] = acc / lower[i][i]
-    out = jnp.stack(x)
-    return out[:, 0] if vec else out
+        x[i] = acc * inv_diag[i]
+    return x
+
+
+def cho_solve_spd(a, b):
+    """Solve a x = b for symmetric positive-definite a (n, n); b (n,) or (n, k)."""
+    n = a.shape[-1]
+    factor = cho_factor_rows([[a[i, j] for j in range(n)] for i in range(n)])
+    if b.ndim == 1:
+        return jnp.stack(cho_solve_rows(factor, [b[i] for i in range(n)]))
+    cols = [cho_solve_rows(factor, [b[i, k] for i in range(n)]) for k in range(b.shape[1])]
+    return jnp.stack([jnp.stack(c) for c in cols], axis=1)

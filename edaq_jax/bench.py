@@ -52,20 +52,40 @@ def _gaits(problem, n: int, dtype, seed: int = 0):
 
 
 def bench_throughput(problem, populations, repeats: int) -> dict:
+    import jax
     import jax.numpy as jnp
 
     out: dict[str, dict[str, float]] = {}
     for dtype in (jnp.float32, jnp.float64):
         name = jnp.dtype(dtype).name
         out[name] = {}
-        for n in populations:
-            x = _gaits(problem, n, dtype)
-            problem.population_cost(x).block_until_ready()  # compile + warm-up
-            t = _median_time(
-                lambda x=x: problem.population_cost(x).block_until_ready(), repeats, 0.5
-            )
-            out[name][str(n)] = n / t
+        with _x64(dtype == jnp.float64):
+            for n in populations:
+                x = _gaits(problem, n, dtype)
+                jax.block_until_ready(problem.population_cost(x))  # compile + warm-up
+                t = _median_time(
+                    lambda x=x: jax.block_until_ready(problem.population_cost(x)), repeats, 0.5
+                )
+                out[name][str(n)] = n / t
     return out
+
+
+class _x64:
+    """Float64 enabled inside the block (float64 on request), restored after."""
+
+    def __init__(self, enable: bool) -> None:
+        self.enable = enable
+
+    def __enter__(self) -> None:
+        import jax
+
+        self.previous = jax.config.jax_enable_x64
+        jax.config.update("jax_enable_x64", self.enable or self.previous)
+
+    def __exit__(self, *exc: Any) -> None:
+        import jax
+
+        jax.config.update("jax_enable_x64", self.previous)
 
 
 def bench_floor(problem, repeats: int) -> dict:
@@ -96,7 +116,7 @@ def bench_floor(problem, repeats: int) -> dict:
 def bench_numpy(problem, jax_rate: float, num: int) -> dict:
     from edaq_jax.reference_numpy import reference_cost
 
-    x = np.asarray(_gaits(problem, num, "float32"), dtype=np.float64)
+    x = np.asarray(_gaits(problem, num, np.float32), dtype=np.float64)
     weights = _reference_weights(problem)
     reference_cost(x[0], problem.model, problem.gait, weights)
     t = time.perf_counter()
@@ -299,14 +319,9 @@ def run_bench(
 
     ``populations`` and ``sweep_sizes`` override the preset sizes (tests use tiny ones).
     """
-    import jax
-
-    previous_x64 = jax.config.jax_enable_x64
-    jax.config.update("jax_enable_x64", True)  # float64 on request; inputs pick the dtype
-    try:
-        return _run_bench(quick, repeats, populations, sweep_sizes)
-    finally:
-        jax.config.update("jax_enable_x64", previous_x64)
+    # Everything in the default float32 except the float64 throughput rows,
+    # which switch float64 on for themselves and restore the flag.
+    return _run_bench(quick, repeats, populations, sweep_sizes)
 
 
 def _run_bench(quick, repeats, populations, sweep_sizes) -> dict:

@@ -1,13 +1,17 @@
 """ZMP, support region, constraints and the cost of one gait (paper III, IV).
 
-``evaluate_gait`` is the single source of truth: key poses -> spline ->
-dynamics -> ZMP -> constraint violations -> the cost of eq. (10) with the
-normalisation and penalties of docs/model.md.  A population is one
-``jax.vmap`` of it, in problem.py.
+``gait_terms`` is the single source of the physics: key poses -> spline ->
+dynamics -> ZMP -> constraint violations per sample, written elementwise so
+that it takes one gait or, with a trailing batch axis, a whole population.
+``evaluate_gait`` turns it into the full report of one gait and the cost of
+eq. (10) with the normalisation and penalties of docs/model.md;
+``population_cost_and_aux`` turns it into the costs of a population in one
+fused pass (equal to ``jax.vmap`` of the per-gait cost, tested).
 """
 
 from __future__ import annotations
 
+import functools
 from typing import Any, NamedTuple
 
 import jax
@@ -16,7 +20,7 @@ import numpy as np
 
 from edaq_jax import dynamics as dyn
 from edaq_jax._pytree import pytree_dataclass
-from edaq_jax.gait import GaitSpec, joint_trajectory
+from edaq_jax.gait import GaitSpec, joint_rows
 from edaq_jax.model import JOINT_KIND, BipedModel, _check_finite, _from_dict, _is_concrete
 
 CONSTRAINTS = ("GC1", "GC2", "FC1", "FC2", "VC", "TC", "ZC")
@@ -107,91 +111,178 @@ def _safe(x):
     return dyn._safe_denominator(x)
 
 
-def evaluate_gait(model: BipedModel, gait: GaitSpec, weights: CostWeights, key_poses) -> GaitReport:
-    """Evaluate one gait.
+class GaitTerms(NamedTuple):
+    """Per-sample quantities of one gait or of a batch of gaits.
+
+    Arrays have the sample axis first, (Ns,) + batch; lists hold one array
+    per joint or body.
+    """
+
+    q: list
+    dq: list
+    ddq: list
+    theta: list
+    dtheta: list
+    ddtheta: list
+    chain: dyn.ChainRows
+    tau: list  # six joint torques (double support: minimum norm), N m
+    stance_f: tuple  # (Fx, Fz) on the stance foot, N
+    front_wrench: tuple  # (Fx, Fz, My) on the front foot; 0 in single support
+    x_stance: jnp.ndarray  # x_cop * Fz of the stance foot, N m
+    x_front: jnp.ndarray  # x_cop * Fz of the front foot, N m
+    cop_front: jnp.ndarray  # m; 0 in single support
+    impact: dyn.Impact | None
+    double_support: jnp.ndarray  # (Ns,) + (1,) * batch_ndim, bool
+    support_lo: jnp.ndarray
+    support_hi: jnp.ndarray
+    violations: dict  # name -> per-sample violation
+
+
+def strike_impact(model: BipedModel, gait: GaitSpec, key_poses) -> dyn.Impact:
+    """The heel-strike impact, from the spline evaluated at the strike sample alone.
+
+    (Not a slice of the per-sample arrays: a separate small computation.)
+    """
+    q, dq, _ = joint_rows(key_poses, gait, at=gait.strike_sample)
+    theta, dtheta = dyn.absolute_rows(q), dyn.absolute_rows(dq)
+    return dyn.impact_rows(model, [jnp.sin(x) for x in theta], [jnp.cos(x) for x in theta], dtheta)
+
+
+def gait_terms(
+    model: BipedModel,
+    gait: GaitSpec,
+    key_poses,
+    sample_shape: tuple[int, ...] | None = None,
+    with_impact: bool = True,
+) -> GaitTerms:
+    """Trajectory, dynamics, ZMP, support and constraint violations per sample.
 
     Args:
-      key_poses: (3, 6) joint angles in radians at the key poses.
-
-    Returns:
-      A ``GaitReport``; ``report.cost`` is Phi of docs/model.md (paper eq. 10).
+      key_poses: (3, 6) + batch joint angles in radians at the key poses; a
+        trailing batch shape evaluates many gaits elementwise at once.
+      sample_shape: how the Ns samples are laid out (row-major), default (Ns,).
+      with_impact: False leaves ``impact`` None (``strike_impact`` gives it).
     """
     dtype = key_poses.dtype
     ns, ks = gait.num_samples, gait.strike_sample
-    q, dq, ddq = joint_trajectory(key_poses, gait)
-    theta, dtheta, ddtheta = (dyn.joint_to_absolute(x) for x in (q, dq, ddq))
+    batch = key_poses.shape[2:]
+    sample_shape = (ns,) if sample_shape is None else tuple(sample_shape)
+    # Everything per sample is a list of arrays (Ns,) + batch, one per joint
+    # or body, so that XLA can fuse the whole computation into one loop
+    # (docs/performance.md says what breaks that and what it costs).
+    q, dq, ddq = joint_rows(key_poses, gait, sample_shape)
+    theta, dtheta, ddtheta = (dyn.absolute_rows(x) for x in (q, dq, ddq))
+    sin = [jnp.sin(t) for t in theta]
+    cos = [jnp.cos(t) for t in theta]
 
-    chain = dyn.chain_dynamics(model, theta, dtheta, ddtheta)
-    kin = chain.kinematics
+    chain = dyn.chain_rows(model, sin, cos, dtheta, ddtheta)
+
+    def per_sample(values):
+        return jnp.reshape(values, sample_shape + (1,) * len(batch))
+
+    ds = per_sample(np.arange(ns) >= ks)
     # Single support (samples before heel strike): open chain on the stance foot.
-    # Double support: least internal force, FC2 (docs/model.md).
-    tau_ds, front = dyn.double_support_from_chain(
-        model, chain.tau[ks:], chain.sin[ks:], chain.cos[ks:]
-    )
-    tau = jnp.concatenate([chain.tau[:ks], tau_ds])
-    front_wrench = jnp.concatenate([jnp.zeros((ks, 3), dtype), front])
-    force = chain.force  # (Ns, 2) total
-    front_f = front_wrench[:, :2]
-    stance_f = force - front_f
-    sole = kin.swing_sole
-    x_front = sole[:, 0] * front_f[:, 1] - (front_wrench[:, 2] + sole[:, 1] * front_f[:, 0])
+    # Double support: least internal force, FC2 (docs/model.md).  The solve
+    # runs at every sample and a mask picks it: slicing out the double-support
+    # samples and concatenating would cut XLA's loop in two.
+    tau_ds, front = dyn.double_support_rows(model, chain.tau, sin, cos)
+    zero = jnp.zeros((), dtype)
+    tau = [jnp.where(ds, b, a) for a, b in zip(chain.tau, tau_ds, strict=True)]
+    front = tuple(jnp.where(ds, f, zero) for f in front)
+    front_fx, front_fz, front_my = front
+    stance_fx, stance_fz = chain.fx - front_fx, chain.fz - front_fz
+    marks = chain.marks
+    sole_x, sole_z = marks["swing_sole"]
+    x_front = sole_x * front_fz - (front_my + sole_z * front_fx)
     x_stance = chain.zmp_numerator - x_front  # x_cop * Fz of the stance foot
-    foot_force = jnp.stack([stance_f, front_f], axis=1)
-    cop_front = jnp.where(
-        jnp.arange(ns) >= ks, x_front / _safe(front_f[:, 1]), jnp.zeros((), dtype)
-    )
-    foot_cop_x = jnp.stack([x_stance / _safe(stance_f[:, 1]), cop_front], axis=1)
 
-    impact = dyn.impact_map(model, theta[ks], dtheta[ks])
+    cop_front = jnp.where(ds, x_front / _safe(front_fz), jnp.zeros((), dtype))
+
+    impact = strike_impact(model, gait, key_poses) if with_impact else None
 
     # Support interval and desired ZMP (its middle line).
     la, lb = model.heel_length_m, model.toe_length_m
-    ds = jnp.arange(ns) >= ks
-    heel_x, toe_x = kin.swing_heel[:, 0], kin.swing_toe[:, 0]
+    heel_x, heel_z = marks["swing_heel"]
+    toe_x, toe_z = marks["swing_toe"]
     lo = jnp.where(ds, jnp.minimum(-la, heel_x), -la + jnp.zeros((), dtype))
     hi = jnp.where(ds, jnp.maximum(lb, toe_x), lb + jnp.zeros((), dtype))
-    mid, half = (lo + hi) / 2.0, (hi - lo) / 2.0
     x_zmp = chain.zmp_x
 
     # Constraint violations per sample.
     tol = gait.foothold_tolerance_m
-    low_z = jnp.minimum(kin.swing_heel[:, 1], kin.swing_toe[:, 1])
+    low_z = jnp.minimum(heel_z, toe_z)
     target_x = jnp.where(ds, gait.step_length_m, -gait.step_length_m)
     foothold = (
-        _hinge(jnp.abs(sole[:, 0] - target_x) - tol)
-        + _hinge(jnp.abs(kin.swing_heel[:, 1]) - tol)
-        + _hinge(jnp.abs(kin.swing_toe[:, 1]) - tol)
+        _hinge(jnp.abs(sole_x - target_x) - tol)
+        + _hinge(jnp.abs(heel_z) - tol)
+        + _hinge(jnp.abs(toe_z) - tol)
     )
     apex = _hinge(jnp.abs(low_z - gait.swing_height_m) - gait.swing_height_tolerance_m)
     above = _hinge(-low_z)
-    idx = jnp.arange(ns)
-    gc1 = jnp.where(
-        ds | (idx == 0), foothold, jnp.where(idx == gait.apex_sample, apex, above)
-    ) + _hinge(kin.hip[:, 1] - kin.torso_top[:, 1])
-    lower = jnp.stack([jnp.asarray(getattr(model, f"{k}_lower_rad"), dtype) for k in JOINT_KIND])
-    upper = jnp.stack([jnp.asarray(getattr(model, f"{k}_upper_rad"), dtype) for k in JOINT_KIND])
-    gc2 = jnp.sum(_hinge(lower - q) + _hinge(q - upper), axis=-1)
+    first = per_sample(np.arange(ns) == 0)
+    at_apex = per_sample(np.arange(ns) == gait.apex_sample)
+    gc1 = jnp.where(ds | first, foothold, jnp.where(at_apex, apex, above)) + _hinge(
+        marks["hip"][1] - marks["torso_top"][1]
+    )
+    gc2 = sum(
+        _hinge(getattr(model, f"{kind}_lower_rad") - qj)
+        + _hinge(qj - getattr(model, f"{kind}_upper_rad"))
+        for kind, qj in zip(JOINT_KIND, q, strict=True)
+    )
     mu = model.friction_coefficient
 
     def cone(fx, fz):
         return _hinge(-fz) + _hinge(jnp.abs(fx) - mu * fz)
 
-    fc1 = cone(stance_f[:, 0], stance_f[:, 1]) + jnp.where(
-        ds, cone(front_f[:, 0], front_f[:, 1]), 0.0
-    )
+    fc1 = cone(stance_fx, stance_fz) + jnp.where(ds, cone(front_fx, front_fz), 0.0)
     fc2 = jnp.where(
         ds,
-        _hinge(-la * stance_f[:, 1] - x_stance)
-        + _hinge(x_stance - lb * stance_f[:, 1])
-        + _hinge(heel_x * front_f[:, 1] - x_front)
-        + _hinge(x_front - toe_x * front_f[:, 1]),
+        _hinge(-la * stance_fz - x_stance)
+        + _hinge(x_stance - lb * stance_fz)
+        + _hinge(heel_x * front_fz - x_front)
+        + _hinge(x_front - toe_x * front_fz),
         0.0,
     )
-    vc = jnp.sum(_hinge(jnp.abs(dq) - model.joint_speed_limit_rad_s), axis=-1)
-    tc = jnp.sum(_hinge(jnp.abs(tau) - model.torque_limit_nm), axis=-1)
+    vc = sum(_hinge(jnp.abs(v) - model.joint_speed_limit_rad_s) for v in dq)
+    tc = sum(_hinge(jnp.abs(t) - model.torque_limit_nm) for t in tau)
     zc = _hinge(lo - x_zmp) + _hinge(x_zmp - hi)
     violations = dict(GC1=gc1, GC2=gc2, FC1=fc1, FC2=fc2, VC=vc, TC=tc, ZC=zc)
+    return GaitTerms(
+        q=q,
+        dq=dq,
+        ddq=ddq,
+        theta=theta,
+        dtheta=dtheta,
+        ddtheta=ddtheta,
+        chain=chain,
+        tau=tau,
+        stance_f=(stance_fx, stance_fz),
+        front_wrench=front,
+        x_stance=x_stance,
+        x_front=x_front,
+        cop_front=cop_front,
+        impact=impact,
+        double_support=ds,
+        support_lo=lo,
+        support_hi=hi,
+        violations=violations,
+    )
 
+
+class CostTerms(NamedTuple):
+    zmp_term: jnp.ndarray  # w_f-weighted normalised ZMP error, eq. (10) f_i
+    torque_term: jnp.ndarray  # w_g-weighted normalised torque, eq. (10) g_i
+    penalty_terms: dict  # name -> weighted penalty
+    impact_term: jnp.ndarray
+    cost: jnp.ndarray  # Phi of docs/model.md
+
+
+def _per_sample_cost(model: BipedModel, gait: GaitSpec, weights: CostWeights, t: GaitTerms):
+    """Per-sample summands of eq. (10) and the penalties; Phi is their mean + impact.
+
+    Returns (total, zmp, torque, penalties by name), each (Ns,) + batch.
+    """
+    tol = gait.foothold_tolerance_m
     weight_n = model.total_mass_kg * model.gravity_m_s2
     scales = dict(
         GC1=tol,
@@ -202,56 +293,198 @@ def evaluate_gait(model: BipedModel, gait: GaitSpec, weights: CostWeights, key_p
         TC=model.torque_limit_nm,
         ZC=model.foot_length_m / 2.0,
     )
-    penalty_terms = {
-        k: weights.penalty(k) * jnp.mean((v / scales[k]) ** 2) for k, v in violations.items()
-    }
-    ref = weight_n * model.leg_length_m  # tau_ref (N m) and E_ref (J)
-    zmp_term = weights.w_f * jnp.mean(jnp.abs(x_zmp - mid) / half)  # eq. (10), f_i
-    torque_term = weights.w_g * jnp.mean(jnp.sum(jnp.abs(tau), axis=-1)) / ref  # g_i
-    impact_term = weights.impact * impact.energy_loss_j / ref
-    cost = zmp_term + torque_term + impact_term + sum(penalty_terms.values())
+    penalties = {k: weights.penalty(k) * (v / scales[k]) ** 2 for k, v in t.violations.items()}
+    ref = weight_n * model.leg_length_m  # tau_ref (N m)
+    mid, half = (t.support_lo + t.support_hi) / 2.0, (t.support_hi - t.support_lo) / 2.0
+    zmp = weights.w_f * (jnp.abs(t.chain.zmp_x - mid) / half)  # eq. (10), f_i
+    torque = weights.w_g * (sum(jnp.abs(x) for x in t.tau) / ref)  # g_i
+    total = zmp + torque + sum(penalties.values())
+    return total, zmp, torque, penalties
 
-    max_violation = {k: jnp.max(v) for k, v in violations.items()}
+
+def _impact_term(model: BipedModel, weights: CostWeights, impact: dyn.Impact):
+    ref = model.total_mass_kg * model.gravity_m_s2 * model.leg_length_m  # E_ref (J)
+    return weights.impact * impact.energy_loss_j / ref
+
+
+def cost_terms(model: BipedModel, gait: GaitSpec, weights: CostWeights, t: GaitTerms) -> CostTerms:
+    """Eq. (10) plus penalties from the per-sample terms: means over the sample axis."""
+    total, zmp, torque, penalties = _per_sample_cost(model, gait, weights, t)
+    impact_term = _impact_term(model, weights, t.impact)
+    return CostTerms(
+        zmp_term=jnp.mean(zmp, axis=0),
+        torque_term=jnp.mean(torque, axis=0),
+        penalty_terms={k: jnp.mean(v, axis=0) for k, v in penalties.items()},
+        impact_term=impact_term,
+        cost=jnp.mean(total, axis=0) + impact_term,
+    )
+
+
+def evaluate_gait(model: BipedModel, gait: GaitSpec, weights: CostWeights, key_poses) -> GaitReport:
+    """Evaluate one gait.
+
+    Args:
+      key_poses: (3, 6) joint angles in radians at the key poses.
+
+    Returns:
+      A ``GaitReport``; ``report.cost`` is Phi of docs/model.md (paper eq. 10).
+    """
+    dtype = key_poses.dtype
+    t = gait_terms(model, gait, key_poses)
+    c = cost_terms(model, gait, weights, t)
+
+    def stack(rows):
+        return jnp.stack(rows, axis=-1)
+
+    kin = dyn.kinematics_from_rows(t.chain)
+    stance_fx, stance_fz = t.stance_f
+    front_fx, front_fz, _ = t.front_wrench
+    lo, hi = t.support_lo, t.support_hi
+    x_zmp = t.chain.zmp_x
+    max_violation = {k: jnp.max(v) for k, v in t.violations.items()}
     satisfied = {k: v <= 0.0 for k, v in max_violation.items()}
     feasible = jnp.all(jnp.stack(list(satisfied.values())))
     return GaitReport(
         times_s=gait.sample_times().astype(dtype),
-        q=q,
-        dq=dq,
-        ddq=ddq,
-        theta=theta,
-        dtheta=dtheta,
-        ddtheta=ddtheta,
+        q=stack(t.q),
+        dq=stack(t.dq),
+        ddq=stack(t.ddq),
+        theta=stack(t.theta),
+        dtheta=stack(t.dtheta),
+        ddtheta=stack(t.ddtheta),
         link_pos=kin.link_pos,
         hip=kin.hip,
         torso_top=kin.torso_top,
         swing_ankle=kin.swing_ankle,
-        swing_sole=sole,
+        swing_sole=kin.swing_sole,
         swing_heel=kin.swing_heel,
         swing_toe=kin.swing_toe,
-        tau=tau,
+        tau=stack(t.tau),
         zmp_x=x_zmp,
-        zmp_desired_x=mid,
+        zmp_desired_x=(lo + hi) / 2.0,
         support_lo=lo,
         support_hi=hi,
-        double_support=ds,
-        foot_force=foot_force,
-        foot_cop_x=foot_cop_x,
-        front_wrench=front_wrench,
-        impact_dtheta_plus=impact.dtheta_plus,
-        impact_impulse=impact.impulse,
-        impact_energy_loss_j=impact.energy_loss_j,
-        violations=violations,
+        double_support=t.double_support,
+        foot_force=jnp.stack(
+            [jnp.stack([stance_fx, stance_fz], -1), jnp.stack([front_fx, front_fz], -1)], axis=1
+        ),
+        foot_cop_x=jnp.stack([t.x_stance / _safe(stance_fz), t.cop_front], axis=1),
+        front_wrench=stack(list(t.front_wrench)),
+        impact_dtheta_plus=t.impact.dtheta_plus,
+        impact_impulse=t.impact.impulse,
+        impact_energy_loss_j=t.impact.energy_loss_j,
+        violations=t.violations,
         max_violation=max_violation,
         satisfied=satisfied,
         feasible=feasible,
-        zmp_term=zmp_term,
-        torque_term=torque_term,
-        penalty_terms=penalty_terms,
-        impact_term=impact_term,
-        cost=cost,
+        zmp_term=c.zmp_term,
+        torque_term=c.torque_term,
+        penalty_terms=c.penalty_terms,
+        impact_term=c.impact_term,
+        cost=c.cost,
         zmp_margin_m=jnp.minimum(x_zmp - lo, hi - x_zmp),
     )
+
+
+def population_cost_and_aux(model: BipedModel, gait: GaitSpec, weights: CostWeights, batch):
+    """Costs (N,) and EDA_Q's aux of a batch (N, 3, 6) of gaits, in one pass.
+
+    The same ``gait_terms`` and per-sample cost as ``evaluate_gait``, with
+    the population as the trailing axis of every per-sample array, so each
+    elementwise loop runs over the population.  Every per-gait output (the
+    cost's sum over samples, the largest violation, the key-pose torques and
+    ZMP errors as masked sums) comes out of one variadic reduction over the
+    samples: XLA then emits the whole per-sample computation as one loop
+    instead of recomputing it for each output.  Tests check it against
+    ``jax.vmap(evaluate_gait)``.
+    """
+    leaves, treedef = jax.tree_util.tree_flatten((model, gait, weights))
+    return _population_flat(treedef, tuple(leaves), batch)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _population_flat(treedef, leaves, batch):
+    # Flat leaves, so that derivatives never rebuild a model out of tangents.
+    model, gait, weights = jax.tree_util.tree_unflatten(treedef, leaves)
+    return _population_fused(model, gait, weights, batch)
+
+
+def _population_fused(model: BipedModel, gait: GaitSpec, weights: CostWeights, batch):
+    dtype = batch.dtype
+    ns = gait.num_samples
+    # Samples laid out as (Ns / 2, 2) when Ns is even: XLA unrolls a variadic
+    # reduction over an axis of 2 and vectorises its loop over the
+    # population, but emits scalar code for one over all Ns samples (about
+    # 2.5x slower, docs/performance.md).  The Ns / 2 partial results, stored,
+    # are then summed per output.
+    sample_shape = (ns // 2, 2) if ns % 2 == 0 else (ns,)
+    key_poses = jnp.transpose(batch, (1, 2, 0))
+    t = gait_terms(model, gait, key_poses, sample_shape, with_impact=False)
+    total, _, _, _ = _per_sample_cost(model, gait, weights, t)
+    worst = functools.reduce(jnp.maximum, t.violations.values())
+    mid = (t.support_lo + t.support_hi) / 2.0
+    zmp_error = jnp.abs(t.chain.zmp_x - mid)
+    shape = total.shape
+    zero = jnp.zeros((), dtype)
+    picked = []
+    for k in gait.key_pose_samples:
+        mask = jnp.reshape(np.arange(ns) == k, sample_shape + (1,))
+        picked += [jnp.where(mask, x, zero) for x in (*t.tau, zmp_error)]
+    operands = tuple(jnp.broadcast_to(x, shape) for x in (total, worst, *picked))
+    inits = (zero, jnp.asarray(-jnp.inf, dtype)) + (zero,) * len(picked)
+
+    def combine(a, b):
+        return (
+            a[0] + b[0],
+            jnp.maximum(a[1], b[1]),
+            *(x + y for x, y in zip(a[2:], b[2:], strict=True)),
+        )
+
+    sums = jax.lax.reduce(operands, inits, combine, (len(sample_shape) - 1,))
+    if len(sample_shape) == 2:
+        sums = [jnp.max(x, axis=0) if i == 1 else jnp.sum(x, axis=0) for i, x in enumerate(sums)]
+    # A NaN violation already makes the cost NaN; saying so keeps the largest
+    # violation an output when only the cost is used, so the reduction stays
+    # variadic (XLA hands a lone float sum to a library kernel that cannot
+    # fuse the per-sample loop; docs/performance.md).
+    # The impact term only when it is weighted (the paper's weight is 0): XLA
+    # splits the 6 x 6 impact solve into many small loops, each recomputing
+    # its inputs, which would cost about as much as everything else.
+    impact = jax.lax.cond(
+        weights.impact != 0.0,
+        lambda k: _impact_term(model, weights, strike_impact(model, gait, k)),
+        lambda k: jnp.zeros(k.shape[2:], dtype),
+        key_poses,
+    )
+    cost = sums[0] / ns + impact
+    cost = jnp.where(jnp.isnan(sums[1]), jnp.nan, cost)
+    nk = len(gait.key_pose_samples)
+    per_key = jnp.stack(sums[2:]).reshape(nk, 7, -1)  # (key pose, 6 torques + ZMP error, N)
+    aux = {
+        "key_pose_torque_nm": per_key[:, :6].transpose(2, 0, 1),
+        "key_pose_zmp_error_m": per_key[:, 6].T,
+        "feasible": sums[1] <= 0.0,
+    }
+    return cost, aux
+
+
+def _vmapped_cost_and_aux(model, gait, weights, batch):
+    def one(key_poses):
+        report = evaluate_gait(model, gait, weights, key_poses)
+        return report.cost, key_pose_aux(report, gait)
+
+    return jax.vmap(one)(batch)
+
+
+@_population_flat.defjvp
+def _population_flat_jvp(treedef, primals, tangents):
+    # The variadic reduction has no derivative rule; the derivative is that
+    # of the same cost written per gait and vmapped (equal values, tested).
+    def reference(leaves, batch):
+        return _vmapped_cost_and_aux(*jax.tree_util.tree_unflatten(treedef, leaves), batch)
+
+    _, tangent_out = jax.jvp(reference, primals, tangents)
+    return _population_flat(treedef, *primals), tangent_out
 
 
 def key_pose_aux(report: GaitReport, gait: GaitSpec) -> dict:

@@ -13,11 +13,10 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
-from edaq_jax._linalg import cho_solve_spd
+from edaq_jax._linalg import cho_factor_rows, cho_solve_rows, cho_solve_spd, fusible
 from edaq_jax.model import BipedModel
 
 NUM_LINKS = 9
@@ -361,11 +360,52 @@ def potential_energy(model: BipedModel, theta):
     return model.gravity_m_s2 * jnp.sum(m * kin.link_pos[:, 1])
 
 
-class ChainDynamics(NamedTuple):
-    """Open-chain inverse dynamics of samples, written out link by link.
+def absolute_rows(q):
+    """Joint rows q (list of 6 arrays) -> absolute body rows theta; also for rates.
 
-    Every field has the sample shape ``...`` of the inputs in front.
+    theta = q @ ABSOLUTE_FROM_JOINT.T, written as the recurrence
+    theta_b = theta_{b-1} + ABSOLUTE_FROM_JOINT[b, b] q_b (module check below).
     """
+    theta = [q[0] * float(ABSOLUTE_FROM_JOINT[0, 0])]
+    for b in range(1, len(q)):
+        step = q[b] if ABSOLUTE_FROM_JOINT[b, b] > 0 else -q[b]
+        theta.append(theta[-1] + step)
+    return theta
+
+
+# absolute_rows relies on each row of ABSOLUTE_FROM_JOINT extending the one
+# before it by a single +-1 entry.
+assert (
+    all(
+        np.array_equal(ABSOLUTE_FROM_JOINT[b, :b], ABSOLUTE_FROM_JOINT[b - 1, :b])
+        and abs(ABSOLUTE_FROM_JOINT[b, b]) == 1.0
+        and not ABSOLUTE_FROM_JOINT[b, b + 1 :].any()
+        for b in range(1, 6)
+    )
+    and ABSOLUTE_FROM_JOINT[0, 0] == 1.0
+)
+
+
+class ChainRows(NamedTuple):
+    """Open-chain inverse dynamics of samples, one array per scalar quantity.
+
+    Every array has the sample shape of the inputs (for example (Ns,)).
+    Points are (x, z) pairs of arrays.
+    """
+
+    marks: dict  # landmark name -> (x, z): hip, torso_top, knees, swing ankle/sole/heel/toe
+    link_x: list  # nine link-centre x, m
+    link_z: list  # nine link-centre z, m
+    generalized: list  # six Q_theta, N m
+    tau: list  # six single-support joint torques, N m
+    fx: jnp.ndarray  # total ground reaction, N
+    fz: jnp.ndarray
+    zmp_numerator: jnp.ndarray  # x_zmp * Fz, N m
+    zmp_x: jnp.ndarray  # m
+
+
+class ChainDynamics(NamedTuple):
+    """``ChainRows`` stacked into arrays with the sample shape ``...`` in front."""
 
     kinematics: Kinematics  # landmarks, link_pos (..., 9, 2)
     generalized: jnp.ndarray  # (..., 6) Q_theta, N m
@@ -389,21 +429,23 @@ def _chain_points(lens, u, f6, ankle, plate, block):
       lens: (l2, l3, l4, l5, plate offset (lb - la) / 2).
       u: six arrays, that component of each body's e (or e'').
       f6: that component of the swing foot's f (or f'').
-      ankle, plate, block: the stance ankle, plate centre and block centre.
+      ankle, plate, block: the stance ankle, plate centre and block centre
+        (None for accelerations: the stance foot does not move).
 
     Returns:
       (landmark name -> coordinate, list of the nine link-centre coordinates).
     """
     l2, l3, l4, l5, off = lens
-    knee_s = ankle + l3 * u[0]
+    knee_s = l3 * u[0] if ankle is None else ankle + l3 * u[0]
     hip = knee_s + l4 * u[1]
     knee_w = hip - l4 * u[3]
     ankle_w = knee_w - l3 * u[4]
     sole_w = ankle_w - l2 * u[5]
+    zero = jnp.zeros_like(u[0])
     centres = [
-        plate,
-        block,
-        ankle + l3 / 2 * u[0],
+        zero + plate if plate is not None else zero,
+        zero + block if block is not None else zero,
+        l3 / 2 * u[0] if ankle is None else ankle + l3 / 2 * u[0],
         knee_s + l4 / 2 * u[1],
         hip + l5 / 2 * u[2],
         hip - l4 / 2 * u[3],
@@ -422,45 +464,7 @@ def _chain_points(lens, u, f6, ankle, plate, block):
     return marks, centres
 
 
-def chain_dynamics(model: BipedModel, theta, dtheta, ddtheta) -> ChainDynamics:
-    """Inverse dynamics, ground reaction and ZMP of any number of samples.
-
-    Same physics as ``generalized_forces`` / ``ground_wrench`` (d'Alembert
-    over the nine links), but with the chain sums written out so that each
-    quantity is one elementwise expression over the samples: no small
-    matrix products, one sin and cos per body.  This is the hot path of the
-    cost; tests check it against the matrix form and MuJoCo.
-
-    Args:
-      theta, dtheta, ddtheta: (..., 6) absolute angles of bodies 1..6 and rates.
-    """
-    la, lb, l2, l3, l4, l5 = _lengths(model)
-    g = model.gravity_m_s2
-    off = (lb - la) / 2.0
-    s, c = jnp.sin(theta), jnp.cos(theta)
-    w2 = dtheta**2
-    # per body b = 1..6 (index b-1): e = (s, c), f = (c, -s),
-    # e'' = th'' f - th'^2 e, f'' = -th'' e - th'^2 f
-    ex, ez = s, c
-    fx, fz = c, -s
-    eax = ddtheta * c - w2 * s
-    eaz = -ddtheta * s - w2 * c
-    fax = -ddtheta * s - w2 * c
-    faz = -ddtheta * c + w2 * s
-
-    def comp(x):
-        return [x[..., k] for k in range(6)]
-
-    zero = jnp.zeros_like(theta[..., 0])
-    lens = (l2, l3, l4, l5, off)
-    # Positions: the stance ankle at (0, l2), plate and block centres fixed.
-    pos_x, px = _chain_points(lens, comp(ex), fx[..., 5], zero, zero + off, zero)
-    pos_z, pz = _chain_points(lens, comp(ez), fz[..., 5], zero + l2, zero, zero + l2 / 2)
-    # Accelerations: the same linear map applied to e'' and f'', no constants.
-    _, ax = _chain_points(lens, comp(eax), fax[..., 5], zero, zero, zero)
-    _, az = _chain_points(lens, comp(eaz), faz[..., 5], zero, zero, zero)
-    e6x, e6z = ex[..., 5], ez[..., 5]
-    f6x, f6z = fx[..., 5], fz[..., 5]
+def _chain_masses(model: BipedModel):
     m = (
         model.foot_mass_kg,
         model.ankle_mass_kg,
@@ -472,13 +476,50 @@ def chain_dynamics(model: BipedModel, theta, dtheta, ddtheta) -> ChainDynamics:
         model.ankle_mass_kg,
         model.foot_mass_kg,
     )
+    la, lb, l2, l3, l4, l5 = _lengths(model)
     lengths = (la + lb, l2, l3, l4, l5, l4, l3, l2, la + lb)
     inertia = [mi * li**2 / 12.0 for mi, li in zip(m, lengths, strict=True)]
+    return m, inertia
+
+
+def chain_rows(model: BipedModel, sin, cos, dtheta, ddtheta) -> ChainRows:
+    """Inverse dynamics, ground reaction and ZMP of any number of samples.
+
+    Same physics as ``generalized_forces`` / ``ground_wrench`` (d'Alembert
+    over the nine links), with the chain sums written out so that every
+    quantity is one elementwise expression over the samples: no small
+    matrix products, and the caller's one sin and cos per body.  This is the
+    hot path of the cost: XLA fuses it into a single loop.  Tests check it
+    against the matrix form and MuJoCo.
+
+    Args:
+      sin, cos: lists of six arrays, sin and cos of the absolute angles of
+        bodies 1..6; dtheta, ddtheta: lists of six arrays, their rates.
+    """
+    la, lb, l2, l3, l4, l5 = _lengths(model)
+    g = model.gravity_m_s2
+    off = (lb - la) / 2.0
+    s, c, dd = sin, cos, ddtheta
+    w2 = [w * w for w in dtheta]
+    # per body b = 1..6 (index b-1): e = (s, c), f = (c, -s),
+    # e'' = th'' f - th'^2 e, f'' = -th'' e - th'^2 f
+    eax = [dd[k] * c[k] - w2[k] * s[k] for k in range(6)]
+    eaz = [-dd[k] * s[k] - w2[k] * c[k] for k in range(6)]
+    fax5 = eaz[5]
+    faz5 = -dd[5] * c[5] + w2[5] * s[5]
+    lens = (l2, l3, l4, l5, off)
+    # Positions: the stance ankle at (0, l2), plate and block centres fixed.
+    pos_x, px = _chain_points(lens, s, c[5], None, off, None)
+    pos_z, pz = _chain_points(lens, c, -s[5], l2, None, l2 / 2)
+    # Accelerations: the same linear map applied to e'' and f'', no constants.
+    _, ax = _chain_points(lens, eax, fax5, None, None, None)
+    _, az = _chain_points(lens, eaz, faz5, None, None, None)
+    m, inertia = _chain_masses(model)
     gx = [mi * a for mi, a in zip(m, ax, strict=True)]  # m_i w_i, x
     gz = [mi * (a + g) for mi, a in zip(m, az, strict=True)]  # m_i w_i, z
 
     def dot_f(k, vx, vz):
-        return fx[..., k] * vx + fz[..., k] * vz
+        return c[k] * vx - s[k] * vz
 
     # Suffix sums of m_i w_i along the chain (the torso, link 4, is a branch).
     sw_x, sw_z = gx[8], gz[8]
@@ -486,100 +527,214 @@ def chain_dynamics(model: BipedModel, theta, dtheta, ddtheta) -> ChainDynamics:
     s6x, s6z = gx[6] + s7x, gz[6] + s7z
     s5x, s5z = gx[5] + s6x, gz[5] + s6z  # whole swing leg
     s3x, s3z = gx[3] + gx[4] + s5x, gz[3] + gz[4] + s5z
-    dd = ddtheta
-    q1 = dot_f(0, l3 / 2 * gx[2] + l3 * s3x, l3 / 2 * gz[2] + l3 * s3z) + inertia[2] * dd[..., 0]
-    q2 = (
-        dot_f(1, l4 / 2 * gx[3] + l4 * (gx[4] + s5x), l4 / 2 * gz[3] + l4 * (gz[4] + s5z))
-        + inertia[3] * dd[..., 1]
+    i_body = (inertia[2], inertia[3], inertia[4], inertia[5], inertia[6], inertia[7] + inertia[8])
+    q1 = dot_f(0, l3 / 2 * gx[2] + l3 * s3x, l3 / 2 * gz[2] + l3 * s3z)
+    q2 = dot_f(1, l4 / 2 * gx[3] + l4 * (gx[4] + s5x), l4 / 2 * gz[3] + l4 * (gz[4] + s5z))
+    q3 = dot_f(2, l5 / 2 * gx[4], l5 / 2 * gz[4])
+    q4 = -dot_f(3, l4 / 2 * gx[5] + l4 * s6x, l4 / 2 * gz[5] + l4 * s6z)
+    q5 = -dot_f(4, l3 / 2 * gx[6] + l3 * s7x, l3 / 2 * gz[6] + l3 * s7z)
+    q6 = -dot_f(5, l2 / 2 * gx[7] + l2 * sw_x, l2 / 2 * gz[7] + l2 * sw_z) - off * (
+        s[5] * sw_x + c[5] * sw_z
     )
-    q3 = dot_f(2, l5 / 2 * gx[4], l5 / 2 * gz[4]) + inertia[4] * dd[..., 2]
-    q4 = -dot_f(3, l4 / 2 * gx[5] + l4 * s6x, l4 / 2 * gz[5] + l4 * s6z) + inertia[5] * dd[..., 3]
-    q5 = -dot_f(4, l3 / 2 * gx[6] + l3 * s7x, l3 / 2 * gz[6] + l3 * s7z) + inertia[6] * dd[..., 4]
-    q6 = (
-        -dot_f(5, l2 / 2 * gx[7] + l2 * sw_x, l2 / 2 * gz[7] + l2 * sw_z)
-        - off * (e6x * sw_x + e6z * sw_z)
-        + (inertia[7] + inertia[8]) * dd[..., 5]
-    )
-    generalized = jnp.stack([q1, q2, q3, q4, q5, q6], axis=-1)
+    generalized = [
+        q + i_b * d for q, i_b, d in zip((q1, q2, q3, q4, q5, q6), i_body, dd, strict=True)
+    ]
     # tau = D^-T Q: tau_j = sign_j * sum_{b >= j} Q_b, sign = (+, -, +, -, +, -).
-    t6 = q6
-    t5 = q5 + t6
-    t4 = q4 + t5
-    t3 = q3 + t4
-    t2 = q2 + t3
-    t1 = q1 + t2
-    tau = jnp.stack([t1, -t2, t3, -t4, t5, -t6], axis=-1)
+    suffix = [None] * 6
+    acc = None
+    for b in reversed(range(6)):
+        acc = generalized[b] if acc is None else generalized[b] + acc
+        suffix[b] = acc
+    tau = [suffix[j] if j % 2 == 0 else -suffix[j] for j in range(6)]
 
     fx_tot = sum(gx[1:], gx[0])
     fz_tot = sum(gz[1:], gz[0])
-    ang = (
-        inertia[2] * dd[..., 0]
-        + inertia[3] * dd[..., 1]
-        + inertia[4] * dd[..., 2]
-        + inertia[5] * dd[..., 3]
-        + inertia[6] * dd[..., 4]
-        + (inertia[7] + inertia[8]) * dd[..., 5]
-    )
+    ang = sum((i_b * d for i_b, d in zip(i_body[1:], dd[1:], strict=True)), i_body[0] * dd[0])
     num = sum((gz[i] * px[i] - gx[i] * pz[i] for i in range(1, 9)), gz[0] * px[0] - gx[0] * pz[0])
     num = num - ang  # paper eq. (8), planar
-    link_pos = jnp.stack([jnp.stack(px, -1), jnp.stack(pz, -1)], -1)
-
-    def pt(x, z):
-        return jnp.stack([x, z], -1)
-
-    cw_x, cw_z = pos_x["swing_sole"], pos_z["swing_sole"]
-    kin = Kinematics(
-        link_pos=link_pos,
-        **{name: pt(pos_x[name], pos_z[name]) for name in pos_x},
-        swing_heel=pt(cw_x - la * f6x, cw_z - la * f6z),
-        swing_toe=pt(cw_x + lb * f6x, cw_z + lb * f6z),
-    )
-    return ChainDynamics(
-        kinematics=kin,
+    sole_x, sole_z = pos_x["swing_sole"], pos_z["swing_sole"]
+    marks = {name: (pos_x[name], pos_z[name]) for name in pos_x}
+    marks["swing_heel"] = (sole_x - la * c[5], sole_z + la * s[5])
+    marks["swing_toe"] = (sole_x + lb * c[5], sole_z - lb * s[5])
+    return ChainRows(
+        marks=marks,
+        link_x=px,
+        link_z=pz,
         generalized=generalized,
         tau=tau,
-        force=jnp.stack([fx_tot, fz_tot], -1),
+        fx=fx_tot,
+        fz=fz_tot,
         zmp_numerator=num,
-        zmp_x=num / _zmp_denominator(model, fz_tot),
+        zmp_x=fusible(num / _zmp_denominator(model, fz_tot)),
+    )
+
+
+def _rows(x):
+    return [x[..., k] for k in range(x.shape[-1])]
+
+
+def _stack(rows):
+    return jnp.stack(rows, axis=-1)
+
+
+def kinematics_from_rows(chain: ChainRows) -> Kinematics:
+    """The landmarks and link centres of ``chain_rows`` as (..., 2) / (..., 9, 2) arrays."""
+    link_pos = jnp.stack([_stack(chain.link_x), _stack(chain.link_z)], -1)
+    return Kinematics(link_pos=link_pos, **{k: _stack(v) for k, v in chain.marks.items()})
+
+
+def chain_dynamics(model: BipedModel, theta, dtheta, ddtheta) -> ChainDynamics:
+    """``chain_rows`` on arrays: theta, dtheta, ddtheta (..., 6) -> stacked results."""
+    s, c = jnp.sin(theta), jnp.cos(theta)
+    ch = chain_rows(model, _rows(s), _rows(c), _rows(dtheta), _rows(ddtheta))
+    return ChainDynamics(
+        kinematics=kinematics_from_rows(ch),
+        generalized=_stack(ch.generalized),
+        tau=_stack(ch.tau),
+        force=jnp.stack([ch.fx, ch.fz], -1),
+        zmp_numerator=ch.zmp_numerator,
+        zmp_x=ch.zmp_x,
         sin=s,
         cos=c,
     )
 
 
-def contact_torque_map(model: BipedModel, sin, cos):
-    """(..., 6, 3): A = D^-T J_c^T, joint torques per unit front-foot wrench.
+_SOLE_COEF_SIGN = (1.0, 1.0, 0.0, -1.0, -1.0, -1.0)  # times (l3, l4, -, l4, l3, l2)
+_TORQUE_SIGN = (1.0, -1.0, 1.0, -1.0, 1.0, -1.0)
 
-    J_c = d(C_w,x, C_w,z, theta_6)/d theta: the sole point moves with
-    coefficient (l3, l4, 0, -l4, -l3, -l2) along each body's forward
-    direction f = (cos, -sin); the foot angle is theta_6.
+
+def _sole_jacobian_rows(model: BipedModel, sin, cos):
+    """Rows of J_c = d(C_w,x, C_w,z, theta_6)/d theta as lists of six arrays.
+
+    The sole point moves with coefficient (l3, l4, 0, -l4, -l3, -l2) along
+    each body's forward direction f = (cos, -sin); the foot angle is theta_6.
+    Entries that are structurally zero or one are Python floats.
     """
     _, _, l2, l3, l4, _ = _lengths(model)
     coef = (l3, l4, 0.0, -l4, -l3, -l2)
-    jx = [coef[b] * cos[..., b] for b in range(6)]
-    jz = [-coef[b] * sin[..., b] for b in range(6)]
-    ja = [jnp.zeros_like(sin[..., 0])] * 5 + [jnp.ones_like(sin[..., 0])]
-    sign = (1.0, -1.0, 1.0, -1.0, 1.0, -1.0)
+    jx = [coef[b] * cos[b] if b != 2 else 0.0 for b in range(6)]
+    jz = [-coef[b] * sin[b] if b != 2 else 0.0 for b in range(6)]
+    ja = [0.0] * 5 + [1.0]
+    return jx, jz, ja
 
-    def torques(row):
+
+def _contact_torque_rows(model: BipedModel, sin, cos):
+    """Columns of A = D^-T J_c^T: joint torques per unit front-foot wrench.
+
+    Returns three lists (one per wrench component Fx, Fz, My) of six entries.
+    """
+    cols = []
+    for row in _sole_jacobian_rows(model, sin, cos):
         acc, out = None, [None] * 6
         for b in reversed(range(6)):
             acc = row[b] if acc is None else acc + row[b]
-            out[b] = sign[b] * acc
-        return jnp.stack(out, -1)
+            out[b] = _TORQUE_SIGN[b] * acc
+        cols.append(out)
+    return cols
 
-    return jnp.stack([torques(jx), torques(jz), torques(ja)], -1)
+
+def contact_torque_map(model: BipedModel, sin, cos):
+    """(..., 6, 3): A = D^-T J_c^T, joint torques per unit front-foot wrench."""
+    zero = jnp.zeros_like(sin[..., 0])
+    cols = _contact_torque_rows(model, _rows(sin), _rows(cos))
+    return jnp.stack([jnp.stack([zero + a for a in col], -1) for col in cols], -1)
+
+
+def double_support_rows(model: BipedModel, tau_open, sin, cos):
+    """Minimum-norm torques and front-foot wrench from open-chain torques (FC2).
+
+    tau = tau_open - A lambda with A = D^-T J_c^T and lambda minimising |tau|^2,
+    i.e. lambda = (A^T A)^-1 A^T tau_open.  All arguments and results are
+    lists of arrays (six torques, six sin and cos; three wrench components).
+    """
+    a = _contact_torque_rows(model, sin, cos)  # a[k][j]: column k, joint j
+
+    def dot(u, v):
+        return sum((x * y for x, y in zip(u[1:], v[1:], strict=True)), u[0] * v[0])
+
+    ata = [[dot(a[i], a[j]) for j in range(3)] for i in range(3)]
+    atb = [dot(a[i], tau_open) for i in range(3)]
+    lam = cho_solve_rows(cho_factor_rows(ata), atb)
+    tau = [tau_open[j] - (a[0][j] * lam[0] + a[1][j] * lam[1] + a[2][j] * lam[2]) for j in range(6)]
+    return tau, lam
 
 
 def double_support_from_chain(model: BipedModel, tau_open, sin, cos):
-    """Minimum-norm torques and front-foot wrench from open-chain torques (FC2).
+    """``double_support_rows`` on arrays: (..., 6) each -> tau (..., 6), wrench (..., 3)."""
+    tau, lam = double_support_rows(model, _rows(tau_open), _rows(sin), _rows(cos))
+    return _stack(tau), _stack(lam)
 
-    tau = tau_open - A lambda with A = D^-T J_c^T and lambda minimising |tau|^2.
-    Shapes: tau_open (..., 6), sin/cos (..., 6) -> tau (..., 6), wrench (..., 3).
+
+def mass_matrix_coefficients(model: BipedModel, dtype=jnp.float32):
+    """(R, S, I): M_bc = R_bc cos(theta_b - theta_c) + S_bc sin(theta_b - theta_c) + I_b [b = c].
+
+    With dp_i/dtheta_b = A_ib f_b - B_ib e_b (module docstring),
+    (dp_i/dtheta_b) . (dp_i/dtheta_c) = (A_ib A_ic + B_ib B_ic) cos(theta_b - theta_c)
+    + (A_ib B_ic - B_ib A_ic) sin(theta_b - theta_c); summing m_i times it over
+    the links gives R and S, each (6, 6) for bodies 1..6; I (6,) are the bodies'
+    pitch inertias.
     """
-    a = contact_torque_map(model, sin, cos)
-    ata = jnp.einsum("...jk,...jl->...kl", a, a)
-    atb = jnp.einsum("...jk,...j->...k", a, tau_open)
-    flat = ata.reshape((-1, 3, 3))
-    rhs = atb.reshape((-1, 3))
-    lam = jax.vmap(cho_solve_spd)(flat, rhs).reshape(atb.shape)
-    return tau_open - jnp.einsum("...jk,...k->...j", a, lam), lam
+    a, b = link_coefficients(model, dtype)
+    a, b = a[:, 1:], b[:, 1:]
+    m = link_masses(model, dtype)[:, None, None]
+    r = jnp.sum(m * (a[:, :, None] * a[:, None, :] + b[:, :, None] * b[:, None, :]), axis=0)
+    s = jnp.sum(m * (a[:, :, None] * b[:, None, :] - b[:, :, None] * a[:, None, :]), axis=0)
+    return r, s, body_inertias(model, dtype)[1:]
+
+
+def mass_matrix_rows(model: BipedModel, sin, cos):
+    """Lower triangle of the mass matrix, entrywise: M[b][c] for c <= b (lists of arrays).
+
+    The closed form M_bc = R_bc cos(theta_b - theta_c) + S_bc sin(theta_b - theta_c)
+    with the angle differences from the bodies' sin and cos: no new
+    transcendentals.
+    """
+    dtype = jnp.result_type(sin[0])
+    r, s, inertia = mass_matrix_coefficients(model, dtype)
+    mm = [[None] * 6 for _ in range(6)]
+    for i in range(6):
+        mm[i][i] = r[i, i] + inertia[i]
+        for j in range(i):
+            cos_ij = cos[i] * cos[j] + sin[i] * sin[j]
+            sin_ij = sin[i] * cos[j] - cos[i] * sin[j]
+            mm[i][j] = r[i, j] * cos_ij + s[i, j] * sin_ij
+            mm[j][i] = mm[i][j]
+    return mm
+
+
+def impact_rows(model: BipedModel, sin, cos, dtheta_minus) -> Impact:
+    """``impact_map`` from one sample's sin, cos and rates given as lists of six arrays.
+
+    Same closed form (F = -(J M^-1 J^T)^-1 J theta'-, theta'+ = theta'- +
+    M^-1 J^T F), with the mass matrix from ``mass_matrix_rows``.  The Impact
+    fields are stacked along the last axis.
+    """
+    mm = mass_matrix_rows(model, sin, cos)
+    jac = _sole_jacobian_rows(model, sin, cos)
+    factor = cho_factor_rows(mm)
+    minv_jt = [cho_solve_rows(factor, list(row)) for row in jac]  # minv_jt[k][b]
+
+    def dot(u, v):
+        terms = [x * y for x, y in zip(u, v, strict=True) if not _is_zero(x) and not _is_zero(y)]
+        return sum(terms[1:], terms[0])
+
+    jmj = [[dot(jac[i], minv_jt[j]) for j in range(3)] for i in range(3)]
+    j_dth = [dot(row, dtheta_minus) for row in jac]
+    impulse = [-x for x in cho_solve_rows(cho_factor_rows(jmj), j_dth)]
+    dtheta_plus = [
+        dtheta_minus[b] + sum(minv_jt[k][b] * impulse[k] for k in range(3)) for b in range(6)
+    ]
+
+    def energy(w):
+        total = 0.0
+        for i in range(6):
+            total = total + 0.5 * mm[i][i] * w[i] * w[i]
+            for j in range(i):
+                total = total + mm[i][j] * w[i] * w[j]
+        return total
+
+    return Impact(_stack(dtheta_plus), _stack(impulse), energy(dtheta_minus) - energy(dtheta_plus))
+
+
+def _is_zero(x):
+    return isinstance(x, float) and x == 0.0

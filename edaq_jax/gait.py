@@ -217,6 +217,85 @@ def spline_operator(num_samples: int, key_pose_samples: tuple[int, ...]) -> np.n
     return out.reshape(3, num_samples, n, n_key, n)
 
 
+@functools.lru_cache(maxsize=32)
+def spline_pairs(
+    num_samples: int, key_pose_samples: tuple[int, ...]
+) -> tuple[np.ndarray, np.ndarray]:
+    """The spline operator's nonzero columns: each joint's own and its partner's.
+
+    A joint's trajectory depends only on its own key-pose values and, through
+    the leg-swap wrap q(T) = S q(0), on those of the joint S maps it to.  So
+    ``spline_operator(...)[d, s, j, k, l]`` is zero unless l is j or
+    ``LEG_SWAP[j]``, and a trajectory row is six multiply-adds per sample.
+
+    Returns:
+      (own, partner), each (3, Ns, 6, 3): derivative order, sample, joint,
+      key pose.
+    """
+    op = spline_operator(num_samples, key_pose_samples)
+    joints = np.arange(NUM_JOINTS)
+    swap = np.asarray(LEG_SWAP)
+    own = op[:, :, joints, :, joints].transpose(1, 2, 0, 3)
+    partner = op[:, :, joints, :, swap].transpose(1, 2, 0, 3)
+    rest = op.copy()
+    rest[:, :, joints, :, joints] = 0.0
+    rest[:, :, joints, :, swap] = 0.0
+    if np.abs(rest).max() > 1e-12 * max(np.abs(op).max(), 1.0):
+        raise AssertionError("spline operator couples joints other than leg-swap partners")
+    own.setflags(write=False)
+    partner.setflags(write=False)
+    return own, partner
+
+
+def joint_rows(
+    key_poses: Any,
+    gait: GaitSpec,
+    sample_shape: tuple[int, ...] | None = None,
+    at: int | None = None,
+) -> tuple[list, list, list]:
+    """Joint angles, velocities and accelerations at the samples, one array per joint.
+
+    Args:
+      key_poses: (3, 6) joint angles in radians at the key poses, or
+        (3, 6) + batch for many gaits at once.
+      gait: timing.
+      sample_shape: how the Ns samples are laid out (row-major), default (Ns,).
+      at: one sample index instead: the arrays then have shape batch.
+
+    Returns:
+      q, dq, ddq: each a list of 6 arrays sample_shape + batch, in rad, rad/s,
+      rad/s^2.
+    """
+    own, partner = spline_pairs(gait.num_samples, gait.key_pose_samples)
+    if at is not None:
+        own, partner, sample_shape = own[:, at : at + 1], partner[:, at : at + 1], ()
+    dtype = key_poses.dtype
+    sample_shape = (gait.num_samples,) if sample_shape is None else tuple(sample_shape)
+    # Coefficients vary along the samples; a trailing batch shape of
+    # key_poses broadcasts behind them.
+    shape = sample_shape + (1,) * (key_poses.ndim - 2)
+
+    def coef(c):
+        return jnp.asarray(np.reshape(c, shape), dtype)
+
+    inv_t = 1.0 / gait.period_s
+    scale = (1.0, inv_t, inv_t**2)
+    out = []
+    for d in range(3):
+        rows = []
+        for j in range(NUM_JOINTS):
+            acc = None
+            for k in range(own.shape[-1]):
+                term = (
+                    coef(own[d, :, j, k]) * key_poses[k, j]
+                    + coef(partner[d, :, j, k]) * key_poses[k, LEG_SWAP[j]]
+                )
+                acc = term if acc is None else acc + term
+            rows.append(acc if d == 0 else acc * scale[d])
+        out.append(rows)
+    return out[0], out[1], out[2]
+
+
 def joint_trajectory(key_poses: Any, gait: GaitSpec) -> tuple[Any, Any, Any]:
     """Joint angles, velocities and accelerations at the samples.
 
@@ -227,10 +306,7 @@ def joint_trajectory(key_poses: Any, gait: GaitSpec) -> tuple[Any, Any, Any]:
     Returns:
       q, dq, ddq: each (Ns, 6), in rad, rad/s, rad/s^2.
     """
-    op = jnp.asarray(spline_operator(gait.num_samples, gait.key_pose_samples), key_poses.dtype)
-    qs = jnp.einsum("dsjkl,kl->dsj", op, key_poses)
-    inv_t = 1.0 / gait.period_s
-    return qs[0], qs[1] * inv_t, qs[2] * inv_t**2
+    return tuple(jnp.stack(rows, axis=-1) for rows in joint_rows(key_poses, gait))
 
 
 def spline_eval(key_poses: np.ndarray, gait: GaitSpec, times_s: np.ndarray) -> np.ndarray:
@@ -268,8 +344,10 @@ __all__ = [
     "GaitSpec",
     "LEG_SWAP",
     "NUM_KEY_POSES",
+    "joint_rows",
     "joint_trajectory",
     "leg_swap_matrix",
     "spline_eval",
     "spline_operator",
+    "spline_pairs",
 ]

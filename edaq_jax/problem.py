@@ -1,7 +1,9 @@
 """The gait optimisation problem: model + timing + weights + search bounds.
 
-The cost is written for one gait (cost.evaluate_gait); the population cost
-is its ``jax.vmap``, here and nowhere else.
+The cost is written once (cost.gait_terms): for one gait it gives the report
+(cost.evaluate_gait); for a population, the same per-sample terms with the
+population as a trailing axis give every cost in one fused pass
+(cost.population_cost_and_aux), equal to ``jax.vmap`` of the per-gait cost.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from edaq_jax import cost as cost_module
 from edaq_jax._pytree import pytree_dataclass, static_field
 from edaq_jax.cost import CostWeights, GaitReport, evaluate_gait, key_pose_aux
 from edaq_jax.gait import NUM_KEY_POSES, GaitSpec
@@ -152,5 +155,12 @@ def gait_cost_and_aux(problem: GaitProblem, key_poses):
 _evaluate = jax.jit(gait_report)
 _cost = jax.jit(lambda p, x: gait_report(p, x).cost)
 _cost_and_aux = jax.jit(gait_cost_and_aux)
-_population_cost_and_aux = jax.jit(jax.vmap(gait_cost_and_aux, in_axes=(None, 0)))
-_population_cost = jax.jit(lambda p, x: _population_cost_and_aux(p, x)[0])
+
+
+def population_cost_and_aux(problem: GaitProblem, batch):
+    """Unjitted, unchecked population cost: the batch (N, 3, 6) as a trailing axis."""
+    return cost_module.population_cost_and_aux(problem.model, problem.gait, problem.weights, batch)
+
+
+_population_cost_and_aux = jax.jit(population_cost_and_aux)
+_population_cost = jax.jit(lambda p, x: population_cost_and_aux(p, x)[0])

@@ -259,8 +259,10 @@ def test_refine_lowers_the_cost(x64):
     # Strictly lower from the two poor starts; never worse from the polished
     # one (Adam's first steps move every coordinate by about the learning
     # rate, too far for a gait already at a penalty wall: best-so-far keeps it).
-    assert np.all(out.cost[:2] < cost0[:2]), (out.cost, cost0)
-    assert out.cost[2] <= cost0[2]
+    # (Against refine's own initial cost: the population cost sums the same
+    # terms in another order, equal to it only to round-off, checked above.)
+    assert np.all(out.cost[:2] < out.initial_cost[:2]), (out.cost, out.initial_cost)
+    assert out.cost[2] <= out.initial_cost[2]
     # The best so far never increases and ends at the returned cost.
     assert np.all(np.diff(out.history["best_cost"], axis=-1) <= 0.0)
     np.testing.assert_array_equal(out.history["best_cost"][:, -1], out.cost)

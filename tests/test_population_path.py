@@ -1,0 +1,215 @@
+"""The population cost (population axis trailing, one fused pass) equals the per-gait cost.
+
+``GaitProblem.population_cost_and_aux`` runs ``cost.population_cost_and_aux``:
+the same per-sample terms as ``evaluate_gait`` but with every per-gait output
+taken from one variadic reduction, compiled with reassociation allowed
+(edaq_jax/_compile.py).  Here it must agree with ``jax.vmap`` of the
+single-gait cost (the source of truth, itself checked against NumPy and
+MuJoCo), and the row-form building blocks with their matrix forms.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import edaq_jax.reference_numpy as ref
+from edaq_jax import dynamics as dyn
+from edaq_jax._linalg import fusible
+from edaq_jax.cost import CostWeights
+from edaq_jax.gait import GaitSpec, joint_rows, spline_operator, spline_pairs
+from edaq_jax.model import BipedModel
+from edaq_jax.problem import GaitProblem, gait_cost_and_aux, population_cost_and_aux
+
+# float64 on both sides; the sums over samples run in another order (and,
+# with reassociation allowed, in another grouping), so they agree to
+# round-off of ~20-term sums of O(1e6) penalties.
+F64_RTOL = 1e-12
+# The key-pose torques and ZMP errors are picked, not summed: exact up to the
+# reassociated arithmetic inside the fused loop.
+AUX_ATOL = 1e-9
+
+PROBLEMS = {
+    "paper": GaitProblem.paper(),
+    "variant": GaitProblem.paper().replace(
+        model=BipedModel.from_dict({"heel_length_m": 0.03, "toe_length_m": 0.08}),
+        gait=GaitSpec.from_dict(
+            {"period_s": 0.8, "num_samples": 24, "key_pose_samples": [0, 14, 19]}
+        ),
+        weights=CostWeights.from_dict({"impact": 0.7, "gc2": 3.0}),
+    ),
+}
+
+
+def _gaits(problem, n, seed, spread=1.0):
+    rng = np.random.default_rng(seed)
+    mid = 0.5 * (problem.lower + problem.upper)
+    x = rng.uniform(problem.lower, problem.upper, size=(n, 3, 6))
+    return mid + spread * (x - mid)
+
+
+_population = jax.jit(population_cost_and_aux)
+_reference = jax.jit(jax.vmap(gait_cost_and_aux, in_axes=(None, 0)))
+
+
+@pytest.mark.parametrize("name", sorted(PROBLEMS))
+def test_population_path_equals_vmap_of_single_gait(x64, name):
+    problem = PROBLEMS[name]
+    # Random gaits over the whole box (huge penalties, some free-falling with
+    # the ZMP floor active) and gaits near the middle (small penalties).
+    x = jnp.asarray(np.concatenate([_gaits(problem, 48, 1), _gaits(problem, 16, 2, 0.1)]))
+    cost, aux = problem.population_cost_and_aux(x)
+    want_cost, want_aux = _reference(problem, x)
+    np.testing.assert_allclose(cost, want_cost, rtol=F64_RTOL)
+    np.testing.assert_allclose(
+        aux["key_pose_torque_nm"], want_aux["key_pose_torque_nm"], rtol=0, atol=AUX_ATOL
+    )
+    np.testing.assert_allclose(
+        aux["key_pose_zmp_error_m"], want_aux["key_pose_zmp_error_m"], rtol=0, atol=AUX_ATOL
+    )
+    np.testing.assert_array_equal(aux["feasible"], want_aux["feasible"])
+    np.testing.assert_allclose(problem.population_cost(x), cost, rtol=F64_RTOL)
+
+
+def test_population_path_agrees_with_numpy_reference(x64):
+    """One step further: the same gaits through the independent NumPy cost."""
+    problem = PROBLEMS["variant"]
+    x = _gaits(problem, 4, 3, 0.15)
+    w = {
+        "w_f": float(problem.weights.w_f),
+        "w_g": float(problem.weights.w_g),
+        "penalty": {c: float(problem.weights.penalty(c)) for c in ref.CONSTRAINTS},
+        "impact": float(problem.weights.impact),
+    }
+    got = np.asarray(problem.population_cost(jnp.asarray(x)))
+    want = [ref.reference_cost(g, problem.model, problem.gait, w) for g in x]
+    np.testing.assert_allclose(got, want, rtol=1e-9)
+
+
+def test_population_path_feasible_flag_on_a_feasible_gait(x64):
+    """The largest violation is <= 0 exactly when every constraint holds."""
+    problem = PROBLEMS["paper"]
+    x = jnp.asarray(_gaits(problem, 32, 4, 0.3))
+    _, aux = problem.population_cost_and_aux(x)
+    reports = [problem.evaluate(g) for g in x]
+    np.testing.assert_array_equal(aux["feasible"], [bool(r.feasible) for r in reports])
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_a_nan_gait_stays_in_its_lane(x64, dtype):
+    """A NaN gait gets a NaN cost and is infeasible; the other gaits do not change."""
+    problem = PROBLEMS["paper"]
+    x = np.asarray(_gaits(problem, 16, 5), dtype=dtype)
+    bad = x.copy()
+    bad[3, 1, 2] = np.nan
+    # The checked method refuses non-finite input; the jitted path, as used
+    # inside optimize, must cope with it.
+    cost, aux = _population(problem, jnp.asarray(x))
+    cost_bad, aux_bad = _population(problem, jnp.asarray(bad))
+    assert np.isnan(cost_bad[3]) and not bool(aux_bad["feasible"][3])
+    keep = np.arange(16) != 3
+    np.testing.assert_array_equal(np.asarray(cost_bad)[keep], np.asarray(cost)[keep])
+    np.testing.assert_array_equal(
+        np.asarray(aux_bad["key_pose_torque_nm"])[keep], np.asarray(aux["key_pose_torque_nm"])[keep]
+    )
+
+
+def test_float32_population_path_close_to_float64(x64):
+    problem = PROBLEMS["paper"]
+    x = _gaits(problem, 256, 6, 0.5)
+    c32 = np.asarray(problem.population_cost(jnp.asarray(x, jnp.float32)), np.float64)
+    c64 = np.asarray(problem.population_cost(jnp.asarray(x, jnp.float64)))
+    # float32 through ~20 links of trigonometry and a ZMP quotient: 1e-4
+    # relative, the foundation's float32 tolerance.
+    np.testing.assert_allclose(c32, c64, rtol=1e-4)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_fusible_is_an_exact_identity(x64, dtype):
+    info = np.finfo(dtype)
+    values = np.array(
+        [
+            0.0,
+            -0.0,
+            1.0,
+            -3.5,
+            info.tiny,
+            info.tiny / 4,
+            info.max,
+            -info.max,
+            np.inf,
+            -np.inf,
+            np.nan,
+        ],
+        dtype=dtype,
+    )
+    rng = np.random.default_rng(0)
+    values = np.concatenate([values, rng.standard_normal(1000).astype(dtype) * 1e3])
+    out = np.asarray(jax.jit(fusible)(jnp.asarray(values)))
+    assert out.dtype == values.dtype
+    np.testing.assert_array_equal(out.view(f"u{out.itemsize}"), values.view(f"u{values.itemsize}"))
+
+
+@pytest.mark.parametrize("ns,kps", [(20, (0, 15, 17)), (24, (0, 14, 19)), (7, (0, 3, 5))])
+def test_spline_pairs_reproduce_the_operator(ns, kps):
+    op = spline_operator(ns, kps)
+    own, partner = spline_pairs(ns, kps)
+    rebuilt = np.zeros_like(op)
+    swap = [5, 4, 3, 2, 1, 0]
+    for j in range(6):
+        rebuilt[:, :, j, :, j] += own[:, :, j]
+        rebuilt[:, :, j, :, swap[j]] += partner[:, :, j]
+    np.testing.assert_allclose(rebuilt, op, rtol=0, atol=1e-14)
+
+
+def test_batched_joint_rows_equal_single(x64):
+    gait = GaitSpec.paper()
+    x = _gaits(PROBLEMS["paper"], 5, 7)
+    batched = joint_rows(jnp.asarray(np.transpose(x, (1, 2, 0))), gait)
+    for i in range(5):
+        single = joint_rows(jnp.asarray(x[i]), gait)
+        for d in range(3):
+            for j in range(6):
+                np.testing.assert_allclose(batched[d][j][:, i], single[d][j], rtol=0, atol=1e-13)
+
+
+@pytest.mark.parametrize(
+    "model",
+    [BipedModel.paper(), BipedModel(heel_length_m=0.03, toe_length_m=0.08, torso_mass_kg=1.5)],
+    ids=["paper", "asymmetric"],
+)
+def test_row_mass_matrix_and_impact_match_matrix_form(x64, model):
+    rng = np.random.default_rng(8)
+    for _ in range(6):
+        th = jnp.asarray(rng.uniform(-0.8, 0.8, 6))
+        dth = jnp.asarray(rng.uniform(-3, 3, 6))
+        s, c = [jnp.sin(t) for t in th], [jnp.cos(t) for t in th]
+        rows = dyn.mass_matrix_rows(model, s, c)
+        mm = np.array([[float(rows[i][j]) for j in range(6)] for i in range(6)])
+        np.testing.assert_allclose(mm, dyn.mass_matrix(model, th), rtol=0, atol=1e-13)
+        got = dyn.impact_rows(model, s, c, list(dth))
+        want = dyn.impact_map(model, th, dth)
+        np.testing.assert_allclose(got.dtheta_plus, want.dtheta_plus, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(got.impulse, want.impulse, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(got.energy_loss_j, want.energy_loss_j, rtol=0, atol=1e-12)
+
+
+def test_population_cost_is_differentiable(x64):
+    """Its derivative (taken from the vmapped single-gait cost) is the per-gait gradient,
+    and derivatives with respect to model fields work (no model is built from tangents)."""
+    problem = PROBLEMS["variant"]
+    x = jnp.asarray(_gaits(problem, 3, 9, 0.2))
+
+    def total(b, mass):
+        model = dataclasses.replace(problem.model, torso_mass_kg=mass)
+        return jnp.sum(problem.replace(model=model).population_cost(b))
+
+    mass = float(problem.model.torso_mass_kg)
+    grad_x, grad_mass = jax.grad(total, argnums=(0, 1))(x, mass)
+    for i in range(3):
+        np.testing.assert_allclose(grad_x[i], jax.grad(problem.cost)(x[i]), rtol=1e-10, atol=1e-12)
+    assert np.isfinite(grad_mass) and grad_mass != 0.0
