@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import sys
@@ -30,6 +31,10 @@ import numpy as np
 
 POPULATIONS_FULL = (16, 256, 4096, 65536)
 POPULATIONS_QUICK = (16, 256, 4096)
+# Lanes vmapped together in the sweep measurement (optimize_sweep's
+# batch_size): about 2x faster than one lane at a time on this CPU and
+# no faster beyond (docs/performance.md).
+SWEEP_BATCH = 100
 
 
 def _median_time(fn: Callable[[], Any], repeats: int, min_time_s: float = 0.0) -> float:
@@ -193,7 +198,15 @@ def _vmapped_runs(strategy, problem, num_runs: int, num_generations: int):
         carry, hist = jax.lax.scan(body, carry, None, length=num_generations)
         return carry.state.best_cost, hist
 
-    fn = jax.jit(jax.vmap(one))
+    # Like optimize_sweep with batch_size=SWEEP_BATCH: blocks of lanes vmapped
+    # together, the blocks in a lax.map loop.
+    batch = math.gcd(num_runs, SWEEP_BATCH)
+
+    def blocks(keys):
+        best, hist = jax.lax.map(jax.vmap(one), keys.reshape(num_runs // batch, batch))
+        return best.reshape(num_runs), hist.reshape(num_runs, num_generations)
+
+    fn = jax.jit(blocks)
     keys = jax.vmap(jax.random.key)(jax.numpy.arange(num_runs))
     return fn, keys
 

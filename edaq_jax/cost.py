@@ -409,15 +409,16 @@ def _population_flat(treedef, leaves, batch):
     return _population_fused(model, gait, weights, batch)
 
 
-def _population_fused(model: BipedModel, gait: GaitSpec, weights: CostWeights, batch):
+def _population_fused(
+    model: BipedModel, gait: GaitSpec, weights: CostWeights, batch, pair_samples: bool = False
+):
     dtype = batch.dtype
     ns = gait.num_samples
-    # Samples laid out as (Ns / 2, 2) when Ns is even: XLA unrolls a variadic
-    # reduction over an axis of 2 and vectorises its loop over the
-    # population, but emits scalar code for one over all Ns samples (about
-    # 2.5x slower, docs/performance.md).  The Ns / 2 partial results, stored,
-    # are then summed per output.
-    sample_shape = (ns // 2, 2) if ns % 2 == 0 else (ns,)
+    # pair_samples lays the samples out (Ns / 2, 2) and reduces the pairs
+    # first, then sums the Ns / 2 stored partial results per output; it was
+    # tried and is slower than one reduction over all samples
+    # (experiments/cost_layouts.py measures both).
+    sample_shape = (ns // 2, 2) if pair_samples and ns % 2 == 0 else (ns,)
     key_poses = jnp.transpose(batch, (1, 2, 0))
     t = gait_terms(model, gait, key_poses, sample_shape, with_impact=False)
     total, _, _, _ = _per_sample_cost(model, gait, weights, t)

@@ -42,6 +42,10 @@ PROBLEMS = {
         ),
         weights=CostWeights.from_dict({"impact": 0.7, "gc2": 3.0}),
     ),
+    # An odd sample count: the reduction runs over all samples, not pairs.
+    "odd": GaitProblem.paper().replace(
+        gait=GaitSpec.from_dict({"num_samples": 21, "key_pose_samples": [0, 15, 18]})
+    ),
 }
 
 
@@ -199,17 +203,43 @@ def test_row_mass_matrix_and_impact_match_matrix_form(x64, model):
 
 
 def test_population_cost_is_differentiable(x64):
-    """Its derivative (taken from the vmapped single-gait cost) is the per-gait gradient,
-    and derivatives with respect to model fields work (no model is built from tangents)."""
-    problem = PROBLEMS["variant"]
-    x = jnp.asarray(_gaits(problem, 3, 9, 0.2))
+    """Its derivative (taken from the vmapped single-gait cost) is the per-gait one, and
+    derivatives with respect to model fields work (no model is built from tangents).
 
-    def total(b, mass):
-        model = dataclasses.replace(problem.model, torso_mass_kg=mass)
-        return jnp.sum(problem.replace(model=model).population_cost(b))
-
+    Forward mode: reverse mode of the same rule is checked, more slowly, by
+    test_gradients.py (refine differentiates the per-gait cost)."""
+    problem = PROBLEMS["paper"]
+    x = jnp.asarray(_gaits(problem, 2, 9, 0.2))
+    dx = jnp.asarray(np.random.default_rng(10).standard_normal(x.shape))
     mass = float(problem.model.torso_mass_kg)
-    grad_x, grad_mass = jax.grad(total, argnums=(0, 1))(x, mass)
-    for i in range(3):
-        np.testing.assert_allclose(grad_x[i], jax.grad(problem.cost)(x[i]), rtol=1e-10, atol=1e-12)
-    assert np.isfinite(grad_mass) and grad_mass != 0.0
+
+    def costs(b, m):
+        model = dataclasses.replace(problem.model, torso_mass_kg=m)
+        return problem.replace(model=model).population_cost(b)
+
+    _, tangent = jax.jvp(costs, (x, mass), (dx, 0.0))
+    for i in range(2):
+        _, want = jax.jvp(problem.cost, (x[i],), (dx[i],))
+        np.testing.assert_allclose(tangent[i], want, rtol=1e-10)
+    _, dmass = jax.jvp(costs, (x, mass), (jnp.zeros_like(x), 1.0))
+    assert np.all(np.isfinite(dmass)) and np.all(dmass != 0.0)
+
+
+def test_cost_layouts_script_agrees_and_reports(x64):
+    """experiments/cost_layouts.py: its three layouts give the same costs; a table comes out."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "experiments"))
+    import cost_layouts
+
+    problem = PROBLEMS["paper"]
+    x = jnp.asarray(_gaits(problem, 8, 10))
+    outs = [f(x) for f in cost_layouts._variants(problem).values()]
+    for cost_, aux in outs[1:]:
+        np.testing.assert_allclose(cost_, outs[0][0], rtol=F64_RTOL)
+        np.testing.assert_array_equal(aux["feasible"], outs[0][1]["feasible"])
+    rows = cost_layouts.measure(population=8, repeats=1)
+    table = cost_layouts.markdown(rows, 8)
+    assert len(rows) == 3 and all(r["gaits_per_s"] > 0 and r["fusions"] > 0 for r in rows)
+    assert table.count("\n|") == 5
