@@ -469,12 +469,14 @@ def _population_fused(
     return cost, aux
 
 
-def _vmapped_cost_and_aux(model, gait, weights, batch):
-    def one(key_poses):
-        report = evaluate_gait(model, gait, weights, key_poses)
-        return report.cost, key_pose_aux(report, gait)
+def gait_cost_and_aux(model: BipedModel, gait: GaitSpec, weights: CostWeights, key_poses):
+    """(cost, aux) of one gait from its report; aux as ``population_cost_and_aux``'s."""
+    report = evaluate_gait(model, gait, weights, key_poses)
+    return report.cost, key_pose_aux(report, gait)
 
-    return jax.vmap(one)(batch)
+
+def _vmapped_cost_and_aux(model, gait, weights, batch):
+    return jax.vmap(gait_cost_and_aux, in_axes=(None, None, None, 0))(model, gait, weights, batch)
 
 
 @_population_flat.defjvp

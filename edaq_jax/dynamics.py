@@ -599,7 +599,6 @@ def chain_dynamics(model: BipedModel, theta, dtheta, ddtheta) -> ChainDynamics:
     )
 
 
-_SOLE_COEF_SIGN = (1.0, 1.0, 0.0, -1.0, -1.0, -1.0)  # times (l3, l4, -, l4, l3, l2)
 _TORQUE_SIGN = (1.0, -1.0, 1.0, -1.0, 1.0, -1.0)
 
 
@@ -631,13 +630,6 @@ def _contact_torque_rows(model: BipedModel, sin, cos):
             out[b] = _TORQUE_SIGN[b] * acc
         cols.append(out)
     return cols
-
-
-def contact_torque_map(model: BipedModel, sin, cos):
-    """(..., 6, 3): A = D^-T J_c^T, joint torques per unit front-foot wrench."""
-    zero = jnp.zeros_like(sin[..., 0])
-    cols = _contact_torque_rows(model, _rows(sin), _rows(cos))
-    return jnp.stack([jnp.stack([zero + a for a in col], -1) for col in cols], -1)
 
 
 def double_support_rows(model: BipedModel, tau_open, sin, cos):

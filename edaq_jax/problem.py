@@ -18,7 +18,7 @@ import numpy as np
 
 from edaq_jax import cost as cost_module
 from edaq_jax._pytree import pytree_dataclass, static_field
-from edaq_jax.cost import CostWeights, GaitReport, evaluate_gait, key_pose_aux
+from edaq_jax.cost import CostWeights, GaitReport, evaluate_gait
 from edaq_jax.gait import NUM_KEY_POSES, GaitSpec
 from edaq_jax.model import NUM_JOINTS, BipedModel, _is_concrete
 
@@ -148,8 +148,7 @@ def gait_report(problem: GaitProblem, key_poses) -> GaitReport:
 
 
 def gait_cost_and_aux(problem: GaitProblem, key_poses):
-    report = gait_report(problem, key_poses)
-    return report.cost, key_pose_aux(report, problem.gait)
+    return cost_module.gait_cost_and_aux(problem.model, problem.gait, problem.weights, key_poses)
 
 
 _evaluate = jax.jit(gait_report)
