@@ -181,34 +181,28 @@ class _FreeProblem:
 
 
 def _vmapped_runs(strategy, problem, num_runs: int, num_generations: int):
-    """A jitted function running ``num_runs`` paper-size runs in one call."""
+    """A function running ``num_runs`` paper-size runs in one jitted call.
+
+    The very program ``optimize_sweep(batch_size=SWEEP_BATCH)`` compiles
+    (``sweeps._local_lanes``): blocks of lanes vmapped together in a lax.map
+    loop, each lane keeping its whole history of metrics.
+    """
+    import functools
+
     import jax
+    import jax.numpy as jnp
 
-    from edaq_jax.optimization import init_run, step
+    from edaq_jax import sweeps
 
-    params = strategy.default_params()
-
-    def one(key):
-        carry = init_run(strategy, problem, key, params)
-
-        def body(c, _):
-            c, m = step(strategy, problem, c, params)
-            return c, m["best_cost"]
-
-        carry, hist = jax.lax.scan(body, carry, None, length=num_generations)
-        return carry.state.best_cost, hist
-
-    # Like optimize_sweep with batch_size=SWEEP_BATCH: blocks of lanes vmapped
-    # together, the blocks in a lax.map loop.
     batch = math.gcd(num_runs, SWEEP_BATCH)
-
-    def blocks(keys):
-        best, hist = jax.lax.map(jax.vmap(one), keys.reshape(num_runs // batch, batch))
-        return best.reshape(num_runs), hist.reshape(num_runs, num_generations)
-
-    fn = jax.jit(blocks)
-    keys = jax.vmap(jax.random.key)(jax.numpy.arange(num_runs))
-    return fn, keys
+    body = functools.partial(sweeps._local_lanes, strategy, problem, num_generations, batch)
+    params = jax.tree.map(
+        lambda x: jnp.broadcast_to(x, (num_runs, *jnp.shape(x))), strategy.default_params()
+    )
+    seeds = jnp.arange(num_runs, dtype=jnp.uint32)
+    fn = jax.jit(body)
+    # Every output (best gait, whole history) is waited for, so none is dead code.
+    return lambda: jax.block_until_ready(fn(seeds, params))
 
 
 def bench_sweep(problem, sizes, repeats: int) -> dict:
@@ -217,12 +211,12 @@ def bench_sweep(problem, sizes, repeats: int) -> dict:
     strategy = e.EDAQ.from_problem(problem)
     out: dict[str, Any] = {}
     for n in sizes:
-        fn, keys = _vmapped_runs(strategy, problem, n, 100)
-        fn(keys)[0].block_until_ready()
-        t = _median_time(lambda fn=fn, keys=keys: fn(keys)[0].block_until_ready(), repeats)
-        free, fkeys = _vmapped_runs(strategy, _FreeProblem(problem), n, 100)
-        free(fkeys)[0].block_until_ready()
-        tf = _median_time(lambda f=free, k=fkeys: f(k)[0].block_until_ready(), repeats)
+        runs = _vmapped_runs(strategy, problem, n, 100)
+        runs()  # compile
+        t = _median_time(runs, repeats)
+        free = _vmapped_runs(strategy, _FreeProblem(problem), n, 100)
+        free()
+        tf = _median_time(free, repeats)
         out[str(n)] = {
             "seconds": t,
             "runs_per_s": n / t,

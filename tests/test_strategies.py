@@ -508,3 +508,59 @@ def test_umda_moves_towards_elite_histogram():
     expected = 0.9 / ND + 0.1 * hist / NB
     expected = 0.999 * expected + 0.001 / ND
     np.testing.assert_allclose(new.marginals, expected, atol=_REFERENCE_TOLERANCE)
+
+
+# --------------------------------------------------------------------------- sampling
+
+
+def test_inverse_cdf_levels_draws_the_distribution():
+    from scipy import stats
+
+    from edaq_jax.strategies.base import inverse_cdf_levels
+
+    # Unnormalised weights with zero-probability levels at the ends and inside.
+    weights = np.array([0.0, 3.0, 0.0, 1.0, 0.5, 2.0, 0.0], dtype=np.float32)
+    n = 200_000
+    u = jax.random.uniform(jax.random.key(11), (n,))
+    levels = np.asarray(jax.jit(inverse_cdf_levels)(jnp.asarray(weights), u))
+    counts = np.bincount(levels, minlength=weights.size)
+    assert counts.size == weights.size  # never out of range
+    np.testing.assert_array_equal(counts[weights == 0], 0)
+    expected = n * weights[weights > 0] / weights.sum()
+    # Chi-square goodness of fit on the positive levels; p < 1e-6 would flag a
+    # biased sampler (a correct one fails this once in a million seeds).
+    assert stats.chisquare(counts[weights > 0], expected).pvalue > 1e-6
+    # The ends of [0, 1): u = 0 gives the first positive level, the largest
+    # float32 below 1 the last positive one.
+    ends = jnp.asarray([0.0, np.nextafter(np.float32(1), np.float32(0))], dtype=jnp.float32)
+    np.testing.assert_array_equal(inverse_cdf_levels(jnp.asarray(weights), ends), [1, 5])
+
+
+def test_inverse_cdf_levels_broadcasts_rows_against_uniforms():
+    from edaq_jax.strategies.base import inverse_cdf_levels
+
+    # Row b is a point mass on level b: each uniform must pick its own row.
+    rows = jnp.eye(4, dtype=jnp.float32)[None].repeat(3, axis=0)  # (3, 4, 4)
+    u = jax.random.uniform(jax.random.key(0), (3, 4))
+    np.testing.assert_array_equal(inverse_cdf_levels(rows, u), np.tile(np.arange(4), (3, 1)))
+    # One shared distribution (Nq, Nd) against (N, Nq) uniforms.
+    first = jnp.eye(4, dtype=jnp.float32)[::-1]
+    out = inverse_cdf_levels(first, jax.random.uniform(jax.random.key(1), (5, 4)))
+    np.testing.assert_array_equal(out, np.tile(np.arange(4)[::-1], (5, 1)))
+
+
+def test_mean_entropy_matches_scipy_with_zero_entries():
+    from scipy import stats
+
+    from edaq_jax.strategies.base import mean_entropy
+
+    rng = np.random.default_rng(4)
+    p = rng.dirichlet(np.ones(20), size=(2, 6)).astype(np.float32)
+    p[0, 0] = 0.0
+    p[0, 0, 3] = 1.0  # a point mass: entropy 0, 0 log 0 taken as 0
+    p[1, 2, :5] = 0.0
+    p[1, 2] /= p[1, 2].sum()
+    expected = np.mean(stats.entropy(p.astype(np.float64), axis=-1))
+    # float32 logs and sums of 20 terms: a few ulp of log(20) ~ 3.
+    np.testing.assert_allclose(float(mean_entropy(jnp.asarray(p))), expected, rtol=1e-6)
+    assert float(mean_entropy(jnp.full((3, 20), 0.05))) == pytest.approx(np.log(20), rel=1e-6)

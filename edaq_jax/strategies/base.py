@@ -258,26 +258,69 @@ def generation_metrics(
     }
 
 
-def normalize_distribution(p: jax.Array, epsilon: Any = 0.0) -> jax.Array:
+def normalize_distribution(p: jax.Array, epsilon: Any = 0.0, *, sanitize: bool = True) -> jax.Array:
     """Make every slice along the last axis a distribution with a floor.
 
     Negative and non-finite entries become 0; a slice summing to 0 becomes
     uniform; then ``(1 - epsilon) p + epsilon / Nd`` mixes in the exploration
     floor (``epsilon`` clipped to [0, 1]), so no level has probability 0 when
     ``epsilon > 0``.
+
+    Args:
+      sanitize: False skips the first step, for callers whose entries are
+        already finite and non-negative (EDA_Q's transfer table, whose update
+        sanitises the few entries it writes): on a large table that pass
+        costs as much as the rest of the update.
     """
     num_levels = p.shape[-1]
-    p = jnp.where(jnp.isfinite(p) & (p > 0), p, 0.0)
+    if sanitize:
+        p = jnp.where(jnp.isfinite(p) & (p > 0), p, 0.0)
     total = jnp.sum(p, axis=-1, keepdims=True)
-    p = jnp.where(total > 0, p / jnp.where(total > 0, total, 1.0), 1.0 / num_levels)
     eps = jnp.clip(jnp.asarray(epsilon).astype(p.dtype), 0.0, 1.0)
-    return (1.0 - eps) * p + eps / num_levels
+    # One divide per distribution, not per entry: a per-row scale.
+    scale = (1.0 - eps) / jnp.where(total > 0, total, 1.0)
+    return jnp.where(total > 0, p * scale, (1.0 - eps) / num_levels) + eps / num_levels
+
+
+def inverse_cdf_levels(probs: jax.Array, u: jax.Array) -> jax.Array:
+    """Categorical draws by inverting the cumulative distribution.
+
+    Level k is drawn when ``c[k-1] <= u * c[-1] < c[k]``, ``c`` the running
+    sum of ``probs`` along its last axis, so each draw costs one uniform (the
+    Gumbel-max trick of ``jax.random.categorical`` costs Nd of them and two
+    logarithms each). A level of probability 0 is never drawn (up to
+    ``u * c[-1]`` rounding up to ``c[-1]``, which needs u within 2**-24 of 1
+    and the last levels at probability 0). ``probs`` need not be normalised.
+
+    Args:
+      probs: (..., Nd) non-negative weights, broadcastable against
+        ``u.shape + (Nd,)``.
+      u: uniforms in [0, 1).
+
+    Returns:
+      int32 levels in [0, Nd), of the broadcast shape of ``u`` and
+      ``probs[..., 0]``.
+    """
+    nd = probs.shape[-1]
+    # Running sums as a product with the upper-triangular ones: one matmul,
+    # which CPU XLA runs much faster than cumsum's reduce-window; HIGHEST
+    # keeps full float32 on accelerators that would round to TF32/bf16.
+    upper = jnp.triu(jnp.ones((nd, nd), dtype=probs.dtype))
+    cdf = jnp.matmul(probs, upper, precision=jax.lax.Precision.HIGHEST)
+    x = u.astype(cdf.dtype) * cdf[..., -1]
+    return jnp.sum(cdf[..., :-1] <= x[..., None], axis=-1, dtype=jnp.int32)
 
 
 def mean_entropy(p: jax.Array) -> jax.Array:
-    """Mean entropy in nats of the distributions along the last axis."""
-    plogp = jnp.where(p > 0, p * jnp.log(jnp.where(p > 0, p, 1.0)), 0.0)
-    return jnp.mean(-jnp.sum(plogp, axis=-1))
+    """Mean entropy in nats of the distributions along the last axis.
+
+    ``p log p`` is taken as 0 at p = 0 through ``log(max(p, tiny))`` (0 times
+    a finite number): a select around the logarithm made XLA's CPU loop four
+    times slower, and EDA_Q takes this over its whole transfer table every
+    generation.
+    """
+    tiny = jnp.finfo(p.dtype).tiny
+    return jnp.mean(-jnp.sum(p * jnp.log(jnp.maximum(p, tiny)), axis=-1))
 
 
 def minmax_normalize(x: jax.Array, valid: jax.Array, axis: int = 0) -> jax.Array:

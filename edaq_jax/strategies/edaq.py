@@ -25,6 +25,7 @@ from edaq_jax.strategies.base import (
     check_config,
     float_dtype,
     generation_metrics,
+    inverse_cdf_levels,
     level_grid,
     levels_to_angles,
     mean_entropy,
@@ -191,15 +192,13 @@ class EDAQ(BoxStrategy):
         del params
         nm, nq = self.shape
         n = self.population_size
-        keys = jax.random.split(key, nm)
-        tiny = jnp.finfo(state.first_pose_marginal.dtype).tiny
-        logits = lambda p: jnp.log(jnp.maximum(p, tiny))  # noqa: E731
-        level = jax.random.categorical(keys[0], logits(state.first_pose_marginal), shape=(n, nq))
+        u = jax.random.uniform(key, (nm, n, nq), dtype=state.first_pose_marginal.dtype)
+        level = inverse_cdf_levels(state.first_pose_marginal, u[0])  # (N, Nq)
         levels = [level]
         joint = jnp.arange(nq)[None, :]
         for i in range(nm - 1):
             rows = state.transfer_table[i][joint, level]  # (N, Nq, Nd): row picked by pose i
-            level = jax.random.categorical(keys[i + 1], logits(rows), axis=-1)
+            level = inverse_cdf_levels(rows, u[i + 1])
             levels.append(level)
         levels = jnp.stack(levels, axis=1).astype(jnp.int32)
         grid = level_grid(self.lower, self.upper, self.num_levels)
@@ -267,10 +266,14 @@ class EDAQ(BoxStrategy):
             s, a = lv[:-1], lv[1:]  # (Nm - 1, Nq) levels at pose i and i + 1
             q = table[pose, joint, s, a]
             q_new = q + alpha * (r[1:] + gamma * max_next - q)  # eq. (12)
+            # Only these entries change, so sanitising them here keeps the
+            # whole table finite and non-negative (normalize_distribution's
+            # first step) without a pass over the table.
+            q_new = jnp.where(jnp.isfinite(q_new) & (q_new > 0), q_new, 0.0)
             return table.at[pose, joint, s, a].set(jnp.where(ok, q_new, q)), None
 
         transfer, _ = jax.lax.scan(q_update, state.transfer_table, (levels, reward, valid))
-        transfer = normalize_distribution(transfer, params.epsilon)
+        transfer = normalize_distribution(transfer, params.epsilon, sanitize=False)
 
         marginals = propagate_marginals(first, transfer)  # eq. (14)
 

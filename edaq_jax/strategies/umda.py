@@ -21,6 +21,7 @@ from edaq_jax.strategies.base import (
     check_config,
     float_dtype,
     generation_metrics,
+    inverse_cdf_levels,
     level_grid,
     levels_to_angles,
     mean_entropy,
@@ -107,10 +108,8 @@ class UMDA(BoxStrategy):
         """Independent categorical samples: population (N, Nm, Nq) radians."""
         del params
         nm, nq = self.shape
-        tiny = jnp.finfo(state.marginals.dtype).tiny
-        logits = jnp.log(jnp.maximum(state.marginals, tiny))
-        levels = jax.random.categorical(key, logits, shape=(self.population_size, nm, nq))
-        levels = levels.astype(jnp.int32)
+        u = jax.random.uniform(key, (self.population_size, nm, nq), dtype=state.marginals.dtype)
+        levels = inverse_cdf_levels(state.marginals, u)
         grid = level_grid(self.lower, self.upper, self.num_levels)
         return levels_to_angles(levels, grid), dataclasses.replace(state, levels=levels)
 
