@@ -137,6 +137,48 @@ def _penalty_scales(schedule: Any, steps: int, dtype: Any) -> jax.Array:
     return jnp.asarray(s0 ** (1.0 - frac), dtype)  # geometric: s0 at step 0, 1 at the last
 
 
+def forward_value_and_grad(fun: Callable, has_aux: bool = False) -> Callable:
+    """``jax.value_and_grad`` of ``fun`` in its first argument, by forward mode.
+
+    One ``jax.jvp`` per element of the first argument (18 for key poses),
+    vmapped over the unit tangents, so the value is computed once and every
+    derivative in one pass. The result equals reverse mode's up to float
+    rounding and costs about the same to run, but compiles several times
+    faster here: XLA's CPU compiler copies the reverse pass of the cost into
+    each of its 108 reductions over the samples (a 50-60 s compile for 16
+    gaits), while the forward pass has one (docs/performance.md). Use it
+    where the argument is small, as the (3, 6) key poses are.
+
+    Args:
+      fun: ``fun(x, *args)`` returning a scalar, or ``(scalar, aux)`` with
+        ``has_aux``.
+
+    Returns:
+      ``f(x, *args) -> (value, grad)``, or ``((value, aux), grad)`` with
+      ``has_aux``; ``grad`` has the shape and dtype of x.
+    """
+
+    def value_and_grad(x: jax.Array, *args: Any):
+        x = jnp.asarray(x)
+        basis = jnp.eye(x.size, dtype=x.dtype).reshape((x.size,) + x.shape)
+
+        def along(tangent: jax.Array):
+            return jax.jvp(lambda y: fun(y, *args), (x,), (tangent,), has_aux=has_aux)
+
+        if has_aux:
+            values, slopes, aux = jax.vmap(along, out_axes=(None, 0, None))(basis)
+        else:
+            values, slopes = jax.vmap(along, out_axes=(None, 0))(basis)
+        if jnp.ndim(values) != 0:
+            raise ValueError(
+                f"forward_value_and_grad: fun returned shape {jnp.shape(values)}: must be a scalar"
+            )
+        grad = jnp.reshape(slopes, x.shape).astype(x.dtype)
+        return ((values, aux), grad) if has_aux else (values, grad)
+
+    return value_and_grad
+
+
 def _split_cost(problem: GaitProblem, key_poses: jax.Array, scale: jax.Array):
     """(objective with the penalties scaled by ``scale``, true cost) from one evaluation.
 
@@ -175,7 +217,7 @@ def _refine_batch(
         u = jnp.clip((x - lower) / span, _SIGMOID_MARGIN, 1.0 - _SIGMOID_MARGIN)
         return jnp.where(sigmoid, jnp.log(u) - jnp.log1p(-u), x)
 
-    value_and_grad = jax.value_and_grad(
+    value_and_grad = forward_value_and_grad(
         lambda x, scale: _split_cost(problem, x, scale), has_aux=True
     )
 
@@ -284,7 +326,10 @@ def _gait_cost(problem: GaitProblem, key_poses: jax.Array) -> jax.Array:
 
 _batch_cost = jax.jit(jax.vmap(_gait_cost, in_axes=(None, 0)))
 _batch_value_and_grad = jax.jit(
-    jax.vmap(jax.value_and_grad(_gait_cost, argnums=1), in_axes=(None, 0))
+    jax.vmap(
+        lambda problem, x: forward_value_and_grad(lambda y: _gait_cost(problem, y))(x),
+        in_axes=(None, 0),
+    )
 )
 
 
@@ -299,7 +344,8 @@ def gradient_cost_ratio(
 ) -> float:
     """Measured time of one value-and-gradient over one cost evaluation.
 
-    Times ``jax.vmap(jax.value_and_grad(cost))`` against ``jax.vmap(cost)``
+    Times the vmapped value-and-gradient ``refine`` uses
+    (``forward_value_and_grad`` of the cost) against ``jax.vmap(cost)``
     on one batch of ``batch_size`` random in-bounds gaits: both jitted and
     warmed up, then called alternately ``repeats`` times, the ratio of the
     fastest calls (alternating and taking minima keeps a busy machine from

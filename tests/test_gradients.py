@@ -295,3 +295,27 @@ def test_refine_rejects_bad_steps(bad):
     p = e.GaitProblem.paper()
     with pytest.raises(ValueError, match="steps"):
         refine(p, (p.lower + p.upper) / 2, steps=bad)
+
+
+def test_forward_value_and_grad_equals_reverse_mode():
+    from edaq_jax.gradient import forward_value_and_grad
+
+    problem = e.GaitProblem.paper()
+    rng = np.random.default_rng(12)
+    x = jnp.asarray(rng.uniform(problem.lower, problem.upper, (3, 6)), jnp.float32)
+
+    def split(y, scale):
+        r = gait_report(problem, y)
+        return r.zmp_term + scale * r.torque_term, r.cost
+
+    (value, aux), grad = jax.jit(forward_value_and_grad(split, has_aux=True))(x, 0.5)
+    (value_r, aux_r), grad_r = jax.jit(jax.value_and_grad(split, has_aux=True))(x, 0.5)
+    # float32, sums in another order: a few ulp of the largest entry.
+    np.testing.assert_allclose(value, value_r, rtol=1e-6)
+    np.testing.assert_allclose(aux, aux_r, rtol=1e-6)
+    np.testing.assert_allclose(grad, grad_r, rtol=0, atol=1e-5 * float(jnp.abs(grad_r).max()))
+    assert grad.shape == x.shape and grad.dtype == x.dtype
+    v, g = forward_value_and_grad(lambda y: jnp.sum(y**3))(x)
+    np.testing.assert_allclose(g, 3 * x**2, rtol=1e-6)
+    with pytest.raises(ValueError, match="scalar"):
+        forward_value_and_grad(lambda y: y)(x)
