@@ -99,8 +99,18 @@ def _quantities(problem: e.GaitProblem, report: e.GaitReport) -> jax.Array:
 
 
 @functools.cache
+@functools.lru_cache(maxsize=None)
 def _compiled():
-    """(forward: batch -> (terms, kink signature), jacobian: gait -> d quantities / d x)."""
+    """(forward: batch -> (terms, kink signature), jacobian: gait -> d quantities / d x).
+
+    Cached: one pair of jitted functions for the whole module, so each
+    compiles once per dtype instead of once per call. The Jacobian is forward
+    mode (``jax.jacfwd``, 18 inputs): XLA compiles reverse mode of this cost
+    several times more slowly (docs/performance.md). Reverse mode is checked
+    against finite differences by ``test_grad_of_problem_cost_*`` here and in
+    tests/test_physics.py, and against forward mode by
+    ``test_forward_value_and_grad_equals_reverse_mode``.
+    """
     problem = _problem()
 
     def probe(x):
@@ -108,7 +118,7 @@ def _compiled():
         return _terms(report), _kink_signature(problem, report)
 
     forward = jax.jit(jax.vmap(probe))
-    jacobian = jax.jit(jax.jacrev(lambda x: _quantities(problem, gait_report(problem, x))))
+    jacobian = jax.jit(jax.jacfwd(lambda x: _quantities(problem, gait_report(problem, x))))
     return forward, jacobian
 
 
@@ -138,7 +148,7 @@ def test_every_term_gradient_matches_central_differences(x64):
     rng = np.random.default_rng(20060101)
     points = [GOOD_GAIT] + _random_gaits(rng, 4)
     for x in points:
-        jac = np.asarray(jacobian(jnp.asarray(x)))[: len(TERM_NAMES)]  # reverse mode
+        jac = np.asarray(jacobian(jnp.asarray(x)))[: len(TERM_NAMES)]  # forward mode
         assert jac.shape == (len(TERM_NAMES), 3, 6)
         value = np.asarray(forward(jnp.asarray(x[None]))[0])[0]
         for d in _clean_directions(x, rng, 3):
