@@ -99,7 +99,6 @@ def _quantities(problem: e.GaitProblem, report: e.GaitReport) -> jax.Array:
 
 
 @functools.cache
-@functools.lru_cache(maxsize=None)
 def _compiled():
     """(forward: batch -> (terms, kink signature), jacobian: gait -> d quantities / d x).
 
