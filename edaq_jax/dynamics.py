@@ -104,9 +104,9 @@ def link_coefficients(model: BipedModel, dtype=jnp.float32):
     return a, b
 
 
-def link_masses(model: BipedModel, dtype=jnp.float32):
-    """(9,) link masses in kg."""
-    m = (
+def _link_mass_values(model: BipedModel) -> tuple:
+    """The nine link masses (kg) as the model holds them, link order 0..8."""
+    return (
         model.foot_mass_kg,
         model.ankle_mass_kg,
         model.shank_mass_kg,
@@ -117,15 +117,23 @@ def link_masses(model: BipedModel, dtype=jnp.float32):
         model.ankle_mass_kg,
         model.foot_mass_kg,
     )
-    return jnp.stack([jnp.asarray(x, dtype) for x in m])
+
+
+def _link_length_values(model: BipedModel) -> tuple:
+    """The nine link lengths (m) that set the rod inertias, link order 0..8."""
+    la, lb, l2, l3, l4, l5 = _lengths(model)
+    return (la + lb, l2, l3, l4, l5, l4, l3, l2, la + lb)
+
+
+def link_masses(model: BipedModel, dtype=jnp.float32):
+    """(9,) link masses in kg."""
+    return jnp.stack([jnp.asarray(x, dtype) for x in _link_mass_values(model)])
 
 
 def link_inertias(model: BipedModel, dtype=jnp.float32):
     """(9,) rod inertias m L^2 / 12 about each link centre (pitch axis), kg m^2."""
-    la, lb, l2, l3, l4, l5 = _lengths(model)
-    lengths = (la + lb, l2, l3, l4, l5, l4, l3, l2, la + lb)
-    m = link_masses(model, dtype)
-    return m * jnp.stack([jnp.asarray(x, dtype) for x in lengths]) ** 2 / 12.0
+    lengths = jnp.stack([jnp.asarray(x, dtype) for x in _link_length_values(model)])
+    return link_masses(model, dtype) * lengths**2 / 12.0
 
 
 def _with_base(x):
@@ -465,19 +473,9 @@ def _chain_points(lens, u, f6, ankle, plate, block):
 
 
 def _chain_masses(model: BipedModel):
-    m = (
-        model.foot_mass_kg,
-        model.ankle_mass_kg,
-        model.shank_mass_kg,
-        model.thigh_mass_kg,
-        model.torso_mass_kg,
-        model.thigh_mass_kg,
-        model.shank_mass_kg,
-        model.ankle_mass_kg,
-        model.foot_mass_kg,
-    )
-    la, lb, l2, l3, l4, l5 = _lengths(model)
-    lengths = (la + lb, l2, l3, l4, l5, l4, l3, l2, la + lb)
+    """Link masses and rod inertias as scalars (not stacked), for the row form."""
+    m = _link_mass_values(model)
+    lengths = _link_length_values(model)
     inertia = [mi * li**2 / 12.0 for mi, li in zip(m, lengths, strict=True)]
     return m, inertia
 
