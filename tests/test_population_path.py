@@ -94,13 +94,26 @@ def test_population_path_agrees_with_numpy_reference(x64):
     np.testing.assert_allclose(got, want, rtol=1e-9)
 
 
+# A feasible gait of the paper problem (EDA_Q then gradient refinement,
+# seed 1 of ``hybrid(p, keys 0..11, 100 generations, 200 steps)``, rounded to
+# 6 digits; feasible in float64).
+FEASIBLE_GAIT = np.array(
+    [
+        [-0.115366, 0.524402, 0.501257, -0.552585, 0.270599, 0.656214],
+        [0.469255, 0.449768, -0.345235, 0.559744, 0.623991, -0.250258],
+        [0.77185, 0.696661, -0.400359, 0.420537, 0.387047, -0.453065],
+    ]
+)
+
+
 def test_population_path_feasible_flag_on_a_feasible_gait(x64):
     """The largest violation is <= 0 exactly when every constraint holds."""
     problem = PROBLEMS["paper"]
-    x = jnp.asarray(_gaits(problem, 32, 4, 0.3))
+    x = jnp.asarray(np.concatenate([FEASIBLE_GAIT[None], _gaits(problem, 31, 4, 0.3)]))
     _, aux = problem.population_cost_and_aux(x)
-    reports = [problem.evaluate(g) for g in x]
-    np.testing.assert_array_equal(aux["feasible"], [bool(r.feasible) for r in reports])
+    expected = [bool(problem.evaluate(g).feasible) for g in x]
+    assert expected[0] and not all(expected)  # both outcomes are checked
+    np.testing.assert_array_equal(aux["feasible"], expected)
 
 
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
