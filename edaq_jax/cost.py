@@ -154,6 +154,7 @@ def gait_terms(
     key_poses,
     sample_shape: tuple[int, ...] | None = None,
     with_impact: bool = True,
+    samples: tuple[int, ...] | None = None,
 ) -> GaitTerms:
     """Trajectory, dynamics, ZMP, support and constraint violations per sample.
 
@@ -162,15 +163,23 @@ def gait_terms(
         trailing batch shape evaluates many gaits elementwise at once.
       sample_shape: how the Ns samples are laid out (row-major), default (Ns,).
       with_impact: False leaves ``impact`` None (``strike_impact`` gives it).
+      samples: only these sample indices (in this order) instead of all Ns;
+        the arrays then have shape (len(samples),) + batch.
     """
     dtype = key_poses.dtype
     ns, ks = gait.num_samples, gait.strike_sample
     batch = key_poses.shape[2:]
-    sample_shape = (ns,) if sample_shape is None else tuple(sample_shape)
+    if samples is not None and sample_shape is not None:
+        raise ValueError("gait_terms: give sample_shape or samples, not both")
+    index = np.arange(ns) if samples is None else np.asarray(samples, dtype=int)
+    sample_shape = (index.size,) if sample_shape is None else tuple(sample_shape)
     # Everything per sample is a list of arrays (Ns,) + batch, one per joint
     # or body, so that XLA can fuse the whole computation into one loop
     # (docs/performance.md says what breaks that and what it costs).
-    q, dq, ddq = joint_rows(key_poses, gait, sample_shape)
+    if samples is None:
+        q, dq, ddq = joint_rows(key_poses, gait, sample_shape)
+    else:
+        q, dq, ddq = joint_rows(key_poses, gait, samples=tuple(int(i) for i in index))
     theta, dtheta, ddtheta = (dyn.absolute_rows(x) for x in (q, dq, ddq))
     sin = [jnp.sin(t) for t in theta]
     cos = [jnp.cos(t) for t in theta]
@@ -180,7 +189,7 @@ def gait_terms(
     def per_sample(values):
         return jnp.reshape(values, sample_shape + (1,) * len(batch))
 
-    ds = per_sample(np.arange(ns) >= ks)
+    ds = per_sample(index >= ks)
     # Single support (samples before heel strike): open chain on the stance foot.
     # Double support: least internal force, FC2 (docs/model.md).  The solve
     # runs at every sample and a mask picks it: slicing out the double-support
@@ -219,8 +228,8 @@ def gait_terms(
     )
     apex = _hinge(jnp.abs(low_z - gait.swing_height_m) - gait.swing_height_tolerance_m)
     above = _hinge(-low_z)
-    first = per_sample(np.arange(ns) == 0)
-    at_apex = per_sample(np.arange(ns) == gait.apex_sample)
+    first = per_sample(index == 0)
+    at_apex = per_sample(index == gait.apex_sample)
     gc1 = jnp.where(ds | first, foothold, jnp.where(at_apex, apex, above)) + _hinge(
         marks["hip"][1] - marks["torso_top"][1]
     )
@@ -391,11 +400,11 @@ def population_cost_and_aux(model: BipedModel, gait: GaitSpec, weights: CostWeig
 
     The same ``gait_terms`` and per-sample cost as ``evaluate_gait``, with
     the population as the trailing axis of every per-sample array, so each
-    elementwise loop runs over the population.  Every per-gait output (the
-    cost's sum over samples, the largest violation, the key-pose torques and
-    ZMP errors as masked sums) comes out of one variadic reduction over the
-    samples: XLA then emits the whole per-sample computation as one loop
-    instead of recomputing it for each output.  Tests check it against
+    elementwise loop runs over the population.  The whole per-sample
+    computation is one elementwise loop with one stored output (the cost
+    summand, its sign bit marking violated constraints), reduced to the cost
+    and the feasibility flag; the key-pose torques and ZMP errors come from
+    the same terms at the three key-pose samples.  Tests check it against
     ``jax.vmap(evaluate_gait)``.
     """
     leaves, treedef = jax.tree_util.tree_flatten((model, gait, weights))
@@ -409,45 +418,51 @@ def _population_flat(treedef, leaves, batch):
     return _population_fused(model, gait, weights, batch)
 
 
-def _population_fused(
-    model: BipedModel, gait: GaitSpec, weights: CostWeights, batch, pair_samples: bool = False
-):
+def _population_fused(model: BipedModel, gait: GaitSpec, weights: CostWeights, batch):
     dtype = batch.dtype
     ns = gait.num_samples
-    # pair_samples lays the samples out (Ns / 2, 2) and reduces the pairs
-    # first, then sums the Ns / 2 stored partial results per output; it was
-    # tried and is slower than one reduction over all samples
-    # (experiments/cost_layouts.py measures both).
-    sample_shape = (ns // 2, 2) if pair_samples and ns % 2 == 0 else (ns,)
     key_poses = jnp.transpose(batch, (1, 2, 0))
-    t = gait_terms(model, gait, key_poses, sample_shape, with_impact=False)
+    t = gait_terms(model, gait, key_poses, with_impact=False)
     total, _, _, _ = _per_sample_cost(model, gait, weights, t)
     worst = functools.reduce(jnp.maximum, t.violations.values())
-    mid = (t.support_lo + t.support_hi) / 2.0
-    zmp_error = jnp.abs(t.chain.zmp_x - mid)
-    shape = total.shape
+    # One stored array per sample and gait, computed by one elementwise loop
+    # that XLA vectorises over the population: the cost summand (>= 0), its
+    # sign bit set where a constraint is violated (-0.0 included) and NaN
+    # where a violation is NaN.  Two small reductions of it give the cost and
+    # the feasibility flag.  (A reduction that takes the per-sample work into
+    # its own loop, as this pass did before, runs that work unvectorised.)
+    nan = jnp.asarray(jnp.nan, dtype)
+    signed = jnp.where(worst > 0.0, -total, jnp.where(worst <= 0.0, total, nan))
+    signed = jnp.broadcast_to(signed, (ns,) + batch.shape[:1])
+    # Written into a buffer one (zero) row longer, so that it is stored once:
+    # XLA fuses an elementwise loop into each reduction that reads it (here
+    # two), but not an in-place update.  The zero row adds nothing to either.
+    stored = jnp.zeros((ns + 1,) + batch.shape[:1], dtype)
+    stored = jax.lax.dynamic_update_slice(stored, signed, (0, 0))
+    summed = jnp.sum(jnp.abs(stored), axis=0)
+    feasible = ~jnp.any(jnp.signbit(stored) | jnp.isnan(stored), axis=0)
+    # The key-pose torques and ZMP errors (EDA_Q's rewards) from the same
+    # terms evaluated at the key-pose samples alone, taken out as masked sums
+    # of one variadic reduction over those samples: XLA then computes them in
+    # one loop (as separate outputs, each would recompute the chain; as a
+    # slice of the loop above, a second loop would recompute that loop).
+    keys = gait.key_pose_samples
+    nk = len(keys)
+    k = gait_terms(model, gait, key_poses, with_impact=False, samples=keys)
+    zmp_error = jnp.abs(k.chain.zmp_x - (k.support_lo + k.support_hi) / 2.0)
     zero = jnp.zeros((), dtype)
     picked = []
-    for k in gait.key_pose_samples:
-        mask = jnp.reshape(np.arange(ns) == k, sample_shape + (1,))
-        picked += [jnp.where(mask, x, zero) for x in (*t.tau, zmp_error)]
-    operands = tuple(jnp.broadcast_to(x, shape) for x in (total, worst, *picked))
-    inits = (zero, jnp.asarray(-jnp.inf, dtype)) + (zero,) * len(picked)
-
-    def combine(a, b):
-        return (
-            a[0] + b[0],
-            jnp.maximum(a[1], b[1]),
-            *(x + y for x, y in zip(a[2:], b[2:], strict=True)),
-        )
-
-    sums = jax.lax.reduce(operands, inits, combine, (len(sample_shape) - 1,))
-    if len(sample_shape) == 2:
-        sums = [jnp.max(x, axis=0) if i == 1 else jnp.sum(x, axis=0) for i, x in enumerate(sums)]
-    # A NaN violation already makes the cost NaN; saying so keeps the largest
-    # violation an output when only the cost is used, so the reduction stays
-    # variadic (XLA hands a lone float sum to a library kernel that cannot
-    # fuse the per-sample loop; docs/performance.md).
+    for i in range(nk):
+        mask = np.reshape(np.arange(nk) == i, (nk, 1))
+        picked += [jnp.where(mask, x, zero) for x in (*k.tau, zmp_error)]
+    picked = tuple(jnp.broadcast_to(x, (nk,) + batch.shape[:1]) for x in picked)
+    sums = jax.lax.reduce(
+        picked,
+        (zero,) * len(picked),
+        lambda a, b: tuple(x + y for x, y in zip(a, b, strict=True)),
+        (0,),
+    )
+    per_key = jnp.stack(sums).reshape(nk, 7, -1)  # (key pose, 6 torques + ZMP error, N)
     # The impact term only when it is weighted (the paper's weight is 0): XLA
     # splits the 6 x 6 impact solve into many small loops, each recomputing
     # its inputs, which would cost about as much as everything else.
@@ -457,16 +472,12 @@ def _population_fused(
         lambda k: jnp.zeros(k.shape[2:], dtype),
         key_poses,
     )
-    cost = sums[0] / ns + impact
-    cost = jnp.where(jnp.isnan(sums[1]), jnp.nan, cost)
-    nk = len(gait.key_pose_samples)
-    per_key = jnp.stack(sums[2:]).reshape(nk, 7, -1)  # (key pose, 6 torques + ZMP error, N)
     aux = {
         "key_pose_torque_nm": per_key[:, :6].transpose(2, 0, 1),
         "key_pose_zmp_error_m": per_key[:, 6].T,
-        "feasible": sums[1] <= 0.0,
+        "feasible": feasible,
     }
-    return cost, aux
+    return summed / ns + impact, aux
 
 
 def gait_cost_and_aux(model: BipedModel, gait: GaitSpec, weights: CostWeights, key_poses):
@@ -481,8 +492,9 @@ def _vmapped_cost_and_aux(model, gait, weights, batch):
 
 @_population_flat.defjvp
 def _population_flat_jvp(treedef, primals, tangents):
-    # The variadic reduction has no derivative rule; the derivative is that
-    # of the same cost written per gait and vmapped (equal values, tested).
+    # The key-pose values' variadic reduction has no derivative rule (and the
+    # cost's sign-bit encoding none worth having); the derivative is that of
+    # the same cost written per gait and vmapped (equal values, tested).
     def reference(leaves, batch):
         return _vmapped_cost_and_aux(*jax.tree_util.tree_unflatten(treedef, leaves), batch)
 

@@ -252,6 +252,7 @@ def joint_rows(
     gait: GaitSpec,
     sample_shape: tuple[int, ...] | None = None,
     at: int | None = None,
+    samples: tuple[int, ...] | None = None,
 ) -> tuple[list, list, list]:
     """Joint angles, velocities and accelerations at the samples, one array per joint.
 
@@ -261,6 +262,8 @@ def joint_rows(
       gait: timing.
       sample_shape: how the Ns samples are laid out (row-major), default (Ns,).
       at: one sample index instead: the arrays then have shape batch.
+      samples: sample indices instead of all Ns: the arrays then have shape
+        (len(samples),) + batch.
 
     Returns:
       q, dq, ddq: each a list of 6 arrays sample_shape + batch, in rad, rad/s,
@@ -269,6 +272,9 @@ def joint_rows(
     own, partner = spline_pairs(gait.num_samples, gait.key_pose_samples)
     if at is not None:
         own, partner, sample_shape = own[:, at : at + 1], partner[:, at : at + 1], ()
+    elif samples is not None:
+        idx = list(samples)
+        own, partner, sample_shape = own[:, idx], partner[:, idx], (len(idx),)
     dtype = key_poses.dtype
     sample_shape = (gait.num_samples,) if sample_shape is None else tuple(sample_shape)
     # Coefficients vary along the samples; a trailing batch shape of

@@ -5,11 +5,14 @@ at one population size for:
 
 - ``vmap``: ``jax.vmap`` of the per-gait cost (``evaluate_gait`` on (Ns,)
   rows; the form the derivative and the tests use);
-- ``fused, all samples``: the population as a trailing axis, every output from
-  one variadic reduction over the Ns samples (the product's
-  ``population_cost``);
-- ``fused, sample pairs``: the same with the samples laid out (Ns / 2, 2) and
-  the reduction over the pairs first, then per-output sums (tried; slower);
+- ``one variadic reduction``: the population as a trailing axis, every
+  per-gait output (cost, largest violation, key-pose torques and ZMP errors
+  as masked sums) from one variadic reduction over the Ns samples (what
+  ``population_cost`` was up to commit 68370a9; written here from the same
+  ``cost.gait_terms``);
+- ``stored per-sample array``: the product's ``population_cost``: one
+  elementwise loop storing the signed per-sample summand, two reductions of
+  it, and the key-pose quantities from the key-pose samples alone;
 
 with XLA's cost analysis of each compiled program (flops, transcendentals and
 bytes per gait; sqrt and divide count as transcendentals) and its number of
@@ -19,6 +22,7 @@ fusions.  Prints a markdown table (docs/performance.md quotes it).
 from __future__ import annotations
 
 import argparse
+import functools
 import re
 import time
 
@@ -30,12 +34,47 @@ from edaq_jax import cost
 from edaq_jax.problem import GaitProblem
 
 
+def one_variadic_reduction(model, gait, weights, batch):
+    """Cost and aux with every per-gait output from one variadic reduction over the samples.
+
+    (No impact term: the paper's weight is 0, and ``measure`` uses the paper preset.)
+    """
+    dtype = batch.dtype
+    ns = gait.num_samples
+    key_poses = jnp.transpose(batch, (1, 2, 0))
+    t = cost.gait_terms(model, gait, key_poses, with_impact=False)
+    total, _, _, _ = cost._per_sample_cost(model, gait, weights, t)
+    worst = functools.reduce(jnp.maximum, t.violations.values())
+    zmp_error = jnp.abs(t.chain.zmp_x - (t.support_lo + t.support_hi) / 2.0)
+    zero = jnp.zeros((), dtype)
+    picked = []
+    for k in gait.key_pose_samples:
+        mask = jnp.reshape(np.arange(ns) == k, (ns, 1))
+        picked += [jnp.where(mask, x, zero) for x in (*t.tau, zmp_error)]
+    shape = (ns,) + batch.shape[:1]
+    operands = tuple(jnp.broadcast_to(x, shape) for x in (total, worst, *picked))
+    inits = (zero, jnp.asarray(-jnp.inf, dtype)) + (zero,) * len(picked)
+
+    def combine(a, b):
+        rest = (x + y for x, y in zip(a[2:], b[2:], strict=True))
+        return (a[0] + b[0], jnp.maximum(a[1], b[1]), *rest)
+
+    sums = jax.lax.reduce(operands, inits, combine, (0,))
+    per_key = jnp.stack(sums[2:]).reshape(len(gait.key_pose_samples), 7, -1)
+    costs = jnp.where(jnp.isnan(sums[1]), jnp.nan, sums[0] / ns)
+    return costs, {
+        "key_pose_torque_nm": per_key[:, :6].transpose(2, 0, 1),
+        "key_pose_zmp_error_m": per_key[:, 6].T,
+        "feasible": sums[1] <= 0.0,
+    }
+
+
 def _variants(problem):
     m, g, w = problem.model, problem.gait, problem.weights
     return {
         "vmap of the per-gait cost": lambda x: cost._vmapped_cost_and_aux(m, g, w, x),
-        "fused, all samples (population_cost)": lambda x: cost._population_fused(m, g, w, x),
-        "fused, sample pairs": lambda x: cost._population_fused(m, g, w, x, pair_samples=True),
+        "one variadic reduction (before)": lambda x: one_variadic_reduction(m, g, w, x),
+        "stored per-sample array (population_cost)": lambda x: cost._population_fused(m, g, w, x),
     }
 
 

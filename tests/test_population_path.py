@@ -1,9 +1,10 @@
 """The population cost (population axis trailing, one fused pass) equals the per-gait cost.
 
 ``GaitProblem.population_cost_and_aux`` runs ``cost.population_cost_and_aux``:
-the same per-sample terms as ``evaluate_gait`` but with every per-gait output
-taken from one variadic reduction, compiled with reassociation allowed
-(edaq_jax/_compile.py).  Here it must agree with ``jax.vmap`` of the
+the same per-sample terms as ``evaluate_gait``, the population as the
+trailing axis, the cost and the feasibility flag from one stored per-sample
+array and the key-pose values from the key-pose samples alone.  Here it must
+agree with ``jax.vmap`` of the
 single-gait cost (the source of truth, itself checked against NumPy and
 MuJoCo), and the row-form building blocks with their matrix forms.
 """
@@ -42,7 +43,7 @@ PROBLEMS = {
         ),
         weights=CostWeights.from_dict({"impact": 0.7, "gc2": 3.0}),
     ),
-    # An odd sample count: the reduction runs over all samples, not pairs.
+    # An odd sample count (the stored per-sample buffer is Ns + 1 rows).
     "odd": GaitProblem.paper().replace(
         gait=GaitSpec.from_dict({"num_samples": 21, "key_pose_samples": [0, 15, 18]})
     ),
@@ -114,6 +115,23 @@ def test_population_path_feasible_flag_on_a_feasible_gait(x64):
     expected = [bool(problem.evaluate(g).feasible) for g in x]
     assert expected[0] and not all(expected)  # both outcomes are checked
     np.testing.assert_array_equal(aux["feasible"], expected)
+
+
+def test_feasible_flag_does_not_depend_on_the_weights(x64):
+    """With every weight 0 the cost summands are 0 (stored as -0.0 where violated).
+
+    The flag is then carried by the sign bit alone; it must still match the
+    per-gait report, and the costs must be exactly 0.
+    """
+    paper = PROBLEMS["paper"]
+    zero = CostWeights.from_dict({k: 0.0 for k in CostWeights.__dataclass_fields__})
+    problem = paper.replace(weights=zero)
+    x = jnp.asarray(np.concatenate([FEASIBLE_GAIT[None], _gaits(paper, 15, 6, 0.3)]))
+    cost, aux = problem.population_cost_and_aux(x)
+    expected = [bool(problem.evaluate(g).feasible) for g in x]
+    assert expected[0] and not all(expected)
+    np.testing.assert_array_equal(aux["feasible"], expected)
+    np.testing.assert_array_equal(cost, np.zeros(16))
 
 
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
@@ -239,7 +257,7 @@ def test_population_cost_is_differentiable(x64):
 
 
 def test_cost_layouts_script_agrees_and_reports(x64):
-    """experiments/cost_layouts.py: its three layouts give the same costs; a table comes out."""
+    """experiments/cost_layouts.py: its layouts give the same costs and aux; a table comes out."""
     import sys
     from pathlib import Path
 
@@ -252,6 +270,8 @@ def test_cost_layouts_script_agrees_and_reports(x64):
     for cost_, aux in outs[1:]:
         np.testing.assert_allclose(cost_, outs[0][0], rtol=F64_RTOL)
         np.testing.assert_array_equal(aux["feasible"], outs[0][1]["feasible"])
+        for key in ("key_pose_torque_nm", "key_pose_zmp_error_m"):
+            np.testing.assert_allclose(aux[key], outs[0][1][key], rtol=F64_RTOL, atol=1e-12)
     rows = cost_layouts.measure(population=8, repeats=1)
     table = cost_layouts.markdown(rows, 8)
     assert len(rows) == 3 and all(r["gaits_per_s"] > 0 and r["fusions"] > 0 for r in rows)
