@@ -34,6 +34,21 @@ def fusible(x):
     return lax.reduce_precision(x, exponent_bits=info.nexp, mantissa_bits=info.nmant)
 
 
+def stored_with_zero_row(x):
+    """``x`` with one row of zeros appended along axis 0, computed once and stored.
+
+    XLA's CPU fusion copies an elementwise computation into every loop that
+    reads it.  Written in place into a zero buffer one row longer (XLA turns
+    this into a pad), a value read by several reductions is computed by one
+    vectorised loop and stored; reductions for which 0 is neutral (sums, any
+    of a sign or NaN test) then read it.  (A value read by one lone sum gains
+    nothing: the pad is fused into the library kernel that XLA hands such a
+    sum to.)  Measured effect: docs/performance.md.
+    """
+    buf = jnp.zeros((x.shape[0] + 1,) + x.shape[1:], x.dtype)
+    return lax.dynamic_update_slice(buf, x, (0,) * x.ndim)
+
+
 def cho_factor_rows(a):
     """Lower Cholesky factor of a symmetric positive-definite matrix given entrywise.
 

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from edaq_jax import dynamics as dyn
+from edaq_jax._linalg import stored_with_zero_row
 from edaq_jax._pytree import pytree_dataclass
 from edaq_jax.gait import GaitSpec, joint_rows
 from edaq_jax.model import JOINT_KIND, BipedModel, _check_finite, _from_dict, _is_concrete
@@ -434,11 +435,9 @@ def _population_fused(model: BipedModel, gait: GaitSpec, weights: CostWeights, b
     nan = jnp.asarray(jnp.nan, dtype)
     signed = jnp.where(worst > 0.0, -total, jnp.where(worst <= 0.0, total, nan))
     signed = jnp.broadcast_to(signed, (ns,) + batch.shape[:1])
-    # Written into a buffer one (zero) row longer, so that it is stored once:
-    # XLA fuses an elementwise loop into each reduction that reads it (here
-    # two), but not an in-place update.  The zero row adds nothing to either.
-    stored = jnp.zeros((ns + 1,) + batch.shape[:1], dtype)
-    stored = jax.lax.dynamic_update_slice(stored, signed, (0, 0))
+    # Stored once (with a zero row that adds nothing to either reduction):
+    # otherwise XLA computes it again in each of the two reductions.
+    stored = stored_with_zero_row(signed)
     summed = jnp.sum(jnp.abs(stored), axis=0)
     feasible = ~jnp.any(jnp.signbit(stored) | jnp.isnan(stored), axis=0)
     # The key-pose torques and ZMP errors (EDA_Q's rewards) from the same

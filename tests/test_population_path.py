@@ -20,7 +20,7 @@ import pytest
 
 import edaq_jax.reference_numpy as ref
 from edaq_jax import dynamics as dyn
-from edaq_jax._linalg import fusible
+from edaq_jax._linalg import fusible, stored_with_zero_row
 from edaq_jax.cost import CostWeights
 from edaq_jax.gait import GaitSpec, joint_rows, spline_operator, spline_pairs
 from edaq_jax.model import BipedModel
@@ -161,6 +161,16 @@ def test_float32_population_path_close_to_float64(x64):
     # float32 through ~20 links of trigonometry and a ZMP quotient: 1e-4
     # relative, the foundation's float32 tolerance.
     np.testing.assert_allclose(c32, c64, rtol=1e-4)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_stored_with_zero_row_appends_one_zero_row(x64, dtype):
+    """Bitwise: x's rows (signed zeros, NaN and infinities kept) and one row of +0."""
+    x = np.array([[-0.0, np.nan, 2.5], [np.inf, -np.inf, -1.0]], dtype)
+    got = np.asarray(jax.jit(stored_with_zero_row)(jnp.asarray(x)))
+    want = np.concatenate([x, np.zeros((1, 3), dtype)])
+    assert got.dtype == want.dtype and got.shape == (3, 3)
+    np.testing.assert_array_equal(got.view(np.uint8), want.view(np.uint8))
 
 
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
