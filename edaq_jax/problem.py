@@ -9,6 +9,7 @@ population as a trailing axis give every cost in one fused pass
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any
 
@@ -31,8 +32,12 @@ def _bounds_of(model: BipedModel) -> tuple:
     return tuple(map(tuple, lo.tolist())), tuple(map(tuple, hi.tolist()))
 
 
-def check_key_poses(key_poses: Any, *, batched: bool) -> jax.Array:
-    """Shape (and, for concrete values, finiteness) check; returns a JAX array."""
+def check_key_poses(key_poses: Any, *, batched: bool, finite: bool = True) -> jax.Array:
+    """Shape (and, for concrete values, finiteness) check; returns a JAX array.
+
+    ``finite=False`` leaves the finiteness check to the caller (the
+    ``GaitProblem`` methods take it from the same compiled call).
+    """
     want = ("N",) + KEY_POSES_SHAPE if batched else KEY_POSES_SHAPE
     field = "batch" if batched else "key_poses"
     shape = tuple(np.shape(key_poses))
@@ -44,7 +49,7 @@ def check_key_poses(key_poses: Any, *, batched: bool) -> jax.Array:
     x = key_poses if isinstance(key_poses, jax.Array) else jnp.asarray(key_poses)
     if not jnp.issubdtype(x.dtype, jnp.floating):
         x = x.astype(jnp.result_type(float))
-    if _is_concrete(x) and not bool(jnp.isfinite(x).all()):
+    if finite and _is_concrete(x) and not bool(jnp.isfinite(x).all()):
         bad = np.argwhere(~np.isfinite(np.asarray(x)))[0].tolist()
         value = float(np.asarray(x)[tuple(bad)])
         raise ValueError(
@@ -121,25 +126,25 @@ class GaitProblem:
 
     def evaluate(self, key_poses) -> GaitReport:
         """Full report of one gait; key_poses (3, 6) rad."""
-        return _evaluate(self, check_key_poses(key_poses, batched=False))
+        return _checked_call(_evaluate, self, key_poses, batched=False)
 
     def cost(self, key_poses):
         """Phi (eq. 10 + penalties) of one gait; key_poses (3, 6) rad. Differentiable."""
-        return _cost(self, check_key_poses(key_poses, batched=False))
+        return _checked_call(_cost, self, key_poses, batched=False)
 
     def cost_and_aux(self, key_poses):
         """(cost, aux) of one gait; aux holds the key-pose torques and ZMP errors."""
-        return _cost_and_aux(self, check_key_poses(key_poses, batched=False))
+        return _checked_call(_cost_and_aux, self, key_poses, batched=False)
 
     # Population: one vmap, one jit ----------------------------------------
 
     def population_cost(self, batch):
         """(N,) costs of a batch (N, 3, 6) of gaits in one compiled call."""
-        return _population_cost(self, check_key_poses(batch, batched=True))
+        return _checked_call(_population_cost, self, batch, batched=True)
 
     def population_cost_and_aux(self, batch):
         """((N,), aux with leading axis N) for a batch (N, 3, 6)."""
-        return _population_cost_and_aux(self, check_key_poses(batch, batched=True))
+        return _checked_call(_population_cost_and_aux, self, batch, batched=True)
 
 
 def gait_report(problem: GaitProblem, key_poses) -> GaitReport:
@@ -151,9 +156,46 @@ def gait_cost_and_aux(problem: GaitProblem, key_poses):
     return cost_module.gait_cost_and_aux(problem.model, problem.gait, problem.weights, key_poses)
 
 
-_evaluate = jax.jit(gait_report)
-_cost = jax.jit(lambda p, x: gait_report(p, x).cost)
-_cost_and_aux = jax.jit(gait_cost_and_aux)
+def _with_finite_flag(fn):
+    """Jit of (fn(problem, x), all of x finite): the input check in the same call."""
+    return jax.jit(lambda p, x: (fn(p, x), jnp.isfinite(x).all()))
+
+
+@functools.lru_cache(maxsize=32)
+def _on_device_cached(problem: GaitProblem, x64: bool) -> GaitProblem:
+    del x64  # part of the key: under float64, jnp.asarray of a float is float64
+    return jax.tree.map(jnp.asarray, problem)
+
+
+def _on_device(problem: GaitProblem) -> GaitProblem:
+    """The problem with its number leaves as device arrays, cached per equal problem.
+
+    Handing a jitted function the 37 Python floats of a problem converts
+    each one on every call (about 90 us in all here, as long as the whole
+    cost of 16 gaits).  ``jnp.asarray`` keeps Python floats weakly typed, so
+    float32 gaits still run in float32 (and the cache keys on whether float64
+    is enabled).  Problems with traced or array leaves are not hashable and
+    pass unchanged.
+    """
+    try:
+        return _on_device_cached(problem, bool(jax.config.jax_enable_x64))
+    except TypeError:
+        return problem
+
+
+def _checked_call(fn, problem: GaitProblem, key_poses, *, batched: bool):
+    # One dispatch for the check and the work (a separate check cost about
+    # 7 % of population_cost at population 4,096).
+    x = check_key_poses(key_poses, batched=batched, finite=False)
+    out, finite = fn(_on_device(problem), x)
+    if _is_concrete(finite) and not bool(finite):
+        check_key_poses(x, batched=batched)  # raises, naming the entry and its value
+    return out
+
+
+_evaluate = _with_finite_flag(gait_report)
+_cost = _with_finite_flag(lambda p, x: gait_report(p, x).cost)
+_cost_and_aux = _with_finite_flag(gait_cost_and_aux)
 
 
 def population_cost_and_aux(problem: GaitProblem, batch):
@@ -161,5 +203,5 @@ def population_cost_and_aux(problem: GaitProblem, batch):
     return cost_module.population_cost_and_aux(problem.model, problem.gait, problem.weights, batch)
 
 
-_population_cost_and_aux = jax.jit(population_cost_and_aux)
-_population_cost = jax.jit(lambda p, x: population_cost_and_aux(p, x)[0])
+_population_cost_and_aux = _with_finite_flag(population_cost_and_aux)
+_population_cost = _with_finite_flag(lambda p, x: population_cost_and_aux(p, x)[0])

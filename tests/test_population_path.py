@@ -24,7 +24,7 @@ from edaq_jax._linalg import fusible, stored_with_zero_row
 from edaq_jax.cost import CostWeights
 from edaq_jax.gait import GaitSpec, joint_rows, spline_operator, spline_pairs
 from edaq_jax.model import BipedModel
-from edaq_jax.problem import GaitProblem, gait_cost_and_aux, population_cost_and_aux
+from edaq_jax.problem import GaitProblem, gait_cost_and_aux, gait_report, population_cost_and_aux
 
 # float64 on both sides; the sums over samples run in another order (and,
 # with reassociation allowed, in another grouping), so they agree to
@@ -286,3 +286,22 @@ def test_cost_layouts_script_agrees_and_reports(x64):
     table = cost_layouts.markdown(rows, 8)
     assert len(rows) == 3 and all(r["gaits_per_s"] > 0 and r["fusions"] > 0 for r in rows)
     assert table.count("\n|") == 5
+
+
+def test_methods_keep_float64_parameters_after_a_float32_call():
+    """The methods cache the problem on the device; the cache keys on float64 being enabled.
+
+    A float32-mode call first (float32 parameters cached), then float64: the
+    method must give the unjitted float64 value, not one computed from
+    float32-rounded masses and lengths (about 1e-6 off).
+    """
+    problem = PROBLEMS["variant"]
+    x = _gaits(problem, 8, 11, 0.3)
+    problem.population_cost(jnp.asarray(x, jnp.float32)).block_until_ready()
+    problem.cost(jnp.asarray(x[0], jnp.float32)).block_until_ready()
+    with jax.enable_x64(True):
+        x64 = jnp.asarray(x, jnp.float64)
+        want = np.array([gait_report(problem, g).cost for g in x64])
+        np.testing.assert_allclose(problem.population_cost(x64), want, rtol=F64_RTOL)
+        np.testing.assert_allclose(problem.cost(x64[0]), want[0], rtol=1e-14)
+        assert problem.population_cost(jnp.asarray(x, jnp.float32)).dtype == jnp.float32
