@@ -187,10 +187,13 @@ def _checked_call(fn, problem: GaitProblem, key_poses, *, batched: bool):
     # One dispatch for the check and the work (a separate check cost about
     # 7 % of population_cost at population 4,096).
     x = check_key_poses(key_poses, batched=batched, finite=False)
+    concrete = _is_concrete(x)
     # Inside a trace the floats stay Python floats (inlined as before): device
     # arrays there would be captured as constants of the outer computation.
-    out, finite = fn(_on_device(problem) if _is_concrete(x) else problem, x)
-    if _is_concrete(finite) and not bool(finite):
+    out, finite = fn(_on_device(problem) if concrete else problem, x)
+    # Concrete input is always checked: from the flag, or directly should the
+    # flag come back traced (an outer transformation of the problem).
+    if concrete and not (_is_concrete(finite) and bool(finite)):
         check_key_poses(x, batched=batched)  # raises, naming the entry and its value
     return out
 

@@ -248,3 +248,20 @@ def test_non_finite_weight(value):
 
 def test_zero_weights_are_allowed():
     assert CostWeights(w_f=0.0, impact=0.0).w_f == 0.0
+
+
+def test_non_finite_batch_is_refused_under_a_vmap_over_problems():
+    """The problem is traced there (so not put on the device); the input is still checked."""
+    import jax
+
+    problem = GaitProblem.paper()
+    x = np.zeros((2, 3, 6))
+    x[1, 0, 4] = np.inf
+    weights = jnp.asarray([0.5, 0.6])
+    with pytest.raises(ValueError, match=re.escape("batch[1, 0, 4]: inf is not a finite angle")):
+        jax.vmap(lambda w: problem.replace(weights=CostWeights(w_f=w)).population_cost(x))(weights)
+    good = np.zeros((2, 3, 6))
+    costs = jax.vmap(lambda w: problem.replace(weights=CostWeights(w_f=w)).population_cost(good))(
+        weights
+    )
+    assert costs.shape == (2, 2) and np.isfinite(np.asarray(costs)).all()
