@@ -153,7 +153,6 @@ def gait_terms(
     model: BipedModel,
     gait: GaitSpec,
     key_poses,
-    sample_shape: tuple[int, ...] | None = None,
     with_impact: bool = True,
     samples: tuple[int, ...] | None = None,
 ) -> GaitTerms:
@@ -162,7 +161,6 @@ def gait_terms(
     Args:
       key_poses: (3, 6) + batch joint angles in radians at the key poses; a
         trailing batch shape evaluates many gaits elementwise at once.
-      sample_shape: how the Ns samples are laid out (row-major), default (Ns,).
       with_impact: False leaves ``impact`` None (``strike_impact`` gives it).
       samples: only these sample indices (in this order) instead of all Ns;
         the arrays then have shape (len(samples),) + batch.
@@ -170,17 +168,12 @@ def gait_terms(
     dtype = key_poses.dtype
     ns, ks = gait.num_samples, gait.strike_sample
     batch = key_poses.shape[2:]
-    if samples is not None and sample_shape is not None:
-        raise ValueError("gait_terms: give sample_shape or samples, not both")
     index = np.arange(ns) if samples is None else np.asarray(samples, dtype=int)
-    sample_shape = (index.size,) if sample_shape is None else tuple(sample_shape)
+    sample_shape = (index.size,)
     # Everything per sample is a list of arrays (Ns,) + batch, one per joint
     # or body, so that XLA can fuse the whole computation into one loop
     # (docs/performance.md says what breaks that and what it costs).
-    if samples is None:
-        q, dq, ddq = joint_rows(key_poses, gait, sample_shape)
-    else:
-        q, dq, ddq = joint_rows(key_poses, gait, samples=tuple(int(i) for i in index))
+    q, dq, ddq = joint_rows(key_poses, gait, samples=samples)
     theta, dtheta, ddtheta = (dyn.absolute_rows(x) for x in (q, dq, ddq))
     sin = [jnp.sin(t) for t in theta]
     cos = [jnp.cos(t) for t in theta]

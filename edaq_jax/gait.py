@@ -250,7 +250,6 @@ def spline_pairs(
 def joint_rows(
     key_poses: Any,
     gait: GaitSpec,
-    sample_shape: tuple[int, ...] | None = None,
     at: int | None = None,
     samples: tuple[int, ...] | None = None,
 ) -> tuple[list, list, list]:
@@ -260,23 +259,22 @@ def joint_rows(
       key_poses: (3, 6) joint angles in radians at the key poses, or
         (3, 6) + batch for many gaits at once.
       gait: timing.
-      sample_shape: how the Ns samples are laid out (row-major), default (Ns,).
-      at: one sample index instead: the arrays then have shape batch.
+      at: one sample index instead of all Ns: the arrays then have shape batch.
       samples: sample indices instead of all Ns: the arrays then have shape
         (len(samples),) + batch.
 
     Returns:
-      q, dq, ddq: each a list of 6 arrays sample_shape + batch, in rad, rad/s,
-      rad/s^2.
+      q, dq, ddq: each a list of 6 arrays (Ns,) + batch (or as ``at`` and
+      ``samples`` say), in rad, rad/s, rad/s^2.
     """
     own, partner = spline_pairs(gait.num_samples, gait.key_pose_samples)
+    sample_shape = (gait.num_samples,)
     if at is not None:
         own, partner, sample_shape = own[:, at : at + 1], partner[:, at : at + 1], ()
     elif samples is not None:
-        idx = list(samples)
+        idx = [int(i) for i in samples]
         own, partner, sample_shape = own[:, idx], partner[:, idx], (len(idx),)
     dtype = key_poses.dtype
-    sample_shape = (gait.num_samples,) if sample_shape is None else tuple(sample_shape)
     # Coefficients vary along the samples; a trailing batch shape of
     # key_poses broadcasts behind them.
     shape = sample_shape + (1,) * (key_poses.ndim - 2)

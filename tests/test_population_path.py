@@ -26,9 +26,9 @@ from edaq_jax.gait import GaitSpec, joint_rows, spline_operator, spline_pairs
 from edaq_jax.model import BipedModel
 from edaq_jax.problem import GaitProblem, gait_cost_and_aux, gait_report, population_cost_and_aux
 
-# float64 on both sides; the sums over samples run in another order (and,
-# with reassociation allowed, in another grouping), so they agree to
-# round-off of ~20-term sums of O(1e6) penalties.
+# float64 on both sides; the sums over samples run in another order and
+# grouping (XLA's library sum), so they agree to round-off of ~20-term sums
+# of O(1e6) penalties.
 F64_RTOL = 1e-12
 # The key-pose torques and ZMP errors are picked, not summed: exact up to the
 # reassociated arithmetic inside the fused loop.
