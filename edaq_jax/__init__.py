@@ -20,12 +20,13 @@ from edaq_jax.mjcf import to_mjcf
 from edaq_jax.model import JOINT_NAMES, BipedModel
 from edaq_jax.optimization import OptimizeResult, optimize
 from edaq_jax.problem import GaitProblem
-from edaq_jax.strategies import EDAQ, UMDA, GaussianEDA, RandomSearch
+from edaq_jax.strategies import EDAQ, UMDA, EDAQReading, GaussianEDA, RandomSearch
 from edaq_jax.sweeps import SweepResult, merge_results, optimize_sweep, plan_sweep, process_runs
 
 __all__ = [
     "CONSTRAINTS",
     "EDAQ",
+    "EDAQReading",
     "UMDA",
     "BipedModel",
     "Budget",

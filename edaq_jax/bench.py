@@ -259,7 +259,7 @@ def bench_edaq_vs_cmaes(problem, repeats: int) -> dict:
             ka, kt = jax.random.split(k)
             pop, s = strategy.ask(ka, s, params)
             aux = {"key_pose_torque_nm": t, "key_pose_zmp_error_m": z, "feasible": f < 0}
-            s, _ = strategy.tell(kt, pop, f, aux, s, params)
+            s, _ = strategy.tell(kt, pop, f, s, params, aux=aux)
             return s, None
 
         keys = jax.random.split(key, generations)

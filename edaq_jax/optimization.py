@@ -8,7 +8,7 @@ The key schedule makes every path give the same numbers::
         key, ask_key, tell_key = split(key, 3)
         population, state = strategy.ask(ask_key, state, params)
         fitness, aux = problem.population_cost_and_aux(population)
-        state, metrics = strategy.tell(tell_key, population, fitness, aux, state, params)
+        state, metrics = strategy.tell(tell_key, population, fitness, state, params, aux=aux)
 
 so ``optimize(..., num_generations=G)``, ``run_generations`` called on chunks
 that add up to G, and a Python loop over ``step`` agree.
@@ -134,7 +134,7 @@ def step(
     next_key, ask_key, tell_key = jax.random.split(carry.key, 3)
     population, state = strategy.ask(ask_key, carry.state, params)
     fitness, aux = problem.population_cost_and_aux(population)
-    state, metrics = strategy.tell(tell_key, population, fitness, aux, state, params)
+    state, metrics = strategy.tell(tell_key, population, fitness, state, params, aux=aux)
     return RunCarry(state=state, key=next_key), metrics
 
 

@@ -147,9 +147,10 @@ class CMAES(BoxStrategy):
         key: jax.Array,
         population: jax.Array,
         fitness: jax.Array,
-        aux: Mapping[str, jax.Array] | None,
         state: CMAESState,
         params: CMAESParams,
+        *,
+        aux: Mapping[str, jax.Array] | None = None,
     ) -> tuple[CMAESState, dict[str, jax.Array]]:
         fitness, finite = sanitize_fitness(fitness, self.population_size)
         told = jnp.where(finite, fitness, jnp.finfo(fitness.dtype).max)

@@ -138,12 +138,12 @@ def test_state_valid_after_tell_with_any_values(name, fitness, torque, zmp, feas
     state = init(keys[0], params)
     aux = {"key_pose_torque_nm": torque, "key_pose_zmp_error_m": zmp, "feasible": feasible}
     population, state = ask(keys[1], state, params)
-    state, metrics = tell(keys[2], population, fitness, aux, state, params)
+    state, metrics = tell(keys[2], population, fitness, state, params, aux=aux)
     assert_valid_state(name, state, population)
     assert set(METRIC_NAMES) <= set(metrics)
     # A second generation from that state still samples inside the box.
     population, state = ask(keys[3], state, params)
-    state, _ = tell(keys[4], population, fitness[::-1], aux, state, params)
+    state, _ = tell(keys[4], population, fitness[::-1], state, params, aux=aux)
     assert_valid_state(name, state, population)
     assert int(state.generation) == 2
 
@@ -160,7 +160,7 @@ def test_state_valid_after_tell_with_random_fitness(name):
         population, state = ask(k_ask, state, params)
         _, aux = EVALUATE(population)
         fitness = jax.random.normal(k_fit, (N,))
-        state, metrics = tell(k_tell, population, fitness, aux, state, params)
+        state, metrics = tell(k_tell, population, fitness, state, params, aux=aux)
         assert_valid_state(name, state, population)
     assert float(metrics["best_cost"]) == pytest.approx(float(state.best_cost))
 
@@ -429,7 +429,7 @@ def test_edaq_tell_matches_loop_reference():
         population, state = ask(k_ask, state, params)
         fitness, aux = EVALUATE(population)
         checked = state
-        state, _ = tell(k_tell, population, fitness, aux, state, params)
+        state, _ = tell(k_tell, population, fitness, state, params, aux=aux)
     p1, t, p = reference_edaq_tell(
         checked,
         np.asarray(fitness),
@@ -500,7 +500,7 @@ def test_umda_moves_towards_elite_histogram():
     population, state = ask(jax.random.key(1), state, params)
     _, aux = EVALUATE(population)
     fitness = jnp.arange(N, dtype=jnp.float32)[::-1]  # the last four are the elites
-    new, _ = tell(jax.random.key(2), population, fitness, aux, state, params)
+    new, _ = tell(jax.random.key(2), population, fitness, state, params, aux=aux)
     levels = np.asarray(state.levels)[N - NB :]
     hist = np.zeros((3, 6, ND))
     for lv in levels:

@@ -7,7 +7,9 @@ immutable configuration (see ``base.Strategy``).
 from edaq_jax.strategies.base import METRIC_NAMES, Strategy
 from edaq_jax.strategies.edaq import (
     EDAQ,
+    READINGS,
     EDAQParams,
+    EDAQReading,
     EDAQState,
     edaq_rewards,
     propagate_marginals,
@@ -35,6 +37,8 @@ __all__ = [
     "UMDA",
     "UMDAParams",
     "UMDAState",
+    "EDAQReading",
+    "READINGS",
     "edaq_rewards",
     "propagate_marginals",
 ]

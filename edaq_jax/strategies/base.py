@@ -8,7 +8,7 @@ and ``Params`` pytrees, in the evosax shape::
     params = strategy.default_params()
     state = strategy.init(key, params)
     population, state = strategy.ask(key, state, params)   # (N, Nm, Nq) radians
-    state, metrics = strategy.tell(key, population, fitness, aux, state, params)
+    state, metrics = strategy.tell(key, population, fitness, state, params, aux=aux)
 
 Fitness is minimised. A non-finite fitness value (NaN, +inf or -inf) marks a
 failed evaluation: it ranks worst, never becomes the best so far and gives no
@@ -49,9 +49,10 @@ class Strategy(Protocol):
         key: jax.Array,
         population: jax.Array,
         fitness: jax.Array,
-        aux: Mapping[str, jax.Array] | None,
         state: Any,
         params: Any,
+        *,
+        aux: Mapping[str, jax.Array] | None = None,
     ) -> tuple[Any, dict[str, jax.Array]]: ...
 
 
@@ -339,6 +340,42 @@ def minmax_normalize(x: jax.Array, valid: jax.Array, axis: int = 0) -> jax.Array
     scaled = (jnp.where(ok, x, lo) - lo) / jnp.where(spread, span, 1.0)
     scaled = jnp.where(spread, scaled, 1.0)
     return jnp.where(ok, jnp.clip(scaled, 0.0, 1.0), 0.0)
+
+
+def rank_normalize(x: jax.Array, valid: jax.Array, axis: int = 0) -> jax.Array:
+    """A rank-based normalisation operator N over a set of samples.
+
+    Along ``axis`` (the selected samples), the valid finite entry with the
+    largest value maps to 1 and the k-th largest to ``(n - k) / n``, n the
+    number of valid finite entries (ties share the better rank), so the
+    smallest maps to ``1 / n``: every valid sample keeps a positive reward
+    whatever the tails of ``x``. Invalid or non-finite entries map to 0.
+    """
+    ok = valid & jnp.isfinite(x)
+    xa = jnp.moveaxis(jnp.where(ok, x, -jnp.inf), axis, 0)
+    oka = jnp.moveaxis(ok, axis, 0)
+    # better[b] = number of valid entries strictly larger than entry b.
+    better = jnp.sum((xa[None, :] > xa[:, None]) & oka[None, :], axis=1)
+    n = jnp.sum(oka, axis=0, keepdims=True).astype(xa.dtype)
+    scaled = (n - better.astype(xa.dtype)) / jnp.maximum(n, 1.0)
+    return jnp.moveaxis(jnp.where(oka, scaled, 0.0), 0, axis)
+
+
+def conditional_entropy(marginals: jax.Array, transfer_table: jax.Array) -> jax.Array:
+    """Mean visit-weighted conditional entropy H(pose i + 1 | pose i) in nats.
+
+    ``sum_s P[i, j, s] H(T[i, j, s, :])``, averaged over transitions i and
+    variables j: each row of a transfer table counts as often as its state
+    is sampled, so rows never visited (still uniform) do not mask what the
+    visited ones learnt.
+
+    Args:
+      marginals: (Nm, Nq, Nd) P; only P[:-1] is used.
+      transfer_table: (Nm - 1, Nq, Nd, Nd) T.
+    """
+    tiny = jnp.finfo(transfer_table.dtype).tiny
+    row_entropy = -jnp.sum(transfer_table * jnp.log(jnp.maximum(transfer_table, tiny)), axis=-1)
+    return jnp.mean(jnp.sum(marginals[:-1] * row_entropy, axis=-1))
 
 
 def gaussian_entropy(std: jax.Array) -> jax.Array:

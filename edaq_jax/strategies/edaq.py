@@ -5,8 +5,13 @@ key pose i takes one of Nd evenly spaced levels in its limits. The model is a
 first-pose marginal P1[j], transfer tables T[i, j] (row = level at pose i,
 column = level at pose i + 1; the Q-table with state = level at pose i and
 action = level at pose i + 1) and marginals P[i, j] derived from them by
-eq. (14). docs/edaq.md maps every equation to the code and gives the reason
-for each reading of the paper.
+eq. (14).
+
+The paper leaves open how its rewards are normalised, what the max term of
+eq. (12) is and how Q-values become probabilities; each defensible answer is
+an ``EDAQReading`` and the named ones are in ``READINGS`` (``"literal"`` is
+the reading of the paper's text the project started from). docs/edaq.md maps
+every equation to the code and gives the reason for each reading.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from edaq_jax.strategies.base import (
     INVERSE_EPSILON,
     BoxStrategy,
     check_config,
+    conditional_entropy,
     float_dtype,
     generation_metrics,
     inverse_cdf_levels,
@@ -32,10 +38,112 @@ from edaq_jax.strategies.base import (
     minmax_normalize,
     normalize_distribution,
     problem_bounds,
+    rank_normalize,
     sanitize_fitness,
     select_elites,
     update_best,
 )
+
+# The aux names any problem may supply for EDA_Q's rewards (lower is better,
+# like the paper's torques and ZMP errors): a local cost per pose and
+# variable, and a global cost per pose. The gait problem's key-pose torques
+# and ZMP errors are read under their own names when these are absent.
+LOCAL_COST_KEY = "local_cost"
+GLOBAL_COST_KEY = "global_cost"
+_GAIT_LOCAL_KEY = "key_pose_torque_nm"
+_GAIT_GLOBAL_KEY = "key_pose_zmp_error_m"
+
+_NORMALIZATIONS = ("minmax", "rank")
+_REWARDS = ("paper", "fitness", "mixed")
+_UPDATES = ("entry", "pooled", "independent")
+_BOOTSTRAPS = ("marginal", "next_row")
+
+
+@dataclasses.dataclass(frozen=True)
+class EDAQReading:
+    """One reading of the points eq. (12)-(17) leave open (hashable, static).
+
+    Attributes:
+      normalization: the operator N of eq. (16)-(17) over the selected
+        samples: ``"minmax"`` (best 1, worst 0) or ``"rank"`` (the k-th best
+        of n gets (n - k) / n, so heavy tails do not crush the rewards).
+      reward: ``"paper"``, eq. (15) from the local and global costs (the
+        fitness ranks when the problem supplies none); ``"fitness"``, N of
+        the elites' standing in the full cost (constraint terms included);
+        ``"mixed"``, the mean of the two.
+      update: how the selected transitions change a transfer table.
+        ``"entry"``: eq. (12) on each visited entry, one elite after the
+        other, then rows renormalised. ``"pooled"``: every visited row moves
+        by alpha towards the reward-weighted histogram of the actions taken
+        from it (eq. (12) with the Q target spread over the row, so frequency
+        accumulates as in eq. (13)); with ``prior`` > 0 every row is shrunk
+        towards the histogram of all elites at pose i + 1. ``"independent"``:
+        a control with no chain: every row of T[i] gets the eq. (13) update
+        of pose i + 1, so rows stay equal and poses are sampled
+        independently.
+      bootstrap: the max term of eq. (12). ``"marginal"``: max_l P[i+1, j, l]
+        as the paper writes it (the same for every transition of a pose and
+        joint). ``"next_row"``: Q-learning's max_a' T[i + 1, j, a, a'], the
+        value of the state the action reached, 0 after the last key pose.
+      prior: ``"pooled"`` only: weight, in units of reward, of the all-elite
+        histogram in each row's target (0: rows never visited keep their
+        values).
+    """
+
+    normalization: str = "minmax"
+    reward: str = "paper"
+    update: str = "entry"
+    bootstrap: str = "marginal"
+    prior: float = 0.0
+
+    def __post_init__(self) -> None:
+        for field, allowed in (
+            ("normalization", _NORMALIZATIONS),
+            ("reward", _REWARDS),
+            ("update", _UPDATES),
+            ("bootstrap", _BOOTSTRAPS),
+        ):
+            value = getattr(self, field)
+            if value not in allowed:
+                raise ValueError(
+                    f"EDAQReading.{field} = {value!r}: must be one of {', '.join(allowed)}"
+                )
+        prior = self.prior
+        if isinstance(prior, bool) or not isinstance(prior, (int, float)) or not prior >= 0:
+            raise ValueError(f"EDAQReading.prior = {prior!r}: must be a number >= 0")
+        object.__setattr__(self, "prior", float(prior))
+
+
+# The named readings (docs/edaq.md gives the reason for each; docs/results.md
+# the pre-registered comparison that chose the default).
+READINGS: dict[str, EDAQReading] = {
+    "literal": EDAQReading(),
+    "ranked": EDAQReading(normalization="rank", reward="mixed", bootstrap="next_row"),
+    "conditional": EDAQReading(
+        normalization="rank", reward="mixed", update="pooled", bootstrap="next_row"
+    ),
+    "pooled": EDAQReading(
+        normalization="rank", reward="mixed", update="pooled", bootstrap="next_row", prior=1.0
+    ),
+    "pooled-fitness": EDAQReading(
+        normalization="rank", reward="fitness", update="pooled", bootstrap="next_row", prior=1.0
+    ),
+    "independent": EDAQReading(
+        normalization="rank", reward="mixed", update="independent", bootstrap="next_row"
+    ),
+}
+DEFAULT_VARIANT = "literal"
+
+
+def resolve_reading(variant: str | EDAQReading) -> EDAQReading:
+    """The ``EDAQReading`` of a name in ``READINGS`` (or the reading itself)."""
+    if isinstance(variant, EDAQReading):
+        return variant
+    if isinstance(variant, str) and variant in READINGS:
+        return READINGS[variant]
+    raise ValueError(
+        f"EDAQ.variant = {variant!r}: must be an EDAQReading or one of {', '.join(READINGS)}"
+    )
 
 
 @pytree_dataclass
@@ -102,31 +210,62 @@ def propagate_marginals(first_pose_marginal: jax.Array, transfer_table: jax.Arra
 
 
 def edaq_rewards(
-    torque_nm: jax.Array, zmp_error_m: jax.Array, valid: jax.Array, params: EDAQParams
+    torque_nm: jax.Array | None,
+    zmp_error_m: jax.Array | None,
+    valid: jax.Array,
+    params: EDAQParams,
+    *,
+    fitness: jax.Array | None = None,
+    reading: EDAQReading | str = "literal",
+    shape: tuple[int, int, int] | None = None,
 ) -> jax.Array:
-    """Eq. (15)-(17): rewards of the selected samples.
+    """Eq. (15)-(17): rewards of the selected samples, under a reading.
 
-    r = w_f * N(1 / |tau_ij|) + w_g * N(1 / f_i), with N the min-max map into
-    [0, 1] over the selected samples (per pose and joint for the local term,
-    per pose for the global term). Non-finite terms and samples with
+    The paper's reward is r = w_f * N(1 / |tau_ij|) + w_g * N(1 / f_i), N over
+    the selected samples (per pose and joint for the local term, per pose for
+    the global term). ``reading.reward`` chooses it (``"paper"``), N of the
+    elites' standing in the fitness (``"fitness"``: the lowest fitness is
+    best) or the mean of both (``"mixed"``); with no local and global costs
+    (None) the fitness term is used alone. Non-finite terms and samples with
     ``valid`` False get 0.
 
     Args:
-      torque_nm: (Nb, Nm, Nq) joint torques at the key poses.
-      zmp_error_m: (Nb, Nm) |x_zmp - x_desired| at the key poses.
+      torque_nm: (Nb, Nm, Nq) local costs (the gait's key-pose torques), or None.
+      zmp_error_m: (Nb, Nm) global costs (the gait's key-pose ZMP errors), or None.
       valid: (Nb,) bool, True for selected samples with finite fitness.
+      fitness: (Nb,) the selected samples' fitness; needed unless
+        ``reading.reward == "paper"`` and both costs are given.
+      shape: (Nb, Nm, Nq), needed when the costs are None.
 
     Returns:
-      (Nb, Nm, Nq) rewards, finite.
+      (Nb, Nm, Nq) rewards, finite and >= 0.
     """
-    inv_torque = 1.0 / (jnp.abs(torque_nm) + INVERSE_EPSILON)
-    inv_zmp = 1.0 / (jnp.abs(zmp_error_m) + INVERSE_EPSILON)
-    r_local = minmax_normalize(inv_torque, valid[:, None, None], axis=0)  # eq. (16)
-    r_global = minmax_normalize(inv_zmp, valid[:, None], axis=0)  # eq. (17)
-    dtype = r_local.dtype
-    w_f = jnp.asarray(params.w_f).astype(dtype)
-    w_g = jnp.asarray(params.w_g).astype(dtype)
-    reward = w_f * r_local + w_g * r_global[:, :, None]  # eq. (15)
+    reading = resolve_reading(reading)
+    normalize = rank_normalize if reading.normalization == "rank" else minmax_normalize
+    have_costs = torque_nm is not None and zmp_error_m is not None
+    parts = []
+    if have_costs and reading.reward in ("paper", "mixed"):
+        inv_torque = 1.0 / (jnp.abs(torque_nm) + INVERSE_EPSILON)
+        inv_zmp = 1.0 / (jnp.abs(zmp_error_m) + INVERSE_EPSILON)
+        r_local = normalize(inv_torque, valid[:, None, None], axis=0)  # eq. (16)
+        r_global = normalize(inv_zmp, valid[:, None], axis=0)  # eq. (17)
+        dtype = r_local.dtype
+        w_f = jnp.asarray(params.w_f).astype(dtype)
+        w_g = jnp.asarray(params.w_g).astype(dtype)
+        parts.append(w_f * r_local + w_g * r_global[:, :, None])  # eq. (15)
+    if not parts or reading.reward in ("fitness", "mixed"):
+        if fitness is None:
+            raise ValueError(
+                "edaq_rewards: fitness is None: needed for reward "
+                f"{reading.reward!r} (or when the local and global costs are missing)"
+            )
+        if have_costs:
+            shape = torque_nm.shape
+        elif shape is None:
+            raise ValueError("edaq_rewards: shape is None: needed without local and global costs")
+        standing = normalize(-jnp.asarray(fitness), valid, axis=0)
+        parts.append(jnp.broadcast_to(standing[:, None, None], shape))
+    reward = parts[0] if len(parts) == 1 else 0.5 * (parts[0] + parts[1])
     return jnp.where(jnp.isfinite(reward) & valid[:, None, None], reward, 0.0)
 
 
@@ -139,21 +278,53 @@ class EDAQ(BoxStrategy):
       population_size: N samples per generation (paper: 16, called Ns there).
       num_elites: Nb selected samples (paper: 4).
       num_levels: Nd levels per joint and key pose (paper: 20).
+      variant: the reading of eq. (12)-(17): a name in ``READINGS`` or an
+        ``EDAQReading`` (docs/edaq.md).
     """
 
     num_elites: int = 4
     num_levels: int = 20
+    variant: str | EDAQReading = DEFAULT_VARIANT
 
     def _check(self) -> None:
         check_config(type(self).__name__, self.population_size, self.num_elites, self.num_levels)
+        resolve_reading(self.variant)
+
+    @property
+    def reading(self) -> EDAQReading:
+        """The ``EDAQReading`` this strategy runs."""
+        return resolve_reading(self.variant)
 
     @classmethod
     def from_problem(
-        cls, problem: Any, population_size: int = 16, num_elites: int = 4, num_levels: int = 20
+        cls,
+        problem: Any,
+        population_size: int = 16,
+        num_elites: int = 4,
+        num_levels: int = 20,
+        variant: str | EDAQReading = DEFAULT_VARIANT,
     ) -> EDAQ:
         """EDA_Q over ``problem.lower`` .. ``problem.upper`` (paper defaults)."""
         lower, upper = problem_bounds(problem)
-        return cls(lower, upper, population_size, num_elites, num_levels)
+        return cls(lower, upper, population_size, num_elites, num_levels, variant)
+
+    @classmethod
+    def from_bounds(
+        cls,
+        lower: Any,
+        upper: Any,
+        population_size: int = 16,
+        num_elites: int = 4,
+        num_levels: int = 20,
+        variant: str | EDAQReading = DEFAULT_VARIANT,
+    ) -> EDAQ:
+        """EDA_Q on any box objective: ``lower``, ``upper`` of shape (Nm, Nq).
+
+        The chain runs along the first axis (Nm "poses", each with Nq
+        variables): a chain over D scalar variables is shape (D, 1).
+        Populations have the box's shape with N in front.
+        """
+        return cls(lower, upper, population_size, num_elites, num_levels, variant)
 
     def default_params(self) -> EDAQParams:
         """The paper's hyperparameters plus the exploration floor 1e-3."""
@@ -209,9 +380,10 @@ class EDAQ(BoxStrategy):
         key: jax.Array,
         population: jax.Array,
         fitness: jax.Array,
-        aux: Mapping[str, jax.Array],
         state: EDAQState,
         params: EDAQParams,
+        *,
+        aux: Mapping[str, jax.Array] | None = None,
     ) -> tuple[EDAQState, dict[str, jax.Array]]:
         """Selection, rewards and the updates of eq. (12)-(14) (steps 3-4).
 
@@ -219,17 +391,21 @@ class EDAQ(BoxStrategy):
           key: unused (the update is deterministic).
           population: (N, Nm, Nq) the samples ``ask`` returned.
           fitness: (N,) cost, minimised; non-finite ranks worst.
-          aux: ``"key_pose_torque_nm"`` (N, Nm, Nq), ``"key_pose_zmp_error_m"``
-            (N, Nm) and ``"feasible"`` (N,).
+          aux: optional. ``"local_cost"`` (N, Nm, Nq) and ``"global_cost"``
+            (N, Nm), or the gait's ``"key_pose_torque_nm"`` and
+            ``"key_pose_zmp_error_m"``, feed eq. (15); without them the
+            rewards come from the fitness ranks. ``"feasible"`` (N,) feeds
+            the feasible_fraction metric.
 
         Returns:
           the new state and the metrics (``base.METRIC_NAMES`` plus
-          ``transfer_entropy``).
+          ``transfer_entropy``, the visit-weighted conditional entropy).
         """
         del key
+        reading = self.reading
         nm, nq = self.shape
         n, nd = self.population_size, self.num_levels
-        torque, zmp_error = _reward_inputs(aux, n, nm, nq)
+        local_cost, global_cost = _reward_inputs(aux, n, nm, nq)
         fitness, finite = sanitize_fitness(fitness, n)
         dtype = fitness.dtype
         alpha = jnp.asarray(params.alpha).astype(dtype)
@@ -237,43 +413,43 @@ class EDAQ(BoxStrategy):
 
         elite, valid = select_elites(fitness, finite, self.num_elites)  # step 3
         levels = state.levels[elite]  # (Nb, Nm, Nq)
-        reward = edaq_rewards(torque[elite], zmp_error[elite], valid, params)
+        reward = edaq_rewards(
+            None if local_cost is None else local_cost[elite],
+            None if global_cost is None else global_cost[elite],
+            valid,
+            params,
+            fitness=fitness[elite],
+            reading=reading,
+            shape=levels.shape,
+        )
 
         # eq. (13): P1 <- (1 - alpha) P1 + alpha R1, R1 the reward-weighted
         # histogram of the selected levels at pose 1.
-        onehot = jax.nn.one_hot(levels[:, 0, :], nd, dtype=dtype)  # (Nb, Nq, Nd)
-        weighted = jnp.sum(reward[:, 0, :, None] * onehot, axis=0)
-        counts = jnp.sum(valid.astype(dtype)[:, None, None] * onehot, axis=0)
-        w_total = jnp.sum(weighted, axis=-1, keepdims=True)
-        c_total = jnp.sum(counts, axis=-1, keepdims=True)
-        hist = jnp.where(w_total > 0, weighted, counts)
-        h_total = jnp.where(w_total > 0, w_total, c_total)
-        r1 = jnp.where(h_total > 0, hist / jnp.where(h_total > 0, h_total, 1.0), 0.0)
-        first = state.first_pose_marginal
-        first = jnp.where(h_total > 0, (1.0 - alpha) * first + alpha * r1, first)  # eq. (13)
+        first = _pbil_step(
+            state.first_pose_marginal, levels[:, 0, :], reward[:, 0, :], valid, alpha, nd
+        )
         first = normalize_distribution(first, params.epsilon)
 
-        # eq. (12): one Q-learning step per selected transition (s, a), best
-        # sample first; the max term is the largest probability of the next
-        # pose's marginal P[i + 1] of generation k (the paper's
-        # max Pro_{i+1,i+1,j}), the reward that of the sample at pose i + 1.
-        max_next = jnp.max(state.marginals[1:], axis=-1)  # (Nm - 1, Nq)
-        pose = jnp.arange(nm - 1)[:, None]
-        joint = jnp.arange(nq)[None, :]
+        # The Q target of eq. (12) for each selected transition (s, a):
+        # r of the sample at pose i + 1 plus gamma times the max term.
+        s, a = levels[:, :-1], levels[:, 1:]  # (Nb, Nm - 1, Nq)
+        value_next = _bootstrap_value(state, a, reading.bootstrap)
+        target = reward[:, 1:] + gamma * value_next  # (Nb, Nm - 1, Nq)
 
-        def q_update(table: jax.Array, sample: tuple) -> tuple[jax.Array, None]:
-            lv, r, ok = sample
-            s, a = lv[:-1], lv[1:]  # (Nm - 1, Nq) levels at pose i and i + 1
-            q = table[pose, joint, s, a]
-            q_new = q + alpha * (r[1:] + gamma * max_next - q)  # eq. (12)
-            # Only these entries change, so sanitising them here keeps the
-            # whole table finite and non-negative (normalize_distribution's
-            # first step) without a pass over the table.
-            q_new = jnp.where(jnp.isfinite(q_new) & (q_new > 0), q_new, 0.0)
-            return table.at[pose, joint, s, a].set(jnp.where(ok, q_new, q)), None
-
-        transfer, _ = jax.lax.scan(q_update, state.transfer_table, (levels, reward, valid))
-        transfer = normalize_distribution(transfer, params.epsilon, sanitize=False)
+        if reading.update == "entry":
+            transfer = _entry_update(state.transfer_table, s, a, target, valid, alpha)
+            transfer = normalize_distribution(transfer, params.epsilon, sanitize=False)
+        elif reading.update == "pooled":
+            transfer = _pooled_update(
+                state.transfer_table, s, a, target, valid, alpha, reading.prior
+            )
+            transfer = normalize_distribution(transfer, params.epsilon)
+        else:  # "independent": every row gets eq. (13) of pose i + 1
+            nxt = jax.vmap(
+                lambda p, lv, r: _pbil_step(p, lv, r, valid, alpha, nd), in_axes=(0, 1, 1)
+            )(state.transfer_table[:, :, 0, :], a, reward[:, 1:])  # (Nm - 1, Nq, Nd)
+            transfer = jnp.broadcast_to(nxt[:, :, None, :], state.transfer_table.shape)
+            transfer = normalize_distribution(transfer, params.epsilon)
 
         marginals = propagate_marginals(first, transfer)  # eq. (14)
 
@@ -292,24 +468,140 @@ class EDAQ(BoxStrategy):
         metrics = generation_metrics(
             fitness, finite, aux, best_cost, gen_best, mean_entropy(marginals)
         )
-        metrics["transfer_entropy"] = mean_entropy(transfer)
+        metrics["transfer_entropy"] = conditional_entropy(marginals, transfer)
         return new_state, metrics
+
+
+def _pbil_step(
+    p: jax.Array, levels: jax.Array, reward: jax.Array, valid: jax.Array, alpha: jax.Array, nd: int
+) -> jax.Array:
+    """Eq. (13) for one pose: p (Nq, Nd) towards the reward-weighted histogram.
+
+    ``levels``, ``reward``: (Nb, Nq). When every selected reward is 0 the
+    plain histogram of the valid levels is used; with no valid sample p is
+    unchanged.
+    """
+    dtype = p.dtype
+    onehot = jax.nn.one_hot(levels, nd, dtype=dtype)  # (Nb, Nq, Nd)
+    weighted = jnp.sum(reward[:, :, None] * onehot, axis=0)
+    counts = jnp.sum(valid.astype(dtype)[:, None, None] * onehot, axis=0)
+    w_total = jnp.sum(weighted, axis=-1, keepdims=True)
+    c_total = jnp.sum(counts, axis=-1, keepdims=True)
+    hist = jnp.where(w_total > 0, weighted, counts)
+    h_total = jnp.where(w_total > 0, w_total, c_total)
+    r1 = jnp.where(h_total > 0, hist / jnp.where(h_total > 0, h_total, 1.0), 0.0)
+    return jnp.where(h_total > 0, (1.0 - alpha) * p + alpha * r1, p)
+
+
+def _bootstrap_value(state: EDAQState, action: jax.Array, bootstrap: str) -> jax.Array:
+    """The max term of eq. (12) for each selected transition, (Nb, Nm - 1, Nq).
+
+    ``"marginal"``: max_l P[i + 1, j, l] of generation k (the paper's
+    max Pro_{i+1,i+1,j}). ``"next_row"``: max_a' T[i + 1, j, a, a'], the value
+    of the reached state a in the next table; 0 for the last transition,
+    whose pose has no table leaving it.
+    """
+    nb, nt, nq = action.shape
+    if bootstrap == "marginal":
+        max_next = jnp.max(state.marginals[1:], axis=-1)  # (Nm - 1, Nq)
+        return jnp.broadcast_to(max_next, (nb, nt, nq))
+    row_max = jnp.max(state.transfer_table, axis=-1)  # (Nm - 1, Nq, Nd)
+    pose = jnp.arange(nt - 1)[None, :, None]
+    joint = jnp.arange(nq)[None, None, :]
+    inner = row_max[1:][pose, joint, action[:, :-1]]  # (Nb, Nm - 2, Nq)
+    terminal = jnp.zeros((nb, 1, nq), dtype=row_max.dtype)
+    return jnp.concatenate([inner, terminal], axis=1)
+
+
+def _entry_update(
+    table: jax.Array,
+    s: jax.Array,
+    a: jax.Array,
+    target: jax.Array,
+    valid: jax.Array,
+    alpha: jax.Array,
+) -> jax.Array:
+    """Eq. (12) on the visited entries, one selected sample after another.
+
+    Best sample first (a ``lax.scan``); two elites that share a cell update it
+    twice, as two experiences would.
+    """
+    nt, nq = table.shape[:2]
+    pose = jnp.arange(nt)[:, None]
+    joint = jnp.arange(nq)[None, :]
+
+    def step(tab: jax.Array, sample: tuple) -> tuple[jax.Array, None]:
+        s_b, a_b, y, ok = sample
+        q = tab[pose, joint, s_b, a_b]
+        q_new = q + alpha * (y - q)  # eq. (12)
+        # Only these entries change, so sanitising them here keeps the
+        # whole table finite and non-negative (normalize_distribution's
+        # first step) without a pass over the table.
+        q_new = jnp.where(jnp.isfinite(q_new) & (q_new > 0), q_new, 0.0)
+        return tab.at[pose, joint, s_b, a_b].set(jnp.where(ok, q_new, q)), None
+
+    table, _ = jax.lax.scan(step, table, (s, a, target, valid))
+    return table
+
+
+def _pooled_update(
+    table: jax.Array,
+    s: jax.Array,
+    a: jax.Array,
+    target: jax.Array,
+    valid: jax.Array,
+    alpha: jax.Array,
+    prior: float,
+) -> jax.Array:
+    """Eq. (12) with the Q target spread over each visited row.
+
+    For table i, joint j and state s, the row moves by alpha towards
+    ``(C[s] + prior H) / (n_s + prior)``: C[s, a] the summed Q targets of the
+    selected transitions s -> a, n_s their total and H the normalised sum of
+    C over all states (every elite's action at pose i + 1). A row with no
+    weight (n_s + prior = 0, or no positive target at all) is unchanged.
+    """
+    dtype = table.dtype
+    nd = table.shape[-1]
+    weight = jnp.where(valid[:, None, None] & jnp.isfinite(target), target, 0.0)
+    weight = jnp.maximum(weight, 0.0).astype(dtype)
+    onehot_s = jax.nn.one_hot(s, nd, dtype=dtype)  # (Nb, Nm - 1, Nq, Nd)
+    onehot_a = jax.nn.one_hot(a, nd, dtype=dtype)
+    counts = jnp.einsum("bijs,bija->ijsa", weight[..., None] * onehot_s, onehot_a)
+    row_total = jnp.sum(counts, axis=-1, keepdims=True)  # (Nm - 1, Nq, Nd, 1)
+    col = jnp.sum(counts, axis=-2, keepdims=True)  # (Nm - 1, Nq, 1, Nd)
+    col_total = jnp.sum(col, axis=-1, keepdims=True)
+    pooled = col / jnp.where(col_total > 0, col_total, 1.0)
+    prior_w = jnp.where(col_total > 0, jnp.asarray(prior, dtype=dtype), 0.0)
+    denom = row_total + prior_w
+    row_target = (counts + prior_w * pooled) / jnp.where(denom > 0, denom, 1.0)
+    return jnp.where(denom > 0, (1.0 - alpha) * table + alpha * row_target, table)
 
 
 def _reward_inputs(
     aux: Mapping[str, jax.Array] | None, n: int, nm: int, nq: int
-) -> tuple[jax.Array, jax.Array]:
-    """Key-pose torques (N, Nm, Nq) and ZMP errors (N, Nm) from ``aux``, checked."""
+) -> tuple[jax.Array | None, jax.Array | None]:
+    """Local (N, Nm, Nq) and global (N, Nm) costs from ``aux``, or (None, None).
+
+    ``local_cost``/``global_cost`` first, then the gait's names; a problem that
+    supplies neither pair gets rewards from the fitness ranks alone.
+    """
     if aux is None:
-        raise ValueError(
-            "EDAQ.tell: aux is None: must hold key_pose_torque_nm, key_pose_zmp_error_m"
-        )
+        return None, None
+    if LOCAL_COST_KEY in aux or GLOBAL_COST_KEY in aux:
+        names = (LOCAL_COST_KEY, GLOBAL_COST_KEY)
+    elif _GAIT_LOCAL_KEY in aux or _GAIT_GLOBAL_KEY in aux:
+        names = (_GAIT_LOCAL_KEY, _GAIT_GLOBAL_KEY)
+    else:
+        return None, None
     dtype = float_dtype()
-    expected = {"key_pose_torque_nm": (n, nm, nq), "key_pose_zmp_error_m": (n, nm)}
     out = []
-    for name, shape in expected.items():
+    for name, shape in zip(names, ((n, nm, nq), (n, nm)), strict=True):
         if name not in aux:
-            raise ValueError(f"EDAQ.tell: aux has no {name!r}: keys are {sorted(aux)}")
+            raise ValueError(
+                f"EDAQ.tell: aux has {names[1 - len(out)]!r} but no {name!r}: "
+                f"keys are {sorted(aux)}; supply both or neither"
+            )
         value = jnp.asarray(aux[name]).astype(dtype)
         if value.shape != shape:
             raise ValueError(f"EDAQ.tell: aux[{name!r}] has shape {value.shape}: must be {shape}")

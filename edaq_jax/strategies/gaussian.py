@@ -113,9 +113,10 @@ class GaussianEDA(BoxStrategy):
         key: jax.Array,
         population: jax.Array,
         fitness: jax.Array,
-        aux: Mapping[str, jax.Array] | None,
         state: GaussianEDAState,
         params: GaussianEDAParams,
+        *,
+        aux: Mapping[str, jax.Array] | None = None,
     ) -> tuple[GaussianEDAState, dict[str, jax.Array]]:
         """Move mean and std towards the elites' (finite fitness only).
 

@@ -78,9 +78,10 @@ class RandomSearch(BoxStrategy):
         key: jax.Array,
         population: jax.Array,
         fitness: jax.Array,
-        aux: Mapping[str, jax.Array] | None,
         state: RandomSearchState,
         params: RandomSearchParams,
+        *,
+        aux: Mapping[str, jax.Array] | None = None,
     ) -> tuple[RandomSearchState, dict[str, jax.Array]]:
         """Track the best so far; the entropy metric is 0 (no model)."""
         del key, params

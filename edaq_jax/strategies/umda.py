@@ -118,9 +118,10 @@ class UMDA(BoxStrategy):
         key: jax.Array,
         population: jax.Array,
         fitness: jax.Array,
-        aux: Mapping[str, jax.Array] | None,
         state: UMDAState,
         params: UMDAParams,
+        *,
+        aux: Mapping[str, jax.Array] | None = None,
     ) -> tuple[UMDAState, dict[str, jax.Array]]:
         """PBIL step towards the histogram of the Nb best (finite) samples.
 
