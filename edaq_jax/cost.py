@@ -280,15 +280,19 @@ class CostTerms(NamedTuple):
     cost: jnp.ndarray  # Phi of docs/model.md
 
 
-def _per_sample_cost(model: BipedModel, gait: GaitSpec, weights: CostWeights, t: GaitTerms):
-    """Per-sample summands of eq. (10) and the penalties; Phi is their mean + impact.
+def violation_scales(model: BipedModel, gait: GaitSpec) -> dict:
+    """The scale each constraint's violation is divided by (docs/model.md).
 
-    Returns (total, zmp, torque, penalties by name), each (Ns,) + batch.
+    A violation of one scale is "as bad" for every constraint: the foothold
+    tolerance for positions (GC1), 0.1 rad for joint limits (GC2), the
+    robot's weight for forces (FC1) and weight x foot length for the double
+    support moment (FC2), the speed and torque limits (VC, TC) and half a
+    foot length for the ZMP (ZC). The penalties of eq. (10) and the total
+    normalised violation of feasibility-first selection both use them.
     """
-    tol = gait.foothold_tolerance_m
     weight_n = model.total_mass_kg * model.gravity_m_s2
-    scales = dict(
-        GC1=tol,
+    return dict(
+        GC1=gait.foothold_tolerance_m,
         GC2=0.1,
         FC1=weight_n,
         FC2=weight_n * model.foot_length_m,
@@ -296,6 +300,21 @@ def _per_sample_cost(model: BipedModel, gait: GaitSpec, weights: CostWeights, t:
         TC=model.torque_limit_nm,
         ZC=model.foot_length_m / 2.0,
     )
+
+
+def normalized_violation(model: BipedModel, gait: GaitSpec, violations: dict) -> jnp.ndarray:
+    """Total normalised violation per sample: sum of max(v, 0) / scale (NaN stays NaN)."""
+    scales = violation_scales(model, gait)
+    return sum(jnp.maximum(v, 0.0) / scales[k] for k, v in violations.items())
+
+
+def _per_sample_cost(model: BipedModel, gait: GaitSpec, weights: CostWeights, t: GaitTerms):
+    """Per-sample summands of eq. (10) and the penalties; Phi is their mean + impact.
+
+    Returns (total, zmp, torque, penalties by name), each (Ns,) + batch.
+    """
+    weight_n = model.total_mass_kg * model.gravity_m_s2
+    scales = violation_scales(model, gait)
     penalties = {k: weights.penalty(k) * (v / scales[k]) ** 2 for k, v in t.violations.items()}
     ref = weight_n * model.leg_length_m  # tau_ref (N m)
     mid, half = (t.support_lo + t.support_hi) / 2.0, (t.support_hi - t.support_lo) / 2.0
@@ -464,10 +483,13 @@ def _population_fused(model: BipedModel, gait: GaitSpec, weights: CostWeights, b
         lambda k: jnp.zeros(k.shape[2:], dtype),
         key_poses,
     )
+    # Feasibility-first selection's measure; XLA drops it when no strategy reads it.
+    violation = jnp.mean(normalized_violation(model, gait, t.violations), axis=0)
     aux = {
         "key_pose_torque_nm": per_key[:, :6].transpose(2, 0, 1),
         "key_pose_zmp_error_m": per_key[:, 6].T,
         "feasible": feasible,
+        "violation": jnp.broadcast_to(violation, batch.shape[:1]),
     }
     return summed / ns + impact, aux
 
@@ -475,7 +497,9 @@ def _population_fused(model: BipedModel, gait: GaitSpec, weights: CostWeights, b
 def gait_cost_and_aux(model: BipedModel, gait: GaitSpec, weights: CostWeights, key_poses):
     """(cost, aux) of one gait from its report; aux as ``population_cost_and_aux``'s."""
     report = evaluate_gait(model, gait, weights, key_poses)
-    return report.cost, key_pose_aux(report, gait)
+    aux = key_pose_aux(report, gait)
+    aux["violation"] = jnp.mean(normalized_violation(model, gait, report.violations))
+    return report.cost, aux
 
 
 def _vmapped_cost_and_aux(model, gait, weights, batch):

@@ -46,6 +46,8 @@ from edaq_jax.model import BipedModel
 from edaq_jax.optimization import RunCarry, _ByIdentity, init_run, step
 from edaq_jax.problem import KEY_POSES_SHAPE, GaitProblem
 from edaq_jax.strategies import EDAQ, UMDA, GaussianEDA, RandomSearch
+from edaq_jax.strategies.base import CONSTRAINT_HANDLING
+from edaq_jax.strategies.edaq import DEFAULT_VARIANT, READINGS
 
 __all__ = [
     "CONFIG_KEYS",
@@ -131,6 +133,10 @@ class RunConfig:
       gamma: EDA_Q discount of eq. (12), in [0, 1].
       w_f, w_g: EDA_Q reward weights of eq. (15), >= 0 (the cost weights of
         eq. 10 are set in the model file's ``[weights]`` table).
+      constraint_handling: selection's treatment of the constraints,
+        ``"penalty"`` (the paper) or ``"feasibility_first"`` (Deb 2000).
+      edaq_variant: EDA_Q's reading of eq. (12)-(17), a name in
+        ``edaq_jax.strategies.edaq.READINGS`` (docs/edaq.md).
       generations: G, the budget (paper: 100).
       seed: PRNG seed, 0 <= seed < 2**32.
       checkpoint_every: generations per chunk (one checkpoint per chunk).
@@ -153,6 +159,8 @@ class RunConfig:
     gamma: float = 0.1
     w_f: float = 0.5
     w_g: float = 0.5
+    edaq_variant: str = DEFAULT_VARIANT
+    constraint_handling: str = "penalty"
     generations: int = 100
     seed: int = 0
     checkpoint_every: int = 10
@@ -223,6 +231,12 @@ def _validate(c: RunConfig) -> None:
             raise ConfigError(name, getattr(c, name), "true or false")
     if c.strategy not in STRATEGIES:
         raise ConfigError("strategy", c.strategy, f"one of {', '.join(STRATEGIES)}")
+    if c.constraint_handling not in CONSTRAINT_HANDLING:
+        raise ConfigError(
+            "constraint_handling", c.constraint_handling, f"one of {', '.join(CONSTRAINT_HANDLING)}"
+        )
+    if c.edaq_variant not in READINGS:
+        raise ConfigError("edaq_variant", c.edaq_variant, f"one of {', '.join(READINGS)}")
     if c.population_size < 2:
         raise ConfigError("population_size", c.population_size, "an integer >= 2")
     if not 1 <= c.num_elites < c.population_size:
@@ -406,13 +420,16 @@ def build_strategy(name: str, problem: GaitProblem, config: RunConfig) -> tuple[
     ``w_f`` and ``w_g`` are EDA_Q's.
     """
     n, nb, nd = config.population_size, config.num_elites, config.num_levels
+    ch = config.constraint_handling
     try:
         if name == "edaq":
-            strategy = EDAQ.from_problem(problem, n, nb, nd)
+            strategy = EDAQ.from_problem(
+                problem, n, nb, nd, variant=config.edaq_variant, constraint_handling=ch
+            )
         elif name == "umda":
-            strategy = UMDA.from_problem(problem, n, nb, nd)
+            strategy = UMDA.from_problem(problem, n, nb, nd, constraint_handling=ch)
         elif name == "gaussian":
-            strategy = GaussianEDA.from_problem(problem, n, nb)
+            strategy = GaussianEDA.from_problem(problem, n, nb, constraint_handling=ch)
         elif name == "random":
             strategy = RandomSearch.from_problem(problem, n)
         else:

@@ -13,14 +13,17 @@ from collections.abc import Sequence
 from typing import NoReturn
 
 from edaq_jax import experiment
+from edaq_jax.strategies.base import CONSTRAINT_HANDLING
+from edaq_jax.strategies.edaq import READINGS
 
 PROG = "edaq_jax.run"
 
 EPILOG = """\
 config file (--config FILE, TOML or JSON): keys are the flag names with
 underscores (strategy, population_size, num_elites, num_levels, alpha, gamma,
-w_f, w_g, generations, seed, checkpoint_every, compare, servo_hz, model, out,
-quiet); paths in it are relative to the file; flags on the command line win.
+w_f, w_g, edaq_variant, constraint_handling, generations, seed,
+checkpoint_every, compare, servo_hz, model, out, quiet); paths in it are
+relative to the file; flags on the command line win.
 
 model file (--model FILE, TOML or JSON): the robot, the gait timing and the
 cost weights, each field overriding the paper preset (docs/model.md):
@@ -76,6 +79,17 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--gamma", type=float, help=f"EDA_Q discount in [0, 1] (default {d.gamma})")
     g.add_argument("--w-f", type=float, help=f"EDA_Q torque reward weight (default {d.w_f})")
     g.add_argument("--w-g", type=float, help=f"EDA_Q ZMP reward weight (default {d.w_g})")
+    g.add_argument(
+        "--edaq-variant",
+        choices=tuple(READINGS),
+        help=f"EDA_Q's reading of eq. (12)-(17), docs/edaq.md (default {d.edaq_variant})",
+    )
+    g.add_argument(
+        "--constraint-handling",
+        choices=CONSTRAINT_HANDLING,
+        help="selection: penalty (the paper's penalised cost) or feasibility_first "
+        f"(Deb 2000; default {d.constraint_handling})",
+    )
     g.add_argument("--generations", type=int, metavar="G", help=f"budget (default {d.generations})")
     g.add_argument("--seed", type=int, help=f"PRNG seed (default {d.seed})")
     g.add_argument(

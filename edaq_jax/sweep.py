@@ -53,6 +53,14 @@ STRATEGY_LABELS = {
     "random": "random search",
     "gaussian": "Gaussian EDA",
 }
+
+
+def _strategy_label(name: str) -> str:
+    """``"EDA_Q"`` for edaq, ``"EDA_Q (pooled)"`` for edaq:pooled, ..."""
+    base, colon, variant = name.partition(":")
+    return STRATEGY_LABELS[base] + (f" ({variant})" if colon else "")
+
+
 DEFAULTS: dict[str, Any] = {
     "strategies": ["edaq"],
     "seeds": 32,
@@ -116,7 +124,11 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         argument_default=argparse.SUPPRESS,
     )
-    p.add_argument("--strategies", help=f"comma list of {', '.join(STRATEGIES)} (default edaq)")
+    p.add_argument(
+        "--strategies",
+        help=f"comma list of {', '.join(STRATEGIES)}, or edaq:<variant> for an EDA_Q reading "
+        "(docs/edaq.md; default edaq)",
+    )
     p.add_argument("--seeds", help="count, range a:b, or list (default 32)")
     for name in HYPERPARAMETERS:
         p.add_argument("--" + name.replace("_", "-"), dest=name, metavar="VALUES")
@@ -348,10 +360,20 @@ def resolve_spec(values: Mapping[str, Any]) -> tuple[SweepSpec, dict[str, Any]]:
     v = {**DEFAULTS, **values}
     strategies = []
     for name in _items("strategies", v["strategies"]):
-        if name not in STRATEGIES:
+        base, colon, variant = name.partition(":")
+        if base not in STRATEGIES or (colon and base != "edaq"):
             raise SweepInputError(
-                f"strategies: {name!r} is not a strategy; allowed: {', '.join(STRATEGIES)}"
+                f"strategies: {name!r} is not a strategy; allowed: {', '.join(STRATEGIES)}, "
+                "or edaq:<variant>"
             )
+        if colon:
+            from edaq_jax.strategies.edaq import READINGS
+
+            if variant not in READINGS:
+                raise SweepInputError(
+                    f"strategies: {name!r}: unknown EDA_Q variant {variant!r}; "
+                    f"allowed: {', '.join(READINGS)}"
+                )
         if name not in strategies:
             strategies.append(name)
     grid = {name: _float_list(name, v[name]) for name in HYPERPARAMETERS if name in v}
@@ -472,6 +494,7 @@ def build_groups(spec: SweepSpec) -> list[Group]:
 
 
 def _has_size(strategy_name: str, field: str) -> bool:
+    strategy_name = strategy_name.partition(":")[0]
     if field == "num_elites":
         return strategy_name in ("edaq", "umda", "gaussian")
     if field == "num_levels":
@@ -704,10 +727,10 @@ def draw_convergence(
             h = c["result"].history["best_cost"][c["index"]].astype(np.float64)
             h = np.where(np.isfinite(h), h, np.nan)
             q25, med, q75 = np.nanpercentile(h, [25, 50, 75], axis=0)
-            label = _label(c, swept, show_sizes) or STRATEGY_LABELS[name]
+            label = _label(c, swept, show_sizes) or _strategy_label(name)
             (line,) = ax.plot(gens, med, lw=1.5, label=label)
             ax.fill_between(gens, q25, q75, color=line.get_color(), alpha=0.2, lw=0)
-        ax.set_title(f"{STRATEGY_LABELS[name]} (median, IQR over {len(spec.seeds)} seeds)")
+        ax.set_title(f"{_strategy_label(name)} (median, IQR over {len(spec.seeds)} seeds)")
         ax.set_xlabel("generation")
         ax.set_ylabel("best cost so far")
         if all(np.all(c["result"].best_cost > 0) for c in mine):
@@ -770,7 +793,7 @@ def draw_heatmap(
             xv, _, grid = cells(name, x_name, None)
             if len(xv):
                 rows.append((xv, grid[0]))
-                labels.append(STRATEGY_LABELS[name])
+                labels.append(_strategy_label(name))
         xv = sorted({v for r in rows for v in r[0]})
         grid = np.full((len(rows), len(xv)), np.nan)
         for i, (xs, vals) in enumerate(rows):
@@ -788,9 +811,9 @@ def draw_heatmap(
             if not len(xv):
                 continue
             if not has_y:
-                panels.append((STRATEGY_LABELS[name], xv, ["-"], grid, x_name, f"({y_name} n/a)"))
+                panels.append((_strategy_label(name), xv, ["-"], grid, x_name, f"({y_name} n/a)"))
             else:
-                panels.append((STRATEGY_LABELS[name], xv, yv, grid, x_name, y_name))
+                panels.append((_strategy_label(name), xv, yv, grid, x_name, y_name))
     if not panels:
         return False
     fig = Figure(figsize=(4.6 * len(panels), 3.8), constrained_layout=True)
@@ -867,7 +890,7 @@ def format_summary(summary_json: Mapping[str, Any], shown: Sequence[str] = ()) -
         hp = ", ".join(f"{k}={v:g}" for k, v in e["hyperparameters"].items() if k in shown)
         fmt = lambda x: "-" if x is None else f"{x:.6g}"  # noqa: E731
         lines.append(
-            f"{STRATEGY_LABELS[e['strategy']]:<14} {hp[:34]:<34} {e['n']:>4} "
+            f"{_strategy_label(e['strategy']):<14} {hp[:34]:<34} {e['n']:>4} "
             f"{fmt(e['median']):>12} {fmt(e['iqr']):>12} {e['feasible_fraction']:>8.2f}"
         )
     return "\n".join(lines)

@@ -96,12 +96,15 @@ def make_strategy(
     num_elites: int = 4,
     num_levels: int = 20,
 ) -> Any:
-    """The strategy ``name`` (one of ``STRATEGY_NAMES``) over the problem's box.
+    """The strategy ``name`` (one of ``STRATEGY_NAMES``, or ``"edaq:<variant>"``).
 
     Sizes a strategy does not have (random search: elites and levels; the
     Gaussian EDA: levels) are ignored.
     """
-    if name == "edaq":
+    base, colon, variant = name.partition(":")
+    if base == "edaq":
+        if colon:  # "edaq:<variant>", an EDA_Q reading by name
+            return EDAQ.from_problem(problem, population_size, num_elites, num_levels, variant)
         return EDAQ.from_problem(problem, population_size, num_elites, num_levels)
     if name == "umda":
         return UMDA.from_problem(problem, population_size, num_elites, num_levels)

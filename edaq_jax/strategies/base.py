@@ -30,6 +30,10 @@ import numpy as np
 # so a zero torque or a zero ZMP error gives a large finite value, not inf.
 INVERSE_EPSILON = 1e-12
 
+# How selection treats the constraints: "penalty" ranks by the (penalised)
+# fitness alone; "feasibility_first" is Deb's (2000) order (select_elites).
+CONSTRAINT_HANDLING = ("penalty", "feasibility_first")
+
 METRIC_NAMES = ("best_cost", "gen_best", "gen_mean", "entropy", "feasible_fraction")
 
 
@@ -126,18 +130,46 @@ class BoxStrategy:
       lower, upper: (Nm, Nq) joint limits in radians, stored as tuples so the
         strategy is hashable (arrays are accepted and converted).
       population_size: N, samples per generation.
+      constraint_handling: ``"penalty"`` (selection by the penalised cost, the
+        paper) or ``"feasibility_first"`` (Deb 2000, ``select_elites``; needs
+        ``aux["violation"]``); keyword only.
     """
 
     lower: tuple
     upper: tuple
     population_size: int = 16
+    constraint_handling: str = dataclasses.field(default="penalty", kw_only=True)
 
     def __post_init__(self) -> None:
         name = type(self).__name__
         lo, hi = bounds_to_tuples(name, self.lower, self.upper)
         object.__setattr__(self, "lower", lo)
         object.__setattr__(self, "upper", hi)
+        if self.constraint_handling not in CONSTRAINT_HANDLING:
+            raise ValueError(
+                f"{name}.constraint_handling = {self.constraint_handling!r}: must be one of "
+                f"{', '.join(CONSTRAINT_HANDLING)}"
+            )
         self._check()
+
+    def selection_violation(self, aux: Mapping[str, jax.Array] | None) -> jax.Array | None:
+        """``aux["violation"]`` (N,) under feasibility-first selection, else None."""
+        if self.constraint_handling == "penalty":
+            return None
+        name = type(self).__name__
+        if aux is None or "violation" not in aux:
+            keys = "none" if aux is None else sorted(aux)
+            raise ValueError(
+                f"{name}.tell: constraint_handling = 'feasibility_first' needs "
+                f"aux['violation'] (N,), the total normalised violation; aux keys: {keys}"
+            )
+        violation = jnp.asarray(aux["violation"]).astype(float_dtype())
+        if violation.shape != (self.population_size,):
+            raise ValueError(
+                f"{name}.tell: aux['violation'] has shape {violation.shape}: must be "
+                f"({self.population_size},)"
+            )
+        return violation
 
     def _check(self) -> None:
         check_config(type(self).__name__, self.population_size)
@@ -191,18 +223,28 @@ def sanitize_fitness(fitness: jax.Array, population_size: int) -> tuple[jax.Arra
 
 
 def select_elites(
-    fitness: jax.Array, finite: jax.Array, num_elites: int
+    fitness: jax.Array, finite: jax.Array, num_elites: int, violation: jax.Array | None = None
 ) -> tuple[jax.Array, jax.Array]:
     """Indices of the Nb lowest finite fitness values, best first.
 
     Non-finite values rank worst; ties keep population order (stable sort).
+    With ``violation`` (N,), the total normalised constraint violation
+    (0 when feasible), the order is feasibility-first (Deb 2000): feasible
+    samples by fitness, then infeasible ones by violation (a NaN violation
+    ranks as the largest).
 
     Returns:
       (Nb,) int indices and (Nb,) bool mask, True where the elite's fitness is
       finite (fewer than Nb finite values leave failed samples in the set).
     """
     ranked = jnp.where(finite, fitness, jnp.inf)
-    order = jnp.argsort(ranked, stable=True)[:num_elites]
+    if violation is None:
+        order = jnp.argsort(ranked, stable=True)[:num_elites]
+        return order, finite[order]
+    excess = jnp.where(jnp.isnan(violation), jnp.inf, jnp.maximum(violation, 0.0))
+    infeasible = excess > 0
+    # lexsort: the last key is the primary one; stable, so ties keep order.
+    order = jnp.lexsort((jnp.where(infeasible, 0.0, ranked), excess))[:num_elites]
     return order, finite[order]
 
 

@@ -303,10 +303,20 @@ class EDAQ(BoxStrategy):
         num_elites: int = 4,
         num_levels: int = 20,
         variant: str | EDAQReading = DEFAULT_VARIANT,
+        *,
+        constraint_handling: str = "penalty",
     ) -> EDAQ:
         """EDA_Q over ``problem.lower`` .. ``problem.upper`` (paper defaults)."""
         lower, upper = problem_bounds(problem)
-        return cls(lower, upper, population_size, num_elites, num_levels, variant)
+        return cls(
+            lower,
+            upper,
+            population_size,
+            num_elites,
+            num_levels,
+            variant,
+            constraint_handling=constraint_handling,
+        )
 
     @classmethod
     def from_bounds(
@@ -317,6 +327,8 @@ class EDAQ(BoxStrategy):
         num_elites: int = 4,
         num_levels: int = 20,
         variant: str | EDAQReading = DEFAULT_VARIANT,
+        *,
+        constraint_handling: str = "penalty",
     ) -> EDAQ:
         """EDA_Q on any box objective: ``lower``, ``upper`` of shape (Nm, Nq).
 
@@ -324,7 +336,15 @@ class EDAQ(BoxStrategy):
         variables): a chain over D scalar variables is shape (D, 1).
         Populations have the box's shape with N in front.
         """
-        return cls(lower, upper, population_size, num_elites, num_levels, variant)
+        return cls(
+            lower,
+            upper,
+            population_size,
+            num_elites,
+            num_levels,
+            variant,
+            constraint_handling=constraint_handling,
+        )
 
     def default_params(self) -> EDAQParams:
         """The paper's hyperparameters plus the exploration floor 1e-3."""
@@ -411,7 +431,9 @@ class EDAQ(BoxStrategy):
         alpha = jnp.asarray(params.alpha).astype(dtype)
         gamma = jnp.asarray(params.gamma).astype(dtype)
 
-        elite, valid = select_elites(fitness, finite, self.num_elites)  # step 3
+        elite, valid = select_elites(
+            fitness, finite, self.num_elites, self.selection_violation(aux)
+        )  # step 3
         levels = state.levels[elite]  # (Nb, Nm, Nq)
         reward = edaq_rewards(
             None if local_cost is None else local_cost[elite],

@@ -73,11 +73,18 @@ class GaussianEDA(BoxStrategy):
 
     @classmethod
     def from_problem(
-        cls, problem: Any, population_size: int = 16, num_elites: int = 4
+        cls,
+        problem: Any,
+        population_size: int = 16,
+        num_elites: int = 4,
+        *,
+        constraint_handling: str = "penalty",
     ) -> GaussianEDA:
         """Gaussian EDA over ``problem.lower`` .. ``problem.upper``."""
         lower, upper = problem_bounds(problem)
-        return cls(lower, upper, population_size, num_elites)
+        return cls(
+            lower, upper, population_size, num_elites, constraint_handling=constraint_handling
+        )
 
     def default_params(self) -> GaussianEDAParams:
         dtype = float_dtype()
@@ -133,7 +140,9 @@ class GaussianEDA(BoxStrategy):
         alpha = jnp.asarray(params.alpha).astype(dtype)
         std_floor = jnp.asarray(params.std_floor).astype(dtype) * width
 
-        elite, valid = select_elites(fitness, finite, self.num_elites)
+        elite, valid = select_elites(
+            fitness, finite, self.num_elites, self.selection_violation(aux)
+        )
         x = population[elite]
         ok = valid[:, None, None] & jnp.all(jnp.isfinite(x), axis=(1, 2), keepdims=True)
         w = ok.astype(dtype)

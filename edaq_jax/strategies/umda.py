@@ -76,11 +76,24 @@ class UMDA(BoxStrategy):
 
     @classmethod
     def from_problem(
-        cls, problem: Any, population_size: int = 16, num_elites: int = 4, num_levels: int = 20
+        cls,
+        problem: Any,
+        population_size: int = 16,
+        num_elites: int = 4,
+        num_levels: int = 20,
+        *,
+        constraint_handling: str = "penalty",
     ) -> UMDA:
         """UMDA over ``problem.lower`` .. ``problem.upper``."""
         lower, upper = problem_bounds(problem)
-        return cls(lower, upper, population_size, num_elites, num_levels)
+        return cls(
+            lower,
+            upper,
+            population_size,
+            num_elites,
+            num_levels,
+            constraint_handling=constraint_handling,
+        )
 
     def default_params(self) -> UMDAParams:
         dtype = float_dtype()
@@ -132,7 +145,9 @@ class UMDA(BoxStrategy):
         fitness, finite = sanitize_fitness(fitness, self.population_size)
         dtype = fitness.dtype
         alpha = jnp.asarray(params.alpha).astype(dtype)
-        elite, valid = select_elites(fitness, finite, self.num_elites)
+        elite, valid = select_elites(
+            fitness, finite, self.num_elites, self.selection_violation(aux)
+        )
         onehot = jax.nn.one_hot(state.levels[elite], self.num_levels, dtype=dtype)
         counts = jnp.sum(valid.astype(dtype)[:, None, None, None] * onehot, axis=0)
         total = jnp.sum(counts, axis=-1, keepdims=True)
