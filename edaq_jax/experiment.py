@@ -49,6 +49,9 @@ from edaq_jax.strategies import EDAQ, UMDA, GaussianEDA, RandomSearch
 from edaq_jax.strategies.base import CONSTRAINT_HANDLING
 from edaq_jax.strategies.edaq import DEFAULT_VARIANT, READINGS
 
+# EDA_Q's reading in the walking preset (the pre-registered comparison's winner).
+WALKING_VARIANT = DEFAULT_VARIANT
+
 __all__ = [
     "CONFIG_KEYS",
     "STRATEGIES",
@@ -124,9 +127,11 @@ class ConfigError(ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class RunConfig:
-    """Everything that determines a run's result (paper preset by default).
+    """Everything that determines a run's result (the paper's values by default).
 
     Attributes:
+      preset: the named starting point the other fields were filled from
+        (``PRESETS``); informational once the config is built.
       strategy: one of ``STRATEGIES``.
       population_size, num_elites, num_levels: N, Nb, Nd (paper: 16, 4, 20).
       alpha: learning rate, in (0, 1] (EDA_Q eq. 12-13, UMDA, Gaussian EDA).
@@ -136,7 +141,8 @@ class RunConfig:
       constraint_handling: selection's treatment of the constraints,
         ``"penalty"`` (the paper) or ``"feasibility_first"`` (Deb 2000).
       edaq_variant: EDA_Q's reading of eq. (12)-(17), a name in
-        ``edaq_jax.strategies.edaq.READINGS`` (docs/edaq.md).
+        ``edaq_jax.strategies.edaq.READINGS`` (docs/edaq.md); the paper's
+        values use ``"literal"``.
       generations: G, the budget (paper: 100).
       seed: PRNG seed, 0 <= seed < 2**32.
       checkpoint_every: generations per chunk (one checkpoint per chunk).
@@ -151,6 +157,7 @@ class RunConfig:
         overrides of BipedModel, GaitSpec and CostWeights.
     """
 
+    preset: str = "paper"
     strategy: str = "edaq"
     population_size: int = 16
     num_elites: int = 4
@@ -159,7 +166,7 @@ class RunConfig:
     gamma: float = 0.1
     w_f: float = 0.5
     w_g: float = 0.5
-    edaq_variant: str = DEFAULT_VARIANT
+    edaq_variant: str = "literal"
     constraint_handling: str = "penalty"
     generations: int = 100
     seed: int = 0
@@ -215,6 +222,32 @@ CONFIG_KEYS = tuple(f.name for f in dataclasses.fields(RunConfig) if f.name != "
 )
 
 
+# Named starting points of a run; a flag or config key given explicitly wins
+# over its preset's value. "paper" is the paper's experiment as the project
+# first read it; "walking" (the CLI's default) is what docs/results.md
+# ("A gait that walks") measured to give gaits that walk (docs/edaq.md).
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "walking": {
+        "strategy": "edaq",
+        "edaq_variant": WALKING_VARIANT,
+        "population_size": 1024,
+        "num_elites": 64,
+        "generations": 200,
+        "refine_steps": 100,
+        "robot": {"model": {}, "gait": {}, "weights": {}},
+    },
+}
+DEFAULT_PRESET = "walking"
+
+
+def preset_config(name: str) -> RunConfig:
+    """The config a preset gives when nothing else is set."""
+    if name not in PRESETS:
+        raise ConfigError("preset", name, f"one of {', '.join(PRESETS)}")
+    return RunConfig.from_dict({**RunConfig().to_dict(), **PRESETS[name], "preset": name})
+
+
 def _validate(c: RunConfig) -> None:
     for name in _INT_FIELDS:
         v = getattr(c, name)
@@ -229,6 +262,8 @@ def _validate(c: RunConfig) -> None:
     for name in _BOOL_FIELDS:
         if not isinstance(getattr(c, name), bool):
             raise ConfigError(name, getattr(c, name), "true or false")
+    if c.preset not in PRESETS:
+        raise ConfigError("preset", c.preset, f"one of {', '.join(PRESETS)}")
     if c.strategy not in STRATEGIES:
         raise ConfigError("strategy", c.strategy, f"one of {', '.join(STRATEGIES)}")
     if c.constraint_handling not in CONSTRAINT_HANDLING:
@@ -475,7 +510,8 @@ def load_run_config(
     config_file: str | os.PathLike | None = None,
     base: RunConfig | None = None,
 ) -> tuple[RunConfig, dict[str, Any], set[str]]:
-    """Merge ``base`` (default: the paper preset) < ``config_file`` < ``overrides``.
+    """Merge ``base`` (default: the preset named by ``preset``, else
+    ``DEFAULT_PRESET``) < ``config_file`` < ``overrides``.
 
     Args:
       overrides: keys of ``CONFIG_KEYS`` (the command-line flags given).
@@ -492,10 +528,16 @@ def load_run_config(
             raise ConfigError(key, value, ", ".join(CONFIG_KEYS), reason="unknown key")
         given[key] = value
     extras = {k: given.pop(k) for k in ("out", "quiet") if k in given}
-    merged = (base or RunConfig()).to_dict()
+    if base is None:
+        merged = preset_config(given.get("preset", DEFAULT_PRESET)).to_dict()
+    else:
+        merged = base.to_dict()
+    preset_robot = merged.get("robot") or {}
     merged.update(given)
     if given.get("model") is not None:
-        merged["robot"] = load_model_file(given["model"])
+        # The model file's fields win over the preset's, table by table.
+        robot = load_model_file(given["model"])
+        merged["robot"] = {t: {**preset_robot.get(t, {}), **robot.get(t, {})} for t in ROBOT_TABLES}
     elif "model" in given:
         merged["robot"] = {}
     return RunConfig.from_dict(merged), extras, set(given) | set(extras)

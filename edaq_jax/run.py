@@ -20,7 +20,7 @@ PROG = "edaq_jax.run"
 
 EPILOG = """\
 config file (--config FILE, TOML or JSON): keys are the flag names with
-underscores (strategy, population_size, num_elites, num_levels, alpha, gamma,
+underscores (preset, strategy, population_size, num_elites, num_levels, alpha, gamma,
 w_f, w_g, edaq_variant, constraint_handling, generations, seed,
 checkpoint_every, compare, servo_hz, model, out, quiet); paths in it are
 relative to the file; flags on the command line win.
@@ -55,16 +55,23 @@ class _Parser(argparse.ArgumentParser):
 def build_parser() -> argparse.ArgumentParser:
     """The parser; a flag not given is absent from the namespace (so it can be
     told apart from a default and a --config file can fill it)."""
-    d = experiment.RunConfig()
+    d = experiment.preset_config(experiment.DEFAULT_PRESET)
     p = _Parser(
         prog=PROG,
         description="EDA_Q biped gait optimisation (Hu, Zhou, Sun, IROS 2006):\n"
-        "the paper's experiment, with its preset by default.",
+        "by default the walking preset (docs/edaq.md); --preset paper runs the paper's\n"
+        "experiment.",
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
         argument_default=argparse.SUPPRESS,
     )
-    g = p.add_argument_group("strategy (paper preset by default)")
+    g = p.add_argument_group("strategy (the walking preset by default)")
+    g.add_argument(
+        "--preset",
+        choices=tuple(experiment.PRESETS),
+        help=f"starting values of every setting below (default {experiment.DEFAULT_PRESET}; "
+        "paper: the paper's 16 x 100 experiment)",
+    )
     g.add_argument(
         "--strategy",
         choices=experiment.STRATEGIES,

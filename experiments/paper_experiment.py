@@ -30,8 +30,13 @@ def run_paper_experiment(num_seeds: int = 3, num_generations: int = 100) -> dict
     """Best-so-far histories of EDA_Q and UMDA, (seeds, G) each, plus feasibility."""
     problem = e.GaitProblem.paper()
     out = {}
-    for name, cls in (("EDA_Q", e.EDAQ), ("UMDA", e.UMDA)):
-        strategy = cls.from_problem(problem)
+    # The paper's experiment: EDA_Q as the paper's text reads (the "literal"
+    # reading, docs/edaq.md) against UMDA.
+    strategies = {
+        "EDA_Q": e.EDAQ.from_problem(problem, variant="literal"),
+        "UMDA": e.UMDA.from_problem(problem),
+    }
+    for name, strategy in strategies.items():
         hist, feasible = [], []
         for seed in range(num_seeds):
             r = e.optimize(strategy, problem, jax.random.key(seed), None, num_generations)

@@ -24,13 +24,14 @@ import pytest
 from edaq_jax import experiment, run
 from edaq_jax.cost import CONSTRAINTS
 
-SMALL = ["--generations", "6", "--checkpoint-every", "2"]
+# The paper preset: small populations (the default walking preset is 1024 x 200).
+SMALL = ["--preset", "paper", "--generations", "6", "--checkpoint-every", "2"]
 CLI = [sys.executable, "-m", "edaq_jax.run"]
 PNGS = ("zmp.png", "torques.png", "convergence.png", "gait.png")
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 # Long enough that a SIGKILL lands well inside the run; chunks of 20
 # generations take about as long as one checkpoint write.
-KILL_ARGS = ["--generations", "300", "--checkpoint-every", "20", "--quiet"]
+KILL_ARGS = ["--preset", "paper", "--generations", "300", "--checkpoint-every", "20", "--quiet"]
 WAIT_S = 240.0
 
 
@@ -118,7 +119,9 @@ def test_config_file_flag_override_and_overwrite(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], paper_run: tuple[Path, dict]
 ) -> None:
     config = tmp_path / "run.toml"
-    config.write_text('strategy = "edaq"\ngenerations = 4\ncheckpoint_every = 2\nseed = 5\n')
+    config.write_text(
+        'preset = "paper"\nstrategy = "edaq"\ngenerations = 4\ncheckpoint_every = 2\nseed = 5\n'
+    )
     out = tmp_path / "out"
     out.mkdir()
     (out / "result.json").write_text("earlier")
@@ -138,7 +141,8 @@ def test_model_file_and_compare(tmp_path: Path, paper_run: tuple[Path, dict]) ->
     model = tmp_path / "robot.toml"
     model.write_text("[model]\ntorso_mass_kg = 2.0\n")
     out = tmp_path / "out"
-    argv = ["--model", str(model), "--compare", "--generations", "4", "--checkpoint-every", "2"]
+    argv = ["--preset", "paper", "--model", str(model), "--compare", "--generations", "4"]
+    argv += ["--checkpoint-every", "2"]
     assert run.main([*argv, "--quiet", "--out", str(out)]) == 0
     r = json.loads((out / "result.json").read_text())
     assert r["model"]["torso_mass_kg"] == 2.0
@@ -285,7 +289,8 @@ def test_resume_refusals(
 def test_one_line_error_in_a_subprocess(tmp_path: Path, cache_env: dict[str, str]) -> None:
     out = tmp_path / "r2"
     proc = subprocess.run(
-        [*CLI, "--population-size", "16", "--num-elites", "16", "--out", str(out)],
+        [*CLI, "--preset", "paper", "--population-size", "16", "--num-elites", "16"]
+        + ["--out", str(out)],
         capture_output=True,
         text=True,
         env=cache_env,
@@ -419,7 +424,8 @@ def test_kill_and_resume_is_bit_identical(tmp_path: Path, cache_env: dict[str, s
 def test_refine_steps_hybrid(tmp_path: Path) -> None:
     """--refine-steps refines the EDA_Q result and counts the budget honestly."""
     out = tmp_path / "hybrid"
-    argv = ["--generations", "4", "--refine-steps", "30", "--quiet", "--out", str(out)]
+    argv = ["--preset", "paper", "--generations", "4", "--refine-steps", "30", "--quiet"]
+    argv += ["--out", str(out)]
     assert run.main(argv) == 0
     result = json.loads((out / "result.json").read_text())
     info = result["refine"]
@@ -432,3 +438,18 @@ def test_refine_steps_hybrid(tmp_path: Path) -> None:
     want = 16 * 4 + info["ranking_evaluations"] + 30 * 5 * info["gradient_cost_ratio"]
     assert info["evaluation_equivalents"] == pytest.approx(want)
     assert _non_increasing(result["history"]["best_cost"])
+
+
+def test_presets(tmp_path: Path) -> None:
+    """The walking preset is the default; a flag wins over its preset; paper is the old default."""
+    walking = experiment.prepare_run({"out": str(tmp_path / "w")}).config
+    assert walking.preset == "walking" and walking == experiment.preset_config("walking")
+    assert (walking.population_size, walking.num_elites, walking.generations) == (1024, 64, 200)
+    assert walking.edaq_variant == experiment.WALKING_VARIANT
+    paper = experiment.prepare_run({"preset": "paper", "out": str(tmp_path / "p")}).config
+    assert paper == experiment.RunConfig(), "the paper preset is the paper's values"
+    assert paper.edaq_variant == "literal" and paper.population_size == 16
+    mixed = experiment.prepare_run({"preset": "paper", "population_size": 64}).config
+    assert mixed.population_size == 64 and mixed.generations == 100
+    with pytest.raises(experiment.ConfigError, match="preset: 'fast'"):
+        experiment.prepare_run({"preset": "fast"})
