@@ -316,3 +316,52 @@ def test_synthetic_problems_and_their_grid_optimum():
 def test_default_reading_is_a_known_name():
     assert DEFAULT_VARIANT in READINGS
     assert e.EDAQ.from_problem(PROBLEM).variant == DEFAULT_VARIANT
+
+
+# --------------------------------------------------------------------------- multi-resolution grid
+
+
+def test_narrowed_window_moves_mass_by_overlap():
+    """A loop over cells, and a concentrated distribution keeps its mean."""
+    from edaq_jax.strategies.base import narrowed_window, window_grid
+
+    nd = 5
+    p = jnp.asarray([[[0.0, 0.02, 0.96, 0.02, 0.0]]])
+    lo, hi = jnp.zeros((1, 1)), jnp.ones((1, 1))
+    new_lo, new_hi, rebin = narrowed_window(p, lo, hi, lo, hi)
+    x, y = np.linspace(0, 1, nd), np.asarray(window_grid(new_lo, new_hi, nd))[0, 0]
+    h, g = 0.25, (float(new_hi[0, 0]) - float(new_lo[0, 0])) / (nd - 1)
+    for k in range(nd):
+        for m in range(nd):
+            want = max(0.0, min(x[k] + h / 2, y[m] + g / 2) - max(x[k] - h / 2, y[m] - g / 2)) / h
+            assert float(rebin[0, 0, k, m]) == pytest.approx(want, abs=1e-6)
+    assert float(new_hi[0, 0] - new_lo[0, 0]) < 1.0, "the window narrowed"
+    moved = np.asarray(jnp.einsum("ijk,ijkm->ijm", p, rebin))[0, 0]
+    assert moved.sum() == pytest.approx(1.0, abs=1e-6), "no mass inside the box is lost"
+    assert np.dot(moved, y) == pytest.approx(0.5, abs=1e-6), "the mean stays"
+
+
+@pytest.mark.parametrize("name", ["edaq", "umda"])
+def test_regrid_keeps_distributions_and_refines_the_answer(name):
+    """On a smooth problem the windows narrow and the best cost beats the fixed grid."""
+    problem = SyntheticProblem("separable-sphere")
+    kwargs = {"regrid_every": 5}
+    if name == "edaq":
+        fixed = e.EDAQ.from_problem(problem, 64, 8, 20, variant="pooled")
+        multi = e.EDAQ.from_problem(problem, 64, 8, 20, variant="pooled", **kwargs)
+    else:
+        fixed = e.UMDA.from_problem(problem, 64, 8, 20)
+        multi = e.UMDA.from_problem(problem, 64, 8, 20, **kwargs)
+    a = e.optimize(fixed, problem, jax.random.key(0), num_generations=150)
+    b = e.optimize(multi, problem, jax.random.key(0), num_generations=150)
+    st_ = b.final_state
+    for dist in [st_.marginals] + ([st_.transfer_table] if name == "edaq" else []):
+        d = np.asarray(dist)
+        assert np.all(np.isfinite(d)) and np.all(d > 0)
+        np.testing.assert_allclose(d.sum(axis=-1), 1.0, atol=_SUM_TOLERANCE)
+    width = np.asarray(st_.grid_upper - st_.grid_lower)
+    assert np.all(width < 0.1) and np.all(width >= 1.0 / 19 - 1e-6)
+    assert float(b.best_cost) < 0.2 * grid_optimum("separable-sphere"), "finer than the grid"
+    assert float(b.best_cost) < float(a.best_cost)
+    with pytest.raises(ValueError, match="regrid_every = -1"):
+        e.UMDA.from_problem(problem, regrid_every=-1)

@@ -477,6 +477,8 @@ def test_edaq_ancestral_sampling_follows_the_tables():
         transfer_table=transfer,
         marginals=propagate_marginals(first, transfer),
         levels=jnp.zeros((64, 3, 6), dtype=jnp.int32),
+        grid_lower=s.bounds()[0],
+        grid_upper=s.bounds()[1],
         best_cost=jnp.float32(jnp.inf),
         best_key_poses=jnp.zeros((3, 6)),
         generation=jnp.int32(0),

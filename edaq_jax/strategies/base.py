@@ -206,6 +206,92 @@ def level_grid(lower: tuple, upper: tuple, num_levels: int) -> jax.Array:
     return jnp.asarray(grid, dtype=float_dtype())
 
 
+def window_grid(grid_lower: jax.Array, grid_upper: jax.Array, num_levels: int) -> jax.Array:
+    """The Nd evenly spaced values of each variable's current window.
+
+    Args:
+      grid_lower, grid_upper: (Nm, Nq) window of every variable (the joint
+        limits until a multi-resolution step narrows it).
+
+    Returns:
+      (Nm, Nq, Nd); [..., 0] is exactly grid_lower and [..., -1] grid_upper.
+    """
+    t = jnp.linspace(0.0, 1.0, num_levels, dtype=grid_lower.dtype)
+    grid = grid_lower[..., None] + (grid_upper - grid_lower)[..., None] * t
+    return grid.at[..., -1].set(grid_upper)
+
+
+def narrowed_window(
+    p: jax.Array,
+    grid_lower: jax.Array,
+    grid_upper: jax.Array,
+    box_lower: jax.Array,
+    box_upper: jax.Array,
+    num_sigmas: float = 3.0,
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """A multi-resolution step: a window around each distribution, and the rebinning.
+
+    The new window of a variable is centred on its distribution's mean and is
+    ``2 (num_sigmas std + one current level spacing)`` wide, at least one
+    level spacing of the full box (so the resolution gets at most Nd - 1
+    times finer than the paper's grid) and at most the box, shifted to stay
+    inside the box. Probability moves to the new levels by the overlap of
+    the cells (each level the centre of a cell one spacing wide) of the old
+    and new grids.
+
+    Args:
+      p: (Nm, Nq, Nd) distributions on the current windows.
+      grid_lower, grid_upper: (Nm, Nq) current windows.
+      box_lower, box_upper: (Nm, Nq) the joint limits.
+
+    Returns:
+      (new_lower, new_upper, rebin) with rebin (Nm, Nq, Nd, Nd), ``rebin[k, m]``
+      the share of old level k's cell that falls in new level m's cell (rows
+      sum to at most 1: mass outside the new window is dropped).
+    """
+    nd = p.shape[-1]
+    x = window_grid(grid_lower, grid_upper, nd)
+    mean = jnp.sum(p * x, axis=-1)
+    std = jnp.sqrt(jnp.maximum(jnp.sum(p * (x - mean[..., None]) ** 2, axis=-1), 0.0))
+    spacing = (grid_upper - grid_lower) / (nd - 1)
+    box_half = (box_upper - box_lower) / 2.0
+    half = jnp.clip(num_sigmas * std + spacing, box_half / (nd - 1), box_half)
+    centre = jnp.clip(mean, box_lower + half, box_upper - half)
+    new_lower, new_upper = centre - half, centre + half
+    new_x = window_grid(new_lower, new_upper, nd)
+    new_spacing = (new_upper - new_lower) / (nd - 1)
+    lo_old = x - spacing[..., None] / 2
+    hi_old = x + spacing[..., None] / 2
+    lo_new = new_x - new_spacing[..., None] / 2
+    hi_new = new_x + new_spacing[..., None] / 2
+    overlap = jnp.minimum(hi_old[..., :, None], hi_new[..., None, :]) - jnp.maximum(
+        lo_old[..., :, None], lo_new[..., None, :]
+    )
+    rebin = jnp.maximum(overlap, 0.0) / spacing[..., None, None]
+    return new_lower, new_upper, rebin
+
+
+def check_regrid(cls_name: str, regrid_every: Any) -> None:
+    """``regrid_every``: an integer >= 0 (0: the paper's fixed grid)."""
+    if isinstance(regrid_every, bool) or not isinstance(regrid_every, (int, np.integer)):
+        raise ValueError(f"{cls_name}.regrid_every = {regrid_every!r}: must be an integer >= 0")
+    if regrid_every < 0:
+        raise ValueError(f"{cls_name}.regrid_every = {regrid_every}: must be an integer >= 0")
+
+
+def strategy_grid(strategy: Any, state: Any) -> jax.Array:
+    """(Nm, Nq, Nd) level values: the fixed grid, or the state's windows when
+    the strategy re-grids (``regrid_every > 0``)."""
+    if strategy.regrid_every == 0:
+        return level_grid(strategy.lower, strategy.upper, strategy.num_levels)
+    return window_grid(state.grid_lower, state.grid_upper, strategy.num_levels)
+
+
+def regrid_due(strategy: Any, generation: jax.Array) -> jax.Array:
+    """True after every ``regrid_every``-th ``tell`` (generation counted after it)."""
+    return (generation % max(strategy.regrid_every, 1)) == 0
+
+
 def levels_to_angles(levels: jax.Array, grid: jax.Array) -> jax.Array:
     """Map integer levels (N, Nm, Nq) to angles (N, Nm, Nq) through ``grid``."""
     values = jnp.broadcast_to(grid, levels.shape + grid.shape[-1:])

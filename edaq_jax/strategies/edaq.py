@@ -28,19 +28,22 @@ from edaq_jax.strategies.base import (
     INVERSE_EPSILON,
     BoxStrategy,
     check_config,
+    check_regrid,
     conditional_entropy,
     float_dtype,
     generation_metrics,
     inverse_cdf_levels,
-    level_grid,
     levels_to_angles,
     mean_entropy,
     minmax_normalize,
+    narrowed_window,
     normalize_distribution,
     problem_bounds,
     rank_normalize,
+    regrid_due,
     sanitize_fitness,
     select_elites,
+    strategy_grid,
     update_best,
 )
 
@@ -178,6 +181,8 @@ class EDAQState:
         pose i + 1. Rows (last axis) are distributions.
       marginals: (Nm, Nq, Nd) P from eq. (14); ``marginals[0]`` is P1.
       levels: (N, Nm, Nq) int32 levels of the last ``ask``, used by ``tell``.
+      grid_lower, grid_upper: (Nm, Nq) the window the levels span (the joint
+        limits unless ``regrid_every > 0``).
       best_cost: () best finite fitness so far (+inf before any).
       best_key_poses: (Nm, Nq) radians, the sample that reached best_cost.
       generation: () int32 number of ``tell`` calls.
@@ -187,6 +192,8 @@ class EDAQState:
     transfer_table: jax.Array
     marginals: jax.Array
     levels: jax.Array
+    grid_lower: jax.Array
+    grid_upper: jax.Array
     best_cost: jax.Array
     best_key_poses: jax.Array
     generation: jax.Array
@@ -280,14 +287,20 @@ class EDAQ(BoxStrategy):
       num_levels: Nd levels per joint and key pose (paper: 20).
       variant: the reading of eq. (12)-(17): a name in ``READINGS`` or an
         ``EDAQReading`` (docs/edaq.md).
+      regrid_every: multi-resolution grid (not in the paper): every this many
+        generations each variable's levels are re-spread over a window around
+        its marginal and the tables carried over (``_regrid``); 0 keeps the
+        fixed grid.
     """
 
     num_elites: int = 4
     num_levels: int = 20
     variant: str | EDAQReading = DEFAULT_VARIANT
+    regrid_every: int = 0
 
     def _check(self) -> None:
         check_config(type(self).__name__, self.population_size, self.num_elites, self.num_levels)
+        check_regrid(type(self).__name__, self.regrid_every)
         resolve_reading(self.variant)
 
     @property
@@ -305,6 +318,7 @@ class EDAQ(BoxStrategy):
         variant: str | EDAQReading = DEFAULT_VARIANT,
         *,
         constraint_handling: str = "penalty",
+        regrid_every: int = 0,
     ) -> EDAQ:
         """EDA_Q over ``problem.lower`` .. ``problem.upper`` (paper defaults)."""
         lower, upper = problem_bounds(problem)
@@ -315,6 +329,7 @@ class EDAQ(BoxStrategy):
             num_elites,
             num_levels,
             variant,
+            regrid_every,
             constraint_handling=constraint_handling,
         )
 
@@ -329,6 +344,7 @@ class EDAQ(BoxStrategy):
         variant: str | EDAQReading = DEFAULT_VARIANT,
         *,
         constraint_handling: str = "penalty",
+        regrid_every: int = 0,
     ) -> EDAQ:
         """EDA_Q on any box objective: ``lower``, ``upper`` of shape (Nm, Nq).
 
@@ -343,6 +359,7 @@ class EDAQ(BoxStrategy):
             num_elites,
             num_levels,
             variant,
+            regrid_every,
             constraint_handling=constraint_handling,
         )
 
@@ -366,6 +383,8 @@ class EDAQ(BoxStrategy):
             transfer_table=transfer,
             marginals=propagate_marginals(first, transfer),
             levels=jnp.zeros((self.population_size, nm, nq), dtype=jnp.int32),
+            grid_lower=lower,
+            grid_upper=upper,
             best_cost=jnp.asarray(jnp.inf, dtype=dtype),
             best_key_poses=0.5 * (lower + upper),
             generation=jnp.asarray(0, dtype=jnp.int32),
@@ -392,7 +411,7 @@ class EDAQ(BoxStrategy):
             level = inverse_cdf_levels(rows, u[i + 1])
             levels.append(level)
         levels = jnp.stack(levels, axis=1).astype(jnp.int32)
-        grid = level_grid(self.lower, self.upper, self.num_levels)
+        grid = strategy_grid(self, state)
         return levels_to_angles(levels, grid), dataclasses.replace(state, levels=levels)
 
     def tell(
@@ -474,6 +493,21 @@ class EDAQ(BoxStrategy):
             transfer = normalize_distribution(transfer, params.epsilon)
 
         marginals = propagate_marginals(first, transfer)  # eq. (14)
+        grid_lower, grid_upper = state.grid_lower, state.grid_upper
+        if self.regrid_every > 0:
+            due = regrid_due(self, state.generation + 1)
+            lower, upper = self.bounds()
+            moved = _regrid(first, transfer, marginals, grid_lower, grid_upper, lower, upper)
+            moved = (
+                normalize_distribution(moved[0], params.epsilon),
+                normalize_distribution(moved[1], params.epsilon),
+                *moved[2:],
+            )
+            first, transfer, grid_lower, grid_upper = (
+                jnp.where(due, new, old)
+                for new, old in zip(moved, (first, transfer, grid_lower, grid_upper), strict=True)
+            )
+            marginals = propagate_marginals(first, transfer)
 
         best_cost, best_key_poses, gen_best = update_best(
             state.best_cost, state.best_key_poses, population, fitness, finite
@@ -483,6 +517,8 @@ class EDAQ(BoxStrategy):
             transfer_table=transfer,
             marginals=marginals,
             levels=state.levels,
+            grid_lower=grid_lower,
+            grid_upper=grid_upper,
             best_cost=best_cost,
             best_key_poses=best_key_poses,
             generation=state.generation + 1,
@@ -492,6 +528,34 @@ class EDAQ(BoxStrategy):
         )
         metrics["transfer_entropy"] = conditional_entropy(marginals, transfer)
         return new_state, metrics
+
+
+def _regrid(
+    first: jax.Array,
+    transfer: jax.Array,
+    marginals: jax.Array,
+    grid_lower: jax.Array,
+    grid_upper: jax.Array,
+    box_lower: jax.Array,
+    box_upper: jax.Array,
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Narrow every variable's window around its marginal; carry the tables over.
+
+    With R_i the rebinning of pose i (``base.narrowed_window``): P1' = P1 R_0,
+    and T'_i = W_i T_i R_{i+1}, W_i[s', s] the share of new state s' that came
+    from old state s (R_i[s, s'] P_i[s], normalised over s; a new state with
+    no mass gets the marginal-weighted mixture of every old row). Returned
+    unnormalised, without the exploration floor.
+    """
+    new_lo, new_hi, rebin = narrowed_window(marginals, grid_lower, grid_upper, box_lower, box_upper)
+    first = jnp.einsum("jk,jkm->jm", first, rebin[0])
+    src = rebin[:-1] * marginals[:-1, :, :, None]  # (Nm - 1, Nq, s, s')
+    total = jnp.sum(src, axis=-2, keepdims=True)
+    fallback = jnp.broadcast_to(marginals[:-1, :, :, None], src.shape)
+    mix = jnp.where(total > 0, src / jnp.where(total > 0, total, 1.0), fallback)
+    rows = jnp.einsum("ijsn,ijsa->ijna", mix, transfer)  # new state, old action
+    transfer = jnp.einsum("ijna,ijam->ijnm", rows, rebin[1:])
+    return first, transfer, new_lo, new_hi
 
 
 def _pbil_step(

@@ -19,16 +19,19 @@ from edaq_jax._pytree import pytree_dataclass
 from edaq_jax.strategies.base import (
     BoxStrategy,
     check_config,
+    check_regrid,
     float_dtype,
     generation_metrics,
     inverse_cdf_levels,
-    level_grid,
     levels_to_angles,
     mean_entropy,
+    narrowed_window,
     normalize_distribution,
     problem_bounds,
+    regrid_due,
     sanitize_fitness,
     select_elites,
+    strategy_grid,
     update_best,
 )
 
@@ -49,11 +52,15 @@ class UMDAState:
     """Attributes:
     marginals: (Nm, Nq, Nd) one distribution per key pose and joint.
     levels: (N, Nm, Nq) int32 levels of the last ``ask``.
+    grid_lower, grid_upper: (Nm, Nq) the window the levels span (the joint
+      limits unless ``regrid_every > 0``).
     best_cost, best_key_poses (Nm, Nq), generation: as in ``EDAQState``.
     """
 
     marginals: jax.Array
     levels: jax.Array
+    grid_lower: jax.Array
+    grid_upper: jax.Array
     best_cost: jax.Array
     best_key_poses: jax.Array
     generation: jax.Array
@@ -66,13 +73,18 @@ class UMDA(BoxStrategy):
     Attributes:
       lower, upper: (Nm, Nq) joint limits in radians (stored as tuples).
       population_size, num_elites, num_levels: N, Nb, Nd as for ``EDAQ``.
+      regrid_every: multi-resolution grid (not in the paper): every this many
+        generations each variable's levels are re-spread over a window around
+        its distribution (``base.narrowed_window``); 0 keeps the fixed grid.
     """
 
     num_elites: int = 4
     num_levels: int = 20
+    regrid_every: int = 0
 
     def _check(self) -> None:
         check_config(type(self).__name__, self.population_size, self.num_elites, self.num_levels)
+        check_regrid(type(self).__name__, self.regrid_every)
 
     @classmethod
     def from_problem(
@@ -83,6 +95,7 @@ class UMDA(BoxStrategy):
         num_levels: int = 20,
         *,
         constraint_handling: str = "penalty",
+        regrid_every: int = 0,
     ) -> UMDA:
         """UMDA over ``problem.lower`` .. ``problem.upper``."""
         lower, upper = problem_bounds(problem)
@@ -92,6 +105,7 @@ class UMDA(BoxStrategy):
             population_size,
             num_elites,
             num_levels,
+            regrid_every,
             constraint_handling=constraint_handling,
         )
 
@@ -110,6 +124,8 @@ class UMDA(BoxStrategy):
         return UMDAState(
             marginals=jnp.full((nm, nq, self.num_levels), 1.0 / self.num_levels, dtype=dtype),
             levels=jnp.zeros((self.population_size, nm, nq), dtype=jnp.int32),
+            grid_lower=lower,
+            grid_upper=upper,
             best_cost=jnp.asarray(jnp.inf, dtype=dtype),
             best_key_poses=0.5 * (lower + upper),
             generation=jnp.asarray(0, dtype=jnp.int32),
@@ -123,7 +139,7 @@ class UMDA(BoxStrategy):
         nm, nq = self.shape
         u = jax.random.uniform(key, (self.population_size, nm, nq), dtype=state.marginals.dtype)
         levels = inverse_cdf_levels(state.marginals, u)
-        grid = level_grid(self.lower, self.upper, self.num_levels)
+        grid = strategy_grid(self, state)
         return levels_to_angles(levels, grid), dataclasses.replace(state, levels=levels)
 
     def tell(
@@ -156,12 +172,25 @@ class UMDA(BoxStrategy):
             total > 0, (1.0 - alpha) * state.marginals + alpha * hist, state.marginals
         )
         marginals = normalize_distribution(marginals, params.epsilon)
+        grid_lower, grid_upper = state.grid_lower, state.grid_upper
+        if self.regrid_every > 0:
+            lower, upper = self.bounds()
+            new_lo, new_hi, rebin = narrowed_window(marginals, grid_lower, grid_upper, lower, upper)
+            moved = normalize_distribution(
+                jnp.einsum("ijk,ijkm->ijm", marginals, rebin), params.epsilon
+            )
+            due = regrid_due(self, state.generation + 1)
+            marginals = jnp.where(due, moved, marginals)
+            grid_lower = jnp.where(due, new_lo, grid_lower)
+            grid_upper = jnp.where(due, new_hi, grid_upper)
         best_cost, best_key_poses, gen_best = update_best(
             state.best_cost, state.best_key_poses, population, fitness, finite
         )
         new_state = UMDAState(
             marginals=marginals,
             levels=state.levels,
+            grid_lower=grid_lower,
+            grid_upper=grid_upper,
             best_cost=best_cost,
             best_key_poses=best_key_poses,
             generation=state.generation + 1,
