@@ -39,6 +39,18 @@ HEATMAP_FILE = "heatmap.png"
 CHECKPOINT_DIR = "checkpoints"
 OUTPUT_FILES = (PLAN_FILE, CSV_FILE, HISTORY_FILE, SUMMARY_FILE, CONVERGENCE_FILE, HEATMAP_FILE)
 PLAN_FORMAT = 1
+PARTS_DIR = "parts"
+LAYOUT_FILE = "layout.json"
+PROCESS_FLAGS = (
+    "coordinator",
+    "num_processes",
+    "process_id",
+    "distributed",
+    "init_timeout",
+    "heartbeat_timeout",
+)
+INIT_TIMEOUT_S = 300  # jax.distributed.initialize's default
+HEARTBEAT_TIMEOUT_S = 100  # likewise
 
 # Every float Params field of the known strategies (EDAQParams, UMDAParams,
 # GaussianEDAParams); a flag --name-with-dashes each. Kept here, not derived
@@ -99,6 +111,12 @@ checkpoints/ (one .npz per finished chunk), then history.npz, summary.json,
 convergence.png, heatmap.png and, last, sweep.csv. --resume DIR continues a
 killed sweep from its checkpoints with identical results. Bad input: one line
 on stderr, exit status 2, nothing written.
+
+many processes: start the same command in every process with --coordinator
+HOST:PORT --num-processes N --process-id I (or --distributed under srun/mpirun);
+each computes its share into --out/parts/, process 0 merges into the files above.
+If a process died, rerun all with --resume DIR and the same process options
+(only missing parts run), or finish it in one process with --resume DIR alone.
 """
 
 
@@ -145,6 +163,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", metavar="DIR", help="continue the sweep in DIR")
     p.add_argument("--overwrite", action="store_true", help="replace a sweep in --out")
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+    many = p.add_argument_group(
+        "many processes (jax.distributed; docs/sweeps.md)",
+        "each process runs its share of every group into --out/parts/, a folder all of "
+        "them can write; process 0 merges after a barrier",
+    )
+    many.add_argument("--coordinator", metavar="HOST:PORT", help="address of process 0")
+    many.add_argument("--num-processes", dest="num_processes", metavar="N")
+    many.add_argument("--process-id", dest="process_id", metavar="I", help="this process, 0..N-1")
+    many.add_argument(
+        "--distributed",
+        action="store_true",
+        help="detect what is not given from the cluster launcher (SLURM, Open MPI)",
+    )
+    many.add_argument(
+        "--init-timeout",
+        dest="init_timeout",
+        metavar="S",
+        help=f"seconds to wait for all processes to connect (default {INIT_TIMEOUT_S})",
+    )
+    many.add_argument(
+        "--heartbeat-timeout",
+        dest="heartbeat_timeout",
+        metavar="S",
+        help=f"seconds of silence after which a process counts as dead "
+        f"(default {HEARTBEAT_TIMEOUT_S})",
+    )
     return p
 
 
@@ -520,7 +564,9 @@ def default_out_dir(now: datetime.datetime | None = None) -> Path:
 
 def _holds_sweep(out: Path) -> bool:
     return out.is_dir() and (
-        any((out / f).exists() for f in OUTPUT_FILES) or (out / CHECKPOINT_DIR).exists()
+        any((out / f).exists() for f in OUTPUT_FILES)
+        or (out / CHECKPOINT_DIR).exists()
+        or (out / PARTS_DIR).exists()
     )
 
 
@@ -542,6 +588,7 @@ def _clear(out: Path) -> None:
         with contextlib.suppress(FileNotFoundError):
             (out / f).unlink()
     shutil.rmtree(out / CHECKPOINT_DIR, ignore_errors=True)
+    shutil.rmtree(out / PARTS_DIR, ignore_errors=True)
 
 
 def _write_atomic(path: Path, text: str) -> None:
@@ -896,6 +943,382 @@ def format_summary(summary_json: Mapping[str, Any], shown: Sequence[str] = ()) -
     return "\n".join(lines)
 
 
+# Many processes -------------------------------------------------------------------
+#
+# Every process runs the same command. It computes its share of every group
+# (``sweeps.process_runs`` of the group's table) chunk by chunk into
+# parts/processIIII/, each chunk file written atomically; process 0 merges the
+# parts after a barrier into the files one process writes. docs/sweeps.md.
+
+
+@dataclasses.dataclass(frozen=True)
+class ProcessOptions:
+    """The jax.distributed flags; None where left to the cluster launcher (--distributed)."""
+
+    coordinator: str | None
+    num_processes: int | None
+    process_id: int | None
+    init_timeout_s: int
+    heartbeat_timeout_s: int
+
+
+class PartsMissing(RuntimeError):
+    """The merge found a process's part missing or incomplete; the message names them."""
+
+
+def process_options(values: dict[str, Any]) -> ProcessOptions | None:
+    """Pop the many-process flags from ``values`` and check them; None if none is given."""
+    given = {k: values.pop(k) for k in PROCESS_FLAGS if k in values}
+    if not given:
+        return None
+    detect = bool(given.pop("distributed", False))
+    names = ("coordinator", "num_processes", "process_id")
+    explicit = [k for k in names if k in given]
+    flag = lambda k: "--" + k.replace("_", "-")  # noqa: E731
+    if not detect and len(explicit) < len(names):
+        missing = ", ".join(flag(k) for k in names if k not in given)
+        shown = ", ".join(flag(k) for k in given) or "none of the three"
+        raise SweepInputError(
+            f"{shown} given without {missing}: pass --coordinator, --num-processes and "
+            "--process-id together, or --distributed to detect them from the cluster launcher"
+        )
+    coordinator = given.get("coordinator")
+    if coordinator is not None:
+        host, sep, port = coordinator.rpartition(":")
+        if not (sep and host and port.isdigit() and 1 <= int(port) <= 65535):
+            raise SweepInputError(
+                f"coordinator = {coordinator!r}: must be HOST:PORT with a port in 1..65535"
+            )
+    count = _int("num_processes", given["num_processes"]) if "num_processes" in given else None
+    index = _int("process_id", given["process_id"], 0) if "process_id" in given else None
+    if count is not None and index is not None and index >= count:
+        raise SweepInputError(f"process_id = {index}: must be in [0, num_processes = {count})")
+    return ProcessOptions(
+        coordinator=coordinator,
+        num_processes=count,
+        process_id=index,
+        init_timeout_s=_int("init_timeout", given.get("init_timeout", INIT_TIMEOUT_S)),
+        heartbeat_timeout_s=_int(
+            "heartbeat_timeout", given.get("heartbeat_timeout", HEARTBEAT_TIMEOUT_S)
+        ),
+    )
+
+
+def _part_path(out: Path, process: int, group: int, chunk: int) -> Path:
+    return out / PARTS_DIR / f"process{process:04d}" / f"group{group:03d}-chunk{chunk:05d}.npz"
+
+
+def _is_split(out: Path) -> bool:
+    return (out / PARTS_DIR / LAYOUT_FILE).exists()
+
+
+def _read_layout(out: Path) -> dict[str, Any]:
+    path = out / PARTS_DIR / LAYOUT_FILE
+    try:
+        layout = json.loads(path.read_text())
+        _int("num_processes", layout["num_processes"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise SweepInputError(
+            f"resume = {str(out)!r}: holds no readable {PARTS_DIR}/{LAYOUT_FILE} of a sweep over "
+            f"many processes ({exc}); resume a one-process sweep without the process flags"
+        ) from None
+    return layout
+
+
+def process_share(groups: Sequence[Group], process: int, count: int) -> list[tuple[int, Any]]:
+    """(group index, plan of the process's runs) for each group where it has runs."""
+    from edaq_jax import sweeps
+
+    share = []
+    for gi, g in enumerate(groups):
+        runs = sweeps.process_runs(g.plan.num_runs, process, count)
+        if runs.stop > runs.start:
+            share.append((gi, dataclasses.replace(g.plan, table=g.plan.table.take(runs))))
+    return share
+
+
+def _load_part(path: Path, plan: Any, chunk: int) -> Any:
+    """The chunk file's result if it is readable and holds exactly the chunk's runs; else None."""
+    from edaq_jax import sweeps
+
+    try:
+        part = sweeps.SweepResult.load(path)
+    except Exception:  # absent, truncated, not an npz, missing arrays: all incomplete
+        return None
+    want = plan.table.take(plan.chunk_slice(chunk))
+    same = (
+        len(part) == len(want)
+        and part.num_generations == plan.num_generations
+        and np.array_equal(part.table.run_index, want.run_index)
+        and np.array_equal(part.table.seeds, want.seeds)
+        and part.table.fields == want.fields
+        and all(np.array_equal(part.table.values[k], want.values[k]) for k in want.fields)
+        and all(len(getattr(part, k)) == len(want) for k in part._ARRAYS)
+    )
+    return part if same else None
+
+
+def run_part(
+    out: Path, groups: Sequence[Group], process: int, count: int, quiet: bool = True
+) -> int:
+    """Compute the process's chunks missing or incomplete in parts/; how many it ran."""
+    from tqdm import tqdm
+
+    share = process_share(groups, process, count)
+    todo = [
+        (gi, plan, ci)
+        for gi, plan in share
+        for ci in range(plan.num_chunks)
+        if _load_part(_part_path(out, process, gi, ci), plan, ci) is None
+    ]
+    total = sum(plan.num_chunks for _, plan in share)
+    _part_path(out, process, 0, 0).parent.mkdir(parents=True, exist_ok=True)
+    bar = tqdm(
+        total=total,
+        initial=total - len(todo),
+        unit="chunk",
+        desc=f"process {process}/{count}",
+        file=sys.stderr,
+        disable=quiet,
+        dynamic_ncols=True,
+    )
+    with bar:
+        for gi, plan, ci in todo:
+            plan.run_chunk(ci).save(_part_path(out, process, gi, ci))
+            bar.update(1)
+    return len(todo)
+
+
+def merge_parts(out: Path, groups: Sequence[Group], count: int) -> list[Any]:
+    """Each group's result joined from the parts of ``count`` processes.
+
+    Raises:
+      PartsMissing: naming every process whose part has a chunk missing,
+        unreadable or holding other runs than its share.
+    """
+    from edaq_jax import sweeps
+
+    pieces: list[list[Any]] = [[] for _ in groups]
+    missing: dict[int, list[int]] = {}
+    for process in range(count):
+        share = process_share(groups, process, count)
+        chunks = sum(plan.num_chunks for _, plan in share)
+        for gi, plan in share:
+            for ci in range(plan.num_chunks):
+                part = _load_part(_part_path(out, process, gi, ci), plan, ci)
+                if part is None:
+                    missing.setdefault(process, [0, chunks])[0] += 1
+                else:
+                    pieces[gi].append(part)
+    if missing:
+        names = ", ".join(str(p) for p in sorted(missing))
+        detail = "; ".join(
+            f"process {p}: {k} of {n} chunks" for p, (k, n) in sorted(missing.items())
+        )
+        raise PartsMissing(
+            f"{PARTS_DIR}: the part of process(es) {names} of {count} is missing or incomplete "
+            f"({detail}); nothing merged; rerun with --resume {out}"
+        )
+    return [sweeps.merge_results(p) for p in pieces]
+
+
+def _set_up_parts(
+    out: Path, spec: SweepSpec, count: int, resume: str | None, overwrite: bool
+) -> str:
+    """Process 0, before anyone computes: plan.json and parts/layout.json; returns its nonce.
+
+    The nonce lets the other processes check that they see the same folder.
+    """
+    import secrets
+
+    if resume is None:
+        if overwrite:
+            _clear(out)
+        out.mkdir(parents=True, exist_ok=True)
+        _write_atomic(out / PLAN_FILE, json.dumps(spec.to_json(), indent=2) + "\n")
+    else:
+        stored = _read_layout(out)["num_processes"]
+        if stored != count:
+            raise SweepInputError(
+                f"num_processes = {count}: {str(out)!r} was split over {stored} processes; "
+                f"resume it with {stored} (or with --resume {out} alone, in one process)"
+            )
+    (out / PARTS_DIR).mkdir(exist_ok=True)
+    nonce = secrets.token_hex(8)
+    layout = {"num_processes": count, "nonce": nonce}
+    _write_atomic(out / PARTS_DIR / LAYOUT_FILE, json.dumps(layout, indent=2) + "\n")
+    return nonce
+
+
+def _request_mismatch(requests: Sequence[Mapping[str, Any]]) -> str | None:
+    """A one-line error when the processes were not started alike (or one failed to plan)."""
+    for i, r in enumerate(requests):
+        if r["error"]:
+            return f"process {i}: {r['error']}"
+    first = requests[0]
+    differ = {}
+    for i, r in enumerate(requests[1:], start=1):
+        fields = [k for k in first["sweep"] if r["sweep"].get(k) != first["sweep"][k]]
+        fields += [k for k in ("out", "num_processes", "resume") if r[k] != first[k]]
+        if fields:
+            differ[i] = fields
+    if not differ:
+        return None
+    what = "; ".join(f"process {i} in {', '.join(fs)}" for i, fs in differ.items())
+    return (
+        f"the processes were started with different sweeps: {what} differ from process 0; "
+        "start every process with the same flags"
+    )
+
+
+def _finish_here(spec: SweepSpec, groups: Sequence[Group], out: Path, quiet: bool) -> int:
+    """--resume DIR of a split sweep in this one process: every missing part, then the merge."""
+    count = _read_layout(out)["num_processes"]
+    try:
+        for process in range(count):
+            run_part(out, groups, process, count, quiet)
+    except KeyboardInterrupt:
+        print(
+            f"{PROG}: interrupted; continue with: python -m {PROG} --resume {out}", file=sys.stderr
+        )
+        return 130
+    results = merge_parts(out, groups, count)
+    _report(out, spec, groups, results, quiet)
+    return 0
+
+
+def _report(
+    out: Path, spec: SweepSpec, groups: Sequence[Group], results: Sequence[Any], quiet: bool
+) -> None:
+    write_outputs(out, spec, groups, results)
+    if not quiet:
+        print(format_summary(summary(spec, groups, results), list(spec.grid)))
+        print(f"outputs in {out}")
+
+
+def main_processes(
+    parser: argparse.ArgumentParser,
+    values: dict[str, Any],
+    config_file: str | None,
+    resume: str | None,
+    overwrite: bool,
+    options: ProcessOptions | None,
+) -> int:
+    """The sweep in one of many processes (or, with ``options`` None, a split sweep's resume)."""
+    try:
+        spec, out, quiet = resolve_request(values, config_file, resume)
+        if resume is None:
+            _check_out(out, overwrite)
+        else:
+            stored = _read_layout(out)["num_processes"]
+            wanted = None if options is None else options.num_processes
+            if wanted is not None and wanted != stored:
+                raise SweepInputError(
+                    f"num_processes = {wanted}: {str(out)!r} was split over {stored} processes; "
+                    f"resume it with {stored} (or with --resume {out} alone, in one process)"
+                )
+        if options is None:
+            groups = build_groups(spec)
+    except ValueError as exc:
+        parser.error(str(exc))
+    if options is None:
+        return _finish_here(spec, groups, out, quiet)
+
+    from jax.errors import JaxRuntimeError
+
+    from edaq_jax import processes
+
+    def timed_out(message: str) -> None:
+        print(f"{PROG}: error: {message}", file=sys.stderr, flush=True)
+        os._exit(2)
+
+    try:
+        group = processes.start(
+            options.coordinator,
+            options.num_processes,
+            options.process_id,
+            init_timeout_s=options.init_timeout_s,
+            heartbeat_timeout_s=options.heartbeat_timeout_s,
+            on_timeout=timed_out,
+        )
+    except ValueError as exc:
+        parser.error(str(exc))
+    me, count = group.process_id, group.num_processes
+    groups, error = [], None
+    try:
+        groups = build_groups(spec)
+    except ValueError as exc:
+        error = str(exc)
+    request = {
+        "sweep": spec.to_json(),
+        "out": str(out.resolve()),
+        "num_processes": count,
+        "resume": resume is not None,
+        "error": error,
+    }
+    try:
+        requests = [json.loads(r) for r in group.exchange("request", json.dumps(request))]
+        problem = _request_mismatch(requests)
+        if problem is None and group.is_leader:
+            try:
+                setup = {"nonce": _set_up_parts(out, spec, count, resume, overwrite)}
+            except (OSError, ValueError) as exc:
+                setup = {"error": str(exc)}
+            group.publish("setup", json.dumps(setup))
+        elif problem is None:
+            setup = json.loads(group.wait_for("setup"))
+    except JaxRuntimeError as exc:
+        text = " ".join(str(exc).split())[:300]
+        print(
+            f"{PROG}: error: process {me}: lost the other processes while setting up ({text})",
+            file=sys.stderr,
+        )
+        return 1
+    if problem is None and "error" in setup:
+        problem = setup["error"]
+    if problem is not None:
+        group.close()
+        parser.error(problem)
+
+    failure = None
+    try:
+        layout = json.loads((out / PARTS_DIR / LAYOUT_FILE).read_text())
+    except (OSError, ValueError):
+        layout = {}
+    if layout.get("nonce") != setup["nonce"]:
+        failure = (
+            f"out = {str(out)!r}: process {me} does not see process 0's {PARTS_DIR}/"
+            f"{LAYOUT_FILE} there; --out must be a folder every process shares"
+        )
+    else:
+        try:
+            run_part(out, groups, me, count, quiet)
+        except KeyboardInterrupt:
+            failure = "interrupted"
+        except Exception as exc:  # reported after the barrier; the merge names the part
+            failure = f"process {me}: {type(exc).__name__}: {' '.join(str(exc).split())}"
+    group.barrier()
+    outcome: dict[str, Any] = {}
+    if group.is_leader:
+        try:
+            results = merge_parts(out, groups, count)
+            _report(out, spec, groups, results, quiet)
+        except Exception as exc:  # tell the others before leaving
+            outcome = {"error": " ".join(str(exc).split())}
+        group.publish("finished", json.dumps(outcome))
+    else:
+        outcome = json.loads(group.wait_for_merge("finished"))
+    group.close()
+    if failure is not None:
+        print(f"{PROG}: error: {failure}; continue with --resume {out}", file=sys.stderr)
+        return 130 if failure == "interrupted" else 1
+    if "error" in outcome:
+        who = "" if group.is_leader else "process 0: "
+        print(f"{PROG}: error: {who}{outcome['error']}", file=sys.stderr)
+        return 1
+    return 0
+
+
 # main ---------------------------------------------------------------------------
 
 
@@ -906,6 +1329,17 @@ def prepare(
     overwrite: bool = False,
 ) -> tuple[SweepSpec, list[Group], Path, bool]:
     """Validate everything and write nothing: (spec, groups, out dir, quiet)."""
+    spec, out, quiet = resolve_request(values, config_file, resume)
+    groups = build_groups(spec)
+    if resume is None:
+        _check_out(out, overwrite)
+    return spec, groups, out, quiet
+
+
+def resolve_request(
+    values: Mapping[str, Any], config_file: str | None = None, resume: str | None = None
+) -> tuple[SweepSpec, Path, bool]:
+    """(spec, out dir, quiet) from flags, a config file or a stored plan; no JAX."""
     if resume is not None:
         extra = sorted(set(values) - {"quiet"})
         if extra or config_file is not None:
@@ -928,10 +1362,7 @@ def prepare(
         spec, options = resolve_spec(merged)
         out = Path(options["out"]) if options["out"] else default_out_dir()
         quiet = options["quiet"]
-    groups = build_groups(spec)
-    if resume is None:
-        _check_out(out, overwrite)
-    return spec, groups, out, quiet
+    return spec, out, quiet
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -940,6 +1371,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     config_file = values.pop("config", None)
     resume = values.pop("resume", None)
     overwrite = values.pop("overwrite", False)
+    try:
+        processes = process_options(values)
+    except ValueError as exc:
+        parser.error(str(exc))
+    if processes is not None or (resume is not None and _is_split(Path(resume))):
+        return main_processes(parser, values, config_file, resume, overwrite, processes)
     try:
         spec, groups, out, quiet = prepare(values, config_file, resume, overwrite)
     except ValueError as exc:
