@@ -146,6 +146,7 @@ def start(
     )
     timer = threading.Timer(init_timeout_s, on_timeout, args=(message,))
     timer.daemon = True
+    recoverable = jax.config.jax_enable_recoverability
     jax.config.update("jax_enable_recoverability", True)
     timer.start()
     try:
@@ -158,6 +159,7 @@ def start(
         )
     except (ValueError, RuntimeError) as exc:
         timer.cancel()
+        jax.config.update("jax_enable_recoverability", recoverable)
         text = " ".join(str(exc).split())
         raise ValueError(f"jax.distributed.initialize: {text}") from None
     timer.cancel()

@@ -1206,6 +1206,12 @@ def main_processes(
 ) -> int:
     """The sweep in one of many processes (or, with ``options`` None, a split sweep's resume)."""
     try:
+        if options is not None and resume is None and "out" not in values:
+            if config_file is None or "out" not in load_config_file(config_file):
+                raise SweepInputError(
+                    "out: required with many processes (each would pick its own "
+                    "sweeps/<timestamp>/); pass --out DIR, a folder every process shares"
+                )
         spec, out, quiet = resolve_request(values, config_file, resume)
         if resume is None:
             _check_out(out, overwrite)
@@ -1242,6 +1248,12 @@ def main_processes(
             on_timeout=timed_out,
         )
     except ValueError as exc:
+        if options.coordinator is None:
+            parser.error(
+                f"--distributed: no cluster launcher detected (SLURM, Open MPI, ...) that gives "
+                f"the coordinator; pass --coordinator HOST:PORT, --num-processes and "
+                f"--process-id ({exc})"
+            )
         parser.error(str(exc))
     me, count = group.process_id, group.num_processes
     groups, error = [], None

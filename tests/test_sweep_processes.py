@@ -83,13 +83,42 @@ def _process_flags(port: int, count: int, index: int, init_timeout: int = _INIT_
     ]
 
 
-def _start(env, args_of_process) -> list[subprocess.Popen]:
+def _start(env, args_of_process, envs=None) -> list[subprocess.Popen]:
+    envs = envs or [env] * len(args_of_process)
     return [
         subprocess.Popen(
-            _command(*args), env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE
+            _command(*args), env=e, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE
         )
-        for args in args_of_process
+        for args, e in zip(args_of_process, envs, strict=True)
     ]
+
+
+def _slurm_env(env, count: int, index: int, job_id: int) -> dict[str, str]:
+    """What srun sets for task ``index`` of ``count`` on one node (what jax reads of it)."""
+    return {
+        **env,
+        "SLURM_JOB_ID": str(job_id),
+        "SLURM_STEP_NODELIST": "localhost",
+        "SLURM_NTASKS": str(count),
+        "SLURM_PROCID": str(index),
+        "SLURM_LOCALID": str(index),
+    }
+
+
+def _slurm_job_id() -> int:
+    """A job id whose coordinator port (jax: 61440 + id % 4096) is free now."""
+    for _ in range(100):
+        port = _free_port()
+        if port >= 61440:
+            return port - 61440
+    with socket.socket() as s:
+        for port in range(61440, 65536):
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port - 61440
+    raise RuntimeError("no free port in 61440..65535")
 
 
 def _finish(procs: list[subprocess.Popen]) -> list[tuple[int, str]]:
@@ -145,11 +174,23 @@ def reference(env, tmp_path_factory) -> Path:
     return out
 
 
-@pytest.mark.parametrize("count", [2, 3])
-def test_processes_merge_equals_one_process(env, reference, tmp_path, count):
-    """2 processes (3 + 2 runs per group) and 3 (2 + 2 + 1): outputs equal bit for bit."""
+@pytest.mark.parametrize(
+    ("count", "launch"), [(2, "flags"), (3, "slurm")], ids=["2-flags", "3-slurm"]
+)
+def test_processes_merge_equals_one_process(env, reference, tmp_path, count, launch):
+    """2 processes (3 + 2 runs per group) and 3 (2 + 2 + 1): outputs equal bit for bit.
+
+    2: --coordinator, --num-processes, --process-id. 3: --distributed, with the
+    SLURM variables srun sets for 3 tasks on one node (coordinator localhost).
+    """
     out = tmp_path / "out"
-    results = _run_processes(env, out, count, *SPEC, "--out", str(out))
+    if launch == "flags":
+        results = _run_processes(env, out, count, *SPEC, "--out", str(out))
+    else:
+        job = _slurm_job_id()
+        args = [*SPEC, "--out", str(out), "--distributed", "--init-timeout", str(_INIT_TIMEOUT_S)]
+        envs = [_slurm_env(env, count, i, job) for i in range(count)]
+        results = _finish(_start(env, [args] * count, envs))
     for i, (code, err) in enumerate(results):
         assert code == 0, f"process {i}: {err[-3000:]}"
         assert _error_lines(err) == [], err
@@ -244,6 +285,17 @@ def test_mismatched_sweeps_fail_in_every_process(env, tmp_path):
     assert not out.exists()
 
 
+def test_distributed_without_a_cluster_is_refused(env, tmp_path):
+    """--distributed outside SLURM / Open MPI and with no --coordinator: exit 2, one line."""
+    out = tmp_path / "out"
+    clean = {k: v for k, v in env.items() if not k.startswith(("SLURM_", "OMPI_", "PMI"))}
+    ((code, err),) = _finish(_start(clean, [[*SPEC, "--out", str(out), "--distributed"]]))
+    assert code == 2, err[-3000:]
+    (line,) = _error_lines(err)
+    assert "no cluster launcher detected" in line, line
+    assert not out.exists()
+
+
 @pytest.mark.parametrize(
     ("argv", "needle"),
     [
@@ -252,12 +304,15 @@ def test_mismatched_sweeps_fail_in_every_process(env, tmp_path):
         (["--coordinator", "nohost", "--num-processes", "2", "--process-id", "0"], "HOST:PORT"),
         (["--distributed", "--num-processes", "0"], "num_processes = '0'"),
         (["--distributed", "--init-timeout", "0"], "init_timeout = '0'"),
+        (["--distributed", "NO-OUT"], "out: required with many processes"),
     ],
 )
 def test_process_flags_bad_input(tmp_path, capsys, argv, needle):
     out = tmp_path / "out"
+    where = [] if "NO-OUT" in argv else ["--out", str(out)]
+    argv = [a for a in argv if a != "NO-OUT"]
     with pytest.raises(SystemExit) as err:
-        sweep.main([*argv, "--seeds", "2", "--out", str(out), "--quiet"])
+        sweep.main([*argv, "--seeds", "2", *where, "--quiet"])
     assert err.value.code == 2
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0], lines
