@@ -140,6 +140,8 @@ class RunConfig:
         eq. 10 are set in the model file's ``[weights]`` table).
       constraint_handling: selection's treatment of the constraints,
         ``"penalty"`` (the paper) or ``"feasibility_first"`` (Deb 2000).
+      regrid_every: EDA_Q and UMDA: generations between multi-resolution
+        steps of the level grid (0: the paper's fixed grid).
       edaq_variant: EDA_Q's reading of eq. (12)-(17), a name in
         ``edaq_jax.strategies.edaq.READINGS`` (docs/edaq.md); the paper's
         values use ``"literal"``.
@@ -168,6 +170,7 @@ class RunConfig:
     w_g: float = 0.5
     edaq_variant: str = "literal"
     constraint_handling: str = "penalty"
+    regrid_every: int = 0
     generations: int = 100
     seed: int = 0
     checkpoint_every: int = 10
@@ -212,6 +215,7 @@ _INT_FIELDS = (
     "seed",
     "checkpoint_every",
     "refine_steps",
+    "regrid_every",
 )
 _FLOAT_FIELDS = ("alpha", "gamma", "w_f", "w_g", "servo_hz")
 _BOOL_FIELDS = ("compare",)
@@ -284,6 +288,8 @@ def _validate(c: RunConfig) -> None:
         raise ConfigError("num_levels", c.num_levels, "an integer >= 2")
     if c.generations < 1:
         raise ConfigError("generations", c.generations, "an integer >= 1")
+    if c.regrid_every < 0:
+        raise ConfigError("regrid_every", c.regrid_every, "an integer >= 0 (0: fixed grid)")
     if c.refine_steps < 0:
         raise ConfigError("refine_steps", c.refine_steps, "an integer >= 0 (0: no refinement)")
     if c.checkpoint_every < 1:
@@ -459,10 +465,18 @@ def build_strategy(name: str, problem: GaitProblem, config: RunConfig) -> tuple[
     try:
         if name == "edaq":
             strategy = EDAQ.from_problem(
-                problem, n, nb, nd, variant=config.edaq_variant, constraint_handling=ch
+                problem,
+                n,
+                nb,
+                nd,
+                variant=config.edaq_variant,
+                constraint_handling=ch,
+                regrid_every=config.regrid_every,
             )
         elif name == "umda":
-            strategy = UMDA.from_problem(problem, n, nb, nd, constraint_handling=ch)
+            strategy = UMDA.from_problem(
+                problem, n, nb, nd, constraint_handling=ch, regrid_every=config.regrid_every
+            )
         elif name == "gaussian":
             strategy = GaussianEDA.from_problem(problem, n, nb, constraint_handling=ch)
         elif name == "random":

@@ -21,7 +21,7 @@ PROG = "edaq_jax.run"
 EPILOG = """\
 config file (--config FILE, TOML or JSON): keys are the flag names with
 underscores (preset, strategy, population_size, num_elites, num_levels, alpha, gamma,
-w_f, w_g, edaq_variant, constraint_handling, generations, seed,
+w_f, w_g, edaq_variant, constraint_handling, regrid_every, generations, seed,
 checkpoint_every, compare, servo_hz, model, out, quiet); paths in it are
 relative to the file; flags on the command line win.
 
@@ -96,6 +96,13 @@ def build_parser() -> argparse.ArgumentParser:
         choices=CONSTRAINT_HANDLING,
         help="selection: penalty (the paper's penalised cost) or feasibility_first "
         f"(Deb 2000; default {d.constraint_handling})",
+    )
+    g.add_argument(
+        "--regrid-every",
+        type=int,
+        metavar="K",
+        help="EDA_Q/UMDA multi-resolution grid: narrow each variable's levels around its "
+        f"distribution every K generations (0: fixed grid; default {d.regrid_every})",
     )
     g.add_argument("--generations", type=int, metavar="G", help=f"budget (default {d.generations})")
     g.add_argument("--seed", type=int, help=f"PRNG seed (default {d.seed})")
