@@ -252,27 +252,20 @@ def _keyframe_block(keyframes: Any, key_times: Any, floating_base: bool, indent:
     return lines
 
 
-def to_mjcf(
-    model: BipedModel,
-    *,
-    floating_base: bool = False,
-    keyframes: Any = None,
-    key_times: Any = None,
-) -> str:
-    """MJCF text of the planar chain of ``model`` (loads with ``MjModel.from_xml_string``).
+def _base_joint_lines() -> list[str]:
+    return [
+        f'<joint name="{BASE_JOINT_NAMES[0]}" type="slide" axis="1 0 0" limited="false"/>',
+        f'<joint name="{BASE_JOINT_NAMES[1]}" type="slide" axis="0 0 1" limited="false"/>',
+        f'<joint name="{BASE_JOINT_NAMES[2]}" type="hinge" axis="0 1 0" limited="false"/>',
+    ]
 
-    Args:
-      model: one robot (scalar fields).
-      floating_base: give the stance foot planar joints (slide x, slide z,
-        hinge y at the sole point) instead of welding it to the world.
-      keyframes: optional (K, 6) joint angles q in rad (``JOINT_NAMES`` order),
-        written as ``<key qpos=...>`` (the base, if floating, at 0).
-      key_times: optional (K,) key times in s; default 0.
 
-    Returns:
-      The XML text.  nq = nv = 6 (9 with the floating base, base first).
+def _chain(p: dict[str, float], base_joints: list[str], *, walking: bool) -> list[str]:
+    """The nested ``<body>`` lines of the chain, indented for ``<worldbody>``.
+
+    ``walking``: the variant of ``walking_mjcf``: the ankle blocks (inside the
+    feet) do not collide, and each sole point carries a site.
     """
-    p = _scalar_fields(model)
     l2, l3, l4, l5 = (
         p["ankle_height_m"],
         p["shank_length_m"],
@@ -281,14 +274,15 @@ def to_mjcf(
     )
     m3, m4, m5 = p["shank_mass_kg"], p["thigh_mass_kg"], p["torso_mass_kg"]
     ankle_s, knee_s, hip_s, hip_w, knee_w, ankle_w = JOINT_NAMES
+    # A capsule's end cap reaches one radius past its end: the ankle block's
+    # would poke below the sole, so in the walking model it is visual only.
+    block_class = ' class="visual"' if walking else ""
 
-    base_joints = []
-    if floating_base:
-        base_joints += [
-            f'<joint name="{BASE_JOINT_NAMES[0]}" type="slide" axis="1 0 0" limited="false"/>',
-            f'<joint name="{BASE_JOINT_NAMES[1]}" type="slide" axis="0 0 1" limited="false"/>',
-            f'<joint name="{BASE_JOINT_NAMES[2]}" type="hinge" axis="0 1 0" limited="false"/>',
-        ]
+    def block(name: str, z0: float, z1: float) -> str:
+        return _capsule(name, z0, z1).replace("<geom ", f"<geom{block_class} ", 1)
+
+    stance_site = ['<site name="stance_foot_sole" pos="0 0 0"/>'] if walking else []
+    swing_site = [f'<site name="swing_foot_sole" pos="{_fmt(0, 0, -l2)}"/>'] if walking else []
     # (opening tag, contents) per body, nested in chain order.
     chain = [
         (
@@ -297,8 +291,9 @@ def to_mjcf(
             + [
                 _inertial(*_foot_inertial(p, 0.0)),
                 _plate("stance_foot_plate", p, 0.0),
-                _capsule("stance_ankle_block", 0.0, l2),
-            ],
+                block("stance_ankle_block", 0.0, l2),
+            ]
+            + stance_site,
         ),
         (
             f'<body name="{BODY_NAMES[1]}" pos="{_fmt(0, 0, l2)}">',
@@ -325,12 +320,46 @@ def to_mjcf(
             [
                 _hinge(ankle_w),
                 _inertial(*_foot_inertial(p, -l2)),
-                _capsule("swing_ankle_block", 0.0, -l2),
+                block("swing_ankle_block", 0.0, -l2),
                 _plate("swing_foot_plate", p, -l2),
-            ],
+            ]
+            + swing_site,
         ),
     ]
+    lines = []
+    indent = "    "
+    for open_tag, contents in chain:
+        lines.append(indent + open_tag)
+        indent += "  "
+        lines += [indent + c for c in contents]
+    for _ in chain:
+        indent = indent[:-2]
+        lines.append(indent + "</body>")
+    return lines
 
+
+def to_mjcf(
+    model: BipedModel,
+    *,
+    floating_base: bool = False,
+    keyframes: Any = None,
+    key_times: Any = None,
+) -> str:
+    """MJCF text of the planar chain of ``model`` (loads with ``MjModel.from_xml_string``).
+
+    Args:
+      model: one robot (scalar fields).
+      floating_base: give the stance foot planar joints (slide x, slide z,
+        hinge y at the sole point) instead of welding it to the world.
+      keyframes: optional (K, 6) joint angles q in rad (``JOINT_NAMES`` order),
+        written as ``<key qpos=...>`` (the base, if floating, at 0).
+      key_times: optional (K,) key times in s; default 0.
+
+    Returns:
+      The XML text.  nq = nv = 6 (9 with the floating base, base first).
+    """
+    p = _scalar_fields(model)
+    base_joints = _base_joint_lines() if floating_base else []
     lines = [
         '<mujoco model="edaq_biped_planar">',
         '  <compiler angle="radian" inertiafromgeom="false" autolimits="false"/>',
@@ -344,15 +373,117 @@ def to_mjcf(
         "  <worldbody>",
         '    <geom name="ground" type="plane" size="1 1 0.01" rgba="0.9 0.9 0.9 1"/>',
     ]
-    indent = "    "
-    for open_tag, contents in chain:
-        lines.append(indent + open_tag)
-        indent += "  "
-        lines += [indent + c for c in contents]
-    for _ in chain:
-        indent = indent[:-2]
-        lines.append(indent + "</body>")
+    lines += _chain(p, base_joints, walking=False)
     lines.append("  </worldbody>")
     lines += _keyframe_block(keyframes, key_times, floating_base, "  ")
+    lines.append("</mujoco>")
+    return "\n".join(lines) + "\n"
+
+
+# Walking model (edaq_jax.replay) ------------------------------------------
+
+# Collision bits: robot geoms collide with the ground, never with each other
+# (a contact needs contype of one & conaffinity of the other).
+_ROBOT_CONTYPE, _ROBOT_CONAFFINITY = 2, 1
+_GROUND_CONTYPE, _GROUND_CONAFFINITY = 1, 2
+FOOT_GEOM_NAMES = ("stance_foot_plate", "swing_foot_plate")
+SOLE_SITE_NAMES = ("stance_foot_sole", "swing_foot_sole")
+SERVO_NAMES = tuple(f"servo_{name}" for name in JOINT_NAMES)
+
+
+def _positive(field: str, value: Any) -> float:
+    try:
+        v = float(value)
+    except Exception as err:
+        raise ValueError(f"{field} = {value!r}: must be a number > 0") from err
+    if not (math.isfinite(v) and v > 0.0):
+        raise ValueError(f"{field} = {v!r}: must be a finite number > 0")
+    return v
+
+
+def walking_mjcf(
+    model: BipedModel,
+    *,
+    kp_nm_rad: float = 30.0,
+    kv_nm_s_rad: float = 0.1,
+    timestep_s: float = 0.001,
+    friction: float | None = None,
+    armature_kg_m2: float = 0.0,
+) -> str:
+    """MJCF of the planar biped walking freely on a ground plane.
+
+    The chain of ``to_mjcf(model, floating_base=True)`` (slide x, slide z and
+    a pitch hinge at the first foot's sole point, masses and inertias
+    identical) with contacts on: the two foot plates (boxes, sole at the sole
+    point) and the shanks, thighs and torso collide with the ground plane
+    (so a fall shows as a non-foot contact); robot geoms never collide with
+    each other.  Sliding friction ``friction`` (default the model's
+    ``friction_coefficient``) on every geom, condim 3 (MuJoCo takes the
+    larger of the two geoms' coefficients: both are this value).  Each
+    joint has a position servo ``SERVO_NAMES[j]`` on its MuJoCo hinge
+    (ctrl = the hinge angle u = sign_j q_j of ``MUJOCO_JOINT_SIGN``), torque
+    kp (ctrl - u) - kv du/dt clamped at +-``model.torque_limit_nm``.  The
+    implicitfast integrator keeps the servo damping stable at 1 ms.  Sites
+    ``SOLE_SITE_NAMES`` mark the sole points; camera ``side`` follows the
+    robot's centre of mass.
+
+    Args:
+      model: one robot (scalar fields).
+      kp_nm_rad: servo stiffness, N m/rad.  kv_nm_s_rad: servo damping, N m s/rad.
+      timestep_s: physics step, s.  friction: sliding friction coefficient.
+      armature_kg_m2: rotor inertia added to each joint (0: the planning model).
+
+    Returns:
+      The XML text (nq = nv = 9: base x, z, pitch, then the six joints; nu = 6).
+    """
+    p = _scalar_fields(model)
+    kp = _positive("kp_nm_rad", kp_nm_rad)
+    kv = float(kv_nm_s_rad)
+    if not (math.isfinite(kv) and kv >= 0.0):
+        raise ValueError(f"kv_nm_s_rad = {kv_nm_s_rad!r}: must be a finite number >= 0")
+    dt = _positive("timestep_s", timestep_s)
+    mu = _positive("friction", model.friction_coefficient if friction is None else friction)
+    armature = float(armature_kg_m2)
+    if not (math.isfinite(armature) and armature >= 0.0):
+        raise ValueError(f"armature_kg_m2 = {armature_kg_m2!r}: must be a finite number >= 0")
+    limit = _positive(f"{type(model).__name__}.torque_limit_nm", model.torque_limit_nm)
+    leg = p["ankle_height_m"] + p["shank_length_m"] + p["thigh_length_m"]
+    geom_friction = _fmt(mu, 0.005, 0.0001)
+    lines = [
+        '<mujoco model="edaq_biped_walking">',
+        '  <compiler angle="radian" inertiafromgeom="false" autolimits="false"/>',
+        f'  <option timestep="{_fmt(dt)}" gravity="{_fmt(0.0, 0.0, -p["gravity_m_s2"])}"'
+        ' integrator="implicitfast"/>',
+        '  <visual><global offwidth="640" offheight="480"/></visual>',
+        "  <default>",
+        f'    <joint armature="{_fmt(armature)}"/>',
+        f'    <geom contype="{_ROBOT_CONTYPE}" conaffinity="{_ROBOT_CONAFFINITY}" condim="3"'
+        f' friction="{geom_friction}" mass="0" size="{_fmt(_LIMB_RADIUS_M)}"'
+        ' rgba="0.6 0.6 0.7 1"/>',
+        '    <site size="0.004" rgba="0.9 0.2 0.2 1"/>',
+        '    <default class="visual"><geom contype="0" conaffinity="0"/></default>',
+        "  </default>",
+        "  <worldbody>",
+        '    <light name="sun" pos="0 -1 2" dir="0 1 -2" directional="true"/>',
+        f'    <geom name="ground" type="plane" size="{_fmt(50.0, 1.0, 0.01)}"'
+        f' contype="{_GROUND_CONTYPE}" conaffinity="{_GROUND_CONAFFINITY}"'
+        f' friction="{geom_friction}" rgba="0.85 0.85 0.85 1"/>',
+    ]
+    chain = _chain(p, _base_joint_lines(), walking=True)
+    # The tracking camera sits in the base body: trackcom follows the whole robot.
+    camera = (
+        f'<camera name="side" mode="trackcom" pos="{_fmt(0.0, -4.0 * leg, 0.6 * leg)}"'
+        ' xyaxes="1 0 0 0 0 1"/>'
+    )
+    chain.insert(1, "      " + camera)
+    lines += chain
+    lines.append("  </worldbody>")
+    lines.append("  <actuator>")
+    for name, servo in zip(JOINT_NAMES, SERVO_NAMES, strict=True):
+        lines.append(
+            f'    <position name="{servo}" joint="{name}" kp="{_fmt(kp)}" kv="{_fmt(kv)}"'
+            f' forcelimited="true" forcerange="{_fmt(-limit, limit)}"/>'
+        )
+    lines.append("  </actuator>")
     lines.append("</mujoco>")
     return "\n".join(lines) + "\n"

@@ -8,6 +8,7 @@ and writes the outputs, ``format_summary`` gives the closing table).
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 from typing import NoReturn
@@ -37,7 +38,8 @@ A field may also stand at the top level. Unknown names are refused.
 
 outputs in --out: result.json (written last), zmp.png, torques.png,
 convergence.png, gait.png, gait.xml (MJCF with keyframes), trajectory.csv
-(servo angles in degrees, two steps), checkpoints/ (the last 2 chunks).
+(servo angles in degrees, two steps), checkpoints/ (the last 2 chunks); with
+--replay also replay.json, replay.png and replay.gif (docs/walking.md).
 --resume DIR continues an interrupted run from its latest complete checkpoint
 with the stored settings; the result is bit-identical to an uninterrupted run.
 Bad input: one line on stderr, exit status 2, nothing written.
@@ -134,6 +136,13 @@ def build_parser() -> argparse.ArgumentParser:
         "(the EDA_Q -> gradient hybrid; default 0, the paper)",
     )
     r.add_argument(
+        "--replay",
+        action="store_true",
+        help="after the run, play the best gait 10 steps in MuJoCo and write replay.json, "
+        "replay.png (and replay.gif where rendering works) in --out: python -m edaq_jax.replay "
+        "DIR with its defaults (docs/walking.md)",
+    )
+    r.add_argument(
         "--quiet",
         action=argparse.BooleanOptionalAction,
         help="no progress bar and no summary table",
@@ -147,6 +156,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     config_file = values.pop("config", None)
     resume = values.pop("resume", None)
     overwrite = values.pop("overwrite", False)
+    replay = values.pop("replay", False)
     try:
         plan = experiment.prepare_run(
             values, config_file=config_file, resume=resume, overwrite=overwrite
@@ -165,6 +175,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
     if not plan.quiet:
         print(experiment.format_summary(result))
+    if replay:
+        os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering, before mujoco loads
+        from edaq_jax import replay as replay_module
+
+        try:
+            report = replay_module.replay_run(plan.out_dir, overwrite=True)
+        except ValueError as exc:
+            parser.error(str(exc))
+        if not plan.quiet:
+            print(f"replay: {replay_module.summary_line(report)}")
+    if not plan.quiet:
         print(f"outputs in {plan.out_dir}")
     return 0
 

@@ -1,0 +1,247 @@
+"""Walking in MuJoCo (edaq_jax.replay, mjcf.walking_mjcf): physics checks and replays.
+
+The two gaits of tests/fixtures/replay_gaits.json come from real runs (the
+command is stored with them): one feasible at the 20 samples of a step (UMDA
+1024 x 200 then 200 refinement steps, seed 0), one the paper preset's
+infeasible best gait (seed 0).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from edaq_jax import export, replay, run
+from edaq_jax.experiment import _fields
+from edaq_jax.gait import GaitSpec, joint_trajectory
+from edaq_jax.mjcf import SERVO_NAMES, walking_mjcf
+from edaq_jax.model import JOINT_NAMES, BipedModel
+
+mujoco = pytest.importorskip("mujoco")
+
+FIXTURES = json.loads((Path(__file__).parent / "fixtures" / "replay_gaits.json").read_text())
+WALKS = np.asarray(FIXTURES["walks"]["key_poses_rad"])
+FALLS = np.asarray(FIXTURES["falls"]["key_poses_rad"])
+MODEL = BipedModel.paper()
+GAIT = GaitSpec.paper()
+
+# Spline derivatives: both sides are the same cubic in float64; 1e-9 rad (and
+# per s, per s^2) is round-off on values O(1-100).
+_SPLINE_ATOL = 1e-9
+# Central differences of step h = 1e-5 s on a cubic: truncation h^2 q''' / 6
+# with q''' O(1e3) rad/s^3 -> 1e-8; round-off 1e-16 / h -> 1e-11.  So 1e-6.
+_FD_ATOL = 1e-6
+# Standing still: after 1 s the servo and contact transients have died out
+# (time constants ~10 ms); the residual is the soft contact's creep.  0.5 %
+# of the weight and 1 mm of CoP leave room for that and nothing more.
+_WEIGHT_RTOL = 5e-3
+_COP_ATOL = 1e-3  # m
+
+
+def _result_dir(tmp_path: Path, key_poses: np.ndarray, name: str = "run") -> Path:
+    """A run folder holding the result.json fields that replay reads."""
+    out = tmp_path / name
+    out.mkdir()
+    export.write_json_atomic(
+        out / "result.json",
+        {
+            "model": _fields(MODEL),
+            "gait": _fields(GAIT),
+            "best_key_poses_rad": key_poses,
+            "feasible": True,
+            "seed": 0,
+            "config": {"servo_hz": 100.0},
+        },
+    )
+    return out
+
+
+def test_fixture_gaits_are_what_they_say():
+    assert FIXTURES["walks"]["feasible"] and not FIXTURES["falls"]["feasible"]
+    assert WALKS.shape == FALLS.shape == (3, 6)
+
+
+def test_spline_derivatives_match_joint_trajectory(x64):
+    times = np.arange(GAIT.num_samples) * GAIT.period_s / GAIT.num_samples
+    q, dq, ddq = replay.spline_derivatives(WALKS, GAIT, times)
+    ref = [np.asarray(a) for a in joint_trajectory(np.asarray(WALKS, np.float64), GAIT)]
+    for mine, theirs in zip((q, dq, ddq), ref, strict=True):
+        np.testing.assert_allclose(mine, theirs, rtol=0, atol=_SPLINE_ATOL)
+    # dq and ddq are the derivatives of q (and dq) at arbitrary instants.
+    t = np.linspace(0.013, 0.987, 37)
+    h = 1e-5
+    qp, dqp, _ = replay.spline_derivatives(WALKS, GAIT, t + h)
+    qm, dqm, _ = replay.spline_derivatives(WALKS, GAIT, t - h)
+    _, dq_t, ddq_t = replay.spline_derivatives(WALKS, GAIT, t)
+    np.testing.assert_allclose((qp - qm) / (2 * h), dq_t, rtol=0, atol=_FD_ATOL)
+    np.testing.assert_allclose((dqp - dqm) / (2 * h), ddq_t, rtol=0, atol=_FD_ATOL * 1e2)
+
+
+def test_walking_mjcf_masses_servos_and_bad_input():
+    m = mujoco.MjModel.from_xml_string(walking_mjcf(MODEL))
+    assert (m.nq, m.nv, m.nu) == (9, 9, 6)
+    np.testing.assert_allclose(mujoco.mj_getTotalmass(m), MODEL.total_mass_kg, rtol=1e-14)
+    for j, (servo, joint) in enumerate(zip(SERVO_NAMES, JOINT_NAMES, strict=True)):
+        a = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, servo)
+        jid = m.actuator_trnid[a, 0]
+        assert jid == mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, joint)
+        assert m.jnt_dofadr[jid] == 3 + j  # after the base's slide x, slide z, pitch
+        np.testing.assert_allclose(
+            m.actuator_forcerange[a], [-MODEL.torque_limit_nm, MODEL.torque_limit_nm]
+        )
+        assert m.actuator_gainprm[a, 0] == 30.0  # kp, N m/rad
+    ground = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "ground")
+    assert m.geom_friction[ground, 0] == MODEL.friction_coefficient
+    heavy = dataclasses.replace(MODEL, torso_mass_kg=1.2 * MODEL.torso_mass_kg)
+    mh = mujoco.MjModel.from_xml_string(walking_mjcf(heavy, friction=0.4))
+    np.testing.assert_allclose(mujoco.mj_getTotalmass(mh) - MODEL.total_mass_kg, 0.2, rtol=1e-12)
+    assert mh.geom_friction[ground, 0] == 0.4
+    for kwargs, field in [
+        (dict(kp_nm_rad=0.0), "kp_nm_rad"),
+        (dict(kv_nm_s_rad=-1.0), "kv_nm_s_rad"),
+        (dict(friction=float("nan")), "friction"),
+        (dict(timestep_s=0.0), "timestep_s"),
+    ]:
+        with pytest.raises(ValueError, match=field):
+            walking_mjcf(MODEL, **kwargs)
+
+
+def test_standing_robot_carries_its_weight_at_its_centre_of_mass():
+    """Straight legs, feet side by side, servos holding 0: the ground carries
+    m g, at the centre of mass (the contact read-out the replay uses)."""
+    m = mujoco.MjModel.from_xml_string(walking_mjcf(MODEL))
+    d = mujoco.MjData(m)
+    d.ctrl[:] = 0.0
+    for _ in range(1000):
+        mujoco.mj_step(m, d)
+    ids = replay._Ids(mujoco, m)
+    fz, moment, other = replay._ground_contacts(mujoco, m, d, ids, np.zeros(6))
+    assert other is None
+    weight = MODEL.total_mass_kg * MODEL.gravity_m_s2
+    np.testing.assert_allclose(fz, weight, rtol=_WEIGHT_RTOL)
+    com_x = d.subtree_com[1][0]  # body 1 is the base: its subtree is the robot
+    np.testing.assert_allclose(moment / fz, com_x, rtol=0, atol=_COP_ATOL)
+
+
+def test_feasible_gait_walks_ten_steps():
+    out = replay.simulate(MODEL, GAIT, WALKS)
+    mt = out["metrics"]
+    assert mt["walked"] and not mt["fell"], mt["fall_reason"]
+    assert mt["steps_completed"] == 10
+    # It advances: at least half the planned 1.5 m (measured 1.30 m).
+    assert mt["distance_ratio"] > 0.5
+    assert mt["peak_torque_nm"] <= MODEL.torque_limit_nm * (1 + 1e-9)
+    assert 0.0 < mt["tracking_rms_deg"] < 5.0
+    s = out["series"]
+    assert s["t_s"].shape == s["cop_x_m"].shape == (1000,)
+    assert np.all(np.isfinite(s["torso_pitch_rad"]))
+
+
+def test_infeasible_gait_falls_within_three_steps():
+    mt = replay.simulate(MODEL, GAIT, FALLS, replay.ReplayConfig(num_steps=3))["metrics"]
+    assert mt["fell"] and not mt["walked"]
+    assert mt["steps_completed"] < 3
+    assert mt["fall_reason"]
+
+
+def test_replay_is_deterministic():
+    cfg = replay.ReplayConfig(num_steps=2)
+    a = replay.simulate(MODEL, GAIT, WALKS, cfg)
+    b = replay.simulate(MODEL, GAIT, WALKS, cfg)
+    assert a["metrics"] == b["metrics"]
+    for name, values in a["series"].items():
+        np.testing.assert_array_equal(values, b["series"][name], err_msg=name)
+
+
+def test_a_hard_push_fells_it_and_robustness_fields():
+    cfg = replay.ReplayConfig(num_steps=3, push_step=1)
+    # 3 N s on 2.2 kg: a 1.4 m/s kick, far beyond what the 1.5 s left can absorb.
+    hard = replay.largest_push(MODEL, GAIT, WALKS, cfg, -1.0, impulses_ns=(3.0,))
+    assert hard == {
+        "largest_survived_ns": 0.0,
+        "first_fall_ns": 3.0,
+        "tried": [{"impulse_ns": 3.0, "fell": True}],
+    }
+    rob = replay.robustness(MODEL, GAIT, WALKS, cfg, impulses_ns=(0.1,))
+    for name in ("torso_mass_x1.2", "friction_0.4", "start_from_rest"):
+        assert set(rob[name]) == {"walked", "fall_reason", "steps_completed", "distance_m"}
+    assert rob["push_forward"]["tried"][0]["impulse_ns"] == 0.1
+
+
+def test_replay_config_rejects_bad_values():
+    for kwargs, field in [
+        (dict(num_steps=0), "num_steps"),
+        (dict(servo_hz=-1.0), "servo_hz"),
+        (dict(servo_hz=300.0), "servo_hz"),  # 3.33 physics steps per servo period
+        (dict(kv_nm_s_rad=-0.1), "kv_nm_s_rad"),
+        (dict(min_hip_height_fraction=1.0), "min_hip_height_fraction"),
+        (dict(push_phase=1.0), "push_phase"),
+    ]:
+        with pytest.raises(ValueError, match=field):
+            replay.ReplayConfig(**kwargs)
+    with pytest.raises(ValueError, match="key_poses"):
+        replay.simulate(MODEL, GAIT, np.zeros((3, 5)))
+
+
+def _cli_error(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
+    with pytest.raises(SystemExit) as info:
+        replay.main(argv)
+    assert info.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    return err
+
+
+def test_cli_writes_outputs_and_refuses_bad_input(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+):
+    out = _result_dir(tmp_path, WALKS)
+    assert replay.main([str(out), "--steps", "2", "--no-robustness", "--no-render"]) == 0
+    assert "replay: walked 2 steps" in capsys.readouterr().out
+    report = json.loads((out / "replay.json").read_text())
+    assert report["walked"] and report["config"]["num_steps"] == 2
+    assert report["animation"] is None and "robustness" not in report
+    assert (out / "replay.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    before = (out / "replay.json").read_bytes()
+    assert "--overwrite" in _cli_error([str(out), "--steps", "2"], capsys)
+    assert "num_steps" in _cli_error([str(out), "--steps", "0", "--overwrite"], capsys)
+    assert "kp_nm_rad" in _cli_error([str(out), "--kp", "-3", "--overwrite"], capsys)
+    assert (out / "replay.json").read_bytes() == before
+    assert "result.json" in _cli_error([str(tmp_path / "nothing")], capsys)
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "result.json").write_text("{}")
+    assert "result.json" in _cli_error([str(bad)], capsys)
+
+
+def test_run_replay_flag(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+):
+    monkeypatch.setattr(replay, "DEFAULT_PUSHES_NS", (0.2,))  # one rung: a small test
+    out = tmp_path / "out"
+    argv = ["--generations", "2", "--checkpoint-every", "2", "--out", str(out), "--replay"]
+    assert run.main(argv) == 0
+    printed = capsys.readouterr().out
+    report = json.loads((out / "replay.json").read_text())
+    assert report["config"]["num_steps"] == 10
+    assert "robustness" in report
+    assert f"replay: {replay.summary_line(report)}" in printed
+
+
+def test_cli_renders_a_gif_where_headless_rendering_works(tmp_path: Path):
+    out = _result_dir(tmp_path, WALKS)
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    cmd = [sys.executable, "-m", "edaq_jax.replay", str(out), "--steps", "1", "--no-robustness"]
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    report = json.loads((out / "replay.json").read_text())
+    if report["animation"] != "replay.gif":
+        pytest.skip(f"no headless rendering here: {report['animation']}")
+    assert (out / "replay.gif").read_bytes()[:6] == b"GIF89a"
