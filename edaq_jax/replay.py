@@ -600,6 +600,53 @@ def render_gif(
     return None
 
 
+def frame_strip(
+    model: BipedModel,
+    gait: GaitSpec,
+    key_poses: Any,
+    config: ReplayConfig,
+    path: str | os.PathLike,
+    *,
+    num_frames: int = 8,
+    span_steps: int = 2,
+    width: int = 240,
+    height: int = 240,
+) -> str | None:
+    """A PNG strip of ``num_frames`` rendered frames evenly spread over the first
+    ``span_steps`` steps; None on success, else why rendering failed."""
+    if num_frames < 1 or span_steps < 1:
+        raise ValueError(f"num_frames = {num_frames!r}, span_steps = {span_steps!r}: must be >= 1")
+    frames: list[Any] = []
+    state: dict[str, Any] = {}
+    cfg = dataclasses.replace(config, num_steps=span_steps)
+    every_s = span_steps * float(gait.period_s) / num_frames
+
+    def grab(mujoco: Any, m: Any, d: Any) -> None:
+        if len(frames) >= num_frames:
+            return
+        if "renderer" not in state:
+            state["renderer"] = mujoco.Renderer(m, height, width)
+        r = state["renderer"]
+        r.update_scene(d, camera="side")
+        frames.append(r.render().copy())
+
+    try:
+        simulate(model, gait, key_poses, cfg, frame_callback=grab, frame_hz=1.0 / every_s)
+    except Exception as exc:  # no GL context
+        return f"rendering unavailable: {type(exc).__name__}: {str(exc).splitlines()[0]}"
+    finally:
+        if "renderer" in state:
+            state["renderer"].close()
+    from PIL import Image
+
+    strip = np.concatenate(frames, axis=1)
+    tmp = Path(path).with_suffix(".tmp.png")
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(strip).save(tmp)
+    os.replace(tmp, path)
+    return None
+
+
 def load_run(run_dir: str | os.PathLike) -> tuple[BipedModel, GaitSpec, np.ndarray, dict[str, Any]]:
     """(model, gait, best key poses (3, 6) rad, result) of a run folder's result.json."""
     path = Path(run_dir) / "result.json"

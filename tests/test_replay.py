@@ -9,6 +9,7 @@ infeasible best gait (seed 0).
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import json
 import os
 import subprocess
@@ -245,3 +246,68 @@ def test_cli_renders_a_gif_where_headless_rendering_works(tmp_path: Path):
     if report["animation"] != "replay.gif":
         pytest.skip(f"no headless rendering here: {report['animation']}")
     assert (out / "replay.gif").read_bytes()[:6] == b"GIF89a"
+
+
+# experiments/walk_check.py -----------------------------------------------
+
+
+def _load_walk_check():
+    path = Path(__file__).resolve().parents[1] / "experiments" / "walk_check.py"
+    spec = importlib.util.spec_from_file_location("walk_check", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_walk_check_at_small_size(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+    wc = _load_walk_check()
+    small = {"generations": 2, "checkpoint_every": 2}
+    check = wc.run_walk_check(2, tmp_path / "wc", small, num_steps=2, impulses_ns=(0.2,))
+    rows, summary = check["rows"], check["summary"]
+    assert [r["seed"] for r in rows] == [0, 1]
+    for r in rows:
+        assert (tmp_path / "wc" / f"seed_{r['seed']}" / "replay.json").exists()
+        assert r["run_time_s"] > 0 and r["push_both_ns"] in (0.0, 0.2)
+    assert summary["num_seeds"] == 2
+    assert summary["walked_share"] == sum(r["walked"] for r in rows) / 2
+    assert summary["feasible_share"] == sum(r["feasible"] for r in rows) / 2
+    stored = json.loads((tmp_path / "wc" / "walk_check.json").read_text())
+    assert stored["summary"] == summary
+    # A second call reuses the runs (no run time) and refuses other settings.
+    again = wc.run_walk_check(1, tmp_path / "wc", small, num_steps=2, with_robustness=False)
+    assert again["rows"][0]["run_time_s"] is None
+    assert again["rows"][0]["walked"] == rows[0]["walked"]
+    with pytest.raises(ValueError, match="generations"):
+        wc.run_walk_check(1, tmp_path / "wc", {"generations": 3}, num_steps=2)
+    table = wc.markdown_table(check, "python experiments/walk_check.py --seeds 2")
+    assert "| walks 2 steps in MuJoCo |" in table and "--seeds 2" in table
+    docs = tmp_path / "results.md"
+    docs.write_text("# Results\n\ntext\n")
+    wc.update_docs(table, docs)
+    wc.update_docs(table.replace("--seeds 2", "--seeds 3"), docs)
+    text = docs.read_text()
+    assert text.count(wc.DOCS_BEGIN) == 1 and "--seeds 3" in text and "--seeds 2`" not in text
+    assert text.startswith("# Results\n\ntext\n")
+
+
+def test_walk_check_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+    wc = _load_walk_check()
+    with pytest.raises(SystemExit) as info:
+        wc.main(["--help"])
+    assert info.value.code == 0
+    assert "--update-docs" in capsys.readouterr().out
+    for argv in (
+        ["--pushes", "0.4,0.2"],
+        ["--seeds", "0"],
+        ["--steps", "0"],
+        ["--generations", "0"],
+    ):
+        with pytest.raises(SystemExit) as info:
+            wc.main([*argv, "--out", str(tmp_path / "x")])
+        assert info.value.code == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "Traceback" not in err
+    assert not (tmp_path / "x").exists()
+    argv = ["--seeds", "1", "--generations", "2", "--steps", "1", "--no-robustness"]
+    assert wc.main([*argv, "--out", str(tmp_path / "y")]) == 0
+    assert "| seeds | 1 |" in capsys.readouterr().out

@@ -1,0 +1,316 @@
+"""Do the default preset's gaits walk?  Many seeds, each run then replayed in MuJoCo.
+
+For each seed 0 .. S-1: ``python -m edaq_jax.run`` with the default preset
+(or the overrides given) into OUT/seed_<k>/, then ``edaq_jax.replay`` of its
+best gait (N steps, with the robustness replays) there.  Reports the share
+of seeds whose gait is feasible (as result.json says; on the dense grid
+where result.json carries that check), the share that walks N steps, the
+median distance, the median largest push survived (forward, backward and
+the smaller of the two) and the median time per run.  Writes
+OUT/walk_check.json and prints a Markdown table; with ``--update-docs`` it
+also writes that table into docs/results.md (between the walk_check
+markers) and a strip of frames of seed 0's walk to
+docs/figures/walk_strip.png.  Full size (docs/walking.md)::
+
+    .venv/bin/python experiments/walk_check.py --seeds 30 --out runs/walk_check
+
+A seed whose OUT/seed_<k>/result.json exists, from the same settings, is
+not run again (the replay is redone): an interrupted check continues.
+Importable: ``run_walk_check(num_seeds=2, ...)``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any, NoReturn
+
+from edaq_jax import experiment, export, replay
+
+DOCS_BEGIN = "<!-- walk_check:begin -->"
+DOCS_END = "<!-- walk_check:end -->"
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _dense_feasible(result: Mapping[str, Any]) -> bool | None:
+    """Feasibility on the dense check grid, where result.json reports it."""
+    dense = result.get("dense")
+    if isinstance(dense, Mapping) and "feasible" in dense:
+        return bool(dense["feasible"])
+    return None
+
+
+def _run_seed(seed: int, out: Path, run_overrides: Mapping[str, Any]) -> tuple[dict, float]:
+    """(result.json, wall time s of the run; 0 if an earlier result was reused)."""
+    result_path = out / experiment.RESULT_FILE
+    if result_path.exists():
+        result = json.loads(result_path.read_text())
+        stored = result.get("config", {})
+        wanted = {**run_overrides, "seed": seed}
+        for key, value in wanted.items():
+            if stored.get(key) != value:
+                raise ValueError(
+                    f"out: {out} holds a run with {key} = {stored.get(key)!r}, not {value!r}; "
+                    "choose another --out"
+                )
+        return result, 0.0
+    values = {**run_overrides, "seed": seed, "out": str(out), "quiet": True}
+    plan = experiment.prepare_run(values)
+    t0 = time.perf_counter()
+    experiment.execute(plan)
+    elapsed = time.perf_counter() - t0
+    return json.loads(result_path.read_text()), elapsed
+
+
+def run_walk_check(
+    num_seeds: int = 2,
+    out_dir: str | os.PathLike = "runs/walk_check",
+    run_overrides: Mapping[str, Any] | None = None,
+    num_steps: int = 10,
+    impulses_ns: Sequence[float] = replay.DEFAULT_PUSHES_NS,
+    with_robustness: bool = True,
+) -> dict[str, Any]:
+    """Run and replay ``num_seeds`` seeds; the per-seed rows and the summary.
+
+    Args:
+      num_seeds: seeds 0 .. num_seeds - 1.
+      out_dir: one sub-folder per seed, and walk_check.json.
+      run_overrides: RunConfig fields to change from the default preset
+        (e.g. ``{"generations": 2}`` for a small check); default none.
+      num_steps: steps each replay walks (``ReplayConfig`` defaults otherwise,
+        at the run's servo rate).
+      impulses_ns: the push ladder of the robustness replays.
+      with_robustness: also the heavier torso, friction 0.4, from rest, pushes.
+
+    Returns:
+      JSON-ready dict: ``rows`` (one per seed) and ``summary``.
+    """
+    if isinstance(num_seeds, bool) or not isinstance(num_seeds, int) or num_seeds < 1:
+        raise ValueError(f"num_seeds = {num_seeds!r}: must be an integer >= 1")
+    run_overrides = dict(run_overrides or {})
+    for key in ("seed", "out", "quiet"):
+        if key in run_overrides:
+            raise ValueError(f"run_overrides.{key}: set by walk_check itself; leave it out")
+    experiment.RunConfig.from_dict(run_overrides)  # fail before any run
+    out_root = Path(out_dir)
+    rows = []
+    for seed in range(num_seeds):
+        out = out_root / f"seed_{seed}"
+        result, run_time_s = _run_seed(seed, out, run_overrides)
+        config = replay.ReplayConfig(
+            num_steps=num_steps, servo_hz=float(result["config"]["servo_hz"])
+        )
+        t0 = time.perf_counter()
+        rep = replay.replay_run(
+            out,
+            config,
+            with_robustness=with_robustness,
+            render=False,
+            overwrite=True,
+            impulses_ns=impulses_ns,
+        )
+        replay_time_s = time.perf_counter() - t0
+        row = {
+            "seed": seed,
+            "feasible": bool(result["feasible"]),
+            "feasible_dense": _dense_feasible(result),
+            "walked": rep["walked"],
+            "fall_reason": rep["fall_reason"],
+            "distance_m": rep["distance_m"],
+            "distance_ratio": rep["distance_ratio"],
+            "peak_torque_nm": rep["peak_torque_nm"],
+            "tracking_rms_deg": rep["tracking_rms_deg"],
+            "run_time_s": run_time_s if run_time_s > 0 else None,
+            "replay_time_s": replay_time_s,
+        }
+        if with_robustness:
+            rob = rep["robustness"]
+            fwd = rob["push_forward"]["largest_survived_ns"]
+            back = rob["push_backward"]["largest_survived_ns"]
+            row.update(
+                push_forward_ns=fwd,
+                push_backward_ns=back,
+                push_both_ns=min(fwd, back),
+                heavier_torso_walked=rob["torso_mass_x1.2"]["walked"],
+                friction_0_4_walked=rob["friction_0.4"]["walked"],
+                from_rest_walked=rob["start_from_rest"]["walked"],
+            )
+        rows.append(row)
+    out = {
+        "rows": rows,
+        "summary": summarise(rows),
+        "run_overrides": run_overrides,
+        "num_steps": num_steps,
+        "impulses_ns": list(impulses_ns),
+    }
+    out_root.mkdir(parents=True, exist_ok=True)
+    export.write_json_atomic(out_root / "walk_check.json", export.to_strict_json(out))
+    return export.to_strict_json(out)
+
+
+def _median(values: Sequence[Any]) -> float | None:
+    vals = [v for v in values if v is not None]
+    return statistics.median(vals) if vals else None
+
+
+def summarise(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Shares and medians over the seeds (None where no seed reports the field)."""
+    n = len(rows)
+
+    def share(field: str) -> float | None:
+        vals = [r[field] for r in rows if r.get(field) is not None]
+        return sum(bool(v) for v in vals) / len(vals) if vals else None
+
+    return {
+        "num_seeds": n,
+        "feasible_share": share("feasible"),
+        "feasible_dense_share": share("feasible_dense"),
+        "walked_share": share("walked"),
+        "median_distance_m": _median([r["distance_m"] for r in rows]),
+        "median_distance_ratio": _median([r["distance_ratio"] for r in rows]),
+        "median_push_forward_ns": _median([r.get("push_forward_ns") for r in rows]),
+        "median_push_backward_ns": _median([r.get("push_backward_ns") for r in rows]),
+        "median_push_both_ns": _median([r.get("push_both_ns") for r in rows]),
+        "heavier_torso_walked_share": share("heavier_torso_walked"),
+        "friction_0_4_walked_share": share("friction_0_4_walked"),
+        "from_rest_walked_share": share("from_rest_walked"),
+        "median_run_time_s": _median([r["run_time_s"] for r in rows]),
+        "median_replay_time_s": _median([r["replay_time_s"] for r in rows]),
+    }
+
+
+def _fmt(value: Any, spec: str) -> str:
+    return "n/a" if value is None else format(value, spec)
+
+
+def markdown_table(check: Mapping[str, Any], command: str) -> str:
+    """The summary as a Markdown table, with the command that produced it."""
+    s = check["summary"]
+    rows = [
+        ("seeds", str(s["num_seeds"])),
+        ("feasible (result.json, 20 samples per step)", _fmt(s["feasible_share"], ".0%")),
+        ("feasible on the dense grid", _fmt(s["feasible_dense_share"], ".0%")),
+        (f"walks {check['num_steps']} steps in MuJoCo", _fmt(s["walked_share"], ".0%")),
+        ("median distance (m)", _fmt(s["median_distance_m"], ".3f")),
+        ("median distance / planned", _fmt(s["median_distance_ratio"], ".2f")),
+        ("median largest push survived, forward (N s)", _fmt(s["median_push_forward_ns"], ".1f")),
+        (
+            "median largest push survived, backward (N s)",
+            _fmt(s["median_push_backward_ns"], ".1f"),
+        ),
+        ("median largest push survived both ways (N s)", _fmt(s["median_push_both_ns"], ".1f")),
+        ("walks with the torso 20 % heavier", _fmt(s["heavier_torso_walked_share"], ".0%")),
+        ("walks on friction 0.4", _fmt(s["friction_0_4_walked_share"], ".0%")),
+        ("walks from rest", _fmt(s["from_rest_walked_share"], ".0%")),
+        ("median time per run (s, noisy shared CPU)", _fmt(s["median_run_time_s"], ".1f")),
+        ("median time per replay (s)", _fmt(s["median_replay_time_s"], ".1f")),
+    ]
+    lines = ["| measure | value |", "|---|---|"]
+    lines += [f"| {a} | {b} |" for a, b in rows]
+    lines += ["", f"Command: `{command}`"]
+    return "\n".join(lines)
+
+
+def update_docs(table: str, results_md: Path) -> None:
+    """Put ``table`` between the walk_check markers of results.md (appended if absent)."""
+    text = results_md.read_text()
+    block = f"{DOCS_BEGIN}\n{table}\n{DOCS_END}"
+    if DOCS_BEGIN in text and DOCS_END in text:
+        head, rest = text.split(DOCS_BEGIN, 1)
+        _, tail = rest.split(DOCS_END, 1)
+        text = head + block + tail
+    else:
+        text = text.rstrip("\n") + "\n\n## Walking in MuJoCo (experiments/walk_check.py)\n\n"
+        text += block + "\n"
+    export.write_text_atomic(results_md, text)
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:
+        text = " ".join(str(message).split())
+        self.exit(2, f"{self.prog}: error: {text} (see --help)\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(
+        prog="walk_check.py",
+        description=__doc__.splitlines()[0],
+        epilog="Run options not given keep the default preset of python -m edaq_jax.run.",
+    )
+    p.add_argument("--seeds", type=int, default=30, help="seeds 0 .. N-1 (default 30)")
+    p.add_argument("--out", default="runs/walk_check", help="output folder (default %(default)s)")
+    p.add_argument("--strategy", choices=experiment.STRATEGIES, default=None)
+    p.add_argument("--population-size", type=int, default=None)
+    p.add_argument("--num-elites", type=int, default=None)
+    p.add_argument("--generations", type=int, default=None)
+    p.add_argument("--refine-steps", type=int, default=None)
+    p.add_argument("--steps", type=int, default=10, help="replay steps (default 10)")
+    p.add_argument(
+        "--pushes",
+        default=",".join(f"{x:g}" for x in replay.DEFAULT_PUSHES_NS),
+        help="push ladder in N s, comma-separated, increasing (default %(default)s)",
+    )
+    p.add_argument(
+        "--robustness",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="the heavier-torso, friction, from-rest and push replays (default on)",
+    )
+    p.add_argument(
+        "--update-docs",
+        action="store_true",
+        help="write the table into docs/results.md and the frame strip into docs/figures/",
+    )
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    overrides = {
+        k: v
+        for k, v in {
+            "strategy": args.strategy,
+            "population_size": args.population_size,
+            "num_elites": args.num_elites,
+            "generations": args.generations,
+            "refine_steps": args.refine_steps,
+        }.items()
+        if v is not None
+    }
+    try:
+        pushes = tuple(float(x) for x in args.pushes.split(",") if x.strip())
+    except ValueError:
+        parser.error(f"--pushes = {args.pushes!r}: must be comma-separated numbers (N s)")
+    if not pushes or any(b <= a for a, b in zip(pushes[:-1], pushes[1:], strict=False)):
+        parser.error(f"--pushes = {args.pushes!r}: must be increasing numbers > 0 (N s)")
+    if pushes[0] <= 0:
+        parser.error(f"--pushes = {args.pushes!r}: must be increasing numbers > 0 (N s)")
+    if args.seeds < 1:
+        parser.error(f"--seeds = {args.seeds}: must be an integer >= 1")
+    try:
+        replay.ReplayConfig(num_steps=args.steps)  # fail before any run
+        check = run_walk_check(args.seeds, args.out, overrides, args.steps, pushes, args.robustness)
+    except ValueError as exc:
+        parser.error(str(exc))
+    command = "python experiments/walk_check.py " + " ".join(argv or sys.argv[1:])
+    table = markdown_table(check, command.strip())
+    print(table)
+    if args.update_docs:
+        update_docs(table, ROOT / "docs" / "results.md")
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        model, gait, key_poses, _ = replay.load_run(Path(args.out) / "seed_0")
+        strip = ROOT / "docs" / "figures" / "walk_strip.png"
+        reason = replay.frame_strip(model, gait, key_poses, replay.ReplayConfig(), strip)
+        print(f"frame strip: {strip}" if reason is None else f"frame strip: {reason}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
