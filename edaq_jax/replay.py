@@ -211,6 +211,78 @@ def planned_zmp_x(model: BipedModel, q: Any, dq: Any, ddq: Any) -> np.ndarray:
     )
 
 
+def swing_foot_points(model: BipedModel, q: Any) -> dict[str, np.ndarray]:
+    """Planned swing sole point, heel and toe (n, 2) (x, z in m, stance sole at 0)
+    and the swing foot angle (n,) rad, of joint angles q (n, 6); docs/model.md."""
+    th = np.asarray(q, dtype=np.float64) @ _THETA_FROM_Q.T
+
+    def e(a):  # a body's up direction
+        return np.stack([np.sin(a), np.cos(a)], axis=-1)
+
+    def f(a):  # its forward direction
+        return np.stack([np.cos(a), -np.sin(a)], axis=-1)
+
+    la, lb = float(model.heel_length_m), float(model.toe_length_m)
+    l2, l3, l4 = (
+        float(model.ankle_height_m),
+        float(model.shank_length_m),
+        float(model.thigh_length_m),
+    )
+    hip = np.array([0.0, l2]) + l3 * e(th[:, 0]) + l4 * e(th[:, 1])
+    sole = hip - l4 * e(th[:, 3]) - l3 * e(th[:, 4]) - l2 * e(th[:, 5])
+    return {
+        "sole": sole,
+        "heel": sole - la * f(th[:, 5]),
+        "toe": sole + lb * f(th[:, 5]),
+        "angle": th[:, 5],
+    }
+
+
+def gait_diagnostics(
+    model: BipedModel, gait: GaitSpec, key_poses: Any, points_per_step: int = 1000
+) -> dict[str, float]:
+    """What the planned gait asks of a free robot, on a dense grid of one step.
+
+    Returns (m, m/s, deg): the swing heel's and toe's heights and the swing
+    sole point's velocity at heel strike (key pose 3); the lowest heel or toe
+    of the front foot in double support (< 0: into the floor); the rear
+    foot's lowest point when it lifts at t = 0 (after the leg swap relabels
+    the feet, > 0: the gait does not start where the last step ended); the
+    smallest distance of the planned ZMP to the sole's edges in single support.
+    """
+    n = int(points_per_step)
+    if n < 10:
+        raise ValueError(f"points_per_step = {points_per_step!r}: must be an integer >= 10")
+    period = float(gait.period_s)
+    strike_t = gait.strike_sample / gait.num_samples * period
+    t = np.arange(n) / n * period
+    q, dq, ddq = spline_derivatives(key_poses, gait, t)
+    feet = swing_foot_points(model, q)
+    qs, dqs, _ = spline_derivatives(key_poses, gait, np.array([strike_t]))
+    h = 1e-6
+    ahead = swing_foot_points(model, spline_derivatives(key_poses, gait, [strike_t + h])[0])
+    behind = swing_foot_points(model, spline_derivatives(key_poses, gait, [strike_t - h])[0])
+    at_strike = swing_foot_points(model, qs)
+    velocity = (ahead["sole"][0] - behind["sole"][0]) / (2 * h)
+    double = t >= strike_t
+    lowest = np.minimum(feet["heel"][:, 1], feet["toe"][:, 1])
+    zmp = planned_zmp_x(model, q, dq, ddq)
+    single = ~double
+    la, lb = float(model.heel_length_m), float(model.toe_length_m)
+    margin = np.minimum(zmp[single] + la, lb - zmp[single])
+    return {
+        "strike_heel_height_m": float(at_strike["heel"][0, 1]),
+        "strike_toe_height_m": float(at_strike["toe"][0, 1]),
+        "strike_sole_velocity_x_m_s": float(velocity[0]),
+        "strike_sole_velocity_z_m_s": float(velocity[1]),
+        "strike_foot_angle_deg": float(np.degrees(at_strike["angle"][0])),
+        "double_support_front_foot_lowest_m": float(lowest[double].min()),
+        "lift_off_rear_foot_lowest_m": float(lowest[0]),
+        "single_support_zmp_margin_min_m": float(margin.min()),
+        "points_per_step": n,
+    }
+
+
 # The simulation ----------------------------------------------------------------
 
 
@@ -465,7 +537,8 @@ def simulate(
     return {"metrics": export.to_strict_json(metrics), "series": series}
 
 
-DEFAULT_PUSHES_NS = (0.2, 0.4, 0.6, 0.8, 1.0, 1.2, 1.4, 1.6, 1.8, 2.0)
+# N s, increasing: 0.1 steps to 1 N s (the issue's 0.8 N s is a rung), then 0.2 steps.
+DEFAULT_PUSHES_NS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.2, 1.4, 1.6, 1.8, 2.0)
 
 
 def largest_push(
@@ -694,6 +767,7 @@ def replay_run(
         "seed": result.get("seed"),
         "config": dataclasses.asdict(config),
         **sim["metrics"],
+        "gait_diagnostics": gait_diagnostics(model, gait, key_poses),
     }
     if with_robustness:
         ladder = DEFAULT_PUSHES_NS if impulses_ns is None else impulses_ns

@@ -85,6 +85,31 @@ def test_spline_derivatives_match_joint_trajectory(x64):
     np.testing.assert_allclose((dqp - dqm) / (2 * h), ddq_t, rtol=0, atol=_FD_ATOL * 1e2)
 
 
+def test_swing_foot_points_match_forward_kinematics(x64):
+    import jax.numpy as jnp
+
+    from edaq_jax import dynamics
+
+    q, _, _ = replay.spline_derivatives(WALKS, GAIT, np.linspace(0.0, 0.99, 12))
+    mine = replay.swing_foot_points(MODEL, q)
+    for k in range(q.shape[0]):
+        fk = dynamics.forward_kinematics(MODEL, jnp.asarray(q[k] @ replay._THETA_FROM_Q.T))
+        for name, ref in (("sole", fk.swing_sole), ("heel", fk.swing_heel), ("toe", fk.swing_toe)):
+            np.testing.assert_allclose(mine[name][k], np.asarray(ref), rtol=0, atol=1e-12)
+
+
+def test_gait_diagnostics_of_the_fixtures():
+    walks = replay.gait_diagnostics(MODEL, GAIT, WALKS)
+    falls = replay.gait_diagnostics(MODEL, GAIT, FALLS)
+    # The walking gait lands nearly flat a few mm up; the falling one lands
+    # on its heel with the toe 5 cm up, and its ZMP leaves the sole by 5 cm.
+    assert abs(walks["strike_foot_angle_deg"]) < 5.0 < abs(falls["strike_foot_angle_deg"])
+    assert walks["single_support_zmp_margin_min_m"] > 0.0 > falls["single_support_zmp_margin_min_m"]
+    assert walks["double_support_front_foot_lowest_m"] < 0.0  # the foothold box lets it sink
+    with pytest.raises(ValueError, match="points_per_step"):
+        replay.gait_diagnostics(MODEL, GAIT, WALKS, points_per_step=3)
+
+
 def test_walking_mjcf_masses_servos_and_bad_input():
     m = mujoco.MjModel.from_xml_string(walking_mjcf(MODEL))
     assert (m.nq, m.nv, m.nu) == (9, 9, 6)
