@@ -406,7 +406,7 @@ def walking_mjcf(
     *,
     kp_nm_rad: float = 30.0,
     kv_nm_s_rad: float = 0.1,
-    timestep_s: float = 0.001,
+    timestep_s: float = 0.0005,
     friction: float | None = None,
     armature_kg_m2: float = 0.0,
 ) -> str:
@@ -423,7 +423,7 @@ def walking_mjcf(
     joint has a position servo ``SERVO_NAMES[j]`` on its MuJoCo hinge
     (ctrl = the hinge angle u = sign_j q_j of ``MUJOCO_JOINT_SIGN``), torque
     kp (ctrl - u) - kv du/dt clamped at +-``model.torque_limit_nm``.  The
-    implicitfast integrator keeps the servo damping stable at 1 ms.  Sites
+    implicitfast integrator keeps the servo damping stable at the step.  Sites
     ``SOLE_SITE_NAMES`` mark the sole points; camera ``side`` follows the
     robot's centre of mass.
 

@@ -84,6 +84,8 @@ class ReplayConfig:
         fraction of the leg length l2 + l3 + l4.
       start_from_rest: start with zero joint velocities instead of the gait's.
       friction: sliding friction (None: the model's friction_coefficient).
+      torque_limit_nm: servo torque clamp (None: the model's torque_limit_nm;
+        a larger one is a diagnostic, not the robot).
       torso_mass_scale: the simulated torso's mass over the model's (the gait
         is unchanged: a model-mismatch check).
       push_impulse_ns: horizontal impulse on the torso (N s, + forward),
@@ -95,13 +97,14 @@ class ReplayConfig:
     servo_hz: float = 100.0
     kp_nm_rad: float = 30.0
     kv_nm_s_rad: float = 0.1
-    timestep_s: float = 0.001
+    timestep_s: float = 0.0005
     armature_kg_m2: float = 0.0
     pitch_feedback: float = 0.0
     max_torso_pitch_rad: float = 0.8
     min_hip_height_fraction: float = 0.5
     start_from_rest: bool = False
     friction: float | None = None
+    torque_limit_nm: float | None = None
     torso_mass_scale: float = 1.0
     push_impulse_ns: float = 0.0
     push_step: int = 2
@@ -126,6 +129,8 @@ class ReplayConfig:
             raise ValueError(f"{name}.min_hip_height_fraction = {f!r}: must be in [0, 1)")
         if self.friction is not None:
             _positive(name, "friction", self.friction)
+        if self.torque_limit_nm is not None:
+            _positive(name, "torque_limit_nm", self.torque_limit_nm)
         if not (
             isinstance(self.push_impulse_ns, (int, float)) and math.isfinite(self.push_impulse_ns)
         ):
@@ -327,8 +332,10 @@ def _build(model: BipedModel, config: ReplayConfig) -> tuple[Any, Any, Any]:
     sim_model = model
     if config.torso_mass_scale != 1.0:
         sim_model = dataclasses.replace(
-            model, torso_mass_kg=float(model.torso_mass_kg) * config.torso_mass_scale
+            sim_model, torso_mass_kg=float(model.torso_mass_kg) * config.torso_mass_scale
         )
+    if config.torque_limit_nm is not None:
+        sim_model = dataclasses.replace(sim_model, torque_limit_nm=float(config.torque_limit_nm))
     xml = walking_mjcf(
         sim_model,
         kp_nm_rad=config.kp_nm_rad,
@@ -394,7 +401,9 @@ def simulate(
     )
     hip_plan = l2 + l3 * np.cos(theta_plan[:, 0]) + l4 * np.cos(theta_plan[:, 1])
     leg_length = l2 + l3 + l4
-    limit = float(model.torque_limit_nm)
+    limit = float(
+        model.torque_limit_nm if config.torque_limit_nm is None else config.torque_limit_nm
+    )
 
     # Start: foot A flat with its sole point at the origin, the gait's first pose.
     q0, dq0, _ = spline_derivatives(key_poses, gait, np.zeros(1))
@@ -851,6 +860,15 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"physics step s (default {d.timestep_s:g})",
     )
     p.add_argument(
+        "--torque-limit",
+        type=float,
+        default=None,
+        help="servo torque clamp N m (default: the model's; larger only as a diagnostic)",
+    )
+    p.add_argument(
+        "--friction", type=float, default=None, help="ground friction (default: the model's)"
+    )
+    p.add_argument(
         "--pitch-feedback",
         type=float,
         default=0.0,
@@ -884,6 +902,8 @@ def config_from_args(args: argparse.Namespace, run_dir: str) -> ReplayConfig:
         kv_nm_s_rad=args.kv,
         timestep_s=args.timestep,
         pitch_feedback=args.pitch_feedback,
+        torque_limit_nm=args.torque_limit,
+        friction=args.friction,
     )
 
 

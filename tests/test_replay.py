@@ -16,6 +16,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import mujoco  # a main dependency: the physics tests never skip
 import numpy as np
 import pytest
 
@@ -24,8 +25,6 @@ from edaq_jax.experiment import _fields
 from edaq_jax.gait import GaitSpec, joint_trajectory
 from edaq_jax.mjcf import SERVO_NAMES, walking_mjcf
 from edaq_jax.model import JOINT_NAMES, BipedModel
-
-mujoco = pytest.importorskip("mujoco")
 
 FIXTURES = json.loads((Path(__file__).parent / "fixtures" / "replay_gaits.json").read_text())
 WALKS = np.asarray(FIXTURES["walks"]["key_poses_rad"])
