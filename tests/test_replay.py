@@ -160,7 +160,7 @@ def test_feasible_gait_walks_ten_steps():
     mt = out["metrics"]
     assert mt["walked"] and not mt["fell"], mt["fall_reason"]
     assert mt["steps_completed"] == 10
-    # It advances: at least half the planned 1.5 m (measured 1.30 m).
+    # It advances: at least half the planned 1.5 m (measured 1.35 m, docs/walking.md).
     assert mt["distance_ratio"] > 0.5
     assert mt["peak_torque_nm"] <= MODEL.torque_limit_nm * (1 + 1e-9)
     assert 0.0 < mt["tracking_rms_deg"] < 5.0
