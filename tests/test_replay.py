@@ -314,7 +314,9 @@ def test_walk_check_at_small_size(tmp_path: Path, capsys: pytest.CaptureFixture[
     assert text.startswith("# Results\n\ntext\n")
 
 
-def test_walk_check_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+def test_walk_check_cli(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+):
     wc = _load_walk_check()
     with pytest.raises(SystemExit) as info:
         wc.main(["--help"])
@@ -332,6 +334,23 @@ def test_walk_check_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and "Traceback" not in err
     assert not (tmp_path / "x").exists()
-    argv = ["--seeds", "1", "--generations", "2", "--steps", "1", "--no-robustness"]
+    # The docs' command at small size (--refine-steps goes through the same
+    # overrides; its compile is left to tests/test_refine.py), --update-docs
+    # into a copy of the docs.
+    root = tmp_path / "repo"
+    (root / "docs").mkdir(parents=True)
+    (root / "docs" / "results.md").write_text("# Results\n")
+    monkeypatch.setattr(wc, "ROOT", root)
+    argv = ["--seeds", "1", "--strategy", "umda", "--population-size", "8", "--num-elites", "2"]
+    argv += ["--generations", "2", "--steps", "1", "--no-robustness", "--update-docs"]
     assert wc.main([*argv, "--out", str(tmp_path / "y")]) == 0
-    assert "| seeds | 1 |" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "| seeds | 1 |" in printed
+    assert wc.DOCS_BEGIN in (root / "docs" / "results.md").read_text()
+    stored = json.loads((tmp_path / "y" / "seed_0" / "result.json").read_text())
+    assert stored["config"]["strategy"] == "umda" and stored["config"]["population_size"] == 8
+    strip = root / "docs" / "figures" / "walk_strip.png"
+    if "frame strip: rendering unavailable" in printed:
+        assert not strip.exists()
+    else:
+        assert strip.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
