@@ -81,8 +81,9 @@ def run_walk_check(
     Args:
       num_seeds: seeds 0 .. num_seeds - 1.
       out_dir: one sub-folder per seed, and walk_check.json.
-      run_overrides: RunConfig fields to change from the default preset
-        (e.g. ``{"generations": 2}`` for a small check); default none.
+      run_overrides: run settings to change from the default preset, as
+        ``experiment.prepare_run`` takes them (e.g. ``{"preset": "paper",
+        "generations": 2}`` for a small check); default none.
       num_steps: steps each replay walks (``ReplayConfig`` defaults otherwise,
         at the run's servo rate).
       impulses_ns: the push ladder of the robustness replays.
@@ -97,7 +98,7 @@ def run_walk_check(
     for key in ("seed", "out", "quiet"):
         if key in run_overrides:
             raise ValueError(f"run_overrides.{key}: set by walk_check itself; leave it out")
-    experiment.RunConfig.from_dict(run_overrides)  # fail before any run
+    experiment.load_run_config(run_overrides)  # the preset merged and checked: before any run
     out_root = Path(out_dir)
     rows = []
     for seed in range(num_seeds):
@@ -245,6 +246,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--seeds", type=int, default=30, help="seeds 0 .. N-1 (default 30)")
     p.add_argument("--out", default="runs/walk_check", help="output folder (default %(default)s)")
+    p.add_argument(
+        "--preset",
+        choices=tuple(experiment.PRESETS),
+        default=None,
+        help=f"run preset (default: the run's, {experiment.DEFAULT_PRESET})",
+    )
     p.add_argument("--strategy", choices=experiment.STRATEGIES, default=None)
     p.add_argument("--population-size", type=int, default=None)
     p.add_argument("--num-elites", type=int, default=None)
@@ -276,6 +283,7 @@ def main(argv: list[str] | None = None) -> int:
     overrides = {
         k: v
         for k, v in {
+            "preset": args.preset,
             "strategy": args.strategy,
             "population_size": args.population_size,
             "num_elites": args.num_elites,

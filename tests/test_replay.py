@@ -251,7 +251,8 @@ def test_run_replay_flag(
 ):
     monkeypatch.setattr(replay, "DEFAULT_PUSHES_NS", (0.2,))  # one rung: a small test
     out = tmp_path / "out"
-    argv = ["--generations", "2", "--checkpoint-every", "2", "--out", str(out), "--replay"]
+    argv = ["--preset", "paper", "--generations", "2", "--checkpoint-every", "2"]
+    argv += ["--out", str(out), "--replay"]
     assert run.main(argv) == 0
     printed = capsys.readouterr().out
     report = json.loads((out / "replay.json").read_text())
@@ -285,7 +286,7 @@ def _load_walk_check():
 
 def test_walk_check_at_small_size(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
     wc = _load_walk_check()
-    small = {"generations": 2, "checkpoint_every": 2}
+    small = {"preset": "paper", "generations": 2, "checkpoint_every": 2}
     check = wc.run_walk_check(2, tmp_path / "wc", small, num_steps=2, impulses_ns=(0.2,))
     rows, summary = check["rows"], check["summary"]
     assert [r["seed"] for r in rows] == [0, 1]
@@ -302,7 +303,7 @@ def test_walk_check_at_small_size(tmp_path: Path, capsys: pytest.CaptureFixture[
     assert again["rows"][0]["run_time_s"] is None
     assert again["rows"][0]["walked"] == rows[0]["walked"]
     with pytest.raises(ValueError, match="generations"):
-        wc.run_walk_check(1, tmp_path / "wc", {"generations": 3}, num_steps=2)
+        wc.run_walk_check(1, tmp_path / "wc", {**small, "generations": 3}, num_steps=2)
     table = wc.markdown_table(check, "python experiments/walk_check.py --seeds 2")
     assert "| walks 2 steps in MuJoCo |" in table and "--seeds 2" in table
     docs = tmp_path / "results.md"
@@ -341,7 +342,8 @@ def test_walk_check_cli(
     (root / "docs").mkdir(parents=True)
     (root / "docs" / "results.md").write_text("# Results\n")
     monkeypatch.setattr(wc, "ROOT", root)
-    argv = ["--seeds", "1", "--strategy", "umda", "--population-size", "8", "--num-elites", "2"]
+    argv = ["--seeds", "1", "--preset", "paper", "--strategy", "umda"]
+    argv += ["--population-size", "8", "--num-elites", "2"]
     argv += ["--generations", "2", "--steps", "1", "--no-robustness", "--update-docs"]
     assert wc.main([*argv, "--out", str(tmp_path / "y")]) == 0
     printed = capsys.readouterr().out
