@@ -4,7 +4,7 @@ Stages, each importing only from the ones before: model -> gait -> dynamics
 -> cost -> problem -> strategies -> optimization (fused runs) -> outputs.
 """
 
-from edaq_jax.cost import CONSTRAINTS, CostWeights, GaitReport, evaluate_gait
+from edaq_jax.cost import CONSTRAINTS, DENSE_CONSTRAINTS, CostWeights, GaitReport, evaluate_gait
 from edaq_jax.gait import GaitSpec
 from edaq_jax.gradient import (
     Budget,
@@ -25,6 +25,7 @@ from edaq_jax.sweeps import SweepResult, merge_results, optimize_sweep, plan_swe
 
 __all__ = [
     "CONSTRAINTS",
+    "DENSE_CONSTRAINTS",
     "EDAQ",
     "EDAQReading",
     "UMDA",

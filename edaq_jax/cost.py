@@ -25,6 +25,15 @@ from edaq_jax.gait import GaitSpec, joint_rows
 from edaq_jax.model import JOINT_KIND, BipedModel, _check_finite, _from_dict, _is_concrete
 
 CONSTRAINTS = ("GC1", "GC2", "FC1", "FC2", "VC", "TC", "ZC")
+# The dense check adds: ZM, the ZMP at least GaitSpec.zmp_margin_m inside the
+# support interval; GND, the swing foot's heel and toe never below the ground;
+# SOLE, in double support the front sole flat on the ground and not sliding
+# (docs/model.md, "Feasibility between samples").
+DENSE_CONSTRAINTS = CONSTRAINTS + ("ZM", "GND", "SOLE")
+# GND allows this much below the ground: float32 rounding of a foot height
+# computed from a 0.3 m chain is about 3e-8 m, so a foot placed exactly on the
+# ground reads as slightly below it; 1 um is far below anything physical.
+GROUND_ROUNDING_M = 1e-6
 
 
 @pytree_dataclass
@@ -40,6 +49,9 @@ class CostWeights:
     vc: float = 100.0
     tc: float = 100.0
     zc: float = 100.0
+    zm: float = 100.0  # the dense check's constraints (used by the dense cost only)
+    gnd: float = 100.0
+    sole: float = 100.0
     impact: float = 0.0  # kinetic energy lost at heel strike; 0 in the paper preset
 
     def __post_init__(self) -> None:
@@ -102,6 +114,20 @@ class GaitReport(NamedTuple):
     impact_term: jax.Array  # ()
     cost: jax.Array  # ()
     zmp_margin_m: jax.Array  # (Ns,) distance from the ZMP to the nearer support edge (< 0 outside)
+    # The dense check: the constraints at the M = GaitSpec.check_points_per_step
+    # points t = m T / M, plus ZM, GND and SOLE (DENSE_CONSTRAINTS).
+    dense_times_s: jax.Array  # (M,)
+    dense_zmp_x: jax.Array  # (M,) m
+    dense_zmp_margin_m: jax.Array  # (M,) m, < 0 outside the support interval
+    dense_violations: dict  # name -> (M,)
+    dense_max_violation: dict  # name -> ()
+    dense_satisfied: dict  # name -> () bool
+    dense_feasible: jax.Array  # () bool: every DENSE_CONSTRAINTS entry satisfied
+    dense_zmp_margin_min_m: jax.Array  # () worst ZMP margin over the check points
+    dense_foot_height_min_m: jax.Array  # () lowest swing heel or toe height (< 0: below ground)
+    dense_front_sole_lift_m: jax.Array  # () double support: highest front heel or toe
+    dense_front_sole_sink_m: jax.Array  # () double support: deepest front heel or toe (>= 0)
+    dense_front_sole_slide_m: jax.Array  # () double support: largest |x - x at heel strike|
 
 
 def _hinge(x):
@@ -137,6 +163,7 @@ class GaitTerms(NamedTuple):
     support_lo: jnp.ndarray
     support_hi: jnp.ndarray
     violations: dict  # name -> per-sample violation
+    front_sole_slide: jnp.ndarray | None  # dense only: sole x minus its x at heel strike, m
 
 
 def strike_impact(model: BipedModel, gait: GaitSpec, key_poses) -> dyn.Impact:
@@ -149,12 +176,25 @@ def strike_impact(model: BipedModel, gait: GaitSpec, key_poses) -> dyn.Impact:
     return dyn.impact_rows(model, [jnp.sin(x) for x in theta], [jnp.cos(x) for x in theta], dtheta)
 
 
+def strike_sole_x(model: BipedModel, gait: GaitSpec, key_poses):
+    """x of the swing sole point at heel strike (key pose 3), m; shape batch.
+
+    A separate one-sample computation (slicing it out of the per-sample
+    arrays would cut XLA's loop in two).
+    """
+    q, _, _ = joint_rows(key_poses, gait, at=gait.strike_sample)
+    sin = [jnp.sin(t) for t in dyn.absolute_rows(q)]
+    _, _, l2, l3, l4, _ = dyn._lengths(model)
+    return l3 * sin[0] + l4 * sin[1] - l4 * sin[3] - l3 * sin[4] - l2 * sin[5]
+
+
 def gait_terms(
     model: BipedModel,
     gait: GaitSpec,
     key_poses,
     with_impact: bool = True,
     samples: tuple[int, ...] | None = None,
+    dense: bool = False,
 ) -> GaitTerms:
     """Trajectory, dynamics, ZMP, support and constraint violations per sample.
 
@@ -164,16 +204,22 @@ def gait_terms(
       with_impact: False leaves ``impact`` None (``strike_impact`` gives it).
       samples: only these sample indices (in this order) instead of all Ns;
         the arrays then have shape (len(samples),) + batch.
+      dense: at the M = ``gait.check_points_per_step`` check points instead of
+        the Ns samples (``samples`` then indexes check points), with the
+        dense check's constraints ZM, GND and SOLE added to the violations.
     """
     dtype = key_poses.dtype
-    ns, ks = gait.num_samples, gait.strike_sample
+    # On the dense grid sample k is check point k * per; every index below
+    # counts points of the grid in use.
+    per = gait.checks_per_sample if dense else 1
+    ns, ks = gait.num_samples * per, gait.strike_sample * per
     batch = key_poses.shape[2:]
     index = np.arange(ns) if samples is None else np.asarray(samples, dtype=int)
     sample_shape = (index.size,)
     # Everything per sample is a list of arrays (Ns,) + batch, one per joint
     # or body, so that XLA can fuse the whole computation into one loop
     # (docs/performance.md says what breaks that and what it costs).
-    q, dq, ddq = joint_rows(key_poses, gait, samples=samples)
+    q, dq, ddq = joint_rows(key_poses, gait, samples=samples, dense=dense)
     theta, dtheta, ddtheta = (dyn.absolute_rows(x) for x in (q, dq, ddq))
     sin = [jnp.sin(t) for t in theta]
     cos = [jnp.cos(t) for t in theta]
@@ -223,7 +269,7 @@ def gait_terms(
     apex = _hinge(jnp.abs(low_z - gait.swing_height_m) - gait.swing_height_tolerance_m)
     above = _hinge(-low_z)
     first = per_sample(index == 0)
-    at_apex = per_sample(index == gait.apex_sample)
+    at_apex = per_sample(index == gait.apex_sample * per)
     gc1 = jnp.where(ds | first, foothold, jnp.where(at_apex, apex, above)) + _hinge(
         marks["hip"][1] - marks["torso_top"][1]
     )
@@ -250,6 +296,22 @@ def gait_terms(
     tc = sum(_hinge(jnp.abs(t) - model.torque_limit_nm) for t in tau)
     zc = _hinge(lo - x_zmp) + _hinge(x_zmp - hi)
     violations = dict(GC1=gc1, GC2=gc2, FC1=fc1, FC2=fc2, VC=vc, TC=tc, ZC=zc)
+    slide = None
+    if dense:
+        # ZM: the margin is required on both sides (the nearer edge counts).
+        margin = gait.zmp_margin_m
+        violations["ZM"] = _hinge(lo + margin - x_zmp) + _hinge(x_zmp - (hi - margin))
+        # GND: the stance foot is the base, flat on the ground by construction;
+        # the swing foot's heel and toe must never go below it.
+        violations["GND"] = _hinge(-heel_z - GROUND_ROUNDING_M) + _hinge(-toe_z - GROUND_ROUNDING_M)
+        # SOLE: in double support the front sole stays on the ground (heel
+        # and toe at most sole_tolerance_m above it; below it is GND) and
+        # where it landed (sole point within sole_tolerance_m of its x at
+        # heel strike).
+        sole_tol = gait.sole_tolerance_m
+        slide = sole_x - strike_sole_x(model, gait, key_poses)
+        lift = _hinge(heel_z - sole_tol) + _hinge(toe_z - sole_tol)
+        violations["SOLE"] = jnp.where(ds, lift + _hinge(jnp.abs(slide) - sole_tol), 0.0)
     return GaitTerms(
         q=q,
         dq=dq,
@@ -269,6 +331,7 @@ def gait_terms(
         support_lo=lo,
         support_hi=hi,
         violations=violations,
+        front_sole_slide=slide,
     )
 
 
@@ -287,7 +350,8 @@ def violation_scales(model: BipedModel, gait: GaitSpec) -> dict:
     tolerance for positions (GC1), 0.1 rad for joint limits (GC2), the
     robot's weight for forces (FC1) and weight x foot length for the double
     support moment (FC2), the speed and torque limits (VC, TC) and half a
-    foot length for the ZMP (ZC). The penalties of eq. (10) and the total
+    foot length for the ZMP (ZC); the dense check's ZMP margin (ZM) as ZC, its
+    foot positions (GND, SOLE) as GC1. The penalties of eq. (10) and the total
     normalised violation of feasibility-first selection both use them.
     """
     weight_n = model.total_mass_kg * model.gravity_m_s2
@@ -299,6 +363,9 @@ def violation_scales(model: BipedModel, gait: GaitSpec) -> dict:
         VC=model.joint_speed_limit_rad_s,
         TC=model.torque_limit_nm,
         ZC=model.foot_length_m / 2.0,
+        ZM=model.foot_length_m / 2.0,
+        GND=gait.foothold_tolerance_m,
+        SOLE=gait.foothold_tolerance_m,
     )
 
 
@@ -353,7 +420,9 @@ def evaluate_gait(model: BipedModel, gait: GaitSpec, weights: CostWeights, key_p
     """
     dtype = key_poses.dtype
     t = gait_terms(model, gait, key_poses)
-    c = cost_terms(model, gait, weights, t)
+    d = gait_terms(model, gait, key_poses, with_impact=False, dense=True)
+    # The cost on the grid the problem optimises on (GaitSpec.dense_cost).
+    c = cost_terms(model, gait, weights, d._replace(impact=t.impact) if gait.dense_cost else t)
 
     def stack(rows):
         return jnp.stack(rows, axis=-1)
@@ -366,6 +435,12 @@ def evaluate_gait(model: BipedModel, gait: GaitSpec, weights: CostWeights, key_p
     max_violation = {k: jnp.max(v) for k, v in t.violations.items()}
     satisfied = {k: v <= 0.0 for k, v in max_violation.items()}
     feasible = jnp.all(jnp.stack(list(satisfied.values())))
+    dense_max = {k: jnp.max(v) for k, v in d.violations.items()}
+    dense_satisfied = {k: v <= 0.0 for k, v in dense_max.items()}
+    dense_margin = jnp.minimum(d.chain.zmp_x - d.support_lo, d.support_hi - d.chain.zmp_x)
+    (_, heel_z), (_, toe_z) = d.chain.marks["swing_heel"], d.chain.marks["swing_toe"]
+    low_z, high_z = jnp.minimum(heel_z, toe_z), jnp.maximum(heel_z, toe_z)
+    ds = d.double_support
     return GaitReport(
         times_s=gait.sample_times().astype(dtype),
         q=stack(t.q),
@@ -405,6 +480,18 @@ def evaluate_gait(model: BipedModel, gait: GaitSpec, weights: CostWeights, key_p
         impact_term=c.impact_term,
         cost=c.cost,
         zmp_margin_m=jnp.minimum(x_zmp - lo, hi - x_zmp),
+        dense_times_s=gait.check_times().astype(dtype),
+        dense_zmp_x=d.chain.zmp_x,
+        dense_zmp_margin_m=dense_margin,
+        dense_violations=d.violations,
+        dense_max_violation=dense_max,
+        dense_satisfied=dense_satisfied,
+        dense_feasible=jnp.all(jnp.stack(list(dense_satisfied.values()))),
+        dense_zmp_margin_min_m=jnp.min(dense_margin),
+        dense_foot_height_min_m=jnp.min(low_z),
+        dense_front_sole_lift_m=jnp.max(jnp.where(ds, high_z, -jnp.inf)),
+        dense_front_sole_sink_m=jnp.maximum(jnp.max(jnp.where(ds, -low_z, -jnp.inf)), 0.0),
+        dense_front_sole_slide_m=jnp.max(jnp.where(ds, jnp.abs(d.front_sole_slide), -jnp.inf)),
     )
 
 
@@ -433,9 +520,10 @@ def _population_flat(treedef, leaves, batch):
 
 def _population_fused(model: BipedModel, gait: GaitSpec, weights: CostWeights, batch):
     dtype = batch.dtype
-    ns = gait.num_samples
+    dense = gait.dense_cost
+    ns = gait.check_points_per_step if dense else gait.num_samples
     key_poses = jnp.transpose(batch, (1, 2, 0))
-    t = gait_terms(model, gait, key_poses, with_impact=False)
+    t = gait_terms(model, gait, key_poses, with_impact=False, dense=dense)
     total, _, _, _ = _per_sample_cost(model, gait, weights, t)
     worst = functools.reduce(jnp.maximum, t.violations.values())
     # One stored array per sample and gait, computed by one elementwise loop
@@ -498,7 +586,8 @@ def gait_cost_and_aux(model: BipedModel, gait: GaitSpec, weights: CostWeights, k
     """(cost, aux) of one gait from its report; aux as ``population_cost_and_aux``'s."""
     report = evaluate_gait(model, gait, weights, key_poses)
     aux = key_pose_aux(report, gait)
-    aux["violation"] = jnp.mean(normalized_violation(model, gait, report.violations))
+    violations = report.dense_violations if gait.dense_cost else report.violations
+    aux["violation"] = jnp.mean(normalized_violation(model, gait, violations))
     return report.cost, aux
 
 
@@ -518,11 +607,32 @@ def _population_flat_jvp(treedef, primals, tangents):
     return _population_flat(treedef, *primals), tangent_out
 
 
+def dense_summary(report: GaitReport) -> dict:
+    """The dense check of one report as plain Python numbers (for result.json and tables)."""
+    return {
+        "check_points_per_step": int(np.shape(report.dense_times_s)[0]),
+        "feasible": bool(report.dense_feasible),
+        "constraints": {
+            name: {
+                "max_violation": float(report.dense_max_violation[name]),
+                "satisfied": bool(report.dense_satisfied[name]),
+            }
+            for name in DENSE_CONSTRAINTS
+        },
+        "zmp_margin_min_m": float(report.dense_zmp_margin_min_m),
+        "foot_height_min_m": float(report.dense_foot_height_min_m),
+        "front_sole_lift_m": float(report.dense_front_sole_lift_m),
+        "front_sole_sink_m": float(report.dense_front_sole_sink_m),
+        "front_sole_slide_m": float(report.dense_front_sole_slide_m),
+    }
+
+
 def key_pose_aux(report: GaitReport, gait: GaitSpec) -> dict:
     """What EDA_Q's rewards need (eq. 16-17) and the feasibility flag."""
     ks = np.asarray(gait.key_pose_samples)
     return {
         "key_pose_torque_nm": report.tau[ks],
         "key_pose_zmp_error_m": jnp.abs(report.zmp_x[ks] - report.zmp_desired_x[ks]),
-        "feasible": report.feasible,
+        # Feasibility by the check the cost optimises against.
+        "feasible": report.dense_feasible if gait.dense_cost else report.feasible,
     }

@@ -45,8 +45,13 @@ class GaitSpec:
     swing_height_m: float = 0.03  # Dh
     foothold_tolerance_m: float = 0.01
     swing_height_tolerance_m: float = 0.01
+    # The dense feasibility check (docs/model.md, "Feasibility between samples").
+    zmp_margin_m: float = 0.01  # ZMP at least this far inside the support interval
+    sole_tolerance_m: float = 0.002  # front sole in double support: lift and slide
     num_samples: int = static_field(default=20)
     key_pose_samples: tuple[int, ...] = static_field(default=(0, 15, 17))
+    checks_per_sample: int = static_field(default=10)  # dense check points per sample interval
+    dense_cost: bool = static_field(default=False)  # optimise against the dense check
 
     _POSITIVE = (
         "period_s",
@@ -54,6 +59,7 @@ class GaitSpec:
         "swing_height_m",
         "foothold_tolerance_m",
         "swing_height_tolerance_m",
+        "sole_tolerance_m",
     )
 
     def __post_init__(self) -> None:
@@ -76,11 +82,24 @@ class GaitSpec:
                 f"at key pose 1), increase strictly and stay below num_samples = {ns}"
             )
         object.__setattr__(self, "key_pose_samples", tuple(int(k) for k in ks))
-        values = {f: getattr(self, f) for f in self._POSITIVE}
+        cs = self.checks_per_sample
+        if isinstance(cs, bool) or not isinstance(cs, (int, np.integer)) or cs < 1:
+            raise ValueError(
+                f"{name}.checks_per_sample = {cs!r}: must be an integer >= 1 (dense check "
+                "points per sample interval; 1 checks at the samples only)"
+            )
+        object.__setattr__(self, "checks_per_sample", int(cs))
+        if not isinstance(self.dense_cost, (bool, np.bool_)):
+            raise ValueError(f"{name}.dense_cost = {self.dense_cost!r}: must be true or false")
+        object.__setattr__(self, "dense_cost", bool(self.dense_cost))
+        values = {f: getattr(self, f) for f in (*self._POSITIVE, "zmp_margin_m")}
         if all(_is_concrete(v) and np.ndim(v) == 0 for v in values.values()):
             for field, value in values.items():
                 v = _check_finite(name, field, value)
-                if not v > 0.0:
+                if field == "zmp_margin_m":
+                    if not v >= 0.0:
+                        raise ValueError(f"{name}.{field} = {v!r}: must be >= 0")
+                elif not v > 0.0:
                     raise ValueError(f"{name}.{field} = {v!r}: must be > 0")
 
     @classmethod
@@ -119,6 +138,21 @@ class GaitSpec:
         return self.key_pose_samples[1]
 
     @property
+    def check_points_per_step(self) -> int:
+        """Points of the dense feasibility check in one step: Ns x checks_per_sample.
+
+        Point m is at t = m T / M; every sample is a check point (sample k is
+        point k x checks_per_sample), so are the key poses.
+        """
+        return self.num_samples * self.checks_per_sample
+
+    def check_times(self, period_s: Any = None) -> Any:
+        """(M,) instants of the dense check points in seconds."""
+        period = self.period_s if period_s is None else period_s
+        m = self.check_points_per_step
+        return jnp.arange(m) * (period / m)
+
+    @property
     def stride_length_m(self) -> float:
         """Distance the swing foot travels in one step: the paper's Ds."""
         return 2.0 * self.step_length_m
@@ -141,12 +175,16 @@ def leg_swap_matrix() -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=64)
-def spline_operator(num_samples: int, key_pose_samples: tuple[int, ...]) -> np.ndarray:
+def spline_operator(
+    num_samples: int, key_pose_samples: tuple[int, ...], num_points: int | None = None
+) -> np.ndarray:
     """Linear map from key poses to the sampled trajectory, for period T = 1.
 
     Returns a float64 array of shape (3, Ns, 6, K, 6): index 0 gives q,
     1 gives dq/dt, 2 gives d2q/dt2 at the Ns samples, as a linear function
-    of the (K, 6) key poses.  For a period T, scale the rates by 1/T and
+    of the (K, 6) key poses.  ``num_points`` evaluates the same spline (knots
+    at the key-pose samples of the Ns grid) at the M = num_points instants
+    t = m / M instead: shape (3, M, 6, K, 6).  For a period T, scale the rates by 1/T and
     1/T**2.  The spline is the C2 cubic through the key poses with
     q(1) = S q(0) and matching first and second derivatives under S.
     """
@@ -192,8 +230,9 @@ def spline_operator(num_samples: int, key_pose_samples: tuple[int, ...]) -> np.n
     a_m = np.concatenate(rows_m)
     m_of_y = -np.linalg.solve(a_m, a_y)  # (K*n, K*n): Mv = m_of_y @ Y
 
-    t = np.arange(num_samples) / num_samples
-    out = np.zeros((3, num_samples, n, n_key * n))
+    num_points = num_samples if num_points is None else int(num_points)
+    t = np.arange(num_points) / num_points
+    out = np.zeros((3, num_points, n, n_key * n))
     for k, tk in enumerate(t):
         i = int(np.searchsorted(knots, tk, side="right") - 1)
         i = min(i, n_key - 1)
@@ -214,12 +253,12 @@ def spline_operator(num_samples: int, key_pose_samples: tuple[int, ...]) -> np.n
             + (y1 / hi - m1 * hi / 6)
         )
         out[2, k] = m0 * a / hi + m1 * b / hi
-    return out.reshape(3, num_samples, n, n_key, n)
+    return out.reshape(3, num_points, n, n_key, n)
 
 
 @functools.lru_cache(maxsize=32)
 def spline_pairs(
-    num_samples: int, key_pose_samples: tuple[int, ...]
+    num_samples: int, key_pose_samples: tuple[int, ...], num_points: int | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """The spline operator's nonzero columns: each joint's own and its partner's.
 
@@ -229,10 +268,10 @@ def spline_pairs(
     ``LEG_SWAP[j]``, and a trajectory row is six multiply-adds per sample.
 
     Returns:
-      (own, partner), each (3, Ns, 6, 3): derivative order, sample, joint,
-      key pose.
+      (own, partner), each (3, Ns, 6, 3) (or (3, num_points, 6, 3)):
+      derivative order, sample, joint, key pose.
     """
-    op = spline_operator(num_samples, key_pose_samples)
+    op = spline_operator(num_samples, key_pose_samples, num_points)
     joints = np.arange(NUM_JOINTS)
     swap = np.asarray(LEG_SWAP)
     own = op[:, :, joints, :, joints].transpose(1, 2, 0, 3)
@@ -252,6 +291,7 @@ def joint_rows(
     gait: GaitSpec,
     at: int | None = None,
     samples: tuple[int, ...] | None = None,
+    dense: bool = False,
 ) -> tuple[list, list, list]:
     """Joint angles, velocities and accelerations at the samples, one array per joint.
 
@@ -262,13 +302,16 @@ def joint_rows(
       at: one sample index instead of all Ns: the arrays then have shape batch.
       samples: sample indices instead of all Ns: the arrays then have shape
         (len(samples),) + batch.
+      dense: at the M = ``gait.check_points_per_step`` check points instead
+        of the Ns samples (``at`` and ``samples`` then index check points).
 
     Returns:
       q, dq, ddq: each a list of 6 arrays (Ns,) + batch (or as ``at`` and
       ``samples`` say), in rad, rad/s, rad/s^2.
     """
-    own, partner = spline_pairs(gait.num_samples, gait.key_pose_samples)
-    sample_shape = (gait.num_samples,)
+    points = gait.check_points_per_step if dense else None
+    own, partner = spline_pairs(gait.num_samples, gait.key_pose_samples, points)
+    sample_shape = (own.shape[1],)
     if at is not None:
         own, partner, sample_shape = own[:, at : at + 1], partner[:, at : at + 1], ()
     elif samples is not None:

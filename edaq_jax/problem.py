@@ -95,6 +95,16 @@ class GaitProblem:
         return cls(BipedModel.paper(), GaitSpec.paper(), CostWeights.paper())
 
     @classmethod
+    def dense(cls) -> GaitProblem:
+        """The paper's problem with the cost on the dense check (``GaitSpec.dense_cost``).
+
+        The cost is eq. (10) and the penalties averaged over the
+        ``check_points_per_step`` points of the dense grid, with the penalties
+        of its ZMP margin, ground and front-sole constraints (docs/model.md).
+        """
+        return cls(BipedModel.paper(), GaitSpec(dense_cost=True), CostWeights.paper())
+
+    @classmethod
     def create(
         cls,
         model: BipedModel | None = None,
