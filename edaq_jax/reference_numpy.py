@@ -42,11 +42,14 @@ NJ = 6  # joints = moving bodies
 NL = 9  # links
 LEG_SWAP_REF = (5, 4, 3, 2, 1, 0)
 CONSTRAINTS = ("GC1", "GC2", "FC1", "FC2", "VC", "TC", "ZC")
+# Checked on the dense grid only (docs/model.md, "Feasibility between samples").
+DENSE_ONLY = ("ZM", "GND", "SOLE")
+GROUND_ROUNDING_REF_M = 1e-6  # an independent copy of the documented allowance
 
 DEFAULT_WEIGHTS = {
     "w_f": 0.5,
     "w_g": 0.5,
-    "penalty": {name: 100.0 for name in CONSTRAINTS},
+    "penalty": {name: 100.0 for name in CONSTRAINTS + DENSE_ONLY},
     "impact": 0.0,
 }
 
@@ -105,6 +108,8 @@ class _Params:
             self.tol_h = _f(gait.swing_height_tolerance_m)
             self.Ns = int(gait.num_samples)
             self.key_samples = tuple(int(k) for k in gait.key_pose_samples)
+            self.zmp_margin = _f(gait.zmp_margin_m)
+            self.sole_tol = _f(gait.sole_tolerance_m)
 
 
 def _e(t: float) -> np.ndarray:
@@ -496,17 +501,31 @@ def _weights(weights: Any) -> dict:
     return weights
 
 
-def reference_evaluate(key_poses: Any, model: Any, gait: Any, weights: Any = None) -> dict:
-    """Every per-sample quantity and the cost terms of one gait (see module doc)."""
+def reference_evaluate(
+    key_poses: Any, model: Any, gait: Any, weights: Any = None, points_per_step: int | None = None
+) -> dict:
+    """Every per-sample quantity and the cost terms of one gait (see module doc).
+
+    ``points_per_step`` = M evaluates at the M instants t_m = m T / M instead
+    of the Ns samples (the dense check of docs/model.md) and adds its
+    constraints ZM, GND and SOLE; M must be a multiple of Ns, so that the key
+    poses are among the instants.  The arrays then have M rows and the cost
+    is the mean over the M instants.
+    """
     W = _weights(weights)
     P = _Params(model, gait)
     kp = np.asarray(key_poses, dtype=np.float64)
-    Ns = P.Ns
-    k_apex = P.key_samples[1]
-    k_strike = P.key_samples[-1]
+    dense = points_per_step is not None
+    if dense and (points_per_step < P.Ns or points_per_step % P.Ns):
+        raise ValueError(f"points_per_step = {points_per_step}: must be a multiple of Ns = {P.Ns}")
+    Ns = points_per_step if dense else P.Ns
+    per = Ns // P.Ns  # instants per sample interval
+    k_apex = P.key_samples[1] * per
+    k_strike = P.key_samples[-1] * per
+    names = CONSTRAINTS + (DENSE_ONLY if dense else ())
     coeffs = spline_coefficients(kp, gait)
     knots = spline_knots(gait)
-    times = sample_times(gait)
+    times = np.array([m * P.T / Ns for m in range(Ns)]) if dense else sample_times(gait)
     D = d_matrix()
 
     out: dict[str, Any] = {
@@ -533,9 +552,14 @@ def reference_evaluate(key_poses: Any, model: Any, gait: Any, weights: Any = Non
         "sole_w": np.zeros((Ns, 2)),
         "heel_w": np.zeros((Ns, 2)),
         "toe_w": np.zeros((Ns, 2)),
-        "violations": {c: np.zeros(Ns) for c in CONSTRAINTS},
+        "violations": {c: np.zeros(Ns) for c in names},
     }
     viol = out["violations"]
+    if dense:
+        # Where the front sole lands: the swing sole at the heel-strike instant.
+        q, _, _ = spline_eval_at(coeffs, knots, times[k_strike])
+        zeros = np.zeros(NJ)
+        strike_x = chain_kinematics(model, joint_to_absolute(q), zeros, zeros)["sole_w"][0]
 
     for k in range(Ns):
         q, dq, ddq = spline_eval_at(coeffs, knots, times[k])
@@ -605,6 +629,14 @@ def reference_evaluate(key_poses: Any, model: Any, gait: Any, weights: Any = Non
         viol["VC"][k] = sum(max(0.0, abs(dq[j]) - P.speed_limit) for j in range(NJ))
         viol["TC"][k] = sum(max(0.0, abs(tau[j]) - P.torque_limit) for j in range(NJ))
         viol["ZC"][k] = max(0.0, lo - x_zmp) + max(0.0, x_zmp - hi)
+        if dense:
+            # ZMP at least the margin from the nearer edge of the support.
+            viol["ZM"][k] = max(0.0, P.zmp_margin - min(x_zmp - lo, hi - x_zmp))
+            # swing heel and toe not below the ground (rounding allowance)
+            viol["GND"][k] = sum(max(0.0, -z - GROUND_ROUNDING_REF_M) for z in (heel[1], toe[1]))
+            if ds:  # front sole: at most sole_tol up, at most sole_tol from its landing x
+                lift = max(0.0, heel[1] - P.sole_tol) + max(0.0, toe[1] - P.sole_tol)
+                viol["SOLE"][k] = lift + max(0.0, abs(sole[0] - strike_x) - P.sole_tol)
 
         out["q"][k], out["dq"][k], out["ddq"][k] = q, dq, ddq
         out["theta"][k], out["dtheta"][k], out["ddtheta"][k] = th, dth, ddth
@@ -653,6 +685,9 @@ def reference_evaluate(key_poses: Any, model: Any, gait: Any, weights: Any = Non
         "VC": P.speed_limit,
         "TC": P.torque_limit,
         "ZC": 0.5 * P.l1,
+        "ZM": 0.5 * P.l1,
+        "GND": P.tol,
+        "SOLE": P.tol,
     }
     f_sum = 0.0
     g_sum = 0.0
@@ -664,7 +699,7 @@ def reference_evaluate(key_poses: Any, model: Any, gait: Any, weights: Any = Non
     zmp_term = float(W["w_f"]) * f_sum / Ns
     torque_term = float(W["w_g"]) * g_sum / Ns
     penalty_by = {}
-    for c in CONSTRAINTS:
+    for c in names:
         s = sum((viol[c][k] / scales[c]) ** 2 for k in range(Ns))
         penalty_by[c] = float(W["penalty"][c]) * s / Ns
     penalty_term = float(sum(penalty_by.values()))
