@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from edaq_jax.cost import CONSTRAINTS, CostWeights, GaitReport
+from edaq_jax.cost import CONSTRAINTS, CostWeights, GaitReport, dense_summary
 from edaq_jax.gait import GaitSpec
 from edaq_jax.model import BipedModel
 from edaq_jax.optimization import RunCarry, _ByIdentity, init_run, step
@@ -1178,6 +1178,7 @@ def _run_json(run: RunOutcome) -> dict[str, Any]:
             for name in CONSTRAINTS
         },
         "zmp_margin_min_m": float(np.min(r.zmp_margin_m)),
+        "dense_check": dense_summary(r),
         "peak_torque_nm": float(np.max(np.abs(r.tau))),
         "impact_energy_loss_j": float(r.impact_energy_loss_j),
         "cost_terms": {
@@ -1302,6 +1303,20 @@ def format_summary(result: ExperimentResult) -> str:
             ],
         )
     row("ZMP margin min (m)", [float(np.min(r.report.zmp_margin_m)) for r in runs], "{:.4g}")
+    dense = [dense_summary(r.report) for r in runs]
+    row(
+        f"feasible, dense ({dense[0]['check_points_per_step']}/step)",
+        ["yes" if d["feasible"] else "no" for d in dense],
+    )
+    row(
+        "dense: violated",
+        [
+            " ".join(k for k, v in d["constraints"].items() if not v["satisfied"]) or "-"
+            for d in dense
+        ],
+    )
+    for key in ("zmp_margin_min", "foot_height_min", "front_sole_lift", "front_sole_slide"):
+        row(f"dense: {key.replace('_', ' ')} (m)", [d[f"{key}_m"] for d in dense], "{:.4g}")
     row("peak torque (N m)", [float(np.max(np.abs(r.report.tau))) for r in runs], "{:.4g}")
     row("impact energy loss (J)", [float(r.report.impact_energy_loss_j) for r in runs], "{:.4g}")
     row("evaluations", [r.evaluations for r in runs], "{:d}")

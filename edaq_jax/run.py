@@ -31,6 +31,10 @@ cost weights, each field overriding the paper preset (docs/model.md):
               torque_limit_nm = 4.0, knee_upper_rad = 1.2
   [gait]      GaitSpec fields, e.g. period_s = 0.8, step_length_m = 0.12,
               swing_height_m = 0.03, num_samples = 20, key_pose_samples = [0, 15, 17]
+              dense_cost = true optimises the cost on the dense feasibility check
+              (checks_per_sample = 10 points per sample, zmp_margin_m = 0.01,
+              sole_tolerance_m = 0.002; docs/model.md); the summary table and
+              result.json report that check for every run
   [weights]   CostWeights fields (eq. 10 and penalties), e.g. w_f = 0.5, impact = 1.0
 A field may also stand at the top level. Unknown names are refused.
 --w-f/--w-g are EDA_Q's reward weights (eq. 15); the cost's are in [weights].

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from edaq_jax import experiment, run
-from edaq_jax.cost import CONSTRAINTS
+from edaq_jax.cost import CONSTRAINTS, DENSE_CONSTRAINTS
 
 # The paper preset: small populations (the default walking preset is 1024 x 200).
 SMALL = ["--preset", "paper", "--generations", "6", "--checkpoint-every", "2"]
@@ -100,6 +100,11 @@ def test_outputs_and_result_fields(paper_run: tuple[Path, dict]) -> None:
         assert c["max_violation"] >= 0 and isinstance(c["satisfied"], bool)
     for key in ("zmp_margin_min_m", "peak_torque_nm", "impact_energy_loss_j"):
         assert math.isfinite(r[key]), key
+    dense = r["dense_check"]
+    assert dense["check_points_per_step"] == 200 and isinstance(dense["feasible"], bool)
+    assert set(dense["constraints"]) == set(DENSE_CONSTRAINTS)
+    assert dense["feasible"] == all(c["satisfied"] for c in dense["constraints"].values())
+    assert r["gait"]["dense_cost"] is False and r["gait"]["zmp_margin_m"] == 0.01
     assert r["evaluations"] == 16 * 6
     assert r["compile_time_s"] > 0 and r["run_time_s"] > 0
     assert r["versions"]["jax"] and r["versions"]["edaq_jax"]
@@ -155,6 +160,34 @@ def test_model_file_and_compare(tmp_path: Path, paper_run: tuple[Path, dict]) ->
     assert _non_increasing(r["compare"]["history"]["best_cost"])
     assert r["compare"]["history"]["best_cost"] != r["history"]["best_cost"]
     assert (out / "convergence.png").read_bytes()[:8] == PNG_MAGIC
+
+
+def test_dense_cost_model_file_and_summary(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """[gait] dense_cost = true: the search optimises the dense cost; the table shows the check."""
+    model = tmp_path / "dense.toml"  # the file of docs/results.md
+    model.write_text("[gait]\ndense_cost = true\n")
+    out = tmp_path / "out"
+    argv = ["--model", str(model), "--generations", "2", "--checkpoint-every", "2"]
+    assert run.main([*argv, "--out", str(out)]) == 0
+    table = capsys.readouterr().out
+    r = json.loads((out / "result.json").read_text())
+    assert r["gait"]["dense_cost"] is True and r["dense_check"]["check_points_per_step"] == 200
+    problem = experiment.build_problem(experiment.RunConfig(robot=r["config"]["robot"]))
+    assert problem.gait.dense_cost and problem.gait.check_points_per_step == 200
+    # best_cost is the dense cost of the best gait (float32 rounding).
+    best = np.asarray(r["best_key_poses_rad"], np.float32)
+    assert r["best_cost"] == pytest.approx(float(problem.cost(best)), rel=1e-5)
+    dense = r["dense_check"]
+    verdict = "yes" if dense["feasible"] else "no"
+    violated = " ".join(k for k, v in dense["constraints"].items() if not v["satisfied"]) or "-"
+    lines = {k: v.strip() for k, _, v in (line.partition("  ") for line in table.splitlines())}
+    assert lines["feasible, dense (200/step)"] == verdict
+    assert lines["dense: violated"] == violated
+    assert float(lines["dense: zmp margin min (m)"]) == pytest.approx(
+        dense["zmp_margin_min_m"], rel=1e-3
+    )
 
 
 # Bad input -----------------------------------------------------------------
@@ -227,6 +260,8 @@ def test_bad_config_files(
         ("robot.toml", "[gait]\nperiod_s = 0.0\n", "gait.period_s"),
         ("robot.toml", "[gait]\nkey_pose_samples = [0, 15, 25]\n", "gait.key_pose_samples"),
         ("robot.toml", "[weights]\nimpact = -1.0\n", "weights.impact"),
+        ("robot.toml", '[gait]\ndense_cost = "yes"\n', "gait.dense_cost"),
+        ("robot.toml", "[gait]\nchecks_per_sample = 0\n", "gait.checks_per_sample"),
         ("robot.toml", "[arms]\nlength_m = 0.1\n", "model.arms"),
         ("robot.toml", "knee_upper_rad = 0.0\n", "model.knee_lower_rad"),
     ],
