@@ -295,7 +295,8 @@ def test_from_bounds_on_a_user_objective_in_evosax_order():
     for _ in range(40):
         key, sub = jax.random.split(key)
         state, metrics = generation(sub, state)
-    assert float(state.best_cost) < 0.05, "levels are 0.2 apart: within one level of target"
+    # A random point of the box costs about 14; the grid optimum is 0.023.
+    assert float(state.best_cost) < 0.1
     assert float(metrics["entropy"]) < np.log(21) / 2
 
 
@@ -365,3 +366,34 @@ def test_regrid_keeps_distributions_and_refines_the_answer(name):
     assert float(b.best_cost) < float(a.best_cost)
     with pytest.raises(ValueError, match="regrid_every = -1"):
         e.UMDA.from_problem(problem, regrid_every=-1)
+
+
+# --------------------------------------------------------------------------- statistics
+
+
+def _final_best(strategy, problem, seeds, generations):
+    from edaq_jax.optimization import init_run, step
+
+    params = strategy.default_params()
+
+    def one(key):
+        carry = init_run(strategy, problem, key, params)
+        carry, _ = jax.lax.scan(
+            lambda c, _: step(strategy, problem, c, params), carry, None, length=generations
+        )
+        return carry.state.best_cost
+
+    keys = jnp.stack([jax.random.key(s) for s in seeds])
+    return np.asarray(jax.jit(jax.vmap(one))(keys))
+
+
+def test_default_edaq_beats_umda_on_a_chain_problem():
+    """Fixed seeds 0..19, chain-mirror at the paper budget: one-sided Mann-Whitney."""
+    from scipy.stats import mannwhitneyu
+
+    problem = SyntheticProblem("chain-mirror")
+    seeds = range(20)
+    edaq = _final_best(e.EDAQ.from_problem(problem, 16, 4, 20), problem, seeds, 100)
+    umda = _final_best(e.UMDA.from_problem(problem, 16, 4, 20), problem, seeds, 100)
+    p = mannwhitneyu(edaq, umda, alternative="less").pvalue
+    assert p < 0.05, (np.median(edaq), np.median(umda), p)

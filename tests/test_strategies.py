@@ -62,6 +62,8 @@ def make_strategy(name: str, problem=PROBLEM):
 
 
 STRATEGIES = {name: make_strategy(name) for name in STRATEGY_NAMES}
+# The paper's text as first read (the "edaq" of the shared suite is the default reading).
+STRATEGIES["edaq_literal"] = EDAQ.from_problem(PROBLEM, N, NB, ND, variant="literal")
 # One generation count for the fused runs, so each strategy's scan compiles once.
 G = 6
 
@@ -419,8 +421,9 @@ def reference_edaq_tell(state, fitness, torque, zmp, params):
 
 
 def test_edaq_tell_matches_loop_reference():
-    s = STRATEGIES["edaq"]
-    init, ask, tell = jitted("edaq")
+    """The literal reading (tests/test_edaq_readings.py checks every reading)."""
+    s = STRATEGIES["edaq_literal"]
+    init, ask, tell = jitted("edaq_literal")
     params = s.default_params()
     key = jax.random.key(2)
     state = init(key, params)

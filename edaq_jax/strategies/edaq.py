@@ -135,7 +135,7 @@ READINGS: dict[str, EDAQReading] = {
         normalization="rank", reward="mixed", update="independent", bootstrap="next_row"
     ),
 }
-DEFAULT_VARIANT = "literal"
+DEFAULT_VARIANT = "pooled"
 
 
 def resolve_reading(variant: str | EDAQReading) -> EDAQReading:
