@@ -22,7 +22,9 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import datetime
+import errno
 import functools
+import hashlib
 import importlib.metadata
 import json
 import math
@@ -68,10 +70,14 @@ __all__ = [
     "default_out_dir",
     "execute",
     "format_summary",
+    "checkpoint_damage",
     "latest_checkpoint",
     "load_config_file",
     "load_model_file",
     "load_run_config",
+    "numerics",
+    "os_error_line",
+    "os_error_of",
     "prepare_run",
     "result_json",
     "run_experiment",
@@ -99,8 +105,16 @@ OUTPUT_FILES = (
     "trajectory.csv",
     RESULT_FILE,
 )
-# Written into checkpoint metadata; a checkpoint of another layout is refused.
-CHECKPOINT_FORMAT = 1
+# Written into checkpoint metadata; a checkpoint of another layout is refused
+# (2: integrity record and the numerics it was computed with).
+CHECKPOINT_FORMAT = 2
+# Written last into every checkpoint step: the sha256 of each of its files.
+INTEGRITY_FILE = "edaq_integrity.json"
+# Damaged checkpoint steps are moved here (never deleted), out of orbax's sight.
+DAMAGED_SUBDIR = "checkpoints-damaged"
+# Orbax writes checkpoints in a background thread while the next chunk runs
+# (docs/performance.md: measured against synchronous saves).
+ASYNC_CHECKPOINTS = True
 MAX_SEED = 2**32 - 1  # jax.random.key keeps 32 bits of the seed in float32 mode
 
 
@@ -147,7 +161,12 @@ class RunConfig:
         values use ``"literal"``.
       generations: G, the budget (paper: 100).
       seed: PRNG seed, 0 <= seed < 2**32.
-      checkpoint_every: generations per chunk (one checkpoint per chunk).
+      checkpoint_every: generations per chunk; a checkpoint can be written
+        only between chunks.
+      checkpoint_seconds: a checkpoint is written after a chunk once this many
+        seconds of wall time have passed since the last one (and always after
+        the last chunk); 0 writes one after every chunk. Does not change the
+        result, so a resumed run may give another value.
       compare: also run UMDA with the same budget and seed.
       servo_hz: sampling rate of trajectory.csv.
       refine_steps: gradient steps (edaq_jax.refine) on the best gait so far and
@@ -174,6 +193,7 @@ class RunConfig:
     generations: int = 100
     seed: int = 0
     checkpoint_every: int = 10
+    checkpoint_seconds: float = 5.0
     compare: bool = False
     servo_hz: float = 100.0
     refine_steps: int = 0
@@ -217,13 +237,15 @@ _INT_FIELDS = (
     "refine_steps",
     "regrid_every",
 )
-_FLOAT_FIELDS = ("alpha", "gamma", "w_f", "w_g", "servo_hz")
+_FLOAT_FIELDS = ("alpha", "gamma", "w_f", "w_g", "servo_hz", "checkpoint_seconds")
 _BOOL_FIELDS = ("compare",)
 # Keys of a --config file: RunConfig's user-facing fields plus where and how to write.
 CONFIG_KEYS = tuple(f.name for f in dataclasses.fields(RunConfig) if f.name != "robot") + (
     "out",
     "quiet",
 )
+# Fields a resumed run may give differently: they do not change the numbers.
+_RESULT_NEUTRAL = ("model", "checkpoint_seconds")
 
 
 # Named starting points of a run; a flag or config key given explicitly wins
@@ -294,6 +316,10 @@ def _validate(c: RunConfig) -> None:
         raise ConfigError("refine_steps", c.refine_steps, "an integer >= 0 (0: no refinement)")
     if c.checkpoint_every < 1:
         raise ConfigError("checkpoint_every", c.checkpoint_every, "an integer >= 1")
+    if not (math.isfinite(c.checkpoint_seconds) and c.checkpoint_seconds >= 0.0):
+        raise ConfigError(
+            "checkpoint_seconds", c.checkpoint_seconds, "a finite number of seconds >= 0"
+        )
     if not 0 <= c.seed <= MAX_SEED:
         raise ConfigError("seed", c.seed, f"an integer in [0, {MAX_SEED}]")
     if not 0.0 < c.alpha <= 1.0:
@@ -643,13 +669,13 @@ def prepare_run(
     """
     if resume is not None:
         out_dir = Path(resume).expanduser()
-        stored = _stored_config(out_dir)
+        stored, meta, step_ = _stored_checkpoint(out_dir)
         config, extras, _ = load_run_config(overrides, config_file, base=stored)
         if config.robot == stored.robot:
             config = config.replace(model=stored.model)
         for f in dataclasses.fields(RunConfig):
             given, was = getattr(config, f.name), getattr(stored, f.name)
-            if f.name == "model" or given == was:
+            if f.name in _RESULT_NEUTRAL or given == was:
                 continue  # the model path is informational: the robot it gave is compared
             if f.name == "robot":
                 raise ConfigError(
@@ -666,6 +692,7 @@ def prepare_run(
             )
         if "out" in extras and Path(extras["out"]).resolve() != out_dir.resolve():
             raise ConfigError("out", extras["out"], f"omitted or the --resume folder ({out_dir})")
+        _check_numerics(meta.get("numerics"), numerics(build_runs(config)), out_dir, step_)
     else:
         config, extras, _ = load_run_config(overrides, config_file)
         out_dir = Path(extras["out"]) if extras.get("out") is not None else default_out_dir()
@@ -688,22 +715,49 @@ def prepare_run(
     return RunPlan(config, out_dir, resume is not None, overwrite, quiet)
 
 
-def _stored_config(out_dir: Path) -> RunConfig:
-    step = latest_checkpoint(out_dir)
-    if step is None:
+def _stored_checkpoint(out_dir: Path) -> tuple[RunConfig, dict[str, Any], int]:
+    """(config, metadata, step) of the newest intact checkpoint; ``ConfigError`` if none.
+
+    Reads only: a damaged step is skipped here and moved aside by the resumed
+    run (``_restore``).
+    """
+    directory = Path(out_dir) / CHECKPOINT_SUBDIR
+    steps = _complete_steps(directory)
+    if not steps:
         raise ConfigError(
             "resume",
             str(out_dir),
             f"a folder holding a complete checkpoint in {CHECKPOINT_SUBDIR}/ "
             "(the --out of an interrupted run)",
         )
-    meta = _read_meta(Path(out_dir) / CHECKPOINT_SUBDIR, step)
+    damaged = []
+    for step_ in reversed(steps):
+        damage = checkpoint_damage(directory / str(step_), step_)
+        if damage is None:
+            try:
+                meta = _read_meta(directory, step_)
+            except ConfigError as exc:
+                damage = exc.reason
+            else:
+                break
+        damaged.append(f"step {step_}: {damage}")
+    else:
+        raise ConfigError(
+            "resume",
+            str(out_dir),
+            "a folder with an intact checkpoint (start the run again with --overwrite, "
+            "or give another --out)",
+            reason=f"no intact checkpoint; {'; '.join(damaged)}",
+        )
     if meta.get("format") != CHECKPOINT_FORMAT:
         raise ConfigError(
-            "resume", str(out_dir), f"a checkpoint of format {CHECKPOINT_FORMAT} (edaq_jax.run)"
+            "resume",
+            str(out_dir),
+            f"a checkpoint of format {CHECKPOINT_FORMAT} (edaq_jax.run of this version)",
+            reason=f"step {step_} has format {meta.get('format')!r}",
         )
     try:
-        return RunConfig.from_dict(meta["config"])
+        return RunConfig.from_dict(meta["config"]), meta, step_
     except (ConfigError, KeyError, TypeError) as exc:
         raise ConfigError(
             "resume", str(out_dir), "a readable checkpoint config", reason=str(exc)
@@ -713,15 +767,19 @@ def _stored_config(out_dir: Path) -> RunConfig:
 # Checkpoints ---------------------------------------------------------------
 
 
-def _manager(directory: Path, *, create: bool = True):
-    """Orbax manager keeping the latest ``CHECKPOINTS_KEPT`` steps; saves are
-    synchronous (a step is complete when ``save`` returns). With
-    ``create=False`` it only reads (orbax's read-only mode logs warnings)."""
+def _manager(directory: Path, *, create: bool = True, async_save: bool = False):
+    """Orbax manager keeping the latest ``CHECKPOINTS_KEPT`` steps.
+
+    With ``async_save`` a save returns once the arrays are copied to host and
+    orbax writes them in a background thread (``wait_until_finished`` joins
+    it); otherwise a step is complete when ``save`` returns. With
+    ``create=False`` it only reads (orbax's read-only mode logs warnings).
+    """
     import orbax.checkpoint as ocp
 
     options = ocp.CheckpointManagerOptions(
         preservation_policy=ocp.checkpoint_managers.LatestN(n=CHECKPOINTS_KEPT),
-        enable_async_checkpointing=False,
+        enable_async_checkpointing=async_save,
         create=create,
         cleanup_tmp_directories=create,  # a step half-written by a killed run
     )
@@ -734,16 +792,138 @@ def _read_meta(directory: Path, step: int) -> dict[str, Any]:
     manager = _manager(directory, create=False)
     try:
         restored = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
-        return dict(restored["meta"])
+        meta = restored["meta"]
+        if not isinstance(meta, Mapping):
+            raise TypeError(f"metadata is a {type(meta).__name__}")
+        return dict(meta)
     except Exception as exc:  # noqa: BLE001 - any unreadable checkpoint is a user error
         raise ConfigError(
             "resume",
             str(directory.parent),
             "a folder with a readable checkpoint",
-            reason=f"step {step}: {type(exc).__name__}",
+            reason=f"step {step}: unreadable metadata ({type(exc).__name__})",
         ) from None
     finally:
         manager.close()
+
+
+def _file_digests(step_dir: Path) -> dict[str, list[Any]]:
+    """relative path -> [size in bytes, sha256 hex] of every file of a checkpoint step."""
+    digests = {}
+    for path in sorted(step_dir.rglob("*")):
+        if path.is_file() and path.name != INTEGRITY_FILE:
+            h = hashlib.sha256()
+            with open(path, "rb") as f:
+                for block in iter(lambda: f.read(1 << 20), b""):
+                    h.update(block)
+            digests[path.relative_to(step_dir).as_posix()] = [path.stat().st_size, h.hexdigest()]
+    return digests
+
+
+def _seal(step_dir: Path, step: int) -> None:
+    """Write the step's integrity record, last: a sealed step is complete and checkable."""
+    from edaq_jax.export import write_json_atomic
+
+    record = {"format": 1, "step": step, "algorithm": "sha256", "files": _file_digests(step_dir)}
+    write_json_atomic(step_dir / INTEGRITY_FILE, record)
+
+
+def checkpoint_damage(step_dir: str | os.PathLike, step: int) -> str | None:
+    """Why a checkpoint step cannot be trusted, or None when it is intact.
+
+    Intact: its integrity record (written last, after orbax finalised the
+    step) is readable, names this step, and every file it lists has the
+    recorded size and sha256 (the arrays, the metadata and orbax's own files).
+    """
+    step_dir = Path(step_dir)
+    try:
+        record = json.loads((step_dir / INTEGRITY_FILE).read_text(encoding="utf-8"))
+        files = record["files"]
+        ok = record["step"] == step and isinstance(files, dict) and bool(files)
+        expected = {str(k): (int(v[0]), str(v[1])) for k, v in files.items()} if ok else {}
+    except FileNotFoundError:
+        return "no integrity record (not sealed: interrupted while saving, or an older version)"
+    except (OSError, ValueError, KeyError, TypeError, IndexError):
+        return "unreadable integrity record"
+    if not ok:
+        return "unreadable integrity record"
+    try:
+        actual = _file_digests(step_dir)
+    except OSError as exc:
+        return f"unreadable file ({exc.strerror or exc})"
+    for name, (size, digest) in expected.items():
+        if name not in actual:
+            return f"{name} is missing"
+        if actual[name][0] != size:
+            return f"{name} has {actual[name][0]} bytes, {size} were written"
+        if actual[name][1] != digest:
+            return f"{name} differs from what was written (sha256)"
+    return None
+
+
+def _move_aside(directory: Path, step: int, reason: str) -> Path:
+    """Move a damaged step to ``<out>/checkpoints-damaged/<step>.damaged-<UTC time>``."""
+    from edaq_jax.export import write_text_atomic
+
+    root = directory.parent / DAMAGED_SUBDIR
+    root.mkdir(exist_ok=True)
+    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%SZ")
+    dest, i = root / f"{step}.damaged-{stamp}", 0
+    while dest.exists():
+        i += 1
+        dest = root / f"{step}.damaged-{stamp}-{i}"
+    os.replace(directory / str(step), dest)
+    write_text_atomic(dest.with_name(dest.name + ".reason.txt"), reason + "\n")
+    return dest
+
+
+def numerics(setups: Mapping[str, RunSetup]) -> dict[str, Any]:
+    """What, besides the config, changes a run's numbers: stored in every checkpoint.
+
+    The floating-point precision (``JAX_ENABLE_X64``), the jax and jaxlib
+    versions, and each strategy's static options (its repr) and parameters.
+    """
+    return {
+        "precision": "float64" if jax.config.jax_enable_x64 else "float32",
+        "jax": jax.__version__,
+        "jaxlib": _version("jaxlib"),
+        "strategies": {n: repr(s.strategy) for n, s in setups.items()},
+        "params": {
+            n: {
+                f.name: np.asarray(getattr(s.params, f.name)).tolist()
+                for f in dataclasses.fields(s.params)
+            }
+            for n, s in setups.items()
+        },
+    }
+
+
+_NUMERICS_TEXT = {
+    "precision": ("precision", "set or unset JAX_ENABLE_X64 as for the interrupted run"),
+    "jax": ("jax version", "resume with the jax it was run with"),
+    "jaxlib": ("jaxlib version", "resume with the jaxlib it was run with"),
+    "strategies": ("strategy static options", "resume with the edaq_jax it was run with"),
+    "params": ("strategy parameters", "resume with the edaq_jax it was run with"),
+}
+
+
+def _check_numerics(stored: Any, now: Mapping[str, Any], out_dir: Path, step: int) -> None:
+    """Refuse to resume a computation other than the one checkpointed."""
+    stored = stored if isinstance(stored, Mapping) else {}
+    for key, (what, how) in _NUMERICS_TEXT.items():
+        if stored.get(key) != now[key]:
+            was, is_ = stored.get(key), now[key]
+            if isinstance(was, Mapping) and isinstance(is_, Mapping):
+                names = sorted(n for n in set(was) | set(is_) if was.get(n) != is_.get(n))
+                was = {n: was.get(n) for n in names}
+                is_ = {n: is_.get(n) for n in names}
+            raise ConfigError(
+                "resume",
+                str(out_dir),
+                f"the {what} of the checkpoint ({how})",
+                reason=f"checkpoint {step} was computed with {what} {was}, this process has "
+                f"{is_}; the resumed result would differ from the interrupted run's",
+            )
 
 
 # The chunked run ----------------------------------------------------------
@@ -780,9 +960,10 @@ class _Runner:
     def __init__(self, setup: RunSetup, carry: RunCarry, first_length: int) -> None:
         self.setup = setup
         self.ref = _ByIdentity(setup.problem)
+        t0 = time.perf_counter()
         self.lowered = {first_length: self._lower(first_length, carry)}
         self.compiled: dict[int, Any] = {}
-        self.compile_time_s = 0.0
+        self.compile_time_s = time.perf_counter() - t0  # tracing and lowering count
         self.run_time_s = 0.0
         self.metric_shapes = self.lowered[first_length].out_info[1][0]
 
@@ -844,8 +1025,14 @@ class ExperimentResult:
       config: the run's configuration; problem: the problem solved;
       runs: name -> ``RunOutcome``, the main strategy first;
       resumed_from: the checkpoint generation a resumed run started at, or None;
-      checkpoint_time_s: seconds spent writing checkpoints in this session.
+      checkpoint_time_s: seconds the run waited for checkpoint writes in this
+        session.
       report_compile_time_s: seconds compiling ``problem.evaluate``.
+      compile_phases: phase -> seconds of every compilation of this session
+        (chunks per strategy summed over resumed sessions).
+      checkpoints_written: checkpoints written in this session.
+      resume: for a resumed run, the step used and the damaged steps moved
+        aside (``_restore``); None otherwise.
     """
 
     config: RunConfig
@@ -854,6 +1041,9 @@ class ExperimentResult:
     resumed_from: int | None
     checkpoint_time_s: float
     report_compile_time_s: float = 0.0
+    compile_phases: dict[str, float] = dataclasses.field(default_factory=dict)
+    checkpoints_written: int = 0
+    resume: dict[str, Any] | None = None
 
     @property
     def main(self) -> RunOutcome:
@@ -886,16 +1076,23 @@ def run_experiment(
     *,
     resume: bool = False,
     progress: bool = True,
+    async_checkpoints: bool = ASYNC_CHECKPOINTS,
 ) -> ExperimentResult:
-    """Run the experiment in chunks, checkpointing after every chunk.
+    """Run the experiment in chunks, checkpointing between chunks.
 
     Args:
       config: what to run.
       out_dir: the run's folder; checkpoints go into ``out_dir/checkpoints``
-        (the latest ``CHECKPOINTS_KEPT`` are kept). None: no checkpoints.
-      resume: continue from the latest complete checkpoint in ``out_dir``
-        (its generation, carries, history and first-generation best).
-      progress: a tqdm bar over generations on stderr.
+        (the latest ``CHECKPOINTS_KEPT`` are kept), one after a chunk once
+        ``config.checkpoint_seconds`` have passed since the last, and one
+        after the last chunk. None: no checkpoints.
+      resume: continue from the newest intact checkpoint in ``out_dir`` (its
+        generation, carries, history and first-generation best); damaged
+        newer steps are moved to ``out_dir/checkpoints-damaged``.
+      progress: a tqdm bar over generations and the resume notes on stderr.
+      async_checkpoints: let orbax write a checkpoint in a background thread
+        while the next chunk runs (its integrity record is written when the
+        write is joined, before the next save and at the end).
 
     Returns:
       ``ExperimentResult``; histories, best cost and key poses are
@@ -905,7 +1102,10 @@ def run_experiment(
     problem = next(iter(setups.values())).problem
     total = config.generations
     key = jax.random.key(config.seed)
+    t0 = time.perf_counter()
     carries = {n: init_run(s.strategy, problem, key, s.params) for n, s in setups.items()}
+    jax.block_until_ready(carries)
+    init_time_s = time.perf_counter() - t0
     first_length = min(config.checkpoint_every, total)
     runners = {n: _Runner(s, carries[n], first_length) for n, s in setups.items()}
     histories = {n: _empty_history(r.metric_shapes, total) for n, r in runners.items()}
@@ -913,17 +1113,24 @@ def run_experiment(
         n: np.full(KEY_POSES_SHAPE, np.nan, np.asarray(c.state.best_key_poses).dtype)
         for n, c in carries.items()
     }
-    generation, resumed_from, manager = 0, None, None
+    generation, resume_info, checkpointer = 0, None, None
     if out_dir is not None:
         directory = Path(out_dir) / CHECKPOINT_SUBDIR
         if resume:
-            generation, carries, histories, first_best, timings = _restore(
-                directory, config, carries, histories, first_best
+            generation, carries, histories, first_best, timings, resume_info = _restore(
+                directory, config, setups, carries, histories, first_best
             )
-            resumed_from = generation
             for name, (compile_s, run_s) in timings.items():
                 runners[name].compile_time_s, runners[name].run_time_s = compile_s, run_s
-        manager = _manager(directory)
+            for note in resume_info["damaged"]:
+                print(
+                    f"warning: checkpoint {note['step']} is damaged ({note['reason']}); "
+                    f"moved to {note['moved_to']}",
+                    file=sys.stderr,
+                )
+            if progress or resume_info["damaged"]:
+                print(f"resuming from checkpoint {generation}", file=sys.stderr, flush=True)
+        checkpointer = _Checkpointer(directory, config.checkpoint_seconds, async_checkpoints)
     lengths = chunk_lengths(generation, total, config.checkpoint_every)
     if progress:
         print(
@@ -940,10 +1147,10 @@ def run_experiment(
     middle = ((problem.lower + problem.upper) / 2).astype(first_best[config.strategy].dtype)
     jax.block_until_ready(problem.evaluate(middle))
     report_compile_time_s = time.perf_counter() - t0
-    checkpoint_time_s = 0.0
+    numbers = numerics(setups)
     bar = _progress_bar(config, generation) if progress else None
     try:
-        for num in lengths:
+        for i, num in enumerate(lengths):
             for name, runner in runners.items():
                 carries[name], metrics, best_key_poses = runner.run(carries[name], num)
                 for k, v in metrics.items():
@@ -951,21 +1158,23 @@ def run_experiment(
                 if generation == 0:
                     first_best[name] = best_key_poses[0]
             generation += num
-            if manager is not None:
-                t0 = time.perf_counter()
-                _save(manager, generation, config, carries, histories, first_best, runners)
-                checkpoint_time_s += time.perf_counter() - t0
+            if checkpointer is not None and checkpointer.due(final=i == len(lengths) - 1):
+                meta = _checkpoint_meta(generation, config, carries, runners, numbers)
+                tree = _checkpoint_tree(carries, histories, first_best)
+                checkpointer.save(generation, tree, meta)
             if bar is not None:
                 best = ", ".join(
                     f"{n} {histories[n]['best_cost'][generation - 1]:.6g}" for n in runners
                 )
                 bar.set_postfix_str(f"best {best}")
                 bar.update(num)
+        if checkpointer is not None:
+            checkpointer.finish()
     finally:
         if bar is not None:
             bar.close()
-        if manager is not None:
-            manager.close()
+        if checkpointer is not None:
+            checkpointer.close()
     outcomes = {}
     for name, setup in setups.items():
         state = carries[name].state
@@ -982,13 +1191,26 @@ def run_experiment(
             compile_time_s=runners[name].compile_time_s,
             run_time_s=runners[name].run_time_s,
         )
+    phases = {f"{STRATEGY_NAMES[n]} chunks": r.compile_time_s for n, r in runners.items()}
+    phases["initial state"] = init_time_s
+    phases["gait report"] = report_compile_time_s
     if config.refine_steps > 0:
         main = config.strategy
         outcomes[main] = _refined(
             outcomes[main], setups[main], carries[main].state, problem, config
         )
+        phases["refinement (compile and run)"] = outcomes[main].refine["run_time_s"]
+        phases["gradient/cost ratio (compile and measure)"] = outcomes[main].refine["ratio_time_s"]
     return ExperimentResult(
-        config, problem, outcomes, resumed_from, checkpoint_time_s, report_compile_time_s
+        config,
+        problem,
+        outcomes,
+        None if resume_info is None else resume_info["generation"],
+        0.0 if checkpointer is None else checkpointer.time_s,
+        report_compile_time_s,
+        compile_phases=phases,
+        checkpoints_written=0 if checkpointer is None else checkpointer.saves,
+        resume=resume_info,
     )
 
 
@@ -1020,7 +1242,9 @@ def _refined(
     refine_time_s = time.perf_counter() - t0
     costs = np.asarray(refined.cost)
     i = int(np.argmin(np.where(np.isfinite(costs), costs, np.inf)))
+    t0 = time.perf_counter()
     ratio = gradient.gradient_cost_ratio(problem)
+    ratio_time_s = time.perf_counter() - t0
     best = np.asarray(refined.key_poses[i])
     info = {
         "steps": config.refine_steps,
@@ -1033,6 +1257,7 @@ def _refined(
         + ranking
         + config.refine_steps * int(starts.shape[0]) * ratio,
         "run_time_s": refine_time_s,
+        "ratio_time_s": ratio_time_s,
     }
     if not costs[i] < run.best_cost:
         return dataclasses.replace(run, refine=info)
@@ -1075,35 +1300,90 @@ def _progress_bar(config: RunConfig, start: int) -> Any:
     )
 
 
-def _save(manager, generation, config, carries, histories, first_best, runners) -> None:
-    import orbax.checkpoint as ocp
-
-    tree = _checkpoint_tree(carries, histories, first_best)
-    meta = {
+def _checkpoint_meta(generation, config, carries, runners, numbers) -> dict[str, Any]:
+    return {
         "format": CHECKPOINT_FORMAT,
         "generation": generation,
         "config": config.to_dict(),
         "key_impl": str(jax.random.key_impl(next(iter(carries.values())).key)),
         "timings": {n: [r.compile_time_s, r.run_time_s] for n, r in runners.items()},
         "edaq_jax": _version("edaq_jax"),
+        "numerics": numbers,
     }
-    manager.save(
-        generation,
-        args=ocp.args.Composite(state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta)),
-        force=True,
-    )
-    manager.wait_until_finished()
 
 
-def _restore(directory, config, carries, histories, first_best):
-    """Latest complete checkpoint (an older one if the latest cannot be read)."""
+class _Checkpointer:
+    """Writes checkpoints at most every ``interval_s`` seconds and seals each one.
+
+    A step is sealed (its integrity record written) once orbax has finalised
+    it: at once for a synchronous save, or when the background write is
+    joined (before the next save and in ``finish``) for an asynchronous one.
+    """
+
+    def __init__(self, directory: Path, interval_s: float, async_save: bool) -> None:
+        self.directory = directory
+        self.interval_s = interval_s
+        self.async_save = async_save
+        self.manager = _manager(directory, async_save=async_save)
+        self.pending: int | None = None
+        self.last = time.perf_counter()
+        self.time_s = 0.0  # seconds the run waited for checkpoint writes
+        self.saves = 0
+
+    def due(self, *, final: bool) -> bool:
+        return final or time.perf_counter() - self.last >= self.interval_s
+
+    def save(self, generation: int, tree: Any, meta: Mapping[str, Any]) -> None:
+        import orbax.checkpoint as ocp
+
+        t0 = time.perf_counter()
+        self.finish()
+        # Copies: the history arrays are filled in place by later chunks while
+        # an asynchronous write may still be reading them.
+        tree = jax.tree.map(lambda x: np.array(x) if isinstance(x, np.ndarray) else x, tree)
+        self.manager.save(
+            generation,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(dict(meta))
+            ),
+            force=True,
+        )
+        self.pending = generation
+        if not self.async_save:
+            self.finish()
+        self.saves += 1
+        self.last = time.perf_counter()
+        self.time_s += self.last - t0
+
+    def finish(self) -> None:
+        """Join a write in progress and seal its step."""
+        if self.pending is not None:
+            t0 = time.perf_counter()
+            self.manager.wait_until_finished()
+            _seal(self.directory / str(self.pending), self.pending)
+            self.pending = None
+            self.time_s += time.perf_counter() - t0
+
+    def close(self) -> None:
+        self.manager.close()
+
+
+def _restore(directory, config, setups, carries, histories, first_best):
+    """The newest intact checkpoint; damaged newer steps are moved aside, never deleted.
+
+    Returns (generation, carries, histories, first_best, timings, info), info
+    being ``{"generation": g, "step_used": g, "damaged": [{"step", "reason",
+    "moved_to"}, ...]}``.
+    """
     import orbax.checkpoint as ocp
 
     target = _abstract(_checkpoint_tree(carries, histories, first_best))
-    manager = _manager(directory, create=False)
-    try:
-        failures = []
-        for step_ in reversed(_complete_steps(directory)):
+    impl = str(jax.random.key_impl(next(iter(carries.values())).key))
+    damaged = []
+    for step_ in reversed(_complete_steps(directory)):
+        reason = checkpoint_damage(directory / str(step_), step_)
+        if reason is None:
+            manager = _manager(directory, create=False)
             try:
                 restored = manager.restore(
                     step_,
@@ -1111,38 +1391,49 @@ def _restore(directory, config, carries, histories, first_best):
                         state=ocp.args.StandardRestore(target), meta=ocp.args.JsonRestore()
                     ),
                 )
-            except Exception as exc:  # noqa: BLE001 - fall back to an older step
-                failures.append(f"{step_}: {type(exc).__name__}")
-                continue
-            meta = restored["meta"]
-            impl = str(jax.random.key_impl(next(iter(carries.values())).key))
-            if RunConfig.from_dict(meta["config"]) != config or meta.get("key_impl") != impl:
-                raise ConfigError(
-                    "resume",
-                    str(directory.parent),
-                    "a checkpoint of this configuration and PRNG implementation",
-                    reason=f"checkpoint {step_} differs",
-                )
-            tree = restored["state"]
-            new_carries = {}
-            for name, carry in carries.items():
-                leaves = jax.tree.map(jnp.asarray, tree[name]["state"])
-                key = jax.random.wrap_key_data(
-                    jnp.asarray(tree[name]["key_data"]), impl=jax.random.key_impl(carry.key)
-                )
-                new_carries[name] = RunCarry(state=leaves, key=key)
-            hist = {n: {k: np.array(v) for k, v in tree[n]["history"].items()} for n in carries}
-            fb = {n: np.array(tree[n]["first_best_key_poses"]) for n in carries}
-            timings = {n: tuple(v) for n, v in meta.get("timings", {}).items()}
-            return int(meta["generation"]), new_carries, hist, fb, timings
-        raise ConfigError(
-            "resume",
-            str(directory.parent),
-            "a folder with a readable checkpoint",
-            reason=f"unreadable steps: {', '.join(failures) or 'none found'}",
-        )
-    finally:
-        manager.close()
+            except Exception as exc:  # noqa: BLE001 - intact bytes orbax cannot read
+                reason = f"unreadable by orbax ({type(exc).__name__})"
+            finally:
+                manager.close()
+        if reason is not None:
+            moved = _move_aside(directory, step_, reason)
+            damaged.append({"step": step_, "reason": reason, "moved_to": str(moved)})
+            continue
+        meta = restored["meta"]
+        stored = RunConfig.from_dict(meta["config"])
+        if (
+            stored.replace(checkpoint_seconds=config.checkpoint_seconds) != config
+            or meta.get("key_impl") != impl
+        ):
+            raise ConfigError(
+                "resume",
+                str(directory.parent),
+                "a checkpoint of this configuration and PRNG implementation",
+                reason=f"checkpoint {step_} differs",
+            )
+        _check_numerics(meta.get("numerics"), numerics(setups), directory.parent, step_)
+        tree = restored["state"]
+        new_carries = {}
+        for name, carry in carries.items():
+            leaves = jax.tree.map(jnp.asarray, tree[name]["state"])
+            key = jax.random.wrap_key_data(
+                jnp.asarray(tree[name]["key_data"]), impl=jax.random.key_impl(carry.key)
+            )
+            new_carries[name] = RunCarry(state=leaves, key=key)
+        hist = {n: {k: np.array(v) for k, v in tree[n]["history"].items()} for n in carries}
+        fb = {n: np.array(tree[n]["first_best_key_poses"]) for n in carries}
+        timings = {n: tuple(v) for n, v in meta.get("timings", {}).items()}
+        generation = int(meta["generation"])
+        info = {"generation": generation, "step_used": step_, "damaged": damaged}
+        return generation, new_carries, hist, fb, timings, info
+    raise ConfigError(
+        "resume",
+        str(directory.parent),
+        "a folder with an intact checkpoint",
+        reason="no intact checkpoint; "
+        + ("; ".join(f"step {d['step']}: {d['reason']}" for d in damaged) or "none found")
+        + (f" (moved to {directory.parent / DAMAGED_SUBDIR})" if damaged else ""),
+    )
 
 
 # Outputs ------------------------------------------------------------------
@@ -1213,7 +1504,13 @@ def result_json(result: ExperimentResult) -> dict[str, Any]:
         "weights": _fields(p.weights),
         "resumed_from_generation": result.resumed_from,
         "checkpoint_time_s": result.checkpoint_time_s,
+        "checkpoints_written": result.checkpoints_written,
         "report_compile_time_s": result.report_compile_time_s,
+        "compile_phases_s": dict(result.compile_phases),
+        "compile_cache": jax.config.jax_compilation_cache_dir
+        if jax.config.jax_enable_compilation_cache
+        else None,
+        "resume": result.resume,
         "versions": {
             "edaq_jax": _version("edaq_jax"),
             "jax": jax.__version__,
@@ -1319,4 +1616,68 @@ def format_summary(result: ExperimentResult) -> str:
         f"({c.generations} generations x {c.population_size} samples, seed {c.seed}; "
         "'!' marks a violated constraint)"
     )
+    phases = ", ".join(f"{k} {v:.2f} s" for k, v in result.compile_phases.items())
+    if phases:
+        lines.append(f"compile: {phases} (cache: {_cache_text()})")
+    lines.append(
+        f"checkpoints: {result.checkpoints_written} written, "
+        f"{result.checkpoint_time_s:.2f} s waited for"
+    )
     return "\n".join(lines)
+
+
+def _cache_text() -> str:
+    folder = jax.config.jax_compilation_cache_dir
+    return folder if folder and jax.config.jax_enable_compilation_cache else "off"
+
+
+# Errors of the file system ------------------------------------------------
+
+
+def os_error_of(exc: BaseException) -> OSError | None:
+    """The ``OSError`` behind ``exc`` (itself, or in its cause/context chain), or None.
+
+    Orbax and the figure writers re-raise a failed write as their own
+    exception types; the disk's reason is found in the chain.
+    """
+    seen: set[int] = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, OSError):
+            return exc
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
+def os_error_line(err: OSError, out_dir: str | os.PathLike | None) -> str:
+    """One line for a failed write or read: the path, the cause, what was kept.
+
+    E.g. ``cannot write runs/x/checkpoints/40/...: No space left on device
+    (ENOSPC); the checkpoint of generation 20 is intact: free space and
+    continue with --resume runs/x``.
+    """
+    name = errno.errorcode.get(err.errno, "") if err.errno else ""
+    path = err.filename if err.filename is not None else out_dir
+    cause = err.strerror or str(err) or type(err).__name__
+    text = f"cannot write {path}: {cause}" + (f" ({name})" if name else "")
+    if out_dir is not None:
+        step = _newest_intact(Path(out_dir))
+        if step is not None:
+            text += (
+                f"; the checkpoint of generation {step} is intact: fix the cause and continue "
+                f"with --resume {out_dir}"
+            )
+        else:
+            text += "; no checkpoint was completed: fix the cause and run again"
+    return " ".join(text.split())
+
+
+def _newest_intact(out_dir: Path) -> int | None:
+    directory = out_dir / CHECKPOINT_SUBDIR
+    try:
+        for step_ in reversed(_complete_steps(directory)):
+            if checkpoint_damage(directory / str(step_), step_) is None:
+                return step_
+    except OSError:
+        return None
+    return None

@@ -12,7 +12,7 @@ import sys
 from collections.abc import Sequence
 from typing import NoReturn
 
-from edaq_jax import experiment
+from edaq_jax import compile_cache, experiment
 from edaq_jax.strategies.base import CONSTRAINT_HANDLING
 from edaq_jax.strategies.edaq import READINGS
 
@@ -22,8 +22,8 @@ EPILOG = """\
 config file (--config FILE, TOML or JSON): keys are the flag names with
 underscores (preset, strategy, population_size, num_elites, num_levels, alpha, gamma,
 w_f, w_g, edaq_variant, constraint_handling, regrid_every, generations, seed,
-checkpoint_every, compare, servo_hz, model, out, quiet); paths in it are
-relative to the file; flags on the command line win.
+checkpoint_every, checkpoint_seconds, compare, servo_hz, refine_steps, model,
+out, quiet); paths in it are relative to the file; flags on the command line win.
 
 model file (--model FILE, TOML or JSON): the robot, the gait timing and the
 cost weights, each field overriding the paper preset (docs/model.md):
@@ -37,10 +37,23 @@ A field may also stand at the top level. Unknown names are refused.
 
 outputs in --out: result.json (written last), zmp.png, torques.png,
 convergence.png, gait.png, gait.xml (MJCF with keyframes), trajectory.csv
-(servo angles in degrees, two steps), checkpoints/ (the last 2 chunks).
---resume DIR continues an interrupted run from its latest complete checkpoint
-with the stored settings; the result is bit-identical to an uninterrupted run.
-Bad input: one line on stderr, exit status 2, nothing written.
+(servo angles in degrees, two steps), checkpoints/ (the last 2 written).
+A checkpoint is written between chunks once --checkpoint-seconds have passed
+since the last, and after the last chunk; each carries an integrity record.
+--resume DIR continues an interrupted run from its newest intact checkpoint
+with the stored settings (a damaged newer one is moved to
+checkpoints-damaged/, never deleted); the result is bit-identical to an
+uninterrupted run. It refuses a checkpoint computed in another precision
+(JAX_ENABLE_X64), jax version or strategy options.
+
+compiled programs are kept in JAX's persistent cache, by default in
+~/.cache/edaq_jax/jax-compile-cache (EDAQ_JAX_COMPILE_CACHE=DIR picks
+another folder, EDAQ_JAX_COMPILE_CACHE=off or --no-compile-cache turns it off).
+
+exit status: 0 done; 2 bad input (one line on stderr, nothing written);
+1 a file could not be written or read (full disk, no permission: one line
+naming the path and the cause; the last checkpoint stays intact);
+130 interrupted (SIGINT).
 """
 
 
@@ -122,7 +135,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--checkpoint-every",
         type=int,
         metavar="N",
-        help=f"generations per chunk and checkpoint (default {d.checkpoint_every})",
+        help=f"generations per chunk; checkpoints go between chunks (default {d.checkpoint_every})",
+    )
+    r.add_argument(
+        "--checkpoint-seconds",
+        type=float,
+        metavar="S",
+        help="write a checkpoint after a chunk once S seconds have passed since the last "
+        f"(and after the last chunk); 0: after every chunk (default {d.checkpoint_seconds:g})",
     )
     r.add_argument("--resume", metavar="DIR", help="continue the interrupted run in DIR")
     r.add_argument("--servo-hz", type=float, help=f"trajectory.csv rate (default {d.servo_hz:g})")
@@ -132,6 +152,11 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="N",
         help="after the run, N gradient steps on the best gait and the final elites "
         "(the EDA_Q -> gradient hybrid; default 0, the paper)",
+    )
+    r.add_argument(
+        "--no-compile-cache",
+        action="store_true",
+        help="do not use JAX's persistent compilation cache (also: EDAQ_JAX_COMPILE_CACHE=off)",
     )
     r.add_argument(
         "--quiet",
@@ -147,6 +172,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     config_file = values.pop("config", None)
     resume = values.pop("resume", None)
     overwrite = values.pop("overwrite", False)
+    compile_cache.configure(enabled=not values.pop("no_compile_cache", False))
     try:
         plan = experiment.prepare_run(
             values, config_file=config_file, resume=resume, overwrite=overwrite
@@ -158,11 +184,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     except experiment.ConfigError as exc:
         parser.error(str(exc))
     except KeyboardInterrupt:
-        print(
-            f"{PROG}: interrupted; continue with: python -m edaq_jax.run --resume {plan.out_dir}",
-            file=sys.stderr,
-        )
+        hint = "nothing to resume yet"
+        if experiment.latest_checkpoint(plan.out_dir) is not None:
+            hint = f"continue with: python -m edaq_jax.run --resume {plan.out_dir}"
+        print(f"{PROG}: interrupted; {hint}", file=sys.stderr)
         return 130
+    except Exception as exc:
+        err = experiment.os_error_of(exc)
+        if err is None:
+            raise
+        print(f"{PROG}: error: {experiment.os_error_line(err, plan.out_dir)}", file=sys.stderr)
+        return 1
     if not plan.quiet:
         print(experiment.format_summary(result))
         print(f"outputs in {plan.out_dir}")

@@ -11,12 +11,21 @@ Hypothesis runs under the "ci" profile (25 examples, no deadline) unless
 from __future__ import annotations
 
 import os
+import tempfile
 from collections.abc import Iterator
 from typing import Any
 
 import jax
 import pytest
 from hypothesis import HealthCheck, settings
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """CLIs run in-process or as subprocesses keep their persistent compilation
+    cache in a folder of this session, not in the user's ~/.cache."""
+    del config
+    if "EDAQ_JAX_COMPILE_CACHE" not in os.environ:
+        os.environ["EDAQ_JAX_COMPILE_CACHE"] = tempfile.mkdtemp(prefix="edaq-test-xla-cache-")
 
 
 def _full_size() -> bool:

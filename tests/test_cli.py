@@ -26,12 +26,14 @@ from edaq_jax.cost import CONSTRAINTS
 
 # The paper preset: small populations (the default walking preset is 1024 x 200).
 SMALL = ["--preset", "paper", "--generations", "6", "--checkpoint-every", "2"]
+SMALL += ["--checkpoint-seconds", "0"]
 CLI = [sys.executable, "-m", "edaq_jax.run"]
 PNGS = ("zmp.png", "torques.png", "convergence.png", "gait.png")
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 # Long enough that a SIGKILL lands well inside the run; chunks of 20
 # generations take about as long as one checkpoint write.
 KILL_ARGS = ["--preset", "paper", "--generations", "300", "--checkpoint-every", "20", "--quiet"]
+KILL_ARGS += ["--checkpoint-seconds", "0"]
 WAIT_S = 240.0
 
 

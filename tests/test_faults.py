@@ -1,0 +1,279 @@
+"""Fault injection for ``python -m edaq_jax.run``: damaged checkpoints, full disks.
+
+Every case damages a real checkpoint written by a real run (a truncated
+array file, one flipped byte, a garbage metadata file, a missing or garbage
+integrity record) or makes a real write fail (a small tmpfs where the test
+may mount one, else the checkpoint writer raising ``ENOSPC``), then checks
+the exit status, the one-line message, that nothing earlier was lost and
+that the resumed result is bit-identical to the uninterrupted run's.
+
+The runs are in-process and small (6 generations in chunks of 2, a
+checkpoint after every chunk); the damaged copies are made from one
+reference run.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from edaq_jax import compile_cache, experiment, run
+
+ARGS = ["--generations", "6", "--checkpoint-every", "2", "--checkpoint-seconds", "0", "--quiet"]
+# What must be equal between a resumed and an uninterrupted run.
+SAME = ("best_cost", "best_key_poses_rad", "history", "first_generation", "evaluations")
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    """One uninterrupted run: (its folder, its result.json)."""
+    out = tmp_path_factory.mktemp("faults") / "reference"
+    assert run.main([*ARGS, "--out", str(out)]) == 0
+    return out, json.loads((out / "result.json").read_text())
+
+
+def _interrupted(reference: tuple[Path, dict], dest: Path) -> Path:
+    """A copy of the reference run as an interrupted run leaves it: no result.json."""
+    shutil.copytree(reference[0], dest)
+    (dest / "result.json").unlink()
+    return dest
+
+
+def _step(out: Path, step: int) -> Path:
+    return out / "checkpoints" / str(step)
+
+
+def _largest_array_file(step_dir: Path) -> Path:
+    files = [p for p in (step_dir / "state").rglob("*") if p.is_file() and "/d/" in p.as_posix()]
+    return max(files, key=lambda p: p.stat().st_size)
+
+
+def _truncate(step_dir: Path) -> None:
+    f = _largest_array_file(step_dir)
+    f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+
+
+def _flip_byte(step_dir: Path) -> None:
+    f = _largest_array_file(step_dir)
+    data = bytearray(f.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    f.write_bytes(bytes(data))
+
+
+def _garbage_metadata(step_dir: Path) -> None:
+    (step_dir / "meta" / "metadata").write_bytes(b"\x00not json{")
+
+
+def _no_integrity_record(step_dir: Path) -> None:
+    (step_dir / experiment.INTEGRITY_FILE).unlink()
+
+
+def _garbage_integrity_record(step_dir: Path) -> None:
+    (step_dir / experiment.INTEGRITY_FILE).write_text("[1, 2")
+
+
+def _one_error_line(capsys: pytest.CaptureFixture[str], argv: list[str], status: int) -> str:
+    """Run the CLI in-process expecting ``status``; return its one stderr line."""
+    try:
+        code = run.main(argv)
+    except SystemExit as exc:
+        code = exc.code
+    assert code == status
+    err = capsys.readouterr().err
+    lines = err.splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("edaq_jax.run: error: ") and "Traceback" not in err
+    return lines[0]
+
+
+@pytest.mark.parametrize(
+    "damage",
+    [_truncate, _flip_byte, _garbage_metadata, _no_integrity_record, _garbage_integrity_record],
+)
+def test_damaged_newest_checkpoint_falls_back_bit_identically(
+    damage, reference: tuple[Path, dict], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = _interrupted(reference, tmp_path / "run")
+    damage(_step(out, 6))
+    before = sorted(p.relative_to(_step(out, 6)) for p in _step(out, 6).rglob("*"))
+    assert experiment.checkpoint_damage(_step(out, 6), 6) is not None
+    assert experiment.checkpoint_damage(_step(out, 4), 4) is None
+    capsys.readouterr()
+    assert run.main(["--resume", str(out), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    moved = sorted((out / experiment.DAMAGED_SUBDIR).glob("6.damaged-*[0-9Z]"))
+    assert len(moved) == 1
+    assert "checkpoint 6 is damaged" in err and f"moved to {moved[0]}" in err
+    assert "resuming from checkpoint 4" in err
+    # Moved aside whole, never deleted; the reason is kept beside it.
+    assert sorted(p.relative_to(moved[0]) for p in moved[0].rglob("*")) == before
+    assert moved[0].with_name(moved[0].name + ".reason.txt").read_text().strip()
+    r = json.loads((out / "result.json").read_text())
+    for key in SAME:
+        assert r[key] == reference[1][key], key
+    assert r["resumed_from_generation"] == 4
+    assert r["resume"]["step_used"] == 4 and r["resume"]["damaged"][0]["step"] == 6
+    # The recomputed step 6 is sealed and intact.
+    assert experiment.checkpoint_damage(_step(out, 6), 6) is None
+
+
+def test_no_intact_checkpoint_is_refused_and_nothing_moves(
+    reference: tuple[Path, dict], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = _interrupted(reference, tmp_path / "run")
+    _flip_byte(_step(out, 6))
+    _truncate(_step(out, 4))
+    listing = sorted(p.relative_to(out) for p in out.rglob("*"))
+    line = _one_error_line(capsys, ["--resume", str(out)], 2)
+    assert "no intact checkpoint" in line and "step 6: " in line and "step 4: " in line
+    assert sorted(p.relative_to(out) for p in out.rglob("*")) == listing
+
+
+def test_resume_refuses_another_precision(
+    reference: tuple[Path, dict], x64: None, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(experiment.ConfigError) as info:
+        experiment.prepare_run({}, resume=reference[0], overwrite=True)
+    text = str(info.value)
+    assert info.value.field == "resume"
+    assert "precision float32" in text and "float64" in text and "JAX_ENABLE_X64" in text
+
+
+def test_resume_refuses_another_jax_version_or_strategy_options(
+    reference: tuple[Path, dict], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A checkpoint (re-sealed: intact) recording other numerics is refused."""
+    out = _interrupted(reference, tmp_path / "run")
+    metadata = _step(out, 6) / "meta" / "metadata"
+    meta = json.loads(metadata.read_text())
+    meta["numerics"]["jax"] = "0.0.1"
+    metadata.write_text(json.dumps(meta))
+    experiment._seal(_step(out, 6), 6)
+    line = _one_error_line(capsys, ["--resume", str(out)], 2)
+    assert "jax version 0.0.1" in line and "resume: " in line
+    meta["numerics"]["jax"] = experiment.numerics(experiment.build_runs(experiment.RunConfig()))[
+        "jax"
+    ]
+    meta["numerics"]["strategies"]["edaq"] = meta["numerics"]["strategies"]["edaq"].replace(
+        "num_levels=20", "num_levels=21"
+    )
+    metadata.write_text(json.dumps(meta))
+    experiment._seal(_step(out, 6), 6)
+    line = _one_error_line(capsys, ["--resume", str(out)], 2)
+    assert "strategy static options" in line and "num_levels=21" in line
+    assert not (out / "result.json").exists()
+
+
+def test_enospc_while_checkpointing_is_one_line_and_resumable(
+    reference: tuple[Path, dict],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The disk fills while the second checkpoint is sealed: exit 1, the first stays."""
+    out = tmp_path / "run"
+    seal, calls = experiment._seal, []
+
+    def full_disk(step_dir: Path, step: int) -> None:
+        calls.append(step)
+        if len(calls) == 2:
+            path = step_dir / experiment.INTEGRITY_FILE
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+        seal(step_dir, step)
+
+    monkeypatch.setattr(experiment, "_seal", full_disk)
+    line = _one_error_line(capsys, [*ARGS, "--out", str(out)], 1)
+    assert f"cannot write {_step(out, 4) / experiment.INTEGRITY_FILE}: " in line
+    assert "No space left on device (ENOSPC)" in line
+    assert "generation 2 is intact" in line and f"--resume {out}" in line
+    monkeypatch.setattr(experiment, "_seal", seal)
+    assert experiment.latest_checkpoint(out) == 4  # finalised by orbax, never sealed
+    assert run.main(["--resume", str(out), "--quiet"]) == 0
+    r = json.loads((out / "result.json").read_text())
+    for key in SAME:
+        assert r[key] == reference[1][key], key
+    assert r["resume"]["damaged"][0]["step"] == 4
+
+
+def _mount_tmpfs(where: Path, size: str) -> bool:
+    if not hasattr(os, "geteuid") or os.geteuid() != 0 or shutil.which("mount") is None:
+        return False
+    where.mkdir()
+    proc = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(where)],
+        capture_output=True,
+        check=False,
+    )
+    return proc.returncode == 0
+
+
+def test_full_tmpfs_is_one_line_and_resumable_after_freeing_space(
+    reference: tuple[Path, dict], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    disk = tmp_path / "disk"
+    if not _mount_tmpfs(disk, "384k"):
+        pytest.skip("cannot mount a tmpfs here (needs root and mount permission)")
+    try:
+        out = disk / "run"
+        line = _one_error_line(capsys, [*ARGS, "--out", str(out)], 1)
+        assert "No space left on device (ENOSPC)" in line and f"cannot write {out}" in line
+        assert "is intact" in line and f"--resume {out}" in line
+        assert not (out / "result.json").exists()
+        step = experiment._newest_intact(out)
+        assert step is not None
+        subprocess.run(["mount", "-o", "remount,size=16m", str(disk)], check=True)
+        assert run.main(["--resume", str(out), "--quiet"]) == 0
+        r = json.loads((out / "result.json").read_text())
+        for key in SAME:
+            assert r[key] == reference[1][key], key
+    finally:
+        subprocess.run(["umount", "-l", str(disk)], check=False)
+
+
+def test_time_based_checkpoints(tmp_path: Path, reference: tuple[Path, dict]) -> None:
+    """A long interval writes only the last chunk's checkpoint; the result is the same."""
+    out = tmp_path / "run"
+    argv = [*ARGS[:-3], "--checkpoint-seconds", "1e6", "--quiet", "--out", str(out)]
+    assert run.main(argv) == 0
+    r = json.loads((out / "result.json").read_text())
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["6"]
+    assert r["checkpoints_written"] == 1
+    for key in SAME:
+        assert r[key] == reference[1][key], key
+    phases = r["compile_phases_s"]
+    assert {"EDA_Q chunks", "initial state", "gait report"} <= set(phases)
+    assert all(v >= 0 for v in phases.values())
+
+
+def test_compile_cache_settings(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import jax
+
+    names = (
+        "jax_enable_compilation_cache",
+        "jax_compilation_cache_dir",
+        "jax_persistent_cache_min_compile_time_secs",
+    )
+    saved = {n: getattr(jax.config, n) for n in names}
+    try:
+        jax.config.update("jax_compilation_cache_dir", None)
+        monkeypatch.setenv(compile_cache.ENV, str(tmp_path / "cache"))
+        assert compile_cache.configure() == str(tmp_path / "cache")
+        assert (tmp_path / "cache").is_dir() and jax.config.jax_enable_compilation_cache
+        assert compile_cache.configure(enabled=False) is None
+        assert not jax.config.jax_enable_compilation_cache
+        monkeypatch.setenv(compile_cache.ENV, "off")
+        assert compile_cache.configure() is None
+        jax.config.update("jax_compilation_cache_dir", None)
+        monkeypatch.delenv(compile_cache.ENV)
+        monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+        assert compile_cache.default_folder() == tmp_path / "xdg" / "edaq_jax" / "jax-compile-cache"
+        assert compile_cache.configure() == str(compile_cache.default_folder())
+    finally:
+        for n, v in saved.items():
+            jax.config.update(n, v)
