@@ -14,6 +14,7 @@ import contextlib
 import csv
 import dataclasses
 import datetime
+import errno
 import functools
 import itertools
 import json
@@ -188,6 +189,11 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="S",
         help=f"seconds of silence after which a process counts as dead "
         f"(default {HEARTBEAT_TIMEOUT_S})",
+    )
+    p.add_argument(
+        "--no-compile-cache",
+        action="store_true",
+        help="do not use JAX's persistent compilation cache (also: EDAQ_JAX_COMPILE_CACHE=off)",
     )
     return p
 
@@ -604,6 +610,27 @@ def _chunk_path(out: Path, group: int, chunk: int) -> Path:
     return out / CHECKPOINT_DIR / f"group{group:03d}-chunk{chunk:05d}.npz"
 
 
+DAMAGED_DIR = "checkpoints-damaged"
+
+
+def _intact_chunk(path: Path) -> bool:
+    """True if the chunk file exists and reads back intact; a damaged one is moved aside."""
+    from edaq_jax import sweeps
+
+    if not path.exists():
+        return False
+    try:
+        sweeps.SweepResult.load(path)
+    except sweeps.DamagedFileError as exc:
+        stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%SZ")
+        dest = path.parent.parent / DAMAGED_DIR / f"{path.name}.damaged-{stamp}"
+        dest.parent.mkdir(exist_ok=True)
+        os.replace(path, dest)
+        print(f"warning: {exc}; moved to {dest}; running its chunk again", file=sys.stderr)
+        return False
+    return True
+
+
 # Running ------------------------------------------------------------------------
 
 
@@ -612,6 +639,8 @@ def run_sweep(spec: SweepSpec, groups: Sequence[Group], out: Path, quiet: bool =
 
     A chunk's results are written to checkpoints/ atomically (temporary file,
     fsync, rename) as soon as it finishes; a finished chunk is never rerun.
+    A damaged chunk file (truncated, failing its checksums) is moved to
+    checkpoints-damaged/ with a warning and its chunk is run again.
     """
     from tqdm import tqdm
 
@@ -622,7 +651,7 @@ def run_sweep(spec: SweepSpec, groups: Sequence[Group], out: Path, quiet: bool =
         (gi, ci)
         for gi, g in enumerate(groups)
         for ci in range(g.plan.num_chunks)
-        if not _chunk_path(out, gi, ci).exists()
+        if not _intact_chunk(_chunk_path(out, gi, ci))
     ]
     total = sum(g.plan.num_chunks for g in groups)
     bar = tqdm(
@@ -1383,6 +1412,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     config_file = values.pop("config", None)
     resume = values.pop("resume", None)
     overwrite = values.pop("overwrite", False)
+    from edaq_jax import compile_cache
+
+    compile_cache.configure(enabled=not values.pop("no_compile_cache", False))
     try:
         processes = process_options(values)
     except ValueError as exc:
@@ -1393,6 +1425,28 @@ def main(argv: Sequence[str] | None = None) -> int:
         spec, groups, out, quiet = prepare(values, config_file, resume, overwrite)
     except ValueError as exc:
         parser.error(str(exc))
+    try:
+        return _execute(parser, spec, groups, out, quiet, resume, overwrite)
+    except Exception as exc:
+        from edaq_jax.experiment import os_error_of
+
+        err = os_error_of(exc)
+        if err is None:
+            raise
+        name = errno.errorcode.get(err.errno, "") if err.errno else ""
+        where = err.filename if err.filename is not None else out
+        text = f"cannot write {where}: {err.strerror or err}" + (f" ({name})" if name else "")
+        if (out / PLAN_FILE).exists():
+            text += (
+                f"; finished chunks in {out / CHECKPOINT_DIR} are kept: fix the cause and "
+                f"continue with --resume {out}"
+            )
+        print(f"{PROG}: error: {' '.join(text.split())}", file=sys.stderr)
+        return 1
+
+
+def _execute(parser, spec, groups, out: Path, quiet: bool, resume, overwrite: bool) -> int:
+    """Create the folder, run every chunk not yet done, write the outputs."""
     if resume is None:
         if overwrite:
             _clear(out)

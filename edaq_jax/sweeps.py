@@ -29,10 +29,12 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import itertools
 import json
 import math
 import os
+import zipfile
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -416,7 +418,11 @@ class SweepResult:
         )
 
     def save(self, path: str | os.PathLike) -> Path:
-        """Write to an .npz atomically (a temporary file, fsync, then rename)."""
+        """Write to an .npz atomically (a temporary file, fsync, then rename).
+
+        The file holds a sha256 of all its arrays (``integrity``), which
+        ``load`` checks besides the zip format's CRC-32 of each array.
+        """
         path = Path(path)
         arrays = {k: getattr(self, k) for k in self._ARRAYS}
         arrays.update({f"history/{k}": v for k, v in self.history.items()})
@@ -432,6 +438,7 @@ class SweepResult:
             "population_size": self.population_size,
         }
         arrays["meta"] = np.asarray(json.dumps(meta))
+        arrays[_INTEGRITY_KEY] = np.asarray(_arrays_digest(arrays))
         tmp = path.with_name(path.name + ".tmp")
         with open(tmp, "wb") as f:
             np.savez(f, **arrays)
@@ -442,25 +449,61 @@ class SweepResult:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> SweepResult:
-        """Read a result written by ``save``."""
-        with np.load(path, allow_pickle=False) as data:
-            meta = json.loads(str(data["meta"]))
-            table = RunTable(
-                seeds=data["seeds"],
-                values={k.split("/", 1)[1]: data[k] for k in data.files if k.startswith("values/")},
-                swept=tuple(meta["swept"]),
-                configuration=data["configuration"],
-                run_index=data["run_index"],
-            )
-            return cls(
-                table=table,
-                history={
-                    k.split("/", 1)[1]: data[k] for k in data.files if k.startswith("history/")
-                },
-                num_generations=int(meta["num_generations"]),
-                population_size=int(meta["population_size"]),
-                **{k: data[k] for k in cls._ARRAYS},
-            )
+        """Read a result written by ``save``.
+
+        Raises:
+          DamagedFileError: the file is truncated, fails a CRC-32 or its sha256
+            record, or lacks an array (``OSError`` if it cannot be read at all).
+        """
+        try:
+            # Our own file object: np.load leaks its own when the zip is unreadable.
+            with open(path, "rb") as f, np.load(f, allow_pickle=False) as npz:
+                data = {k: npz[k] for k in npz.files}
+            if _INTEGRITY_KEY in data:
+                recorded = str(data.pop(_INTEGRITY_KEY))
+                if recorded != _arrays_digest(data):
+                    raise DamagedFileError(f"{path}: arrays differ from their sha256 record")
+            return cls._from_arrays(data)
+        except (zipfile.BadZipFile, EOFError, KeyError, TypeError, ValueError) as exc:
+            if isinstance(exc, DamagedFileError):
+                raise
+            raise DamagedFileError(f"{path}: damaged ({type(exc).__name__}: {exc})") from None
+
+    @classmethod
+    def _from_arrays(cls, data: Mapping[str, np.ndarray]) -> SweepResult:
+        files = list(data)
+        meta = json.loads(str(data["meta"]))
+        table = RunTable(
+            seeds=data["seeds"],
+            values={k.split("/", 1)[1]: data[k] for k in files if k.startswith("values/")},
+            swept=tuple(meta["swept"]),
+            configuration=data["configuration"],
+            run_index=data["run_index"],
+        )
+        return cls(
+            table=table,
+            history={k.split("/", 1)[1]: data[k] for k in files if k.startswith("history/")},
+            num_generations=int(meta["num_generations"]),
+            population_size=int(meta["population_size"]),
+            **{k: data[k] for k in cls._ARRAYS},
+        )
+
+
+_INTEGRITY_KEY = "integrity"
+
+
+class DamagedFileError(ValueError):
+    """A sweep result file that is truncated or whose bytes changed since ``save``."""
+
+
+def _arrays_digest(arrays: Mapping[str, Any]) -> str:
+    """sha256 over every array's name, dtype, shape and bytes, in name order."""
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
 
 
 def merge_results(parts: Sequence[SweepResult]) -> SweepResult:

@@ -277,3 +277,72 @@ def test_compile_cache_settings(tmp_path: Path, monkeypatch: pytest.MonkeyPatch)
     finally:
         for n, v in saved.items():
             jax.config.update(n, v)
+
+
+# The sweep's chunk files -------------------------------------------------------
+
+SWEEP_ARGS = ["--strategies", "umda", "--seeds", "2", "--alpha", "0.1", "--generations", "2"]
+SWEEP_ARGS += ["--chunk-size", "1", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def sweep_reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from edaq_jax import sweep
+
+    out = tmp_path_factory.mktemp("faults") / "sweep"
+    assert sweep.main([*SWEEP_ARGS, "--out", str(out)]) == 0
+    assert len(list((out / "checkpoints").glob("*.npz"))) == 2
+    return out
+
+
+def test_damaged_sweep_chunks_are_moved_aside_and_rerun(
+    sweep_reference: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from edaq_jax import sweep
+
+    out = tmp_path / "sweep"
+    shutil.copytree(sweep_reference, out)
+    for name in ("sweep.csv", "summary.json", "history.npz"):
+        (out / name).unlink()
+    first, second = sorted((out / "checkpoints").glob("*.npz"))
+    data = bytearray(first.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    first.write_bytes(bytes(data))
+    second.write_bytes(second.read_bytes()[:100])
+    capsys.readouterr()
+    assert sweep.main(["--resume", str(out), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert err.count("moved to") == 2 and "Traceback" not in err
+    moved = sorted(p.name for p in (out / "checkpoints-damaged").iterdir())
+    assert [m.split(".damaged-")[0] for m in moved] == [first.name, second.name]
+    assert (out / "sweep.csv").read_text() == (sweep_reference / "sweep.csv").read_text()
+    assert (out / "summary.json").read_text() == (sweep_reference / "summary.json").read_text()
+
+
+def test_sweep_enospc_is_one_line_and_resumable(
+    sweep_reference: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from edaq_jax import sweep, sweeps
+
+    out = tmp_path / "sweep"
+    save, calls = sweeps.SweepResult.save, []
+
+    def full_disk(self, path):
+        calls.append(path)
+        if len(calls) == 2:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path) + ".tmp")
+        return save(self, path)
+
+    monkeypatch.setattr(sweeps.SweepResult, "save", full_disk)
+    capsys.readouterr()
+    assert sweep.main([*SWEEP_ARGS, "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1 and err.startswith("edaq_jax.sweep: error: cannot write ")
+    assert "No space left on device (ENOSPC)" in err and f"--resume {out}" in err
+    assert len(list((out / "checkpoints").glob("*.npz"))) == 1
+    monkeypatch.setattr(sweeps.SweepResult, "save", save)
+    assert sweep.main(["--resume", str(out), "--quiet"]) == 0
+    assert (out / "sweep.csv").read_text() == (sweep_reference / "sweep.csv").read_text()
