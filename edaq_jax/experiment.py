@@ -66,6 +66,7 @@ __all__ = [
     "build_problem",
     "build_runs",
     "build_strategy",
+    "check_unlocked",
     "chunk_lengths",
     "default_out_dir",
     "execute",
@@ -75,6 +76,7 @@ __all__ = [
     "load_config_file",
     "load_model_file",
     "load_run_config",
+    "lock_out_dir",
     "numerics",
     "os_error_line",
     "os_error_of",
@@ -669,6 +671,7 @@ def prepare_run(
     """
     if resume is not None:
         out_dir = Path(resume).expanduser()
+        check_unlocked(out_dir, "resume")
         stored, meta, step_ = _stored_checkpoint(out_dir)
         config, extras, _ = load_run_config(overrides, config_file, base=stored)
         if config.robot == stored.robot:
@@ -700,6 +703,7 @@ def prepare_run(
     out_dir = out_dir.expanduser()
     if out_dir.exists() and not out_dir.is_dir():
         raise ConfigError("out", str(out_dir), "a directory", reason="it is a file")
+    check_unlocked(out_dir, "resume" if resume is not None else "out")
     if (out_dir / RESULT_FILE).exists() and not overwrite:
         raise ConfigError(
             "out", str(out_dir), f"a folder without {RESULT_FILE} (or give --overwrite)"
@@ -1337,7 +1341,7 @@ class _Checkpointer:
         import orbax.checkpoint as ocp
 
         t0 = time.perf_counter()
-        self.finish()
+        self._join()
         # Copies: the history arrays are filled in place by later chunks while
         # an asynchronous write may still be reading them.
         tree = jax.tree.map(lambda x: np.array(x) if isinstance(x, np.ndarray) else x, tree)
@@ -1350,19 +1354,22 @@ class _Checkpointer:
         )
         self.pending = generation
         if not self.async_save:
-            self.finish()
+            self._join()
         self.saves += 1
         self.last = time.perf_counter()
         self.time_s += self.last - t0
 
     def finish(self) -> None:
-        """Join a write in progress and seal its step."""
+        """Join a write in progress and seal its step (timed)."""
+        t0 = time.perf_counter()
+        self._join()
+        self.time_s += time.perf_counter() - t0
+
+    def _join(self) -> None:
         if self.pending is not None:
-            t0 = time.perf_counter()
             self.manager.wait_until_finished()
             _seal(self.directory / str(self.pending), self.pending)
             self.pending = None
-            self.time_s += time.perf_counter() - t0
 
     def close(self) -> None:
         self.manager.close()
@@ -1568,14 +1575,92 @@ def execute(plan: RunPlan) -> ExperimentResult:
     """
     out = plan.out_dir
     out.mkdir(parents=True, exist_ok=True)
-    if plan.overwrite:
-        with contextlib.suppress(FileNotFoundError):
-            (out / RESULT_FILE).unlink()
-        if not plan.resume:
-            shutil.rmtree(out / CHECKPOINT_SUBDIR, ignore_errors=True)
-    result = run_experiment(plan.config, out, resume=plan.resume, progress=not plan.quiet)
-    write_outputs(out, result)
+    with lock_out_dir(out):
+        if plan.overwrite:
+            with contextlib.suppress(FileNotFoundError):
+                (out / RESULT_FILE).unlink()
+            if not plan.resume:
+                shutil.rmtree(out / CHECKPOINT_SUBDIR, ignore_errors=True)
+        result = run_experiment(plan.config, out, resume=plan.resume, progress=not plan.quiet)
+        write_outputs(out, result)
     return result
+
+
+LOCK_FILE = ".edaq_jax.lock"
+
+
+def _lock_holder(fd: int) -> str:
+    with contextlib.suppress(OSError, ValueError):
+        return f"PID {int(os.pread(fd, 32, 0).decode().strip())}"
+    return "another process"
+
+
+def _locked_error(out_dir: Path, fd: int, field: str) -> ConfigError:
+    return ConfigError(
+        field,
+        str(out_dir),
+        "a folder no other run is using (wait for it to end, or choose another --out)",
+        reason=f"locked by {_lock_holder(fd)}, which is running: {out_dir / LOCK_FILE}",
+    )
+
+
+def check_unlocked(out_dir: str | os.PathLike, field: str = "out") -> None:
+    """``ConfigError`` if a running process holds ``out_dir``'s lock; writes nothing."""
+    try:
+        import fcntl
+    except ImportError:  # no advisory locks on this platform
+        return
+    try:
+        fd = os.open(Path(out_dir) / LOCK_FILE, os.O_RDONLY)
+    except OSError:
+        return  # no lock file: nobody holds it
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise _locked_error(Path(out_dir), fd, field) from None
+        fcntl.flock(fd, fcntl.LOCK_UN)
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def lock_out_dir(out_dir: str | os.PathLike, field: str = "out"):
+    """Hold an exclusive lock on an output folder for the duration of the block.
+
+    The lock is an advisory ``flock`` on ``<out>/.edaq_jax.lock``, which holds
+    the owner's PID; the kernel releases it when the owner dies, so the lock
+    file of a killed run is stale and simply taken over. A second run on the
+    folder gets a ``ConfigError`` at once. The file is removed at the end.
+    """
+    try:
+        import fcntl
+    except ImportError:  # no advisory locks on this platform
+        yield None
+        return
+    path = Path(out_dir) / LOCK_FILE
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            error = _locked_error(Path(out_dir), fd, field)
+            os.close(fd)
+            raise error from None
+        try:  # the holder before us may have removed the file: lock the one in place
+            if os.stat(path).st_ino == os.fstat(fd).st_ino:
+                break
+        except FileNotFoundError:
+            pass
+        os.close(fd)
+    try:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        yield path
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            path.unlink()
+        os.close(fd)
 
 
 def format_summary(result: ExperimentResult) -> str:

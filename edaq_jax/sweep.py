@@ -1425,11 +1425,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         spec, groups, out, quiet = prepare(values, config_file, resume, overwrite)
     except ValueError as exc:
         parser.error(str(exc))
-    try:
-        return _execute(parser, spec, groups, out, quiet, resume, overwrite)
-    except Exception as exc:
-        from edaq_jax.experiment import os_error_of
+    from edaq_jax.experiment import ConfigError, lock_out_dir, os_error_of
 
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with lock_out_dir(out):  # a second sweep on this --out refuses at once
+            return _execute(parser, spec, groups, out, quiet, resume, overwrite)
+    except ConfigError as exc:
+        parser.error(str(exc))
+    except Exception as exc:
         err = os_error_of(exc)
         if err is None:
             raise

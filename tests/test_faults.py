@@ -19,6 +19,7 @@ import json
 import os
 import shutil
 import subprocess
+import time
 from pathlib import Path
 
 import pytest
@@ -236,11 +237,19 @@ def test_full_tmpfs_is_one_line_and_resumable_after_freeing_space(
         subprocess.run(["umount", "-l", str(disk)], check=False)
 
 
-def test_time_based_checkpoints(tmp_path: Path, reference: tuple[Path, dict]) -> None:
+def test_time_based_checkpoints_and_a_stale_lock(
+    tmp_path: Path, reference: tuple[Path, dict]
+) -> None:
     """A long interval writes only the last chunk's checkpoint; the result is the same."""
     out = tmp_path / "run"
+    out.mkdir()
+    # The lock file a killed run left (its PID is gone): stale, taken over.
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    (out / experiment.LOCK_FILE).write_text(f"{dead.pid}\n")
     argv = [*ARGS[:-3], "--checkpoint-seconds", "1e6", "--quiet", "--out", str(out)]
     assert run.main(argv) == 0
+    assert not (out / experiment.LOCK_FILE).exists()
     r = json.loads((out / "result.json").read_text())
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["6"]
     assert r["checkpoints_written"] == 1
@@ -346,3 +355,55 @@ def test_sweep_enospc_is_one_line_and_resumable(
     monkeypatch.setattr(sweeps.SweepResult, "save", save)
     assert sweep.main(["--resume", str(out), "--quiet"]) == 0
     assert (out / "sweep.csv").read_text() == (sweep_reference / "sweep.csv").read_text()
+
+
+# Concurrent runs on one --out ---------------------------------------------------------
+
+
+def test_second_run_on_a_locked_out_refuses_at_once(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "run"
+    out.mkdir()
+    with experiment.lock_out_dir(out) as lock:
+        assert lock.read_text().strip() == str(os.getpid())
+        line = _one_error_line(capsys, [*ARGS, "--out", str(out)], 2)
+        assert f"locked by PID {os.getpid()}" in line and str(lock) in line
+        from edaq_jax import sweep
+
+        with pytest.raises(SystemExit) as info:
+            sweep.main([*SWEEP_ARGS, "--out", str(out)])
+        assert info.value.code == 2
+        err = capsys.readouterr().err
+        assert len(err.splitlines()) == 1 and f"locked by PID {os.getpid()}" in err
+    assert list(out.iterdir()) == []  # nothing written, the lock file gone
+
+
+def test_two_cli_runs_on_one_out(tmp_path: Path) -> None:
+    """The first holds the lock (stopped with SIGSTOP while it does); the second exits 2."""
+    import signal
+    import sys
+
+    out = tmp_path / "run"
+    cli = [sys.executable, "-m", "edaq_jax.run", *ARGS, "--out", str(out)]
+    log = tmp_path / "first.log"
+    with open(log, "w") as stderr:
+        first = subprocess.Popen(cli, stderr=stderr)
+    try:
+        lock = out / experiment.LOCK_FILE
+        while not (lock.exists() and lock.read_text().strip() == str(first.pid)):
+            assert first.poll() is None, log.read_text()
+            time.sleep(0.01)
+        first.send_signal(signal.SIGSTOP)
+        second = subprocess.run(cli, capture_output=True, text=True, timeout=300)
+        first.send_signal(signal.SIGCONT)
+        assert second.returncode == 2 and second.stdout == ""
+        assert second.stderr.count("\n") == 1, second.stderr
+        assert f"locked by PID {first.pid}, which is running: {lock}" in second.stderr
+        assert first.wait(timeout=600) == 0
+    finally:
+        if first.poll() is None:
+            first.send_signal(signal.SIGCONT)
+            first.kill()
+            first.wait()
+    assert (out / "result.json").exists() and not lock.exists()
