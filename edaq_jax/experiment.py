@@ -81,6 +81,7 @@ __all__ = [
     "os_error_line",
     "os_error_of",
     "prepare_run",
+    "raise_or_defer",
     "result_json",
     "run_experiment",
     "write_outputs",
@@ -704,6 +705,7 @@ def prepare_run(
     if out_dir.exists() and not out_dir.is_dir():
         raise ConfigError("out", str(out_dir), "a directory", reason="it is a file")
     check_unlocked(out_dir, "resume" if resume is not None else "out")
+    _check_output_sizes(config)
     if (out_dir / RESULT_FILE).exists() and not overwrite:
         raise ConfigError(
             "out", str(out_dir), f"a folder without {RESULT_FILE} (or give --overwrite)"
@@ -717,6 +719,25 @@ def prepare_run(
         )
     _check_writable(out_dir, "out")
     return RunPlan(config, out_dir, resume is not None, overwrite, quiet)
+
+
+# trajectory.csv rows (two steps at servo_hz) above which a run is refused up front:
+# about 150 bytes a row, so 150 MB; a servo runs at well under 10 kHz.
+MAX_TRAJECTORY_ROWS = 1_000_000
+
+
+def _check_output_sizes(config: RunConfig) -> None:
+    """Refuse before any work outputs that would not fit (checked again by the writers)."""
+    period_s = float(build_problem(config).gait.period_s)
+    rows = 2 * period_s * config.servo_hz
+    if rows > MAX_TRAJECTORY_ROWS:
+        raise ConfigError(
+            "servo_hz",
+            config.servo_hz,
+            f"at most {MAX_TRAJECTORY_ROWS / (2 * period_s):.6g} Hz for this gait "
+            f"(two steps of {period_s:g} s in at most {MAX_TRAJECTORY_ROWS:,} rows)",
+            reason=f"trajectory.csv would have about {rows:.3g} rows",
+        )
 
 
 def _stored_checkpoint(out_dir: Path) -> tuple[RunConfig, dict[str, Any], int]:
@@ -1316,6 +1337,31 @@ def _checkpoint_meta(generation, config, carries, runners, numbers) -> dict[str,
     }
 
 
+_DEFERRED: dict[str, Any] = {"depth": 0, "pending": None}
+
+
+@contextlib.contextmanager
+def _signals_deferred():
+    """A checkpoint write is not interrupted: a signal's exception waits for its end."""
+    _DEFERRED["depth"] += 1
+    try:
+        yield
+    finally:
+        _DEFERRED["depth"] -= 1
+    if _DEFERRED["depth"] == 0 and _DEFERRED["pending"] is not None:
+        exc, _DEFERRED["pending"] = _DEFERRED["pending"], None
+        raise exc
+
+
+def raise_or_defer(exc: BaseException) -> None:
+    """For a signal handler: raise ``exc`` now, or once the checkpoint write in
+    progress has finished (the CLI's SIGINT and SIGTERM handlers call this)."""
+    if _DEFERRED["depth"]:
+        _DEFERRED["pending"] = exc
+        return
+    raise exc
+
+
 class _Checkpointer:
     """Writes checkpoints at most every ``interval_s`` seconds and seals each one.
 
@@ -1338,6 +1384,10 @@ class _Checkpointer:
         return final or time.perf_counter() - self.last >= self.interval_s
 
     def save(self, generation: int, tree: Any, meta: Mapping[str, Any]) -> None:
+        with _signals_deferred():
+            self._save(generation, tree, meta)
+
+    def _save(self, generation: int, tree: Any, meta: Mapping[str, Any]) -> None:
         import orbax.checkpoint as ocp
 
         t0 = time.perf_counter()
@@ -1362,7 +1412,8 @@ class _Checkpointer:
     def finish(self) -> None:
         """Join a write in progress and seal its step (timed)."""
         t0 = time.perf_counter()
-        self._join()
+        with _signals_deferred():
+            self._join()
         self.time_s += time.perf_counter() - t0
 
     def _join(self) -> None:
@@ -1372,7 +1423,8 @@ class _Checkpointer:
             self.pending = None
 
     def close(self) -> None:
-        self.manager.close()
+        with _signals_deferred():
+            self.manager.close()
 
 
 def _restore(directory, config, setups, carries, histories, first_best):

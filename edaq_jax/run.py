@@ -8,6 +8,7 @@ and writes the outputs, ``format_summary`` gives the closing table).
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from collections.abc import Sequence
 from typing import NoReturn
@@ -53,7 +54,8 @@ another folder, EDAQ_JAX_COMPILE_CACHE=off or --no-compile-cache turns it off).
 exit status: 0 done; 2 bad input (one line on stderr, nothing written);
 1 a file could not be written or read (full disk, no permission: one line
 naming the path and the cause; the last checkpoint stays intact);
-130 interrupted (SIGINT).
+130 interrupted (SIGINT), 143 terminated (SIGTERM): the run stops where it is;
+files are written atomically, so none is left half-written.
 """
 
 
@@ -166,7 +168,30 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, handled as SIGINT is (exit status 128 + 15)."""
+
+
+def _on_signal(signum: int, frame: object) -> None:
+    del frame
+    # Not in the middle of a checkpoint write: the exception waits for its end.
+    experiment.raise_or_defer(_Terminated() if signum == signal.SIGTERM else KeyboardInterrupt())
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    signals = (signal.SIGINT, signal.SIGTERM)
+    try:
+        previous = {s: signal.signal(s, _on_signal) for s in signals}
+    except ValueError:  # not the main thread: leave signals alone
+        return _main(argv)
+    try:
+        return _main(argv)
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
+def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     values = vars(parser.parse_args(argv))
     config_file = values.pop("config", None)
@@ -183,12 +208,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         result = experiment.execute(plan)
     except experiment.ConfigError as exc:
         parser.error(str(exc))
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         hint = "nothing to resume yet"
         if experiment.latest_checkpoint(plan.out_dir) is not None:
             hint = f"continue with: python -m edaq_jax.run --resume {plan.out_dir}"
-        print(f"{PROG}: interrupted; {hint}", file=sys.stderr)
-        return 130
+        what = "terminated" if isinstance(exc, _Terminated) else "interrupted"
+        print(f"{PROG}: {what}; {hint}", file=sys.stderr)
+        return 143 if isinstance(exc, _Terminated) else 130
     except Exception as exc:
         err = experiment.os_error_of(exc)
         if err is None:

@@ -407,3 +407,56 @@ def test_two_cli_runs_on_one_out(tmp_path: Path) -> None:
             first.kill()
             first.wait()
     assert (out / "result.json").exists() and not lock.exists()
+
+
+# Signals and input checked before anything is created ----------------------------------
+
+
+def test_sigterm_stops_with_143_and_a_resumable_folder(tmp_path: Path) -> None:
+    import signal
+    import sys
+
+    out = tmp_path / "run"
+    argv = ["--generations", "100000", "--checkpoint-every", "20", "--checkpoint-seconds", "0"]
+    log = tmp_path / "stderr.log"
+    with open(log, "w") as stderr:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "edaq_jax.run", *argv, "--quiet", "--out", str(out)],
+            stderr=stderr,
+        )
+    try:
+        while experiment._newest_intact(out) is None:
+            assert proc.poll() is None, log.read_text()
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=300) == 143
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    lines = log.read_text().splitlines()
+    assert (
+        lines[-1]
+        == f"edaq_jax.run: terminated; continue with: python -m edaq_jax.run --resume {out}"
+    )
+    assert "Traceback" not in log.read_text()
+    assert not (out / "result.json").exists() and not (out / experiment.LOCK_FILE).exists()
+    plan = experiment.prepare_run({}, resume=out)
+    assert plan.resume and plan.config.generations == 100000
+
+
+@pytest.mark.parametrize(
+    ("argv", "field"),
+    [
+        (["--servo-hz", "1e300"], "servo_hz"),
+        (["--checkpoint-seconds", "-1"], "checkpoint_seconds"),
+        (["--checkpoint-seconds", "nan"], "checkpoint_seconds"),
+    ],
+)
+def test_refused_before_anything_is_written(
+    argv: list[str], field: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "out"
+    line = _one_error_line(capsys, [*argv, "--out", str(out)], 2)
+    assert f"error: {field}: " in line and "allowed" in line
+    assert not out.exists()
