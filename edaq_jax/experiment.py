@@ -979,6 +979,13 @@ def _chunk(
     return jax.lax.scan(body, carry, None, length=num)
 
 
+@functools.partial(jax.jit, static_argnames=("strategy", "problem_ref"))
+def _init_run(strategy: Any, problem_ref: _ByIdentity, key: jax.Array, params: Any) -> RunCarry:
+    """``optimization.init_run`` as one compiled program (one entry of the persistent
+    cache instead of dozens of op-by-op compilations); bit-identical to it."""
+    return init_run(strategy, problem_ref.value, key, params)
+
+
 class _Runner:
     """One run's compiled chunks: one executable per chunk length, compiled once."""
 
@@ -1128,7 +1135,8 @@ def run_experiment(
     total = config.generations
     key = jax.random.key(config.seed)
     t0 = time.perf_counter()
-    carries = {n: init_run(s.strategy, problem, key, s.params) for n, s in setups.items()}
+    ref = _ByIdentity(problem)
+    carries = {n: _init_run(s.strategy, ref, key, s.params) for n, s in setups.items()}
     jax.block_until_ready(carries)
     init_time_s = time.perf_counter() - t0
     first_length = min(config.checkpoint_every, total)

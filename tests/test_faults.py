@@ -460,3 +460,23 @@ def test_refused_before_anything_is_written(
     line = _one_error_line(capsys, [*argv, "--out", str(out)], 2)
     assert f"error: {field}: " in line and "allowed" in line
     assert not out.exists()
+
+
+@pytest.mark.parametrize("name", experiment.STRATEGIES)
+def test_compiled_initial_state_equals_op_by_op(name: str) -> None:
+    """The run's jitted init (one cacheable program) gives init_run's carry bit for bit."""
+    import jax
+    import numpy as np
+
+    from edaq_jax.optimization import _ByIdentity, init_run
+
+    config = experiment.RunConfig(strategy=name)
+    setup = experiment.build_runs(config)[name]
+    key = jax.random.key(7)
+    eager = init_run(setup.strategy, setup.problem, key, setup.params)
+    jitted = experiment._init_run(setup.strategy, _ByIdentity(setup.problem), key, setup.params)
+    a, b = jax.tree.leaves(eager.state), jax.tree.leaves(jitted.state)
+    assert len(a) == len(b) > 0
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    np.testing.assert_array_equal(jax.random.key_data(eager.key), jax.random.key_data(jitted.key))
