@@ -699,6 +699,9 @@ def prepare_run(
         _check_numerics(meta.get("numerics"), numerics(build_runs(config)), out_dir, step_)
     else:
         config, extras, _ = load_run_config(overrides, config_file)
+        if isinstance(extras.get("out"), str) and not extras["out"].strip():
+            # Path("") is the current directory: outputs would land among the user's files.
+            raise ConfigError("out", extras["out"], "a folder path (omit --out for runs/<time>)")
         out_dir = Path(extras["out"]) if extras.get("out") is not None else default_out_dir()
     quiet = bool(extras.get("quiet", False))
     out_dir = out_dir.expanduser()

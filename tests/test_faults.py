@@ -451,13 +451,16 @@ def test_sigterm_stops_with_143_and_a_resumable_folder(tmp_path: Path) -> None:
         (["--servo-hz", "1e300"], "servo_hz"),
         (["--checkpoint-seconds", "-1"], "checkpoint_seconds"),
         (["--checkpoint-seconds", "nan"], "checkpoint_seconds"),
+        (["--out", ""], "out"),
     ],
 )
 def test_refused_before_anything_is_written(
     argv: list[str], field: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "out"
-    line = _one_error_line(capsys, [*argv, "--out", str(out)], 2)
+    if "--out" not in argv:
+        argv = [*argv, "--out", str(out)]
+    line = _one_error_line(capsys, argv, 2)
     assert f"error: {field}: " in line and "allowed" in line
     assert not out.exists()
 
