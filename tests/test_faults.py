@@ -26,7 +26,9 @@ import pytest
 
 from edaq_jax import compile_cache, experiment, run
 
-ARGS = ["--generations", "6", "--checkpoint-every", "2", "--checkpoint-seconds", "0", "--quiet"]
+# The paper preset's sizes (the default walking preset is 1024 x 200 with refinement).
+ARGS = ["--preset", "paper", "--generations", "6", "--checkpoint-every", "2"]
+ARGS += ["--checkpoint-seconds", "0", "--quiet"]
 # What must be equal between a resumed and an uninterrupted run.
 SAME = ("best_cost", "best_key_poses_rad", "history", "first_generation", "evaluations")
 
@@ -417,7 +419,8 @@ def test_sigterm_stops_with_143_and_a_resumable_folder(tmp_path: Path) -> None:
     import sys
 
     out = tmp_path / "run"
-    argv = ["--generations", "100000", "--checkpoint-every", "20", "--checkpoint-seconds", "0"]
+    argv = ["--preset", "paper", "--generations", "100000", "--checkpoint-every", "20"]
+    argv += ["--checkpoint-seconds", "0"]
     log = tmp_path / "stderr.log"
     with open(log, "w") as stderr:
         proc = subprocess.Popen(
