@@ -11,6 +11,7 @@ Hypothesis runs under the "ci" profile (25 examples, no deadline) unless
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 from collections.abc import Iterator
 from typing import Any
@@ -23,9 +24,15 @@ from hypothesis import HealthCheck, settings
 def pytest_configure(config: pytest.Config) -> None:
     """CLIs run in-process or as subprocesses keep their persistent compilation
     cache in a folder of this session, not in the user's ~/.cache."""
-    del config
     if "EDAQ_JAX_COMPILE_CACHE" not in os.environ:
-        os.environ["EDAQ_JAX_COMPILE_CACHE"] = tempfile.mkdtemp(prefix="edaq-test-xla-cache-")
+        folder = tempfile.mkdtemp(prefix="edaq-test-xla-cache-")
+        os.environ["EDAQ_JAX_COMPILE_CACHE"] = config.edaq_cache_folder = folder
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    folder = getattr(config, "edaq_cache_folder", None)
+    if folder is not None:
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 def _full_size() -> bool:
