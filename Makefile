@@ -22,8 +22,9 @@ $(STAMP): pyproject.toml
 	$(VPY) -m pip install -e '.[test,experiments]'
 	touch $(STAMP)
 
+# The walking preset, then the gait played 10 steps in MuJoCo.
 run: venv
-	$(VPY) -m edaq_jax.run $(RUN_ARGS)
+	$(VPY) -m edaq_jax.run --replay $(RUN_ARGS)
 
 lint: venv
 	$(VENV)/bin/ruff check $(LINT_PATHS)

@@ -1775,9 +1775,10 @@ def format_summary(result: ExperimentResult) -> str:
         cells = "  ".join(v.rjust(w) for v, w in zip(vals, cols, strict=True))
         lines.append(f"{label.ljust(width)}  {cells}")
     c = result.config
+    variant = f", EDA_Q reading {c.edaq_variant}" if c.strategy == "edaq" else ""
     lines.append(
-        f"({c.generations} generations x {c.population_size} samples, seed {c.seed}; "
-        "'!' marks a violated constraint)"
+        f"(preset {c.preset}: {c.generations} generations x {c.population_size} samples"
+        f"{variant}, seed {c.seed}; '!' marks a violated constraint)"
     )
     phases = ", ".join(f"{k} {v:.2f} s" for k, v in result.compile_phases.items())
     if phases:

@@ -165,8 +165,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--replay",
         action="store_true",
         help="after the run, play the best gait 10 steps in MuJoCo and write replay.json, "
-        "replay.png (and replay.gif where rendering works) in --out: python -m edaq_jax.replay "
-        "DIR with its defaults (docs/walking.md)",
+        "replay.png (and replay.gif where rendering works) in --out; the robustness checks "
+        "(pushes, heavier torso, friction 0.4) are python -m edaq_jax.replay DIR "
+        "(docs/walking.md)",
     )
     r.add_argument(
         "--no-compile-cache",
@@ -242,7 +243,7 @@ def _main(argv: Sequence[str] | None) -> int:
         from edaq_jax import replay as replay_module
 
         try:
-            report = replay_module.replay_run(plan.out_dir, overwrite=True)
+            report = replay_module.replay_run(plan.out_dir, overwrite=True, with_robustness=False)
         except ValueError as exc:
             parser.error(str(exc))
         if not plan.quiet:

@@ -39,8 +39,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _dense_feasible(result: Mapping[str, Any]) -> bool | None:
-    """Feasibility on the dense check grid, where result.json reports it."""
-    dense = result.get("dense")
+    """Feasibility on the dense check grid (result.json's ``dense_check``)."""
+    dense = result.get("dense_check")
     if isinstance(dense, Mapping) and "feasible" in dense:
         return bool(dense["feasible"])
     return None
