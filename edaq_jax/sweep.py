@@ -96,7 +96,8 @@ flags on the command line win.
 
 outputs in --out (default sweeps/<timestamp>/): plan.json (the resolved sweep),
 checkpoints/ (one .npz per finished chunk), then history.npz, summary.json,
-convergence.png, heatmap.png and, last, sweep.csv. --resume DIR continues a
+sweep.csv, then the figures convergence.png and heatmap.png (a figure that
+cannot be drawn is reported and skipped). --resume DIR continues a
 killed sweep from its checkpoints with identical results. Bad input: one line
 on stderr, exit status 2, nothing written.
 """
@@ -628,6 +629,7 @@ def sweep_rows(
     hp = hyperparameter_columns(groups)
     header = ["run", "strategy", "seed", *SIZE_FIELDS, "generations", *hp]
     header += ["best_cost", "feasible", "zmp_margin_min_m", "peak_torque_nm", "evaluations"]
+    header.append("best_gait")
     rows = []
     for g, res in zip(groups, results, strict=True):
         t = res.table
@@ -642,6 +644,8 @@ def sweep_rows(
                 _num(res.zmp_margin_min_m[r]),
                 _num(res.peak_torque_nm[r]),
                 str(res.evaluations),
+                # Where the run's best key poses are: history.npz rows follow sweep.csv rows.
+                f"{HISTORY_FILE}:best_key_poses[{len(rows)}]",
             ]
             rows.append(row)
     return header, rows
@@ -770,7 +774,9 @@ def draw_heatmap(
             if g.strategy_name != name or x_name not in res.table.values:
                 continue
             xs_all.append(res.table.values[x_name])
-            ys_all.append(res.table.values[y_name] if y_name else np.zeros(len(res), np.float64))
+            # A strategy without y_name (UMDA has no gamma) gives one row of cells.
+            has_y = y_name is not None and y_name in res.table.values
+            ys_all.append(res.table.values[y_name] if has_y else np.zeros(len(res), np.float64))
             cost.append(res.best_cost.astype(np.float64))
         if not xs_all:
             return [], [], np.zeros((0, 0))
@@ -838,9 +844,23 @@ def draw_heatmap(
 
 
 def write_outputs(
-    out: Path, spec: SweepSpec, groups: Sequence[Group], results: Sequence[Any]
+    out: Path,
+    spec: SweepSpec,
+    groups: Sequence[Group],
+    results: Sequence[Any],
+    warn: Any = None,
 ) -> dict[str, Path]:
-    """history.npz, summary.json, the figures, and sweep.csv last."""
+    """The tables first (history.npz, summary.json, sweep.csv), then the figures.
+
+    A figure that cannot be drawn is reported through ``warn(message)``
+    (default: a line on stderr) and skipped: the tables hold every number,
+    so a plotting failure never loses a finished sweep.
+    """
+    if warn is None:
+
+        def warn(message: str) -> None:
+            print(f"{PROG}: warning: {message}", file=sys.stderr)
+
     written = {}
     header, rows = sweep_rows(spec, groups, results)
     strategy_col = np.concatenate(
@@ -855,6 +875,7 @@ def write_outputs(
     }
     for m in METRICS:
         history[m] = np.concatenate([r.history[m] for r in results])
+    history["best_key_poses"] = np.concatenate([np.asarray(r.best_key_poses) for r in results])
     tmp = out / (HISTORY_FILE + ".tmp")
     with open(tmp, "wb") as f:
         np.savez(f, **history)
@@ -862,10 +883,6 @@ def write_outputs(
     written["history"] = out / HISTORY_FILE
     _write_atomic(out / SUMMARY_FILE, json.dumps(summary(spec, groups, results), indent=2) + "\n")
     written["summary"] = out / SUMMARY_FILE
-    draw_convergence(out / CONVERGENCE_FILE, spec, groups, results)
-    written["convergence"] = out / CONVERGENCE_FILE
-    if draw_heatmap(out / HEATMAP_FILE, spec, groups, results):
-        written["heatmap"] = out / HEATMAP_FILE
     lines = []
 
     class _Sink:
@@ -877,6 +894,18 @@ def write_outputs(
     writer.writerows(rows)
     _write_atomic(out / CSV_FILE, "".join(lines))
     written["csv"] = out / CSV_FILE
+    figures = (
+        ("convergence", CONVERGENCE_FILE, draw_convergence),
+        ("heatmap", HEATMAP_FILE, draw_heatmap),
+    )
+    for key, name, draw in figures:
+        try:
+            drawn = draw(out / name, spec, groups, results)
+        except Exception as exc:  # noqa: BLE001 - a figure is never fatal; the tables are written
+            warn(f"{name} not drawn ({type(exc).__name__}: {' '.join(str(exc).split())})")
+            continue
+        if drawn is not False:
+            written[key] = out / name
     return written
 
 

@@ -371,6 +371,48 @@ def test_cli_kill_and_resume(must_show, tmp_path, monkeypatch, capsys):
     assert (out / "summary.json").read_text() == (must_show / "summary.json").read_text()
 
 
+def test_cli_alpha_gamma_with_strategy_lacking_gamma(tmp_path, monkeypatch, capsys):
+    """The documented alpha x gamma sweep over EDA_Q and UMDA (which has no gamma).
+
+    It used to crash in the heat map after all its compute. Also: the tables are
+    written before any figure, a figure that fails is reported and skipped, and
+    a --resume of the finished sweep rewrites the same tables.
+    """
+    out = tmp_path / "out"
+    argv = ["--strategies", "edaq,umda", "--seeds", "2", "--alpha", "0.05,0.1"]
+    argv += ["--gamma", "0.1,0.5", "--generations", str(G), "--out", str(out), "--quiet"]
+    assert sweep.main(argv) == 0
+    assert (out / "heatmap.png").stat().st_size > 0
+    rows = _read_csv(out / "sweep.csv")
+    assert len(rows) == 2 * 2 * 2 + 2 * 2  # EDA_Q: seeds x alpha x gamma; UMDA: seeds x alpha
+    history = np.load(out / "history.npz")
+    for i, r in enumerate(rows):  # a row points to its best gait in history.npz
+        assert r["best_gait"] == f"history.npz:best_key_poses[{i}]"
+    assert history["best_key_poses"].shape == (len(rows), 3, 6)
+    gaits = {r["strategy"]: np.asarray(history["best_key_poses"][i]) for i, r in enumerate(rows)}
+    problem = sweep.paper_problem()
+    # The last UMDA row's pointed-to gait has the row's cost (float32 rounding of one re-evaluation).
+    np.testing.assert_allclose(
+        float(problem.cost(jnp.asarray(gaits["umda"]))), float(rows[-1]["best_cost"]), rtol=1e-5
+    )
+    before = {f: (out / f).read_bytes() for f in ("sweep.csv", "summary.json")}
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("no display\nat all")
+
+    (out / "heatmap.png").unlink()
+    monkeypatch.setattr(sweep, "draw_heatmap", broken)
+    capsys.readouterr()
+    assert sweep.main(["--resume", str(out), "--quiet"]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        "edaq_jax.sweep: warning: heatmap.png not drawn (RuntimeError: no display at all)"
+    ]
+    assert not (out / "heatmap.png").exists()
+    assert (out / "convergence.png").stat().st_size > 0
+    assert {f: (out / f).read_bytes() for f in before} == before
+
+
 def _config(tmp_path: Path, text: str) -> str:
     path = tmp_path / "grid.toml"
     path.write_text(text)
