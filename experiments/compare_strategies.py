@@ -1,14 +1,15 @@
 """The paper's comparison at an equal budget: EDA_Q against four baselines.
 
-    python experiments/compare_strategies.py
+    python experiments/compare_strategies.py --update-docs
 
 runs EDA_Q, UMDA (the paper's "classic EDA"), random search, the diagonal
 Gaussian EDA and CMA-ES (evosax) on the paper's gait problem, each with
 population 16 for 100 generations (1,600 cost evaluations) over 30 seeds, and,
 when ``edaq_jax.gradient`` is present, "edaq+refine" (EDA_Q then gradient
-refinement, at the same budget in evaluation equivalents). It writes the
-table between ``<!-- compare:start -->`` and ``<!-- compare:end -->`` in
-docs/results.md and figures into docs/figures/.
+refinement, at the same budget in evaluation equivalents). It prints the
+table; ``--update-docs`` writes it between ``<!-- compare:start -->`` and
+``<!-- compare:end -->`` in docs/results.md and figures into docs/figures/;
+``--out DIR`` writes both into DIR. ``--help`` lists the sizes.
 
 ``run_compare`` is the importable entry point (small defaults for tests).
 The strategy list is open: ``STRATEGY_RUNNERS`` maps a name to a function
@@ -17,6 +18,7 @@ The strategy list is open: ``STRATEGY_RUNNERS`` maps a name to a function
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import datetime
 import importlib.util
@@ -46,11 +48,13 @@ from edaq_jax.strategies.base import (
     update_best,
 )
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _cli  # noqa: E402
+
 REPO = Path(__file__).resolve().parent.parent
 RESULTS_MD = REPO / "docs" / "results.md"
 FIGURES = REPO / "docs" / "figures"
 START, END = "<!-- compare:start -->", "<!-- compare:end -->"
-COMMAND = "python experiments/compare_strategies.py"
 
 LABELS = {
     "edaq": "EDA_Q",
@@ -590,19 +594,40 @@ def _relative(path: Path, base: Path) -> str:
         return str(path.resolve())
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    del argv
-    result = run_compare(
-        num_seeds=30,
-        num_generations=100,
-        population_size=16,
-        out_dir=FIGURES,
-        results_md=RESULTS_MD,
-        command=COMMAND,
+def build_parser() -> argparse.ArgumentParser:
+    p = _cli.parser("compare_strategies.py", __doc__.split("\n\n")[0], "docs/results.md")
+    p.add_argument("--seeds", type=_cli.positive_int, default=30, help="seeds 0..N-1 (30)")
+    p.add_argument("--generations", type=_cli.positive_int, default=100, help="per run (100)")
+    p.add_argument("--population-size", type=_cli.positive_int, default=16, help="N (16)")
+    p.add_argument(
+        "--strategies",
+        default=",".join(DEFAULT_STRATEGIES),
+        help=f"comma list of {', '.join(STRATEGY_RUNNERS)} (all)",
     )
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    out = _cli.check_out(parser, args.out)
+    try:
+        result = run_compare(
+            num_seeds=args.seeds,
+            num_generations=args.generations,
+            population_size=args.population_size,
+            out_dir=FIGURES if args.update_docs else out,
+            strategies=tuple(s.strip() for s in args.strategies.split(",")),
+            results_md=RESULTS_MD if args.update_docs else None,
+            command=_cli.command_line("compare_strategies.py", argv),
+        )
+    except ValueError as exc:
+        parser.error(str(exc))
+    _cli.write_out(out, "compare", result.markdown, result.figures)
     print(result.markdown)
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))
+    sys.exit(main())

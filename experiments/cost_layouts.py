@@ -21,9 +21,10 @@ fusions.  Prints a markdown table (docs/performance.md quotes it).
 
 from __future__ import annotations
 
-import argparse
 import functools
+import os
 import re
+import sys
 import time
 
 import jax
@@ -32,6 +33,9 @@ import numpy as np
 
 from edaq_jax import cost
 from edaq_jax.problem import GaitProblem
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _cli  # noqa: E402
 
 
 def one_variadic_reduction(model, gait, weights, batch):
@@ -129,13 +133,14 @@ def markdown(rows: list[dict], population: int) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--population", type=int, default=4096)
-    parser.add_argument("--repeats", type=int, default=15)
+    parser = _cli.parser("cost_layouts.py", __doc__.split("\n\n")[0], None)
+    parser.add_argument("--population", type=_cli.positive_int, default=4096, help="(4096)")
+    parser.add_argument("--repeats", type=_cli.positive_int, default=15, help="(15)")
     args = parser.parse_args(argv)
-    if args.population < 1 or args.repeats < 1:
-        parser.error("--population and --repeats must be >= 1")
-    print(markdown(measure(args.population, args.repeats), args.population), end="")
+    out = _cli.check_out(parser, args.out)
+    text = markdown(measure(args.population, args.repeats), args.population)
+    _cli.write_out(out, "cost_layouts", text, [])
+    print(text, end="")
     return 0
 
 

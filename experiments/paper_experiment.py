@@ -5,13 +5,14 @@ alpha = gamma = 0.1, w_f = w_g = 0.5, 100 generations) and the classic EDA
 (UMDA) at the same budget, over ``num_seeds`` seeds.  Reports the median
 best-so-far cost at generations 1, 10 and 100 beside the paper's claim
 (Fig. 7: the objective halves within the first 10 iterations and converges
-by 100) and writes a markdown table into docs/edaq.md between the markers
-``<!-- paper:start -->`` and ``<!-- paper:end -->``.
+by 100) and prints a markdown table; ``--update-docs`` writes it into
+docs/edaq.md between the markers ``<!-- paper:start -->`` and
+``<!-- paper:end -->`` with the command that made it; ``--out DIR`` writes
+it to DIR/paper.md.
 """
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 from pathlib import Path
@@ -23,7 +24,8 @@ import edaq_jax as e
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DOC = os.path.join(ROOT, "docs", "edaq.md")
-COMMAND = "python experiments/paper_experiment.py --seeds 20"
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _cli  # noqa: E402
 
 
 def run_paper_experiment(num_seeds: int = 3, num_generations: int = 100) -> dict:
@@ -78,17 +80,18 @@ def write_block(path: str, marker: str, text: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--seeds", type=int, default=20)
-    parser.add_argument("--generations", type=int, default=100)
-    parser.add_argument("--doc", default=DOC)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = _cli.parser("paper_experiment.py", __doc__.split("\n\n")[0], "docs/edaq.md")
+    parser.add_argument("--seeds", type=_cli.positive_int, default=20, help="seeds 0..N-1 (20)")
+    parser.add_argument("--generations", type=_cli.positive_int, default=100, help="per run (100)")
     args = parser.parse_args(argv)
-    if args.seeds < 1 or args.generations < 1:
-        print("paper_experiment: error: --seeds and --generations must be >= 1", file=sys.stderr)
-        return 2
+    out = _cli.check_out(parser, args.out)
     results = run_paper_experiment(args.seeds, args.generations)
     table = summary_table(results)
-    write_block(args.doc, "paper", f"Made by `{COMMAND}`:\n\n{table}")
+    block = f"Made by `{_cli.command_line('paper_experiment.py', argv)}`:\n\n{table}"
+    if args.update_docs:
+        write_block(DOC, "paper", block)
+    _cli.write_out(out, "paper", block, [])
     print(table)
     return 0
 

@@ -15,14 +15,17 @@ EDA_Q best gaits (the parameterisation and the penalty continuation)::
 
     .venv/bin/python experiments/refine_check.py --num-seeds 30 --choices
 
+``--out DIR`` writes the result to DIR/refine_check.json (``--json FILE``
+to a file); the script writes no doc block (docs/differentiable.md quotes it).
+
 Importable: ``run_refine_check(num_seeds=4, ...)`` and
 ``run_choice_table(num_seeds=4, ...)`` with small defaults.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
+import os
 import sys
 import time
 from typing import Any
@@ -32,6 +35,9 @@ import numpy as np
 
 from edaq_jax.gradient import PARAMETERIZATIONS, hybrid, refine
 from edaq_jax.problem import GaitProblem, gait_report
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _cli  # noqa: E402
 
 CHOICE_SCHEDULES = (None, 1e-1, 1e-2, 1e-3, 1e-4)
 
@@ -141,14 +147,15 @@ def run_choice_table(
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--num-seeds", type=int, default=30)
-    parser.add_argument("--num-generations", type=int, default=100)
-    parser.add_argument("--refine-steps", type=int, default=200)
-    parser.add_argument("--seed", type=int, default=0)
+    parser = _cli.parser("refine_check.py", __doc__.split("\n\n")[0], None)
+    parser.add_argument("--num-seeds", type=_cli.positive_int, default=30, help="(30)")
+    parser.add_argument("--num-generations", type=_cli.positive_int, default=100, help="(100)")
+    parser.add_argument("--refine-steps", type=_cli.positive_int, default=200, help="(200)")
+    parser.add_argument("--seed", type=int, default=0, help="first PRNG seed (0)")
     parser.add_argument("--choices", action="store_true", help="also run the choice table")
     parser.add_argument("--json", default=None, help="also write the result to this file")
     args = parser.parse_args(argv)
+    out_dir = _cli.check_out(parser, args.out)
     t0 = time.perf_counter()
     out = run_refine_check(args.num_seeds, args.num_generations, args.refine_steps, args.seed)
     out["wall_s"] = time.perf_counter() - t0
@@ -177,8 +184,12 @@ def main(argv: list[str] | None = None) -> int:
                 f"{r['mean_cost']:9.4g} {r['max_cost']:9.4g} {r['num_lowered']:6d} "
                 f"{r['num_feasible']:6d}"
             )
-    if args.json:
-        with open(args.json, "w") as f:
+    paths = [args.json] if args.json else []
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        paths.append(out_dir / "refine_check.json")
+    for path in paths:
+        with open(path, "w") as f:
             json.dump(out, f, indent=1)
     return 0
 

@@ -1,6 +1,6 @@
 """Is EDA_Q insensitive to its parameters? alpha x gamma x (w_f, w_g), many seeds per cell.
 
-    python experiments/sensitivity.py
+    python experiments/sensitivity.py --update-docs
 
 sweeps EDA_Q on the paper's gait problem over alpha in {0.02, 0.05, 0.1, 0.2,
 0.4}, gamma in {0, 0.1, 0.5, 0.9} and the reward weights (w_f, w_g) in
@@ -9,15 +9,17 @@ the paper preset, so every cell minimises the same cost), 32 seeds per cell,
 100 generations, population 16: 1,920 runs through ``optimize_sweep``. It
 compares the spread of the cell medians with the spread across seeds inside
 a cell and tests the cells with Kruskal-Wallis (all cells, and each factor
-with the others pooled), and writes the tables between
-``<!-- sensitivity:start -->`` and ``<!-- sensitivity:end -->`` in
-docs/results.md and a heat map into docs/figures/.
+with the others pooled), and prints the tables; ``--update-docs`` writes them
+between ``<!-- sensitivity:start -->`` and ``<!-- sensitivity:end -->`` in
+docs/results.md and a heat map into docs/figures/; ``--out DIR`` writes both
+into DIR. ``--help`` lists the sizes (``--seeds``, ``--alpha``, ...).
 
 ``run_sensitivity`` is the importable entry point (small defaults for tests).
 """
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import itertools
 import math
@@ -33,6 +35,7 @@ from edaq_jax import sweeps
 from edaq_jax.problem import GaitProblem
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _cli  # noqa: E402
 from compare_strategies import (  # noqa: E402
     _environment,
     _relative,
@@ -44,7 +47,6 @@ REPO = Path(__file__).resolve().parent.parent
 RESULTS_MD = REPO / "docs" / "results.md"
 FIGURES = REPO / "docs" / "figures"
 START, END = "<!-- sensitivity:start -->", "<!-- sensitivity:end -->"
-COMMAND = "python experiments/sensitivity.py"
 
 FULL_ALPHAS = (0.02, 0.05, 0.1, 0.2, 0.4)
 FULL_GAMMAS = (0.0, 0.1, 0.5, 0.9)
@@ -339,23 +341,76 @@ def run_sensitivity(
     )
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    del argv
-    result = run_sensitivity(
-        num_seeds=FULL_SEEDS,
-        alphas=FULL_ALPHAS,
-        gammas=FULL_GAMMAS,
-        weights=FULL_WEIGHTS,
-        num_generations=FULL_GENERATIONS,
-        out_dir=FIGURES,
-        results_md=RESULTS_MD,
-        command=COMMAND,
-        chunk_size=480,
-        progress=True,
+def _weights(text: str) -> tuple[tuple[float, float], ...]:
+    """argparse type: (w_f, w_g) pairs as ``0.5:0.5,0.8:0.2``."""
+    pairs = []
+    for item in text.split(","):
+        parts = item.split(":")
+        try:
+            pair = tuple(float(x) for x in parts)
+        except ValueError:
+            pair = ()
+        if len(pair) != 2:
+            raise argparse.ArgumentTypeError(
+                f"{text!r}: must be w_f:w_g pairs separated by commas, e.g. 0.5:0.5,0.8:0.2"
+            )
+        pairs.append(pair)
+    return tuple(pairs)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _cli.parser("sensitivity.py", __doc__.split("\n\n")[0], "docs/results.md")
+    p.add_argument("--seeds", type=_cli.positive_int, default=FULL_SEEDS, help="per cell (32)")
+    p.add_argument(
+        "--alpha",
+        type=_cli.float_list,
+        default=FULL_ALPHAS,
+        help="comma list (0.02,0.05,0.1,0.2,0.4)",
     )
+    p.add_argument(
+        "--gamma", type=_cli.float_list, default=FULL_GAMMAS, help="comma list (0,0.1,0.5,0.9)"
+    )
+    p.add_argument(
+        "--weights",
+        type=_weights,
+        default=FULL_WEIGHTS,
+        help="(w_f, w_g) pairs, paired not crossed (0.5:0.5,0.8:0.2,0.2:0.8)",
+    )
+    p.add_argument(
+        "--generations", type=_cli.positive_int, default=FULL_GENERATIONS, help="per run (100)"
+    )
+    p.add_argument("--population-size", type=_cli.positive_int, default=16, help="N (16)")
+    p.add_argument(
+        "--chunk-size", type=_cli.positive_int, default=480, help="runs per compiled call (480)"
+    )
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    out = _cli.check_out(parser, args.out)
+    try:
+        result = run_sensitivity(
+            num_seeds=args.seeds,
+            alphas=args.alpha,
+            gammas=args.gamma,
+            weights=args.weights,
+            num_generations=args.generations,
+            population_size=args.population_size,
+            out_dir=FIGURES if args.update_docs else out,
+            results_md=RESULTS_MD if args.update_docs else None,
+            command=_cli.command_line("sensitivity.py", argv),
+            chunk_size=args.chunk_size,
+            progress=True,
+        )
+    except ValueError as exc:
+        parser.error(str(exc))
+    _cli.write_out(out, "sensitivity", result.markdown, result.figures)
     print(result.markdown)
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))
+    sys.exit(main())

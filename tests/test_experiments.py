@@ -141,3 +141,54 @@ def test_sensitivity_paper_problem_smoke():
     assert len(result.cells) == 2
     assert np.all(np.isfinite(result.sweep.best_cost))
     assert "paper problem" in result.markdown
+
+
+# --------------------------------------------------------------------------- command lines
+
+SCRIPTS = sorted(
+    p.name for p in (TESTS.parent / "experiments").glob("*.py") if not p.name.startswith("_")
+)
+
+
+def _docs_snapshot() -> dict[str, bytes]:
+    docs = TESTS.parent / "docs"
+    return {str(p): p.read_bytes() for p in sorted(docs.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_script_help_runs_nothing(script, tmp_path):
+    """``--help`` prints the usage and exits 0 before any work (no file, no doc touched)."""
+    import subprocess
+
+    before = _docs_snapshot()
+    proc = subprocess.run(
+        [sys.executable, str(TESTS.parent / "experiments" / script), "--help"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.startswith("usage:") and "--out" in proc.stdout
+    assert list(tmp_path.iterdir()) == []
+    assert _docs_snapshot() == before
+
+
+def test_sensitivity_cli_small_out_records_its_command(tmp_path, capsys):
+    """At small size with --out: the block and figure go to --out, the docs stay as they are,
+    and the block names the command that made it (not the full-size one)."""
+    before = _docs_snapshot()
+    argv = ["--seeds", "2", "--alpha", "0.1", "--gamma", "0.1", "--weights", "0.5:0.5"]
+    argv += ["--generations", "2", "--chunk-size", "2", "--out", str(tmp_path / "o")]
+    assert sensitivity.main(argv) == 0
+    block = (tmp_path / "o" / "sensitivity.md").read_text()
+    assert "python experiments/sensitivity.py --seeds 2 --alpha 0.1" in block
+    assert "1 cells x 2 seeds" in block
+    assert (tmp_path / "o" / "sensitivity_heatmap.png").stat().st_size > 0
+    assert _docs_snapshot() == before
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as err:
+        sensitivity.main(["--weights", "0.5"])
+    assert err.value.code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "w_f:w_g pairs" in lines[0]

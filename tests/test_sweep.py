@@ -391,7 +391,7 @@ def test_cli_alpha_gamma_with_strategy_lacking_gamma(tmp_path, monkeypatch, caps
     assert history["best_key_poses"].shape == (len(rows), 3, 6)
     gaits = {r["strategy"]: np.asarray(history["best_key_poses"][i]) for i, r in enumerate(rows)}
     problem = sweep.paper_problem()
-    # The last UMDA row's pointed-to gait has the row's cost (float32 rounding of one re-evaluation).
+    # The last UMDA row points to a gait of its cost (float32 rounding of a re-evaluation).
     np.testing.assert_allclose(
         float(problem.cost(jnp.asarray(gaits["umda"]))), float(rows[-1]["best_cost"]), rtol=1e-5
     )

@@ -1,0 +1,104 @@
+"""The command line every script in experiments/ shares.
+
+Each script parses its own sizes with ``parser()`` (``--help`` exits before
+anything runs), then:
+
+- ``--out DIR`` writes the figures and the markdown block (``<name>.md``)
+  into DIR;
+- ``--update-docs`` (off by default) replaces the script's block in its doc
+  (docs/results.md, docs/edaq.md) and its figures in docs/figures/; the
+  block records ``command_line(...)``, the command that actually made it.
+
+Without either, a script prints its markdown and writes nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import shutil
+from collections.abc import Sequence
+from pathlib import Path
+from typing import NoReturn
+
+REPO = Path(__file__).resolve().parent.parent
+DOCS = REPO / "docs"
+FIGURES = DOCS / "figures"
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with one-line errors and exit status 2 (the team's CLI rule)."""
+
+    def error(self, message: str) -> NoReturn:
+        text = " ".join(str(message).split())
+        self.exit(2, f"{self.prog}: error: {text}\n")
+
+
+def parser(script: str, description: str, doc: str | None) -> Parser:
+    """A parser for ``experiments/<script>`` with --out (and --update-docs when it has a doc)."""
+    p = Parser(
+        prog=f"experiments/{script}",
+        description=description,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--out",
+        metavar="DIR",
+        default=None,
+        help="write the figures and the markdown block here (default: nothing written)",
+    )
+    if doc is not None:
+        p.add_argument(
+            "--update-docs",
+            action="store_true",
+            help=f"replace this script's block in {doc} and its figures in docs/figures/ "
+            "(off by default)",
+        )
+    return p
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be an integer >= 1") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be an integer >= 1")
+    return value
+
+
+def float_list(text: str) -> tuple[float, ...]:
+    """argparse type: a comma list of numbers, e.g. ``0.05,0.1``."""
+    items = [t.strip() for t in text.split(",")]
+    try:
+        values = tuple(float(t) for t in items)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be a comma list of numbers") from None
+    return values
+
+
+def command_line(script: str, argv: Sequence[str]) -> str:
+    """The command as a user types it: ``python experiments/<script> <argv>``."""
+    return " ".join(["python", f"experiments/{script}", *map(shlex.quote, argv)])
+
+
+def check_out(p: argparse.ArgumentParser, out: str | None) -> Path | None:
+    """--out as a folder that can be created (an existing file is an error)."""
+    if out is None:
+        return None
+    path = Path(out)
+    if path.exists() and not path.is_dir():
+        p.error(f"--out = {out!r}: exists and is not a folder")
+    return path
+
+
+def write_out(out: Path | None, name: str, markdown: str, figures: Sequence[Path]) -> None:
+    """Write ``<name>.md`` and copies of the figures into ``out`` (if given)."""
+    if out is None:
+        return
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{name}.md").write_text(markdown)
+    for f in figures:
+        if Path(f).resolve().parent != out.resolve():
+            shutil.copy2(f, out / Path(f).name)
