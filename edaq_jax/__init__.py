@@ -4,6 +4,7 @@ Stages, each importing only from the ones before: model -> gait -> dynamics
 -> cost -> problem -> strategies -> optimization (fused runs) -> outputs.
 """
 
+from edaq_jax._version import __version__
 from edaq_jax.cost import CONSTRAINTS, CostWeights, GaitReport, evaluate_gait
 from edaq_jax.gait import GaitSpec
 from edaq_jax.gradient import (
@@ -53,4 +54,5 @@ __all__ = [
     "process_runs",
     "refine",
     "to_mjcf",
+    "__version__",
 ]

@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from typing import NoReturn
 
 from edaq_jax import experiment
+from edaq_jax._version import __version__
 from edaq_jax.strategies.base import CONSTRAINT_HANDLING
 from edaq_jax.strategies.edaq import READINGS
 
@@ -65,6 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         argument_default=argparse.SUPPRESS,
     )
+    p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     g = p.add_argument_group("strategy (the walking preset by default)")
     g.add_argument(
         "--preset",

@@ -1,0 +1,110 @@
+"""Packaging and provenance: the version, --version on every command line, console
+scripts, the py.typed marker, the licence and the extras the docs name."""
+
+from __future__ import annotations
+
+import importlib
+import importlib.metadata
+import shutil
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+
+import edaq_jax
+from edaq_jax import _version
+
+REPO = Path(__file__).resolve().parent.parent
+PYPROJECT = tomllib.loads((REPO / "pyproject.toml").read_text())
+SCRIPTS = PYPROJECT["project"]["scripts"]
+sys.path.insert(0, str(REPO / "experiments"))
+
+
+def test_version_matches_pyproject():
+    assert edaq_jax.__version__ == PYPROJECT["project"]["version"] == "0.1.0"
+    assert _version._from_pyproject() == edaq_jax.__version__
+
+
+def test_version_falls_back_to_pyproject(monkeypatch):
+    """Not installed (no distribution metadata): the pyproject beside the package."""
+
+    def missing(name):
+        raise _version.importlib.metadata.PackageNotFoundError(name)
+
+    monkeypatch.setattr(_version.importlib.metadata, "version", missing)
+    assert _version.package_version() == PYPROJECT["project"]["version"]
+
+
+@pytest.mark.parametrize("name", sorted(SCRIPTS))
+def test_console_script_entry_points_print_the_version(name, capsys):
+    """Each console script's target is a CLI main that answers --version."""
+    module, func = SCRIPTS[name].split(":")
+    main = getattr(importlib.import_module(module), func)
+    with pytest.raises(SystemExit) as err:
+        main(["--version"])
+    assert err.value.code == 0
+    assert capsys.readouterr().out.strip().endswith(edaq_jax.__version__)
+
+
+def test_console_scripts_cover_every_cli():
+    assert SCRIPTS == {
+        "edaq-run": "edaq_jax.run:main",
+        "edaq-sweep": "edaq_jax.sweep:main",
+        "edaq-bench": "edaq_jax.bench:main",
+    }
+
+
+@pytest.mark.parametrize(
+    "script", ["sensitivity", "compare_strategies", "paper_experiment", "refine_check"]
+)
+def test_experiment_scripts_print_the_version(script, capsys):
+    main = importlib.import_module(script).main
+    with pytest.raises(SystemExit) as err:
+        main(["--version"])
+    assert err.value.code == 0
+    assert edaq_jax.__version__ in capsys.readouterr().out
+
+
+def test_python_m_run_version():
+    """The Must show, through the real entry point."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "edaq_jax.run", "--version"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=REPO,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == f"edaq_jax.run {edaq_jax.__version__}"
+
+
+@pytest.mark.skipif(shutil.which("edaq-run") is None, reason="console scripts not installed")
+def test_installed_console_script_version():
+    """Where the package is installed with its scripts (pip install -e .), edaq-run works."""
+    proc = subprocess.run(["edaq-run", "--version"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split()[-1] == importlib.metadata.version("edaq_jax")
+
+
+def test_marker_licence_changelog_and_extras():
+    assert (REPO / "edaq_jax" / "py.typed").exists()
+    assert "py.typed" in PYPROJECT["tool"]["setuptools"]["package-data"]["edaq_jax"]
+    licence = (REPO / "LICENSE").read_text()
+    assert licence.startswith("MIT License") and "edaq_jax developers" in licence
+    assert f"## [{edaq_jax.__version__}]" in (REPO / "CHANGELOG.md").read_text()
+    extras = PYPROJECT["project"]["optional-dependencies"]
+    assert any(d.startswith("jupyterlab") for d in extras["notebooks"])
+
+
+def test_dependency_lower_bounds_hold_here():
+    """Every runtime dependency has a lower bound, and the environment satisfies it."""
+    from importlib.metadata import version
+
+    for requirement in PYPROJECT["project"]["dependencies"]:
+        name, _, bound = requirement.partition(">=")
+        assert bound, f"{requirement}: no lower bound"
+        have = tuple(int(x) for x in version(name).split(".")[:3] if x.isdigit())
+        want = tuple(int(x) for x in bound.split("."))
+        assert have[: len(want)] >= want, (requirement, version(name))
