@@ -412,15 +412,51 @@ def plot_throughput(result: dict, path: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m edaq_jax.bench", description=__doc__)
+    parser = argparse.ArgumentParser(prog="edaq_jax.bench", description=__doc__)
+    from edaq_jax._version import __version__
+
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     parser.add_argument("--quick", action="store_true", help="small sizes, under a minute")
     parser.add_argument("--out", default="bench_out", help="output directory")
     parser.add_argument("--repeats", type=int, default=None, help="timed repeats per measurement")
+    parser.add_argument(
+        "--populations",
+        default=None,
+        metavar="N[,N...]",
+        help="population sizes of the throughput rows (default: the preset's)",
+    )
+    parser.add_argument(
+        "--sweep-sizes",
+        default=None,
+        metavar="R[,R...]",
+        help="runs per sweep of the sweep rows (default: the preset's)",
+    )
     args = parser.parse_args(argv)
     if args.repeats is not None and args.repeats < 1:
         print(f"edaq_jax.bench: error: --repeats: {args.repeats}: must be >= 1", file=sys.stderr)
         return 2
-    result = run_bench(quick=args.quick, repeats=args.repeats)
+    sizes = {}
+    for flag, text in (("--populations", args.populations), ("--sweep-sizes", args.sweep_sizes)):
+        if text is None:
+            sizes[flag] = None
+            continue
+        try:
+            values = tuple(int(t) for t in text.split(","))
+        except ValueError:
+            values = ()
+        if not values or min(values) < 1:
+            print(
+                f"edaq_jax.bench: error: {flag}: {text!r}: must be a comma list of integers >= 1",
+                file=sys.stderr,
+            )
+            return 2
+        sizes[flag] = values
+    result = run_bench(
+        quick=args.quick,
+        repeats=args.repeats,
+        populations=sizes["--populations"],
+        sweep_sizes=sizes["--sweep-sizes"],
+    )
     write_outputs(result, args.out)
     print(markdown_table(result))
     return 0

@@ -41,6 +41,9 @@ def parser(script: str, description: str, doc: str | None) -> Parser:
         description=description,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    from edaq_jax._version import __version__
+
+    p.add_argument("--version", action="version", version=f"%(prog)s (edaq_jax {__version__})")
     p.add_argument(
         "--out",
         metavar="DIR",
