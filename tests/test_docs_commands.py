@@ -1,0 +1,341 @@
+"""Every command and config file shown in README.md and docs/*.md runs, at small size.
+
+Extractive, so a command added to the docs is picked up without editing this
+file: commands are read from the fenced blocks without a language (or
+``sh``/``bash``/``console``) and from inline code that starts with a command
+word (``python``, ``make``, ``edaq-run``, ...); config files are the fenced
+``toml`` and ``json`` blocks, classified by their keys. Each command is
+normalised (``.venv/bin/python`` -> this interpreter, ``make T`` -> the
+Makefile's recipe, ``edaq-run`` -> its entry point) and run as written with
+small-size flags appended (argparse: the last value wins), in a scratch copy
+of docs/ and experiments/ (so ``--update-docs`` and relative ``--out`` paths
+write there, never into the checkout). A command no rule covers fails
+``test_every_doc_command_has_a_rule``, naming it.
+
+Not run, with the reason: environment setup (``python -m venv``, ``pip
+install``), the test suite itself (``make test``, ``python -m pytest``),
+``make clean`` and ``jupyter lab``. Python code blocks are API examples, not commands (the
+notebooks and the unit tests run the API).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import re
+import shlex
+import shutil
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+DOC_FILES = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
+
+# Flags appended to each program so a documented command runs in seconds.
+# argparse keeps the last value of a flag, so these override the command's own.
+SMALL = {
+    "edaq_jax.run": ["--generations", "2", "--checkpoint-every", "2", "--quiet"],
+    "edaq_jax.sweep": ["--seeds", "2", "--generations", "2", "--quiet"],
+    "edaq_jax.bench": ["--populations", "16", "--sweep-sizes", "4", "--repeats", "1"],
+    "experiments/bench.py": ["--populations", "16", "--sweep-sizes", "4", "--repeats", "1"],
+    "experiments/sensitivity.py": [
+        *("--seeds", "2", "--alpha", "0.1", "--gamma", "0.1", "--weights", "0.5:0.5"),
+        *("--generations", "2", "--chunk-size", "2"),
+    ],
+    "experiments/compare_strategies.py": ["--seeds", "2", "--generations", "2"],
+    "experiments/paper_experiment.py": ["--seeds", "2", "--generations", "2"],
+    "experiments/refine_check.py": [
+        *("--num-seeds", "2", "--num-generations", "2", "--refine-steps", "2"),
+    ],
+    "experiments/cost_layouts.py": ["--population", "16", "--repeats", "1"],
+}
+# A flag the small sizes shrink only when the command uses it.
+SMALL_IF_PRESENT = {"--refine-steps": "2"}
+SKIPPED = {
+    "venv": "creates the environment the suite runs in",
+    "pip": "installs the project (the suite runs on the installed package)",
+    "pytest": "the test suite itself",
+    "make test": "the test suite itself",
+    "make clean": "deletes caches and build artefacts in the checkout",
+    "jupyter": "starts an interactive server (tests/test_notebooks.py runs the notebooks)",
+}
+COMMAND_WORD = re.compile(
+    r"^(?:time\s+)?(?:[A-Z_]+=\S+\s+)*"
+    r"(?:python[\d.]*|\.venv/bin/\w+|make|edaq-[a-z]+)(?:\s|$)"
+)
+FENCE = re.compile(r"^```(\w*)[^\n]*\n(.*?)^```", re.S | re.M)
+# Inline code may wrap onto the next line (not across a blank line).
+INLINE = re.compile(r"(?<!`)`((?:[^`\n]|\n(?!\s*\n))+)`(?!`)")
+PLACEHOLDER = "DIR"  # docs write --out DIR for "a folder of your choice"
+
+
+@dataclasses.dataclass(frozen=True)
+class DocItem:
+    """A command line or a config file found in a doc."""
+
+    source: str  # "docs/sweeps.md:212"
+    kind: str  # "command" or "config"
+    text: str
+    lang: str = ""
+
+
+def _line(text: str, pos: int) -> int:
+    return text.count("\n", 0, pos) + 1
+
+
+def extract(path: Path) -> list[DocItem]:
+    """Commands and config files shown in one markdown file, in order."""
+    text = path.read_text()
+    rel = path.relative_to(REPO).as_posix()
+    items = []
+    fenced_spans = []
+    for m in FENCE.finditer(text):
+        fenced_spans.append(m.span())
+        lang, body = m.group(1).lower(), m.group(2)
+        where = f"{rel}:{_line(text, m.start())}"
+        if lang in ("", "sh", "bash", "console", "shell"):
+            for line in body.replace("\\\n", " ").splitlines():
+                line = line.strip().removeprefix("$ ")
+                if not line or line.startswith("#"):
+                    continue
+                items += [DocItem(where, "command", part.strip()) for part in line.split("&&")]
+        elif lang in ("toml", "json"):
+            items.append(DocItem(where, "config", body, lang))
+    for m in INLINE.finditer(text):
+        if any(a <= m.start() < b for a, b in fenced_spans):
+            continue
+        code = " ".join(m.group(1).split())
+        if COMMAND_WORD.match(code):
+            items.append(DocItem(f"{rel}:{_line(text, m.start())}", "command", code))
+    return items
+
+
+def _makefile_recipe(target: str) -> list[str]:
+    """The recipe lines of a Makefile target."""
+    lines = (REPO / "Makefile").read_text().splitlines()
+    out, inside = [], False
+    for line in lines:
+        if re.match(rf"^{re.escape(target)}\s*:", line):
+            inside = True
+            continue
+        if inside:
+            if line.startswith("\t"):
+                out.append(line.strip())
+            elif line.strip():
+                break
+    return out
+
+
+def _console_scripts() -> dict[str, str]:
+    data = tomllib.loads((REPO / "pyproject.toml").read_text())
+    return {name: target.split(":")[0] for name, target in data["project"]["scripts"].items()}
+
+
+@dataclasses.dataclass(frozen=True)
+class Invocation:
+    """A normalised command: program key and arguments (None: skipped, with reason)."""
+
+    program: str | None
+    args: tuple[str, ...] = ()
+    skip: str | None = None
+
+
+def normalise(command: str) -> Invocation:
+    """The program and arguments a doc command runs (raises ValueError if no rule fits)."""
+    words = shlex.split(command)
+    while words and (words[0] == "time" or re.match(r"^[A-Z_]+=", words[0])):
+        words = words[1:]  # `time` and environment settings change no output
+    if not words:
+        raise ValueError(f"{command!r}: empty")
+    head, rest = words[0], words[1:]
+    if head == "make":
+        target = rest[0] if rest else "run"
+        if f"make {target}" in SKIPPED:
+            return Invocation(None, skip=SKIPPED[f"make {target}"])
+        variables = dict(w.split("=", 1) for w in rest[1:] if "=" in w)
+        recipe = [r for r in _makefile_recipe(target) if "$(VPY)" in r or "ruff" in r]
+        if not recipe:
+            raise ValueError(f"{command!r}: Makefile target {target!r} runs no known program")
+        line = recipe[-1].replace("$(VPY)", "python").replace("$(VENV)/bin/", "")
+        line = line.replace("$(LINT_PATHS)", "edaq_jax tests experiments")
+        line = re.sub(r"\$\((\w+)\)", lambda v: variables.get(v.group(1), ""), line)
+        return normalise(line)
+    head = head.removeprefix(".venv/bin/")
+    if head in _console_scripts():
+        return Invocation(_console_scripts()[head], tuple(rest))
+    if head == "jupyter":
+        return Invocation(None, skip=SKIPPED["jupyter"])
+    if head == "pip":
+        return Invocation(None, skip=SKIPPED["pip"])
+    if head == "ruff":
+        return Invocation("ruff", tuple(rest))
+    if re.fullmatch(r"python[\d.]*", head):
+        if rest[:2] == ["-m", "venv"]:
+            return Invocation(None, skip=SKIPPED["venv"])
+        if rest[:2] == ["-m", "pytest"]:
+            return Invocation(None, skip=SKIPPED["pytest"])
+        if rest[:1] == ["-c"] and len(rest) >= 2:
+            return Invocation("python -c", tuple(rest))  # a one-liner of the API, as written
+        if len(rest) >= 2 and rest[0] == "-m" and rest[1] in SMALL:
+            return Invocation(rest[1], tuple(rest[2:]))
+        if rest and rest[0] in SMALL:
+            return Invocation(rest[0], tuple(rest[1:]))
+    raise ValueError(f"{command!r}: no rule runs it; add one to tests/test_docs_commands.py")
+
+
+def classify_config(item: DocItem) -> tuple[str, str]:
+    """(program, flag) that reads a documented config file, from its keys."""
+    data = tomllib.loads(item.text) if item.lang == "toml" else json.loads(item.text)
+    from edaq_jax import experiment, sweep
+
+    keys = set(data)
+    if keys <= set(sweep.CONFIG_KEYS):
+        return "edaq_jax.sweep", "--config"
+    if keys & {"model", "gait", "weights"}:
+        return "edaq_jax.run", "--model"
+    if keys <= set(experiment.CONFIG_KEYS):
+        return "edaq_jax.run", "--config"
+    raise ValueError(f"{item.source}: config with keys {sorted(keys)} matches no program")
+
+
+def _items() -> list[DocItem]:
+    return [item for path in DOC_FILES for item in extract(path)]
+
+
+def _cases() -> list:
+    """One pytest param per distinct small-size run (first source shown)."""
+    seen: dict[tuple, list[str]] = {}
+    params = []
+    for item in _items():
+        if item.kind == "config":
+            key = ("config", item.text)
+        else:
+            try:
+                inv = normalise(item.text)
+            except ValueError:
+                continue  # reported by test_every_doc_command_has_a_rule
+            if inv.program is None:
+                params.append(
+                    pytest.param(
+                        item,
+                        id=f"{item.source} {item.text}",
+                        marks=pytest.mark.skip(reason=inv.skip),
+                    )
+                )
+                continue
+            args = list(inv.args)
+            # Where a command writes changes nothing about what it runs.
+            if "--out" in args:
+                i = args.index("--out")
+                del args[i : i + 2]
+            key = (inv.program, tuple(args))
+        if key in seen:
+            seen[key].append(item.source)
+            continue
+        seen[key] = [item.source]
+        params.append(
+            pytest.param(item, id=f"{item.source} {item.text[:60]}", marks=pytest.mark.slow)
+        )
+    return params
+
+
+def test_every_doc_command_has_a_rule():
+    """A command shown in the docs that no rule covers is a failure naming it."""
+    items = _items()
+    problems = []
+    for item in items:
+        try:
+            if item.kind == "command":
+                normalise(item.text)
+            else:
+                classify_config(item)
+        except (ValueError, tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
+            problems.append(f"{item.source}: {exc}")
+    assert not problems, "\n".join(problems)
+    # The extractor finds what the docs are known to show (it cannot silently find nothing).
+    texts = [i.text for i in items]
+    assert "make run" in texts
+    assert any("edaq_jax.sweep" in t and "--gamma" in t for t in texts)
+    assert any("experiments/sensitivity.py" in t for t in texts)
+    assert sum(i.kind == "config" for i in items) >= 2
+
+
+@pytest.fixture(scope="module")
+def scratch(tmp_path_factory) -> dict:
+    """A scratch copy of docs/ and experiments/ and a shared compilation cache."""
+    root = tmp_path_factory.mktemp("docs_commands")
+    for name in ("docs", "experiments"):
+        shutil.copytree(REPO / name, root / name, ignore=shutil.ignore_patterns("__pycache__"))
+    cache = tmp_path_factory.mktemp("xla_cache")
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    env["JAX_COMPILATION_CACHE_DIR"] = str(cache)
+    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+    env["MPLBACKEND"] = "Agg"
+    return {"root": root, "env": env, "count": [0]}
+
+
+def _argv(program: str, args: list[str]) -> list[str]:
+    if program == "ruff":
+        return [str(Path(sys.executable).with_name("ruff")), *args]
+    if program == "python -c":
+        return [sys.executable, *args]
+    if program.startswith("experiments/"):
+        return [sys.executable, program, *args]
+    return [sys.executable, "-m", program, *args]
+
+
+def _small(program: str, args: list[str]) -> list[str]:
+    args = list(args)
+    for flag, value in SMALL_IF_PRESENT.items():
+        if flag in args:
+            args += [flag, value]
+    return args + SMALL.get(program, [])
+
+
+@pytest.mark.parametrize("item", _cases())
+def test_doc_command_runs(item: DocItem, scratch):
+    root, env = scratch["root"], scratch["env"]
+    scratch["count"][0] += 1
+    work = f"case{scratch['count'][0]:02d}"
+    if item.kind == "config":
+        program, flag = classify_config(item)
+        path = root / f"{work}.{item.lang}"
+        path.write_text(item.text)
+        args = [flag, str(path), "--out", work]
+        cwd = root
+    else:
+        inv = normalise(item.text)
+        program = inv.program
+        args = [work if a == PLACEHOLDER else a for a in inv.args]
+        # Tools that lint or read the checkout run in it; the rest in the scratch copy.
+        cwd = REPO if program == "ruff" else root
+    before = {p: p.read_bytes() for p in (REPO / "docs").rglob("*") if p.is_file()}
+    proc = subprocess.run(
+        _argv(program, _small(program, args)),
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, f"{item.source}: {item.text}\n{proc.stderr[-3000:]}"
+    assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
+    # Nothing in the checkout's docs changed (--update-docs rewrote the scratch copy).
+    assert {p: p.read_bytes() for p in (REPO / "docs").rglob("*") if p.is_file()} == before
+    if program == "edaq_jax.run" and "--out" in args:
+        out = Path(cwd) / args[args.index("--out") + 1]
+        assert json.loads((out / "result.json").read_text())["generations"] == 2
+    if program == "edaq_jax.sweep" and "--out" in args:
+        out = Path(cwd) / args[args.index("--out") + 1]
+        assert (out / "sweep.csv").read_text().count("\n") >= 2
+    if "--update-docs" in args:
+        script = program.removeprefix("experiments/")
+        docs_text = "".join(p.read_text() for p in (root / "docs").glob("*.md"))
+        assert f"python experiments/{script} " in docs_text
