@@ -40,9 +40,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from edaq_jax._version import __version__
 from edaq_jax.cost import CONSTRAINTS, CostWeights, GaitReport
 from edaq_jax.gait import GaitSpec
-from edaq_jax.model import BipedModel
+from edaq_jax.model import JOINT_NAMES, BipedModel
 from edaq_jax.optimization import RunCarry, _ByIdentity, init_run, step
 from edaq_jax.problem import KEY_POSES_SHAPE, GaitProblem
 from edaq_jax.strategies import EDAQ, UMDA, GaussianEDA, RandomSearch
@@ -482,6 +483,55 @@ def build_strategy(name: str, problem: GaitProblem, config: RunConfig) -> tuple[
     return strategy, dataclasses.replace(params, **changes) if changes else params
 
 
+# RunConfig fields that only some strategies use: Params fields (alpha, gamma,
+# w_f, w_g) or static sizes (num_elites, num_levels).
+STRATEGY_SETTINGS = ("num_elites", "num_levels", "alpha", "gamma", "w_f", "w_g")
+
+
+def strategy_settings(strategy: Any, params: Any) -> dict[str, Any]:
+    """Every setting a strategy runs with: its static sizes and every Params field.
+
+    Returns ``{"sizes": {name: int}, "parameters": {name: float}}`` (the bounds
+    are the problem's and are left out); EDA_Q's epsilon and the Gaussian EDA's
+    init_std and std_floor appear here although no flag sets them.
+    """
+    sizes = {
+        f.name: getattr(strategy, f.name)
+        for f in dataclasses.fields(strategy)
+        if isinstance(getattr(strategy, f.name), (bool, int, float, str))
+    }
+    parameters = {f.name: float(getattr(params, f.name)) for f in dataclasses.fields(params)}
+    return {"sizes": sizes, "parameters": parameters}
+
+
+def check_settings_used(config: RunConfig, explicit: set[str]) -> None:
+    """Refuse a setting given explicitly that no strategy of the run uses.
+
+    ``--strategy gaussian --gamma 0.5`` would otherwise be accepted and ignored
+    (the sweep command line refuses the same, docs/sweeps.md).
+    """
+    given = [f for f in STRATEGY_SETTINGS if f in explicit]
+    if not given:
+        return
+    problem = build_problem(config)
+    names = [config.strategy] + ([COMPARE_STRATEGY] if config.compare else [])
+    uses = {}
+    for name in STRATEGIES:
+        settings = strategy_settings(*build_strategy(name, problem, config))
+        uses[name] = set(settings["sizes"]) | set(settings["parameters"])
+    for field in given:
+        if any(field in uses[name] for name in names):
+            continue
+        have = [name for name in STRATEGIES if field in uses[name]]
+        run = " and ".join(names)
+        raise ConfigError(
+            field,
+            getattr(config, field),
+            f"omit it, or a strategy that uses it ({', '.join(have)})",
+            reason=f"strategy {run} does not use {field}",
+        )
+
+
 @dataclasses.dataclass(frozen=True)
 class RunSetup:
     """One strategy run of an experiment: what ``run_experiment`` iterates.
@@ -653,7 +703,8 @@ def prepare_run(
         if "out" in extras and Path(extras["out"]).resolve() != out_dir.resolve():
             raise ConfigError("out", extras["out"], f"omitted or the --resume folder ({out_dir})")
     else:
-        config, extras, _ = load_run_config(overrides, config_file)
+        config, extras, explicit = load_run_config(overrides, config_file)
+        check_settings_used(config, explicit)
         out_dir = Path(extras["out"]) if extras.get("out") is not None else default_out_dir()
     quiet = bool(extras.get("quiet", False))
     out_dir = out_dir.expanduser()
@@ -1008,16 +1059,29 @@ def _refined(
     i = int(np.argmin(np.where(np.isfinite(costs), costs, np.inf)))
     ratio = gradient.gradient_cost_ratio(problem)
     best = np.asarray(refined.key_poses[i])
+    num_starts = int(starts.shape[0])
+    step_equivalents = num_starts * ratio  # one value-and-gradient per start and step
+    # The phase's own curve: best over every start so far, after each step, on an
+    # axis of evaluation equivalents counted from the start of the run.
+    step_best = np.minimum.accumulate(
+        np.nanmin(np.asarray(refined.history["best_cost"], np.float64).reshape(num_starts, -1), 0)
+    )
     info = {
         "steps": config.refine_steps,
-        "num_starts": int(starts.shape[0]),
+        "num_starts": num_starts,
         "eda_best_cost": run.best_cost,
         "refined_best_cost": float(costs[i]),
         "gradient_cost_ratio": ratio,
         "ranking_evaluations": ranking,
-        "evaluation_equivalents": run.evaluations
-        + ranking
-        + config.refine_steps * int(starts.shape[0]) * ratio,
+        "evaluation_equivalents": (
+            run.evaluations + ranking + config.refine_steps * step_equivalents
+        ),
+        "history": {
+            "best_cost": np.minimum(step_best, run.best_cost),
+            "evaluation_equivalents": run.evaluations
+            + ranking
+            + step_equivalents * np.arange(1, config.refine_steps + 1),
+        },
         "run_time_s": refine_time_s,
     }
     if not costs[i] < run.best_cost:
@@ -1141,18 +1205,45 @@ def _version(package: str) -> str:
         return "unknown"
 
 
+def git_commit(path: str | os.PathLike | None = None) -> str | None:
+    """The commit of the git checkout holding ``path`` (default: this package), with
+    ``-dirty`` when tracked files differ from it; None outside a git checkout."""
+    import subprocess
+
+    where = Path(path) if path is not None else Path(__file__).resolve().parent
+    try:
+        head = subprocess.run(
+            ["git", "-C", str(where), "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(where), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return head + ("-dirty" if dirty else "") if head else None
+
+
 def _fields(obj: Any) -> dict[str, Any]:
     return {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
 
 
-def _run_json(run: RunOutcome) -> dict[str, Any]:
+def _run_json(run: RunOutcome, settings: Mapping[str, Any]) -> dict[str, Any]:
     r = run.report
-    history = {"best_cost": run.history["best_cost"], "mean_cost": run.history["gen_mean"]}
-    history.update({k: v for k, v in run.history.items() if k not in ("best_cost", "gen_mean")})
     return {
         "strategy": run.name,
+        **settings,
         "best_cost": run.best_cost,
-        "history": history,
+        # Every metric tell returned, under tell's own names (as in the sweep's history.npz).
+        "history": dict(run.history),
+        "key_pose_joint_names": list(JOINT_NAMES),
         "best_key_poses_rad": run.best_key_poses,
         "best_key_poses_deg": np.degrees(run.best_key_poses.astype(np.float64)),
         "feasible": bool(r.feasible),
@@ -1178,7 +1269,13 @@ def _run_json(run: RunOutcome) -> dict[str, Any]:
             "feasible": bool(run.first_report.feasible),
             "peak_torque_nm": float(np.max(np.abs(run.first_report.tau))),
         },
+        # Cost evaluations of the strategy's generations; with --refine-steps the
+        # refinement's value-and-gradient calls come on top, counted in
+        # evaluation equivalents (refine.gradient_cost_ratio each).
         "evaluations": run.evaluations,
+        "evaluation_equivalents": (
+            run.evaluations if run.refine is None else run.refine["evaluation_equivalents"]
+        ),
         "refine": run.refine,
         "compile_time_s": run.compile_time_s,
         "run_time_s": run.run_time_s,
@@ -1188,12 +1285,15 @@ def _run_json(run: RunOutcome) -> dict[str, Any]:
 def result_json(result: ExperimentResult) -> dict[str, Any]:
     """The content of result.json (JSON-ready: lists, floats, None for non-finite)."""
     c, p = result.config, result.problem
+    settings = {name: strategy_settings(*build_strategy(name, p, c)) for name in result.runs}
     out = {
         "config": c.to_dict(),
+        "commit": git_commit(),
+        "created_utc": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "seed": c.seed,
         "generations": c.generations,
         "population_size": c.population_size,
-        **_run_json(result.main),
+        **_run_json(result.main, settings[c.strategy]),
         "model": _fields(p.model),
         "gait": _fields(p.gait),
         "weights": _fields(p.weights),
@@ -1201,7 +1301,7 @@ def result_json(result: ExperimentResult) -> dict[str, Any]:
         "checkpoint_time_s": result.checkpoint_time_s,
         "report_compile_time_s": result.report_compile_time_s,
         "versions": {
-            "edaq_jax": _version("edaq_jax"),
+            "edaq_jax": __version__,
             "jax": jax.__version__,
             "jaxlib": _version("jaxlib"),
             "numpy": np.__version__,
@@ -1211,7 +1311,7 @@ def result_json(result: ExperimentResult) -> dict[str, Any]:
     }
     compare = [r for n, r in result.runs.items() if n != c.strategy]
     if compare:
-        out["compare"] = _run_json(compare[0])
+        out["compare"] = _run_json(compare[0], settings[compare[0].name])
     from edaq_jax.export import to_strict_json
 
     return to_strict_json(out)
@@ -1239,7 +1339,16 @@ def write_outputs(out_dir: str | os.PathLike, result: ExperimentResult) -> dict[
         main.first_report, main.report, paths["torques.png"], float(problem.model.torque_limit_nm)
     )
     histories = {STRATEGY_NAMES[n]: r.history for n, r in result.runs.items()}
-    figures.plot_convergence(histories, paths["convergence.png"])
+    refinement = {
+        STRATEGY_NAMES[n]: (
+            # evaluation equivalents in generations of this run's population
+            r.refine["history"]["evaluation_equivalents"] * config.generations / r.evaluations,
+            r.refine["history"]["best_cost"],
+        )
+        for n, r in result.runs.items()
+        if r.refine is not None and config.refine_steps > 0
+    }
+    figures.plot_convergence(histories, paths["convergence.png"], refinement=refinement)
     figures.plot_gait(main.report, problem.model, paths["gait.png"])
     export.write_replay_mjcf(paths["gait.xml"], problem.model, main.best_key_poses, problem.gait)
     times_s, table = export.servo_trajectory(main.best_key_poses, problem.gait, config.servo_hz)
@@ -1275,7 +1384,28 @@ def format_summary(result: ExperimentResult) -> str:
     def row(label: str, values: list[Any], fmt: str = "{:.6g}") -> None:
         rows.append((label, [v if isinstance(v, str) else fmt.format(v) for v in values]))
 
-    row("best cost", [r.best_cost for r in runs])
+    refined = any(r.refine is not None for r in runs)
+    if refined:
+        # The strategy's own result first, then the refinement as its own phase,
+        # so a refined run is never compared with an unrefined one on one row.
+        row(
+            "best cost, generations",
+            [r.best_cost if r.refine is None else r.refine["eda_best_cost"] for r in runs],
+        )
+        row(
+            "best cost, after refinement",
+            ["-" if r.refine is None else r.refine["refined_best_cost"] for r in runs],
+        )
+        row(
+            "refinement",
+            [
+                "-"
+                if r.refine is None
+                else f"{r.refine['steps']} steps x {r.refine['num_starts']} starts"
+                for r in runs
+            ],
+        )
+    row("best cost" + (" (of the whole run)" if refined else ""), [r.best_cost for r in runs])
     row("first generation best", [float(r.first_report.cost) for r in runs])
     row("feasible", ["yes" if bool(r.report.feasible) else "no" for r in runs])
     for name in CONSTRAINTS:
@@ -1290,7 +1420,16 @@ def format_summary(result: ExperimentResult) -> str:
     row("ZMP margin min (m)", [float(np.min(r.report.zmp_margin_m)) for r in runs], "{:.4g}")
     row("peak torque (N m)", [float(np.max(np.abs(r.report.tau))) for r in runs], "{:.4g}")
     row("impact energy loss (J)", [float(r.report.impact_energy_loss_j) for r in runs], "{:.4g}")
-    row("evaluations", [r.evaluations for r in runs], "{:d}")
+    row("evaluations" + (", generations" if refined else ""), [r.evaluations for r in runs], "{:d}")
+    if refined:
+        row(
+            "evaluation equivalents, total",
+            [
+                r.evaluations if r.refine is None else r.refine["evaluation_equivalents"]
+                for r in runs
+            ],
+            "{:,.0f}",
+        )
     row("compile time (s)", [r.compile_time_s for r in runs], "{:.2f}")
     row("run time (s)", [r.run_time_s for r in runs], "{:.3f}")
     header = ("", [STRATEGY_NAMES[r.name] for r in runs])

@@ -54,6 +54,41 @@ def _figure(width_in: float, height_in: float) -> Figure:
     return fig
 
 
+# With more configurations than this in one panel, convergence plots draw the
+# medians only: overlapping IQR bands of many lines cannot be told apart.
+MAX_BANDS = 3
+
+
+def text_color_on(rgba: Any) -> str:
+    """ "k" or "w", whichever reads better on a cell of colour ``rgba`` (WCAG luminance)."""
+
+    def linear(c: float) -> float:
+        return c / 12.92 if c <= 0.04045 else ((c + 0.055) / 1.055) ** 2.4
+
+    r, g, b = (linear(float(c)) for c in rgba[:3])
+    luminance = 0.2126 * r + 0.7152 * g + 0.0722 * b
+    # Contrast with black (L + 0.05) / 0.05 against white 1.05 / (L + 0.05): equal at L ~ 0.179.
+    return "k" if luminance > 0.179 else "w"
+
+
+def annotate_cells(ax: Any, image: Any, grid: np.ndarray, fmt: str = "{:.4g}") -> None:
+    """Write each finite value of a heat map in its cell, in black or white by the cell colour."""
+    for i in range(grid.shape[0]):
+        for j in range(grid.shape[1]):
+            if np.isfinite(grid[i, j]):
+                color = text_color_on(image.cmap(image.norm(grid[i, j])))
+                ax.text(
+                    j, i, fmt.format(grid[i, j]), ha="center", va="center", fontsize=7, color=color
+                )
+
+
+def integer_ticks(axis: Any) -> None:
+    """Whole-number ticks only (generations, counts)."""
+    from matplotlib.ticker import MaxNLocator
+
+    axis.set_major_locator(MaxNLocator(integer=True))
+
+
 def _save(fig: Figure, path: str | os.PathLike) -> str:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=_DPI)
@@ -316,7 +351,11 @@ def _run_quartiles(a: np.ndarray) -> np.ndarray:
     return out
 
 
-def plot_convergence(histories: Mapping[str, Mapping[str, Any]], path: str | os.PathLike) -> str:
+def plot_convergence(
+    histories: Mapping[str, Mapping[str, Any]],
+    path: str | os.PathLike,
+    refinement: Mapping[str, tuple[Any, Any]] | None = None,
+) -> str:
     """Paper Fig. 7: objective value against epoch for one or more strategies.
 
     Args:
@@ -325,6 +364,9 @@ def plot_convergence(histories: Mapping[str, Mapping[str, Any]], path: str | os.
         best), each (G,) for one run, or (R, G) for R runs (drawn as the
         median with the 25-75 % band).
       path: PNG file to write.
+      refinement: strategy name -> (x, best_cost), each (S,): a gradient
+        refinement after the generations, drawn as its own dashed phase;
+        x in generation equivalents (evaluation equivalents / population size).
 
     Returns:
       ``path`` as a string.  The y axis is logarithmic when the positive
@@ -364,11 +406,23 @@ def plot_convergence(histories: Mapping[str, Mapping[str, Any]], path: str | os.
             kwargs.update(style)
             ax.plot(epochs, a, **kwargs)
             values.append(a[np.isfinite(a)])
+    names = list(histories)
+    for name, (x, best) in (refinement or {}).items():
+        color = f"C{names.index(name) % 10}" if name in names else "k"
+        x, best = np.asarray(x, np.float64), _finite(np.asarray(best, np.float64))
+        ax.plot(x, best, color=color, lw=2.0, ls="--", label=f"{name}: gradient refinement")
+        ax.axvline(x[0], color=color, lw=0.8, ls=":", alpha=0.7)
+        values.append(best[np.isfinite(best)])
     v = np.concatenate(values) if values else np.zeros(0)
     positive = v[v > 0]
     if positive.size and v.size == positive.size and positive.max() > _LOG_RATIO * positive.min():
         ax.set_yscale("log")
-    ax.set_xlabel("epoch (generation)")
+    ax.set_xlabel(
+        "epoch (generation; refinement in evaluation equivalents / population)"
+        if refinement
+        else "epoch (generation)"
+    )
+    integer_ticks(ax.xaxis)  # generations are whole numbers: no tick at 2.5
     ax.set_ylabel("objective function (cost)")
     ax.set_title("Objective function against epoch (cf. paper Fig. 7)")
     ax.grid(alpha=0.3)

@@ -125,6 +125,7 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         argument_default=argparse.SUPPRESS,
     )
+    p.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     p.add_argument(
         "--strategies",
         help=f"comma list of {', '.join(STRATEGIES)}, or edaq:<variant> for an EDA_Q reading "
@@ -147,6 +148,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace a sweep in --out")
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     return p
+
+
+def _version() -> str:
+    from edaq_jax._version import __version__
+
+    return __version__
 
 
 # Parsing values -----------------------------------------------------------
@@ -713,9 +720,16 @@ def _label(c: Mapping[str, Any], swept: Sequence[str], show_sizes: bool) -> str:
 def draw_convergence(
     path: Path, spec: SweepSpec, groups: Sequence[Group], results: Sequence[Any]
 ) -> None:
-    """convergence.png: median best-so-far with the IQR band across seeds, per configuration."""
+    """convergence.png: median best-so-far across seeds, per configuration.
+
+    A panel per strategy, all on one y axis (they minimise the same cost). The
+    IQR band is drawn when a panel has at most ``figures.MAX_BANDS`` lines;
+    with more, the medians only (the quartiles are in summary.json).
+    """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
+
+    from edaq_jax.figures import MAX_BANDS, integer_ticks
 
     swept = [k for k, vs in spec.grid.items() if len(vs) > 1]
     show_sizes = any(len(vs) > 1 for vs in spec.sizes.values())
@@ -723,21 +737,26 @@ def draw_convergence(
     names = list(dict.fromkeys(g.strategy_name for g in groups))
     fig = Figure(figsize=(5.0 * len(names), 4.0), constrained_layout=True)
     FigureCanvasAgg(fig)
-    axes = fig.subplots(1, len(names), squeeze=False)[0]
+    axes = fig.subplots(1, len(names), squeeze=False, sharey=True)[0]
     gens = np.arange(1, spec.generations + 1)
     for ax, name in zip(axes, names, strict=True):
         mine = [c for c in configs if c["group"].strategy_name == name]
+        bands = len(mine) <= MAX_BANDS
         for c in mine:
             h = c["result"].history["best_cost"][c["index"]].astype(np.float64)
             h = np.where(np.isfinite(h), h, np.nan)
             q25, med, q75 = np.nanpercentile(h, [25, 50, 75], axis=0)
             label = _label(c, swept, show_sizes) or _strategy_label(name)
             (line,) = ax.plot(gens, med, lw=1.5, label=label)
-            ax.fill_between(gens, q25, q75, color=line.get_color(), alpha=0.2, lw=0)
-        ax.set_title(f"{_strategy_label(name)} (median, IQR over {len(spec.seeds)} seeds)")
+            if bands:
+                ax.fill_between(gens, q25, q75, color=line.get_color(), alpha=0.2, lw=0)
+        what = "median, IQR" if bands else "median"
+        ax.set_title(f"{_strategy_label(name)} ({what} over {len(spec.seeds)} seeds)")
         ax.set_xlabel("generation")
-        ax.set_ylabel("best cost so far")
-        if all(np.all(c["result"].best_cost > 0) for c in mine):
+        integer_ticks(ax.xaxis)
+        if ax is axes[0]:
+            ax.set_ylabel("best cost so far")
+        if all(np.all(r.best_cost > 0) for r in results):  # one scale for the shared axis
             ax.set_yscale("log")
         if len(mine) <= 12:
             ax.legend(fontsize=7)
@@ -822,23 +841,23 @@ def draw_heatmap(
                 panels.append((_strategy_label(name), xv, yv, grid, x_name, y_name))
     if not panels:
         return False
+    from edaq_jax.figures import annotate_cells
+
     fig = Figure(figsize=(4.6 * len(panels), 3.8), constrained_layout=True)
     FigureCanvasAgg(fig)
     axes = fig.subplots(1, len(panels), squeeze=False)[0]
+    # One colour scale for every panel: they show the same cost.
+    finite = np.concatenate([g[np.isfinite(g)] for *_, g, _, _ in panels] or [np.zeros(0)])
+    vmin, vmax = (float(finite.min()), float(finite.max())) if finite.size else (None, None)
     for ax, (title, xv, yv, grid, xlab, ylab) in zip(axes, panels, strict=True):
-        im = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis")
+        im = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis", vmin=vmin, vmax=vmax)
         ax.set_xticks(range(len(xv)), [f"{v:g}" for v in xv])
         ax.set_yticks(range(len(yv)), [v if isinstance(v, str) else f"{v:g}" for v in yv])
         ax.set_xlabel(xlab)
         ax.set_ylabel(ylab)
         ax.set_title(title)
-        for i in range(grid.shape[0]):
-            for j in range(grid.shape[1]):
-                if np.isfinite(grid[i, j]):
-                    ax.text(
-                        j, i, f"{grid[i, j]:.4g}", ha="center", va="center", fontsize=7, color="w"
-                    )
-        fig.colorbar(im, ax=ax, label="median best cost")
+        annotate_cells(ax, im, grid)
+    fig.colorbar(im, ax=list(axes), label="median best cost")
     fig.savefig(path, dpi=110)
     return True
 
@@ -873,8 +892,18 @@ def write_outputs(
         "strategy": strategy_col.astype(str),
         "seed": np.concatenate([r.table.seeds for r in results]).astype(np.int64),
     }
-    for m in METRICS:
-        history[m] = np.concatenate([r.history[m] for r in results])
+    # Every metric any strategy's tell returns (EDA_Q adds transfer_entropy);
+    # NaN in the rows of a strategy that does not return it.
+    names = list(METRICS) + sorted({m for r in results for m in r.history} - set(METRICS))
+    for m in names:
+        history[m] = np.concatenate(
+            [
+                r.history[m]
+                if m in r.history
+                else np.full((len(r), r.num_generations), np.nan, np.float32)
+                for r in results
+            ]
+        )
     history["best_key_poses"] = np.concatenate([np.asarray(r.best_key_poses) for r in results])
     tmp = out / (HISTORY_FILE + ".tmp")
     with open(tmp, "wb") as f:

@@ -37,6 +37,7 @@ import numpy as np
 
 from edaq_jax import sweeps
 from edaq_jax._pytree import pytree_dataclass
+from edaq_jax.figures import MAX_BANDS, integer_ticks
 from edaq_jax.problem import GaitProblem
 from edaq_jax.strategies.base import (
     BoxStrategy,
@@ -482,6 +483,7 @@ def draw_figures(
     fig = Figure(figsize=(7.5, 4.5), constrained_layout=True)
     FigureCanvasAgg(fig)
     ax = fig.subplots()
+    bands = len(outcomes) <= MAX_BANDS  # more overlapping bands cannot be told apart
     for name, o in outcomes.items():
         h = np.where(np.isfinite(o.history), o.history, np.nan)
         q25, med, q75 = np.nanpercentile(h, [25, 50, 75], axis=0)
@@ -491,9 +493,12 @@ def draw_figures(
             x = np.concatenate([x, o.tail_evaluations])
             q25, med, q75 = np.nanpercentile(h, [25, 50, 75], axis=0)
         (line,) = ax.plot(x, med, label=LABELS.get(name, name))
-        ax.fill_between(x, q25, q75, color=line.get_color(), alpha=0.2, lw=0)
+        if bands:
+            ax.fill_between(x, q25, q75, color=line.get_color(), alpha=0.2, lw=0)
     ax.set_xlabel("cost evaluations")
-    ax.set_ylabel("best cost so far (median, IQR over seeds)")
+    integer_ticks(ax.xaxis)
+    what = "median, IQR" if bands else "median; quartiles in the table"
+    ax.set_ylabel(f"best cost so far ({what} over seeds)")
     if all(np.all(o.best_cost > 0) for o in outcomes.values()):
         ax.set_yscale("log")
     ax.legend(fontsize=8)

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import itertools
 import math
 import sys
 import time
@@ -32,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from edaq_jax import sweeps
+from edaq_jax.figures import annotate_cells
 from edaq_jax.problem import GaitProblem
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -247,9 +247,7 @@ def draw_heatmap(out_dir: Path, cells: Sequence[dict[str, Any]]) -> Path:
         ax.set_xlabel("alpha")
         ax.set_ylabel("gamma")
         ax.set_title(f"(w_f, w_g) = ({pair[0]:g}, {pair[1]:g})")
-        for i, j in itertools.product(range(len(gammas)), range(len(alphas))):
-            if np.isfinite(grid[i, j]):
-                ax.text(j, i, f"{grid[i, j]:.3g}", ha="center", va="center", fontsize=7, color="w")
+        annotate_cells(ax, im, grid, "{:.3g}")
     fig.colorbar(im, ax=list(axes), label="median final best cost")
     path = out_dir / "sensitivity_heatmap.png"
     fig.savefig(path, dpi=120)

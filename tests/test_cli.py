@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -23,6 +24,7 @@ import pytest
 
 from edaq_jax import experiment, run
 from edaq_jax.cost import CONSTRAINTS
+from edaq_jax.model import JOINT_NAMES
 
 # The paper preset: small populations (the default walking preset is 1024 x 200).
 SMALL = ["--preset", "paper", "--generations", "6", "--checkpoint-every", "2"]
@@ -86,8 +88,20 @@ def test_outputs_and_result_fields(paper_run: tuple[Path, dict]) -> None:
     assert r["strategy"] == "edaq" and r["seed"] == 0
     assert r["config"]["population_size"] == 16 and r["config"]["generations"] == 6
     h = r["history"]
-    for key in ("best_cost", "mean_cost", "gen_best", "entropy", "feasible_fraction"):
+    # Every metric EDA_Q's tell returns, under its own name (as in a sweep's history.npz).
+    for key in ("best_cost", "gen_mean", "gen_best", "entropy", "feasible_fraction"):
         assert len(h[key]) == 6, key
+    assert "transfer_entropy" in h and "mean_cost" not in h
+    # Every setting the strategy ran with, including those no flag sets (epsilon).
+    assert r["sizes"] == {"population_size": 16, "num_elites": 4, "num_levels": 20}
+    assert set(r["parameters"]) == {"alpha", "gamma", "w_f", "w_g", "epsilon"}
+    assert r["parameters"]["epsilon"] == pytest.approx(1e-3) and r["parameters"]["gamma"] == (
+        pytest.approx(0.1)
+    )
+    # Provenance: the commit of this checkout (tests run in one), a UTC time, joint names.
+    assert r["commit"] is None or len(r["commit"].removesuffix("-dirty")) == 40
+    assert r["created_utc"].endswith("Z") and r["created_utc"][:2] == "20"
+    assert r["key_pose_joint_names"] == list(JOINT_NAMES)
     assert _non_increasing(h["best_cost"])
     assert r["best_cost"] == h["best_cost"][-1] == min(v for v in h["gen_best"] if v is not None)
     assert np.shape(r["best_key_poses_rad"]) == (3, 6)
@@ -183,6 +197,12 @@ def test_model_file_and_compare(tmp_path: Path, paper_run: tuple[Path, dict]) ->
         (["--population-size", "sixteen"], "--population-size"),
         (["--no-such-flag"], "--no-such-flag"),
         (["--compare", "--strategy", "umda"], "compare"),
+        # A setting the strategy does not use is refused, as the sweep CLI refuses it.
+        (["--strategy", "gaussian", "--gamma", "0.5"], "gamma"),
+        (["--strategy", "umda", "--w-f", "0.8"], "w_f"),
+        (["--strategy", "random", "--num-elites", "3"], "num_elites"),
+        (["--strategy", "gaussian", "--num-levels", "10"], "num_levels"),
+        (["--strategy", "random", "--alpha", "0.2"], "alpha"),
     ],
 )
 def test_bad_flag_values(
@@ -192,6 +212,21 @@ def test_bad_flag_values(
     line = _main_error([*argv, "--out", str(out)], capsys)
     assert f" {field}" in line
     assert not out.exists()
+
+
+def test_unused_setting_names_the_strategies_that_use_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "out"
+    line = _main_error(["--strategy", "gaussian", "--gamma", "0.5", "--out", str(out)], capsys)
+    assert "gamma: 0.5 (strategy gaussian does not use gamma)" in line
+    assert "a strategy that uses it (edaq)" in line
+    # With --compare the setting may be the main strategy's: EDA_Q uses gamma, UMDA does not.
+    plan = experiment.prepare_run({"gamma": 0.5, "compare": True, "out": str(out)})
+    assert plan.config.gamma == 0.5 and not out.exists()
+    config = tmp_path / "run.toml"
+    config.write_text('strategy = "umda"\ngamma = 0.3\n')  # a config file is checked too
+    assert "gamma: 0.3" in _main_error(["--config", str(config), "--out", str(out)], capsys)
 
 
 @pytest.mark.parametrize(
@@ -421,12 +456,23 @@ def test_kill_and_resume_is_bit_identical(tmp_path: Path, cache_env: dict[str, s
     assert len(_steps(ckpt)[0]) == 2 and not _steps(ckpt)[1]
 
 
-def test_refine_steps_hybrid(tmp_path: Path) -> None:
-    """--refine-steps refines the EDA_Q result and counts the budget honestly."""
+def test_refine_steps_hybrid(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """--refine-steps refines the EDA_Q result and counts the budget honestly.
+
+    With --compare the summary shows the refinement as its own phase (UMDA is
+    not refined, so its row there is "-") and both counts of the budget.
+    """
     out = tmp_path / "hybrid"
-    argv = ["--preset", "paper", "--generations", "4", "--refine-steps", "30", "--quiet"]
+    argv = ["--preset", "paper", "--generations", "4", "--refine-steps", "30", "--compare"]
     argv += ["--out", str(out)]
     assert run.main(argv) == 0
+    table = capsys.readouterr().out
+    # Columns are separated by two or more spaces (labels and cells use single ones).
+    cells = [re.split(r"\s{2,}", line.strip()) for line in table.splitlines()]
+    lines = {c[0]: c[1:] for c in cells if len(c) == 3}
+    assert lines["refinement"] == ["30 steps x 5 starts", "-"]
+    assert lines["best cost, after refinement"][1] == "-"
+    assert "evaluation equivalents, total" in lines and "evaluations, generations" in lines
     result = json.loads((out / "result.json").read_text())
     info = result["refine"]
     assert info["steps"] == 30 and info["num_starts"] == 1 + 4  # best + Nb elites
@@ -437,7 +483,17 @@ def test_refine_steps_hybrid(tmp_path: Path) -> None:
     assert result["best_cost"] < result["history"]["best_cost"][-1]  # refinement helped
     want = 16 * 4 + info["ranking_evaluations"] + 30 * 5 * info["gradient_cost_ratio"]
     assert info["evaluation_equivalents"] == pytest.approx(want)
+    assert result["evaluation_equivalents"] == info["evaluation_equivalents"]
+    assert result["compare"]["evaluation_equivalents"] == result["compare"]["evaluations"] == 64
+    assert result["evaluations"] == 64  # the generations' cost evaluations only
     assert _non_increasing(result["history"]["best_cost"])
+    # The refinement's own history: one point per step, never above the EDA phase's best.
+    phase = info["history"]
+    assert len(phase["best_cost"]) == 30 and _non_increasing(phase["best_cost"])
+    assert phase["best_cost"][0] <= info["eda_best_cost"]
+    assert phase["best_cost"][-1] == pytest.approx(result["best_cost"])
+    assert phase["evaluation_equivalents"][-1] == pytest.approx(info["evaluation_equivalents"])
+    assert (out / "convergence.png").read_bytes()[:8] == PNG_MAGIC
 
 
 def test_presets(tmp_path: Path) -> None:

@@ -110,6 +110,42 @@ def test_plot_convergence_writes_png(tmp_path):
         figures.plot_convergence({}, tmp_path / "bad.png")
 
 
+def test_plot_convergence_with_a_refinement_phase(tmp_path):
+    path = tmp_path / "convergence.png"
+    history = _fake_history()
+    g = len(history["best_cost"])
+    best = np.linspace(history["best_cost"][-1], history["best_cost"][-1] / 2, 5)
+    refinement = {"EDA_Q": (g + np.arange(1, 6) * 2.5, best)}
+    _assert_png(path, figures.plot_convergence({"EDA_Q": history}, path, refinement=refinement))
+
+
+def _contrast(a: float, b: float) -> float:
+    """WCAG 2 contrast ratio of two relative luminances."""
+    hi, lo = max(a, b), min(a, b)
+    return (hi + 0.05) / (lo + 0.05)
+
+
+def _luminance(rgba) -> float:
+    c = [x / 12.92 if x <= 0.04045 else ((x + 0.055) / 1.055) ** 2.4 for x in rgba[:3]]
+    return 0.2126 * c[0] + 0.7152 * c[1] + 0.0722 * c[2]
+
+
+def test_heatmap_text_colour_has_the_better_contrast_on_every_colour():
+    """Over viridis (the heat maps' map), the label colour is the one of higher contrast."""
+    from matplotlib import colormaps
+
+    cmap = colormaps["viridis"]
+    for x in np.linspace(0.0, 1.0, 101):
+        rgba = cmap(x)
+        chosen = figures.text_color_on(rgba)
+        lum = _luminance(rgba)
+        black, white = _contrast(lum, 0.0), _contrast(lum, 1.0)
+        # Exact ties are impossible on this grid; the chosen colour wins.
+        assert (black > white) == (chosen == "k"), (x, chosen, black, white)
+        assert max(black, white) >= 4.5  # WCAG AA for text: legible on every cell
+    assert figures.text_color_on(cmap(0.0)) == "w" and figures.text_color_on(cmap(1.0)) == "k"
+
+
 def test_plot_gait_writes_png(tmp_path, reports, problem):
     for i, report in enumerate(reports):
         path = tmp_path / f"gait_{i}.png"
