@@ -16,6 +16,7 @@ import dataclasses
 import functools
 import math
 import time
+import types
 from collections.abc import Callable
 from typing import Any
 
@@ -60,6 +61,79 @@ DEFAULT_PENALTY_SCHEDULE = 1e-3
 _SIGMOID_MARGIN = 1e-3
 
 _DEFAULT_OPTIMIZER: optax.GradientTransformation | None = None
+
+
+def _structure(obj: Any, keep: list, depth: int = 0) -> Any:
+    """A hashable key equal for two objects built the same way (same code, same values).
+
+    Functions compare by code, defaults and closure cells (recursively), tuples
+    and NamedTuples (optax transformations, chains) by their items, arrays by
+    shape, dtype and bytes, numbers and strings by type and value. Anything
+    else (a mutable list or dict, an unknown object) by identity; ``keep``
+    holds those objects so their ids stay theirs while the key lives.
+    """
+    if depth > 64:
+        keep.append(obj)
+        return ("id", id(obj))
+    if obj is None or isinstance(obj, (bool, int, float, complex, str, bytes)):
+        return ("value", type(obj).__name__, obj)
+    if isinstance(obj, types.FunctionType):
+        cells = []
+        for cell in obj.__closure__ or ():
+            try:
+                contents = cell.cell_contents
+            except ValueError:  # an empty cell
+                cells.append(("empty",))
+                continue
+            cells.append(("self",) if contents is obj else _structure(contents, keep, depth + 1))
+        return (
+            "function",
+            obj.__code__,
+            _structure(obj.__defaults__, keep, depth + 1),
+            _structure(tuple(sorted((obj.__kwdefaults__ or {}).items())), keep, depth + 1),
+            tuple(cells),
+        )
+    if isinstance(obj, functools.partial):
+        return (
+            "partial",
+            _structure(obj.func, keep, depth + 1),
+            _structure(obj.args, keep, depth + 1),
+            _structure(tuple(sorted(obj.keywords.items())), keep, depth + 1),
+        )
+    if isinstance(obj, tuple):
+        return ("tuple", type(obj), tuple(_structure(x, keep, depth + 1) for x in obj))
+    if isinstance(obj, (np.ndarray, np.generic, jax.Array)) and not isinstance(
+        obj, jax.core.Tracer
+    ):
+        a = np.asarray(obj)
+        return ("array", a.shape, str(a.dtype), a.tobytes())
+    if isinstance(obj, (type, types.ModuleType, types.BuiltinFunctionType)):
+        return ("object", obj)  # classes, modules and builtins are shared by every instance
+    keep.append(obj)
+    return ("id", id(obj))
+
+
+class _OptimizerKey:
+    """Static-argument handle on an optax transformation, equal by structure.
+
+    Every ``optax.adam(0.02)`` is a new object of new closures; keyed by
+    identity, each would compile ``refine`` again (a minute or two on CPU).
+    Two transformations with equal ``_structure`` run the same code on the
+    same values, so they share one compiled program.
+    """
+
+    __slots__ = ("optimizer", "_key", "_keep")
+
+    def __init__(self, optimizer: Any) -> None:
+        self.optimizer = optimizer
+        self._keep: list = []
+        self._key = _structure(optimizer, self._keep)
+
+    def __hash__(self) -> int:
+        return hash(self._key)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, _OptimizerKey) and other._key == self._key
 
 
 def default_optimizer() -> optax.GradientTransformation:
@@ -191,13 +265,13 @@ def _split_cost(problem: GaitProblem, key_poses: jax.Array, scale: jax.Array):
     return smooth + scale * penalties, report.cost
 
 
-@functools.partial(jax.jit, static_argnames=("optimizer",))
+@functools.partial(jax.jit, static_argnames=("optimizer_key",))
 def _refine_batch(
     problem: GaitProblem,
     starts: jax.Array,
     penalty_scales: jax.Array,
     sigmoid: jax.Array,
-    optimizer: optax.GradientTransformation,
+    optimizer_key: _OptimizerKey,
 ) -> RefineResult:
     """``refine`` on a flat batch (B, 3, 6): one vmapped ``lax.scan`` of len(penalty_scales).
 
@@ -205,6 +279,9 @@ def _refine_batch(
     share one compiled program (the elementwise maps cost nothing next to
     the cost).
     """
+    # The whole GradientTransformationExtraArgs protocol: line searches
+    # (optax.lbfgs) get value, grad and value_fn; plain transformations ignore them.
+    optimizer = optax.with_extra_args_support(optimizer_key.optimizer)
     dtype = starts.dtype
     lower = jnp.asarray(problem.lower, dtype)
     upper = jnp.asarray(problem.upper, dtype)
@@ -231,14 +308,21 @@ def _refine_batch(
             # Step 0 evaluates the start itself (the sigmoid map moves a start
             # on a limit slightly inside), so the best is never worse than it.
             x = jnp.where(count == 0, start, x_of_z)
-            (_, cost), grad_x = value_and_grad(x, scale)
+            (objective, cost), grad_x = value_and_grad(x, scale)
             (grad,) = pullback(grad_x)
             improved = jnp.isfinite(cost) & (cost < best_cost)
             best_x = jnp.where(improved, x, best_x)
             best_cost = jnp.where(improved, cost, best_cost)
             # A non-finite gradient (none seen in bounds; it guards the scan) is a zero step.
             grad = jnp.where(jnp.isfinite(grad), grad, 0.0)
-            updates, opt_state = optimizer.update(grad, opt_state, z)
+
+            def value_fn(z_: jax.Array) -> jax.Array:
+                # The objective this step descends, as a function of z (line searches).
+                return _split_cost(problem, to_x(z_), scale)[0]
+
+            updates, opt_state = optimizer.update(
+                grad, opt_state, z, value=objective, grad=grad, value_fn=value_fn
+            )
             z = optax.apply_updates(z, updates)
             z = jnp.where(sigmoid, z, jnp.clip(z, lower, upper))  # "clip": the projection
             return (z, opt_state, best_x, best_cost), (cost, best_cost)
@@ -276,8 +360,15 @@ def refine(
       key_poses: (3, 6) or (..., 3, 6) starting key poses, rad; a start
         outside the limits is first clipped into them. All starts run in one
         compiled, vmapped ``lax.scan``; it compiles once per optimizer
-        object, number of starts, steps and dtype (reuse the optimizer).
-      optimizer: an optax transformation (default ``optax.adam(0.02)``).
+        structure, number of starts, steps and dtype: two optimizers built
+        the same way (``optax.adam(0.02)`` twice) share one program.
+      optimizer: an optax ``GradientTransformation`` or
+        ``GradientTransformationExtraArgs`` (default ``optax.adam(0.02)``).
+        ``update`` receives ``value`` (the continuation objective at the
+        iterate), ``grad`` and ``value_fn`` (that objective as a function of
+        the optimised variable), so line-search optimisers such as
+        ``optax.lbfgs()`` and ``optax.contrib.reduce_on_plateau`` work. Their
+        extra evaluations of ``value_fn`` are not in ``steps``.
       steps: value-and-gradient evaluations per start (step 0 evaluates the
         start itself).
       parameterization: ``"clip"`` (default: projected descent, the iterate
@@ -311,7 +402,12 @@ def refine(
         optimizer = default_optimizer()
     scales = _penalty_scales(penalty_schedule, steps, flat.dtype)
     sigmoid = jnp.asarray(parameterization == "sigmoid")
-    out = _refine_batch(problem, flat, scales, sigmoid, optimizer)
+    if not isinstance(optimizer, optax.GradientTransformation):
+        raise ValueError(
+            f"optimizer = {optimizer!r}: must be an optax GradientTransformation "
+            "(e.g. optax.adam(0.02), optax.lbfgs())"
+        )
+    out = _refine_batch(problem, flat, scales, sigmoid, _OptimizerKey(optimizer))
     return jax.tree_util.tree_map(lambda a: a.reshape(lead + a.shape[1:]), out)
 
 

@@ -86,6 +86,70 @@ def test_sigmoid_parameterization_and_callable_schedule():
     assert np.all(np.asarray(out.cost) < np.asarray(out.initial_cost))
 
 
+def test_equal_optimizers_share_one_compiled_program():
+    """A new ``optax.adam(0.02)`` object is the default's structure: no new compile.
+
+    (The STYLE.md no-recompile check: the jitted function's cache does not grow.)
+    """
+    p = _problem()
+    first = gradient.refine(p, _starts(2), optax.adam(gradient.DEFAULT_LEARNING_RATE), 3)
+    size = gradient._refine_batch._cache_size()
+    again = gradient.refine(p, _starts(2), optax.adam(gradient.DEFAULT_LEARNING_RATE), 3)
+    assert gradient._refine_batch._cache_size() == size
+    np.testing.assert_array_equal(np.asarray(first.key_poses), np.asarray(again.key_poses))
+
+
+def test_optimizer_key_is_structural():
+    """Equal by code and captured values; different values or transforms differ."""
+    key = gradient._OptimizerKey
+
+    def chained(lr):
+        return optax.chain(
+            optax.clip_by_global_norm(1.0), optax.adam(optax.exponential_decay(lr, 4, 0.5))
+        )
+
+    assert key(optax.adam(0.02)) == key(optax.adam(0.02))
+    assert hash(key(optax.adam(0.02))) == hash(key(optax.adam(0.02)))
+    assert key(optax.adam(0.02)) != key(optax.adam(0.03))
+    assert key(optax.adam(0.02)) != key(optax.sgd(0.02))
+    assert key(chained(0.05)) == key(chained(0.05)) != key(chained(0.04))
+    assert key(optax.lbfgs()) == key(optax.lbfgs())
+    # A captured mutable object is compared by identity, never by its current contents.
+    box = [0.02]
+    assert gradient._structure(box, []) == gradient._structure(box, [])
+    assert gradient._structure(box, []) != gradient._structure([0.02], [])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "name",
+    ["lbfgs", "adam+reduce_on_plateau", "clip+adam(exponential_decay)"],
+)
+def test_refine_with_extra_args_optimizers(name):
+    """The GradientTransformationExtraArgs protocol: line search (value, grad, value_fn),
+    a plateau rule (value), and a chained schedule all run and never worsen a start."""
+    optimizers = {
+        "lbfgs": lambda: optax.lbfgs(),
+        "adam+reduce_on_plateau": lambda: optax.chain(
+            optax.adam(0.02), optax.contrib.reduce_on_plateau(patience=2)
+        ),
+        "clip+adam(exponential_decay)": lambda: optax.chain(
+            optax.clip_by_global_norm(1.0), optax.adam(optax.exponential_decay(0.05, 4, 0.5))
+        ),
+    }
+    out = gradient.refine(_problem(), _starts(3), optimizers[name](), REFINE_STEPS)
+    cost, initial = np.asarray(out.cost), np.asarray(out.initial_cost)
+    assert np.all(np.isfinite(cost)) and np.all(cost <= initial)
+    assert np.any(cost < initial)  # the optimiser moved at least one start downhill
+    history = np.asarray(out.history["best_cost"])
+    assert np.all(np.diff(history, axis=-1) <= 0)
+
+
+def test_refine_rejects_a_non_optax_optimizer():
+    with pytest.raises(ValueError, match="optimizer"):
+        gradient.refine(_problem(), _starts(), optimizer="adam", steps=3)
+
+
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
