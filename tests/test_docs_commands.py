@@ -323,7 +323,7 @@ def test_doc_command_runs(item: DocItem, scratch):
         env=env,
         capture_output=True,
         text=True,
-        timeout=600,
+        timeout=1800,  # a loaded 2-core machine compiles the refine scan in minutes
     )
     assert proc.returncode == 0, f"{item.source}: {item.text}\n{proc.stderr[-3000:]}"
     assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
