@@ -484,24 +484,27 @@ def build_strategy(name: str, problem: GaitProblem, config: RunConfig) -> tuple[
 
 
 # RunConfig fields that only some strategies use: Params fields (alpha, gamma,
-# w_f, w_g) or static sizes (num_elites, num_levels).
-STRATEGY_SETTINGS = ("num_elites", "num_levels", "alpha", "gamma", "w_f", "w_g")
+# w_f, w_g) or static settings (num_elites, num_levels, EDA_Q's variant).
+STRATEGY_SETTINGS = ("num_elites", "num_levels", "alpha", "gamma", "w_f", "w_g", "edaq_variant")
+# A RunConfig field named differently on the strategy.
+_STRATEGY_FIELD = {"edaq_variant": "variant"}
 
 
 def strategy_settings(strategy: Any, params: Any) -> dict[str, Any]:
-    """Every setting a strategy runs with: its static sizes and every Params field.
+    """Every setting a strategy runs with: its static settings and every Params field.
 
-    Returns ``{"sizes": {name: int}, "parameters": {name: float}}`` (the bounds
-    are the problem's and are left out); EDA_Q's epsilon and the Gaussian EDA's
+    Returns ``{"settings": {name: int or str}, "parameters": {name: float}}``
+    (sizes, constraint handling, EDA_Q's variant; the bounds are the problem's
+    and are left out); EDA_Q's epsilon and the Gaussian EDA's
     init_std and std_floor appear here although no flag sets them.
     """
-    sizes = {
+    settings = {
         f.name: getattr(strategy, f.name)
         for f in dataclasses.fields(strategy)
         if isinstance(getattr(strategy, f.name), (bool, int, float, str))
     }
     parameters = {f.name: float(getattr(params, f.name)) for f in dataclasses.fields(params)}
-    return {"sizes": sizes, "parameters": parameters}
+    return {"settings": settings, "parameters": parameters}
 
 
 def check_settings_used(config: RunConfig, explicit: set[str]) -> None:
@@ -518,11 +521,12 @@ def check_settings_used(config: RunConfig, explicit: set[str]) -> None:
     uses = {}
     for name in STRATEGIES:
         settings = strategy_settings(*build_strategy(name, problem, config))
-        uses[name] = set(settings["sizes"]) | set(settings["parameters"])
+        uses[name] = set(settings["settings"]) | set(settings["parameters"])
     for field in given:
-        if any(field in uses[name] for name in names):
+        attribute = _STRATEGY_FIELD.get(field, field)
+        if any(attribute in uses[name] for name in names):
             continue
-        have = [name for name in STRATEGIES if field in uses[name]]
+        have = [name for name in STRATEGIES if attribute in uses[name]]
         run = " and ".join(names)
         raise ConfigError(
             field,

@@ -93,7 +93,13 @@ def test_outputs_and_result_fields(paper_run: tuple[Path, dict]) -> None:
         assert len(h[key]) == 6, key
     assert "transfer_entropy" in h and "mean_cost" not in h
     # Every setting the strategy ran with, including those no flag sets (epsilon).
-    assert r["sizes"] == {"population_size": 16, "num_elites": 4, "num_levels": 20}
+    assert r["settings"] == {
+        "population_size": 16,
+        "num_elites": 4,
+        "num_levels": 20,
+        "constraint_handling": "penalty",
+        "variant": "literal",
+    }
     assert set(r["parameters"]) == {"alpha", "gamma", "w_f", "w_g", "epsilon"}
     assert r["parameters"]["epsilon"] == pytest.approx(1e-3) and r["parameters"]["gamma"] == (
         pytest.approx(0.1)
@@ -203,6 +209,7 @@ def test_model_file_and_compare(tmp_path: Path, paper_run: tuple[Path, dict]) ->
         (["--strategy", "random", "--num-elites", "3"], "num_elites"),
         (["--strategy", "gaussian", "--num-levels", "10"], "num_levels"),
         (["--strategy", "random", "--alpha", "0.2"], "alpha"),
+        (["--strategy", "umda", "--edaq-variant", "literal"], "edaq_variant"),
     ],
 )
 def test_bad_flag_values(

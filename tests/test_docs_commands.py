@@ -39,7 +39,11 @@ DOC_FILES = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
 # Flags appended to each program so a documented command runs in seconds.
 # argparse keeps the last value of a flag, so these override the command's own.
 SMALL = {
-    "edaq_jax.run": ["--generations", "2", "--checkpoint-every", "2", "--quiet"],
+    # Population 80 keeps every preset's num_elites (walking: 64) valid without
+    # naming --num-elites (which a strategy without elites would refuse).
+    "edaq_jax.run": [
+        *("--generations", "2", "--checkpoint-every", "2", "--population-size", "80", "--quiet"),
+    ],
     "edaq_jax.sweep": ["--seeds", "2", "--generations", "2", "--quiet"],
     "edaq_jax.bench": ["--populations", "16", "--sweep-sizes", "4", "--repeats", "1"],
     "experiments/bench.py": ["--populations", "16", "--sweep-sizes", "4", "--repeats", "1"],
@@ -53,6 +57,12 @@ SMALL = {
         *("--num-seeds", "2", "--num-generations", "2", "--refine-steps", "2"),
     ],
     "experiments/cost_layouts.py": ["--population", "16", "--repeats", "1"],
+    # Its smallest size: the paper budget (16 x 100), one seed, one reading.
+    "experiments/edaq_diagnosis.py": ["--budgets", "paper", "--seeds", "1", "--variants", "literal"],
+    "experiments/edaq_readings.py": [
+        *("--seeds", "2", "--budgets", "paper", "--problems", "separable-sphere"),
+        *("--strategies", "literal"),
+    ],
 }
 # A flag the small sizes shrink only when the command uses it.
 SMALL_IF_PRESENT = {"--refine-steps": "2"}
@@ -296,6 +306,13 @@ def _small(program: str, args: list[str]) -> list[str]:
     for flag, value in SMALL_IF_PRESENT.items():
         if flag in args:
             args += [flag, value]
+    if program == "edaq_jax.run" and "--refine-steps" not in args:
+        # A preset that refines (the default walking preset) refines 2 steps here.
+        from edaq_jax import experiment
+
+        preset = args[args.index("--preset") + 1] if "--preset" in args else None
+        if experiment.PRESETS.get(preset or experiment.DEFAULT_PRESET, {}).get("refine_steps"):
+            args += ["--refine-steps", SMALL_IF_PRESENT["--refine-steps"]]
     return args + SMALL.get(program, [])
 
 
