@@ -58,7 +58,9 @@ SMALL = {
     ],
     "experiments/cost_layouts.py": ["--population", "16", "--repeats", "1"],
     # Its smallest size: the paper budget (16 x 100), one seed, one reading.
-    "experiments/edaq_diagnosis.py": ["--budgets", "paper", "--seeds", "1", "--variants", "literal"],
+    "experiments/edaq_diagnosis.py": [
+        *("--budgets", "paper", "--seeds", "1", "--variants", "literal"),
+    ],
     "experiments/edaq_readings.py": [
         *("--seeds", "2", "--budgets", "paper", "--problems", "separable-sphere"),
         *("--strategies", "literal"),
