@@ -15,6 +15,7 @@ from collections.abc import Sequence
 from typing import NoReturn
 
 from edaq_jax import compile_cache, experiment
+from edaq_jax._version import __version__
 from edaq_jax.strategies.base import CONSTRAINT_HANDLING
 from edaq_jax.strategies.edaq import READINGS
 
@@ -86,6 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         argument_default=argparse.SUPPRESS,
     )
+    p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     g = p.add_argument_group("strategy (the walking preset by default)")
     g.add_argument(
         "--preset",

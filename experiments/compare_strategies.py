@@ -1,14 +1,15 @@
 """The paper's comparison at an equal budget: EDA_Q against four baselines.
 
-    python experiments/compare_strategies.py
+    python experiments/compare_strategies.py --update-docs
 
 runs EDA_Q, UMDA (the paper's "classic EDA"), random search, the diagonal
 Gaussian EDA and CMA-ES (evosax) on the paper's gait problem, each with
 population 16 for 100 generations (1,600 cost evaluations) over 30 seeds, and,
 when ``edaq_jax.gradient`` is present, "edaq+refine" (EDA_Q then gradient
-refinement, at the same budget in evaluation equivalents). It writes the
-table between ``<!-- compare:start -->`` and ``<!-- compare:end -->`` in
-docs/results.md and figures into docs/figures/.
+refinement, at the same budget in evaluation equivalents). It prints the
+table; ``--update-docs`` writes it between ``<!-- compare:start -->`` and
+``<!-- compare:end -->`` in docs/results.md and figures into docs/figures/;
+``--out DIR`` writes both into DIR. ``--help`` lists the sizes.
 
 ``run_compare`` is the importable entry point (small defaults for tests).
 The strategy list is open: ``STRATEGY_RUNNERS`` maps a name to a function
@@ -17,6 +18,7 @@ The strategy list is open: ``STRATEGY_RUNNERS`` maps a name to a function
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import datetime
 import importlib.util
@@ -35,6 +37,7 @@ import numpy as np
 
 from edaq_jax import sweeps
 from edaq_jax._pytree import pytree_dataclass
+from edaq_jax.figures import MAX_BANDS, integer_ticks
 from edaq_jax.problem import GaitProblem
 from edaq_jax.strategies.base import (
     BoxStrategy,
@@ -46,11 +49,13 @@ from edaq_jax.strategies.base import (
     update_best,
 )
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _cli  # noqa: E402
+
 REPO = Path(__file__).resolve().parent.parent
 RESULTS_MD = REPO / "docs" / "results.md"
 FIGURES = REPO / "docs" / "figures"
 START, END = "<!-- compare:start -->", "<!-- compare:end -->"
-COMMAND = "python experiments/compare_strategies.py"
 
 LABELS = {
     "edaq": "EDA_Q",
@@ -478,6 +483,7 @@ def draw_figures(
     fig = Figure(figsize=(7.5, 4.5), constrained_layout=True)
     FigureCanvasAgg(fig)
     ax = fig.subplots()
+    bands = len(outcomes) <= MAX_BANDS  # more overlapping bands cannot be told apart
     for name, o in outcomes.items():
         h = np.where(np.isfinite(o.history), o.history, np.nan)
         q25, med, q75 = np.nanpercentile(h, [25, 50, 75], axis=0)
@@ -487,9 +493,12 @@ def draw_figures(
             x = np.concatenate([x, o.tail_evaluations])
             q25, med, q75 = np.nanpercentile(h, [25, 50, 75], axis=0)
         (line,) = ax.plot(x, med, label=LABELS.get(name, name))
-        ax.fill_between(x, q25, q75, color=line.get_color(), alpha=0.2, lw=0)
+        if bands:
+            ax.fill_between(x, q25, q75, color=line.get_color(), alpha=0.2, lw=0)
     ax.set_xlabel("cost evaluations")
-    ax.set_ylabel("best cost so far (median, IQR over seeds)")
+    integer_ticks(ax.xaxis)
+    what = "median, IQR" if bands else "median; quartiles in the table"
+    ax.set_ylabel(f"best cost so far ({what} over seeds)")
     if all(np.all(o.best_cost > 0) for o in outcomes.values()):
         ax.set_yscale("log")
     ax.legend(fontsize=8)
@@ -590,19 +599,40 @@ def _relative(path: Path, base: Path) -> str:
         return str(path.resolve())
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    del argv
-    result = run_compare(
-        num_seeds=30,
-        num_generations=100,
-        population_size=16,
-        out_dir=FIGURES,
-        results_md=RESULTS_MD,
-        command=COMMAND,
+def build_parser() -> argparse.ArgumentParser:
+    p = _cli.parser("compare_strategies.py", __doc__.split("\n\n")[0], "docs/results.md")
+    p.add_argument("--seeds", type=_cli.positive_int, default=30, help="seeds 0..N-1 (30)")
+    p.add_argument("--generations", type=_cli.positive_int, default=100, help="per run (100)")
+    p.add_argument("--population-size", type=_cli.positive_int, default=16, help="N (16)")
+    p.add_argument(
+        "--strategies",
+        default=",".join(DEFAULT_STRATEGIES),
+        help=f"comma list of {', '.join(STRATEGY_RUNNERS)} (all)",
     )
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    out = _cli.check_out(parser, args.out)
+    try:
+        result = run_compare(
+            num_seeds=args.seeds,
+            num_generations=args.generations,
+            population_size=args.population_size,
+            out_dir=FIGURES if args.update_docs else out,
+            strategies=tuple(s.strip() for s in args.strategies.split(",")),
+            results_md=RESULTS_MD if args.update_docs else None,
+            command=_cli.command_line("compare_strategies.py", argv),
+        )
+    except ValueError as exc:
+        parser.error(str(exc))
+    _cli.write_out(out, "compare", result.markdown, result.figures)
     print(result.markdown)
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))
+    sys.exit(main())
