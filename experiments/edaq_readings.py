@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from compare_strategies import _environment, write_block  # noqa: E402
+from compare_strategies import _environment, _g, write_block  # noqa: E402
 
 import edaq_jax as e  # noqa: E402
 from edaq_jax.optimization import init_run, step  # noqa: E402
@@ -153,12 +153,6 @@ def choose_default(rows: dict) -> tuple[str, dict]:
     tiebreak = {n: rows.get(("gait", "large", n), {}).get("median", math.inf) for n in eligible}
     winner = max(eligible, key=lambda n: (score[n]["score"], -tiebreak[n]))
     return winner, score
-
-
-def _g(x: float | None, digits: int = 4) -> str:
-    if x is None or not math.isfinite(x):
-        return "-"
-    return f"{x:.{digits}g}"
 
 
 def markdown(rows: dict, winner: str, score: dict, command: str, seconds: float, seeds) -> str:

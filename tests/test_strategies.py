@@ -62,8 +62,6 @@ def make_strategy(name: str, problem=PROBLEM):
 
 
 STRATEGIES = {name: make_strategy(name) for name in STRATEGY_NAMES}
-# The paper's text as first read (the "edaq" of the shared suite is the default reading).
-STRATEGIES["edaq_literal"] = EDAQ.from_problem(PROBLEM, N, NB, ND, variant="literal")
 # One generation count for the fused runs, so each strategy's scan compiles once.
 G = 6
 
@@ -377,72 +375,7 @@ def test_mismatched_problem_shape_is_rejected():
 # --------------------------------------------------------------------------- EDA_Q specifics
 
 
-def reference_edaq_tell(state, fitness, torque, zmp, params):
-    """Eq. (12)-(17) with loops, independent of the vectorised code."""
-    alpha, gamma = float(params.alpha), float(params.gamma)
-    w_f, w_g, eps = float(params.w_f), float(params.w_g), float(params.epsilon)
-    p1 = np.asarray(state.first_pose_marginal, dtype=np.float64).copy()
-    t = np.asarray(state.transfer_table, dtype=np.float64).copy()
-    p_old = np.asarray(state.marginals, dtype=np.float64)
-    levels = np.asarray(state.levels)
-    nm, nq, nd = p_old.shape
-    elite = np.argsort(np.where(np.isfinite(fitness), fitness, np.inf), kind="stable")[:NB]
-
-    def norm(values):
-        lo, hi = values.min(), values.max()
-        return np.ones_like(values) if hi == lo else (values - lo) / (hi - lo)
-
-    r = np.zeros((NB, nm, nq))
-    for i in range(nm):
-        r_global = norm(1.0 / (np.abs(zmp[elite, i]) + 1e-12))
-        for j in range(nq):
-            r_local = norm(1.0 / (np.abs(torque[elite, i, j]) + 1e-12))
-            r[:, i, j] = w_f * r_local + w_g * r_global
-    for j in range(nq):
-        hist = np.zeros(nd)
-        for b, e in enumerate(elite):
-            hist[levels[e, 0, j]] += r[b, 0, j]
-        p1[j] = (1 - alpha) * p1[j] + alpha * hist / hist.sum()
-        p1[j] = (1 - eps) * p1[j] / p1[j].sum() + eps / nd
-    for b, e in enumerate(elite):
-        for i in range(nm - 1):
-            for j in range(nq):
-                s_, a_ = levels[e, i, j], levels[e, i + 1, j]
-                target = r[b, i + 1, j] + gamma * p_old[i + 1, j].max()
-                t[i, j, s_, a_] += alpha * (target - t[i, j, s_, a_])
-    t = (1 - eps) * t / t.sum(axis=-1, keepdims=True) + eps / nd
-    p = [p1]
-    for i in range(nm - 1):
-        nxt = np.zeros((nq, nd))
-        for j in range(nq):
-            nxt[j] = t[i, j].T @ p[-1][j]
-        p.append(nxt / nxt.sum(axis=-1, keepdims=True))
-    return p1, t, np.stack(p)
-
-
-def test_edaq_tell_matches_loop_reference():
-    """The literal reading (tests/test_edaq_readings.py checks every reading)."""
-    s = STRATEGIES["edaq_literal"]
-    init, ask, tell = jitted("edaq_literal")
-    params = s.default_params()
-    key = jax.random.key(2)
-    state = init(key, params)
-    for _ in range(3):  # non-uniform tables before the checked step
-        key, k_ask, k_tell = jax.random.split(key, 3)
-        population, state = ask(k_ask, state, params)
-        fitness, aux = EVALUATE(population)
-        checked = state
-        state, _ = tell(k_tell, population, fitness, state, params, aux=aux)
-    p1, t, p = reference_edaq_tell(
-        checked,
-        np.asarray(fitness),
-        np.asarray(aux["key_pose_torque_nm"]),
-        np.asarray(aux["key_pose_zmp_error_m"]),
-        params,
-    )
-    np.testing.assert_allclose(state.first_pose_marginal, p1, atol=_REFERENCE_TOLERANCE)
-    np.testing.assert_allclose(state.transfer_table, t, atol=_REFERENCE_TOLERANCE)
-    np.testing.assert_allclose(state.marginals, p, atol=_REFERENCE_TOLERANCE)
+# The loop-by-loop reference of every reading's tell is in tests/test_edaq_readings.py.
 
 
 def test_edaq_rewards_normalisation():

@@ -321,16 +321,14 @@ class EDAQ(BoxStrategy):
         regrid_every: int = 0,
     ) -> EDAQ:
         """EDA_Q over ``problem.lower`` .. ``problem.upper`` (paper defaults)."""
-        lower, upper = problem_bounds(problem)
-        return cls(
-            lower,
-            upper,
+        return cls.from_bounds(
+            *problem_bounds(problem),
             population_size,
             num_elites,
             num_levels,
             variant,
-            regrid_every,
             constraint_handling=constraint_handling,
+            regrid_every=regrid_every,
         )
 
     @classmethod
