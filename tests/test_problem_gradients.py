@@ -1,0 +1,133 @@
+"""Gradients with respect to the robot, the gait timing and the weights (float64).
+
+``GaitProblem`` is a pytree whose leaves are every float field of
+BipedModel, GaitSpec and CostWeights, so ``jax.grad(lambda q: q.cost(x))(p)``
+differentiates the cost with respect to all of them at once. Each field's
+derivative is checked against a central finite difference of that field
+alone, at gaits chosen so that every field but the unused hip width has a
+nonzero derivative at one of them (so no field passes by being zero on both
+sides). The list of non-differentiable fields is docs/differentiable.md's.
+
+Compiles: one reverse-mode gradient of the cost with respect to the problem
+and the gait (float64), and one cost vmapped over a batch of perturbed
+problems, which evaluates every finite difference of one gait in one call.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from test_gradients import GOOD_GAIT, _kink_signature  # tests/test_gradients.py
+
+import edaq_jax as e
+from edaq_jax.problem import gait_report
+
+# Relative central-difference step: h = FD_REL_STEP * max(|field|, FD_ABS_FLOOR).
+# Round-off of the difference is ~ 1e3 ulp |f| / h ~ 2e-7 |f| / (h / |field|);
+# truncation is O(h^2) on the smooth pieces and O(h) where a squared hinge
+# switches, ~ 1e-6 relative; the tolerance covers both with a margin of 10.
+FD_REL_STEP = 1e-6
+FD_ABS_FLOOR = 1e-2
+FD_RTOL = 1e-5
+# Round-off of the two float64 costs, relative to |cost| (about 50 ulp):
+# the difference quotient carries an absolute error up to ROUNDOFF |cost| / h.
+ROUNDOFF = 1e-14
+
+# Fields the cost does not read: their derivative is exactly zero (docs/differentiable.md).
+UNUSED_FIELDS = ("model.hip_width_m",)
+
+
+def _problem() -> e.GaitProblem:
+    # Nonzero impact weight so that the impact weight and the impact map's
+    # dependence on the robot are exercised too; a 1.5 N m servo (half the
+    # paper's) so that the torque limit is exceeded at the last two gaits
+    # (their peak torques are 1.9 and 2.9 N m).
+    return e.GaitProblem.create(
+        model=e.BipedModel(torque_limit_nm=1.5), weights=e.CostWeights(impact=1.0)
+    )
+
+
+def _points() -> dict[str, np.ndarray]:
+    p = _problem()
+    rng = np.random.default_rng(15)
+    fast = p.lower + (p.upper - p.lower) * rng.uniform(size=(3, 6))
+    fast[:, [1, 4]] = p.upper[:, [1, 4]]  # knees on their upper limit: GC2 and VC active
+    # Beyond the limits (the cost is defined there; refine clips to them):
+    # both ankle, knee and hip limits violated, so GC2 reads every limit.
+    beyond = (p.lower + p.upper) / 2
+    beyond[:, 0] = p.lower[:, 0] - 0.1
+    beyond[:, 1] = p.lower[:, 1] - 0.1
+    beyond[:, 4] = p.upper[:, 4] + 0.1
+    beyond[:, 3] = p.upper[:, 3] + 0.1
+    return {
+        "near-feasible": GOOD_GAIT,
+        "mid-range": (p.lower + p.upper) / 2,
+        "random, knees on their limit": fast,
+        "beyond the joint limits": beyond,
+    }
+
+
+def _field_names(problem: e.GaitProblem) -> list[str]:
+    paths = jax.tree_util.tree_flatten_with_path(problem)[0]
+    return [jax.tree_util.keystr(path, simple=True, separator=".") for path, _ in paths]
+
+
+@functools.cache
+def _compiled():
+    def probe(problem, x):
+        report = gait_report(problem, x)
+        return report.cost, _kink_signature(problem, report)
+
+    grad = jax.jit(jax.grad(lambda q, x: q.cost(x)))
+    batch_probe = jax.jit(jax.vmap(probe, in_axes=(0, None)))
+    return grad, batch_probe
+
+
+def _perturbed(problem: e.GaitProblem, steps: np.ndarray) -> e.GaitProblem:
+    """(2 F) problems: field i moved by +steps[i] (row 2 i) and -steps[i] (row 2 i + 1)."""
+    leaves, treedef = jax.tree_util.tree_flatten(problem)
+    base = np.array([float(v) for v in leaves])
+    rows = np.repeat(base[None], 2 * base.size, axis=0)
+    idx = np.arange(base.size)
+    rows[2 * idx, idx] += steps
+    rows[2 * idx + 1, idx] -= steps
+    return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(c) for c in rows.T])
+
+
+def test_grad_with_respect_to_every_problem_field_matches_central_differences(x64):
+    problem = _problem()
+    grad, batch_probe = _compiled()
+    names = _field_names(problem)
+    base = np.array([float(v) for v in jax.tree_util.tree_leaves(problem)])
+    steps = FD_REL_STEP * np.maximum(np.abs(base), FD_ABS_FLOOR)
+    moved = _perturbed(problem, steps)
+    nonzero = set()
+    checked = {n: 0 for n in names}
+    for point, x in _points().items():
+        x = jnp.asarray(x)
+        g = grad(problem, x)
+        assert type(g) is e.GaitProblem
+        ad = np.array([float(v) for v in jax.tree_util.tree_leaves(g)])
+        assert np.all(np.isfinite(ad)), point
+        cost, sig = (np.asarray(a) for a in batch_probe(moved, x))
+        fd = (cost[0::2] - cost[1::2]) / (2 * steps)
+        value = float(problem.cost(x))
+        for i, name in enumerate(names):
+            if not np.array_equal(sig[2 * i], sig[2 * i + 1]):
+                continue  # the difference crosses a kink of the cost: not comparable
+            checked[name] += 1
+            allowed = FD_RTOL * abs(ad[i]) + ROUNDOFF * abs(value) / steps[i]
+            assert abs(fd[i] - ad[i]) <= allowed, (
+                f"{name} at the {point} gait: grad {ad[i]:.9g}, central difference "
+                f"{fd[i]:.9g} (allowed difference {allowed:.2e})"
+            )
+            if ad[i] != 0.0:
+                nonzero.add(name)
+    assert all(checked.values()), f"fields never checked (a kink at every point): {checked}"
+    for name in UNUSED_FIELDS:
+        assert name not in nonzero
+    missing = sorted(set(names) - nonzero - set(UNUSED_FIELDS))
+    assert not missing, f"fields with a zero derivative at every point: {missing}"
