@@ -15,6 +15,7 @@ from edaq_jax.gradient import (
     forward_value_and_grad,
     gradient_cost_ratio,
     hybrid,
+    population_value_and_grad,
     refine,
 )
 from edaq_jax.mjcf import to_mjcf
@@ -48,6 +49,7 @@ __all__ = [
     "forward_value_and_grad",
     "gradient_cost_ratio",
     "hybrid",
+    "population_value_and_grad",
     "merge_results",
     "optimize",
     "optimize_sweep",

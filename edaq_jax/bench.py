@@ -8,6 +8,10 @@ Measures in one process, after warm-up, as medians of repeats:
   single-gait cost), and the fraction of it reached;
 - the NumPy reference cost (edaq_jax.reference_numpy) on the same gaits;
 - a fused paper-size run (16 x 100) after compile, and its compile time;
+- value-and-gradient of the population cost (``population_value_and_grad``):
+  compile time, throughput and its time over the population cost's at each
+  population (the two interleaved, medians, the same warm-up), and the
+  deterministic ratio of XLA's operation counts the hybrid's budget uses;
 - sweep throughput and the share of ask + tell against evaluation;
 - EDA_Q ask + tell against evosax CMA-ES ask + tell (18 dims, population 16).
 
@@ -93,29 +97,88 @@ class _x64:
         jax.config.update("jax_enable_x64", self.previous)
 
 
-def bench_floor(problem, repeats: int) -> dict:
-    """sin+cos rate of XLA here and the transcendental count of one gait."""
+def bench_floor(problem, population: int, repeats: int) -> dict:
+    """sin+cos rate of XLA here, the transcendental count of one gait, and the fraction reached.
+
+    The sin+cos kernel and the population cost (at ``population``) are
+    warmed up alike and then timed alternately, and the fraction of the
+    floor comes from the medians of those interleaved calls, so a change of
+    the machine's load between two separate measurements cannot push it
+    above what the code reaches.
+    """
     import jax
     import jax.numpy as jnp
 
     from edaq_jax.problem import gait_report
 
-    x = jnp.linspace(-3.0, 3.0, 1 << 22, dtype=jnp.float32)
+    v = jnp.linspace(-3.0, 3.0, 1 << 22, dtype=jnp.float32)
     sincos = jax.jit(lambda v: jnp.sin(v) + jnp.cos(v))
-    sincos(x).block_until_ready()
-    t = _median_time(lambda: sincos(x).block_until_ready(), repeats, 0.5)
-    per_s = 2 * x.size / t
+    x = _gaits(problem, population, jnp.float32)
+    sincos(v).block_until_ready()
+    jax.block_until_ready(problem.population_cost(x))
+    t_sincos, t_cost = [], []
+    start = time.perf_counter()
+    while len(t_cost) < repeats or (time.perf_counter() - start < 1.0 and len(t_cost) < 50):
+        t = time.perf_counter()
+        sincos(v).block_until_ready()
+        t_sincos.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        jax.block_until_ready(problem.population_cost(x))
+        t_cost.append(time.perf_counter() - t)
+    per_s = 2 * v.size / float(np.median(t_sincos))
     one = jnp.asarray((problem.lower + problem.upper) / 2, jnp.float32)
     lowered = jax.jit(lambda k: gait_report(problem, k).cost).lower(one)
     analysis = lowered.cost_analysis()
     if isinstance(analysis, list):
         analysis = analysis[0]
     count = float(analysis.get("transcendentals", 0.0))
+    floor = per_s / count if count else float("nan")
     return {
         "sincos_per_s": per_s,
         "transcendentals_per_gait": count,
-        "floor_evals_per_s": per_s / count if count else float("nan"),
+        "floor_evals_per_s": floor,
+        "floor_population": int(population),
+        "floor_fraction": population / float(np.median(t_cost)) / floor,
     }
+
+
+def bench_gradient(problem, populations, repeats: int) -> dict:
+    """Value-and-gradient of the population cost against the cost itself, per population."""
+    import jax
+    import jax.numpy as jnp
+
+    from edaq_jax import gradient
+
+    out: dict[str, Any] = {
+        "grad_populations": [int(n) for n in populations],
+        "grad_compile_s": {},
+        "grad_ratio": {},
+        "grad_evals_per_s": {},
+    }
+    for n in populations:
+        x = _gaits(problem, n, jnp.float32)
+        jax.block_until_ready(problem.population_cost(x))  # the cost's compile + warm-up
+        # A fresh jit: its first call compiles this population's program here.
+        fn = jax.jit(gradient._population_value_and_grad)
+        on_device = jax.tree.map(jnp.asarray, problem)
+        t = time.perf_counter()
+        jax.block_until_ready(fn(on_device, x))
+        first = time.perf_counter() - t
+        t_cost, t_grad = [], []
+        start = time.perf_counter()
+        while len(t_cost) < repeats or (time.perf_counter() - start < 0.5 and len(t_cost) < 50):
+            t = time.perf_counter()
+            jax.block_until_ready(problem.population_cost(x))
+            t_cost.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            jax.block_until_ready(fn(on_device, x))
+            t_grad.append(time.perf_counter() - t)
+        grad_s = float(np.median(t_grad))
+        out["grad_compile_s"][str(n)] = max(first - grad_s, 0.0)
+        out["grad_ratio"][str(n)] = grad_s / float(np.median(t_cost))
+        out["grad_evals_per_s"][str(n)] = n / grad_s
+    out["grad_ratio_flops"] = gradient.gradient_cost_ratio(problem)
+    return out
 
 
 def bench_numpy(problem, jax_rate: float, num: int) -> dict:
@@ -321,17 +384,19 @@ def run_bench(
     repeats: int | None = None,
     populations: tuple[int, ...] | None = None,
     sweep_sizes: tuple[int, ...] | None = None,
+    grad_populations: tuple[int, ...] | None = None,
 ) -> dict:
     """Run every measurement; returns the bench.json dictionary.
 
-    ``populations`` and ``sweep_sizes`` override the preset sizes (tests use tiny ones).
+    ``populations``, ``sweep_sizes`` and ``grad_populations`` (default: the
+    first three populations) override the preset sizes (tests use tiny ones).
     """
     # Everything in the default float32 except the float64 throughput rows,
     # which switch float64 on for themselves and restore the flag.
-    return _run_bench(quick, repeats, populations, sweep_sizes)
+    return _run_bench(quick, repeats, populations, sweep_sizes, grad_populations)
 
 
-def _run_bench(quick, repeats, populations, sweep_sizes) -> dict:
+def _run_bench(quick, repeats, populations, sweep_sizes, grad_populations) -> dict:
     import edaq_jax as e
 
     repeats = repeats or (3 if quick else 7)
@@ -339,11 +404,13 @@ def _run_bench(quick, repeats, populations, sweep_sizes) -> dict:
     pops = populations or (POPULATIONS_QUICK if quick else POPULATIONS_FULL)
     result: dict[str, Any] = {"quick": quick, "repeats": repeats, "machine": machine()}
     result["evals_per_s"] = bench_throughput(problem, pops, repeats)
-    result.update(bench_floor(problem, repeats))
-    headline = max(result["evals_per_s"]["float32"].values())
-    result["floor_fraction"] = headline / result["floor_evals_per_s"]
+    rates = result["evals_per_s"]["float32"]
+    best = max(rates, key=rates.get)  # the population of the best float32 rate
+    result.update(bench_floor(problem, int(best), repeats))
+    headline = rates[best]
     result.update(bench_numpy(problem, headline, 10 if quick else 50))
     result.update(bench_paper_run(problem, repeats))
+    result.update(bench_gradient(problem, grad_populations or pops[:3], repeats))
     sizes = sweep_sizes or ((100,) if quick else (1000, 10000))
     sweep = bench_sweep(problem, sizes, repeats if quick else 1)
     result["sweep"] = sweep
@@ -365,12 +432,24 @@ def markdown_table(result: dict) -> str:
         "| transcendentals per gait (XLA cost analysis) | "
         f"{result['transcendentals_per_gait']:.0f} |",
         f"| floor | {result['floor_evals_per_s']:,.0f} gaits/s |",
-        f"| fraction of floor reached (best float32) | {result['floor_fraction']:.1%} |",
+        f"| fraction of floor reached (population {result['floor_population']}, "
+        f"timed interleaved with sin+cos) | {result['floor_fraction']:.1%} |",
         f"| NumPy reference | {result['numpy_evals_per_s']:,.1f} gaits/s |",
         f"| JAX / NumPy | {result['numpy_ratio']:,.0f}x |",
         f"| fused paper run (16 x 100), after compile | {result['paper_run_s'] * 1e3:.1f} ms |",
         f"| compile time of the fused run | {result['compile_s']:.2f} s |",
     ]
+    for n in result["grad_populations"]:
+        k = str(n)
+        lines.append(
+            f"| value-and-gradient, population {n} | compile {result['grad_compile_s'][k]:.1f} s, "
+            f"{result['grad_evals_per_s'][k]:,.0f} gaits/s, "
+            f"{result['grad_ratio'][k]:.1f}x the cost's time |"
+        )
+    lines.append(
+        "| value-and-gradient / cost, XLA operation counts (the hybrid's budget) | "
+        f"{result['grad_ratio_flops']:.2f} |"
+    )
     for n, s in result["sweep"].items():
         lines.append(
             f"| sweep of {n} paper-size runs | {s['seconds']:.2f} s, "

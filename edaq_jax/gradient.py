@@ -7,7 +7,7 @@ poses inside the joint limits, as one jitted ``lax.scan`` vmapped over any
 number of starting gaits. ``hybrid`` runs EDA_Q (``edaq_jax.optimize``) and
 refines its elites, and accounts for the whole budget in cost-evaluation
 equivalents (one value-and-gradient = ``gradient_cost_ratio`` evaluations,
-measured).
+counted from XLA's operation counts).
 """
 
 from __future__ import annotations
@@ -15,7 +15,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-import time
 import types
 from collections.abc import Callable
 from typing import Any
@@ -26,8 +25,17 @@ import numpy as np
 import optax
 
 from edaq_jax._pytree import pytree_dataclass, static_field
+from edaq_jax.model import _is_concrete
 from edaq_jax.optimization import OptimizeResult, _ByIdentity, optimize
-from edaq_jax.problem import KEY_POSES_SHAPE, GaitProblem, gait_report
+from edaq_jax.problem import (
+    KEY_POSES_SHAPE,
+    GaitProblem,
+    _on_device,
+    check_key_poses,
+    gait_report,
+    problem_cost,
+)
+from edaq_jax.problem import population_cost_and_aux as _population_cost_and_aux
 from edaq_jax.strategies.base import level_grid, levels_to_angles
 from edaq_jax.strategies.edaq import EDAQ
 
@@ -40,7 +48,9 @@ __all__ = [
     "default_optimizer",
     "final_population",
     "gradient_cost_ratio",
+    "hessian_vector_product",
     "hybrid",
+    "population_value_and_grad",
     "refine",
 ]
 
@@ -414,63 +424,122 @@ def refine(
 # Budget -------------------------------------------------------------------
 
 _RATIO_CACHE: dict[tuple, float] = {}
+# The batch at which the ratio is counted: XLA's operation count of both
+# programs grows linearly with it, so the ratio does not depend on it.
+RATIO_BATCH = 16
 
 
 def _gait_cost(problem: GaitProblem, key_poses: jax.Array) -> jax.Array:
     return gait_report(problem, key_poses).cost
 
 
-_batch_cost = jax.jit(jax.vmap(_gait_cost, in_axes=(None, 0)))
-_batch_value_and_grad = jax.jit(
-    jax.vmap(
-        lambda problem, x: forward_value_and_grad(lambda y: _gait_cost(problem, y))(x),
-        in_axes=(None, 0),
-    )
-)
+def _population_value_and_grad(problem: GaitProblem, batch: jax.Array):
+    # problem_cost's derivative rule: forward mode over the 18 key-pose
+    # entries (the problem's tangents are symbolic zeros), vmapped over gaits.
+    return jax.vmap(jax.value_and_grad(problem_cost, argnums=1), in_axes=(None, 0))(problem, batch)
 
 
-def _seconds(fn: Callable, *args: Any) -> float:
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    return time.perf_counter() - t0
+def _population_cost(problem: GaitProblem, batch: jax.Array) -> jax.Array:
+    return _population_cost_and_aux(problem, batch)[0]  # the fused pass
+
+
+_population_value_and_grad_jit = jax.jit(_population_value_and_grad)
+
+
+def population_value_and_grad(problem: GaitProblem, batch: Any) -> tuple[jax.Array, jax.Array]:
+    """Costs and their gradients for a batch of gaits, in one compiled call.
+
+    Args:
+      problem: the gait problem (an argument of the compiled call: other
+        numbers of the same shapes reuse it).
+      batch: (N, 3, 6) key poses, rad.
+
+    Returns:
+      ``(costs, grads)``: (N,) and (N, 3, 6); ``grads[i]`` is the gradient
+      of ``problem.cost`` at ``batch[i]`` (forward mode, one jvp per key-pose
+      entry: it compiles several times faster than reverse mode here,
+      docs/performance.md).
+    """
+    x = check_key_poses(batch, batched=True)
+    return _population_value_and_grad_jit(_on_device(problem) if _is_concrete(x) else problem, x)
+
+
+def hessian_vector_product(problem: GaitProblem, key_poses: Any, vector: Any) -> jax.Array:
+    """H v: the derivative of the cost's gradient at ``key_poses`` along ``vector``.
+
+    Forward over the gradient (``jax.jvp`` of ``jax.grad``); the gradient is
+    ``problem_cost``'s forward-mode rule, so this is forward over forward,
+    exact (no finite difference) wherever the cost is twice differentiable
+    (between the kinks of docs/differentiable.md; the squared hinges make
+    the Hessian jump where a constraint switches).  Jitted per dtype.
+
+    Args:
+      key_poses: (3, 6) rad; vector: (3, 6).
+
+    Returns:
+      (3, 6) = H vector, H the (18, 18) Hessian of the cost in the key poses.
+    """
+    x = check_key_poses(key_poses, batched=False)
+    v = jnp.asarray(vector, x.dtype)
+    if v.shape != KEY_POSES_SHAPE:
+        raise ValueError(f"vector: shape {v.shape} given; expected {KEY_POSES_SHAPE}")
+    return _hvp_jit(_on_device(problem) if _is_concrete(x) else problem, x, v)
+
+
+@jax.jit
+def _hvp_jit(problem: GaitProblem, x: jax.Array, v: jax.Array) -> jax.Array:
+    gradient = jax.grad(problem_cost, argnums=1)
+    return jax.jvp(lambda y: gradient(problem, y), (x,), (v,))[1]
+
+
+def _flops(fn: Callable, *args: Any) -> float:
+    """XLA's operation count of ``fn(*args)``, from the lowered (unoptimised) program."""
+    analysis = jax.jit(fn).lower(*args).cost_analysis()
+    if isinstance(analysis, list):  # older jax: one dict per computation
+        analysis = analysis[0]
+    return float(analysis.get("flops", 0.0)) + float(analysis.get("transcendentals", 0.0))
+
+
+def _in_bounds_batch(problem: GaitProblem, batch_size: int, dtype: Any) -> jax.Array:
+    lower = jnp.asarray(problem.lower, dtype)
+    upper = jnp.asarray(problem.upper, dtype)
+    u = jax.random.uniform(jax.random.key(0), (batch_size,) + KEY_POSES_SHAPE, dtype)
+    return lower + (upper - lower) * u
 
 
 def gradient_cost_ratio(
-    problem: GaitProblem, batch_size: int = 64, repeats: int = 20, *, refresh: bool = False
+    problem: GaitProblem, batch_size: int = RATIO_BATCH, *, refresh: bool = False
 ) -> float:
-    """Measured time of one value-and-gradient over one cost evaluation.
+    """One value-and-gradient in cost-evaluation equivalents, counted deterministically.
 
-    Times the vmapped value-and-gradient ``refine`` uses
-    (``forward_value_and_grad`` of the cost) against ``jax.vmap(cost)``
-    on one batch of ``batch_size`` random in-bounds gaits: both jitted and
-    warmed up, then called alternately ``repeats`` times, the ratio of the
-    fastest calls (alternating and taking minima keeps a busy machine from
-    biasing one side). The ratio is a property of the compiled program, not
-    of the problem's numbers, so it is measured once per process, backend,
-    dtype and batch size; ``refresh=True`` measures again.
+    The ratio of XLA's operation counts (flops plus transcendentals, from
+    its cost analysis of the lowered programs) of ``population_value_and_grad``
+    and of the fused population cost (``GaitProblem.population_cost``) on
+    the same batch of ``batch_size`` gaits.  It depends on the code and the
+    dtype only, never on the machine or its load, which is what a budget
+    compared across runs needs; the ratio of wall times differs from it by
+    how well XLA fuses each program, and ``python -m edaq_jax.bench``
+    measures that (``grad_ratio``, interleaved medians) beside it
+    (docs/differentiable.md gives both).  Both counts grow linearly with the
+    batch, so the ratio barely depends on it.  Cached once per process,
+    backend, dtype and batch size; ``refresh=True`` counts again.
 
     Returns:
-      the ratio (> 0): cost-evaluation equivalents of one gradient step.
+      the ratio (> 0).
     """
     batch_size = _check_steps(batch_size, "batch_size")
-    repeats = _check_steps(repeats, "repeats")
     dtype = jnp.result_type(float)
     cache_key = (jax.default_backend(), str(dtype), batch_size)
     if not refresh and cache_key in _RATIO_CACHE:
         return _RATIO_CACHE[cache_key]
-    lower = jnp.asarray(problem.lower, dtype)
-    upper = jnp.asarray(problem.upper, dtype)
-    u = jax.random.uniform(jax.random.key(0), (batch_size,) + KEY_POSES_SHAPE, dtype)
-    batch = lower + (upper - lower) * u
-    _seconds(_batch_cost, problem, batch)  # compile and warm up
-    _seconds(_batch_value_and_grad, problem, batch)
-    t_cost = t_grad = math.inf
-    for _ in range(repeats):
-        t_cost = min(t_cost, _seconds(_batch_cost, problem, batch))
-        t_grad = min(t_grad, _seconds(_batch_value_and_grad, problem, batch))
-    ratio = float(t_grad / t_cost)
-    _RATIO_CACHE[cache_key] = ratio
-    return ratio
+    batch = _in_bounds_batch(problem, batch_size, dtype)
+    ratio = _flops(_population_value_and_grad, problem, batch) / _flops(
+        _population_cost, problem, batch
+    )
+    if not (math.isfinite(ratio) and ratio > 0):  # pragma: no cover - XLA always counts
+        raise RuntimeError(f"gradient_cost_ratio: XLA's operation counts gave {ratio!r}")
+    _RATIO_CACHE[cache_key] = float(ratio)
+    return float(ratio)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -482,7 +551,8 @@ class Budget:
       rank_evaluations: cost evaluations to rank the final population
         (population_size when it is re-derived, else 0).
       gradient_steps: refine_steps * num_refined value-and-gradient calls.
-      gradient_cost_ratio: one value-and-gradient in evaluations (measured).
+      gradient_cost_ratio: one value-and-gradient in evaluations
+        (``gradient_cost_ratio``: XLA's operation counts, deterministic).
       gradient_equivalents: gradient_steps * gradient_cost_ratio.
       total_equivalents: eda_evaluations + rank_evaluations +
         gradient_equivalents (refine's step 0 evaluates each start with the
@@ -648,8 +718,9 @@ def hybrid(
         vmapped call and all their starts one ``refine`` call.
       strategy: default ``EDAQ.from_problem(problem)``; params: its params.
       refine_steps: gradient steps per start (0: EDA_Q only).
-      ratio: gradient-to-cost time ratio for the budget (default: measured by
-        ``gradient_cost_ratio``, once per process).
+      ratio: one value-and-gradient in cost evaluations, for the budget
+        (default: ``gradient_cost_ratio(problem)``, the deterministic ratio
+        of XLA's operation counts, once per process).
 
     Returns:
       ``HybridResult``, whose ``budget`` counts per run in evaluation

@@ -14,6 +14,7 @@ import math
 from typing import Any
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 
@@ -208,8 +209,60 @@ def _checked_call(fn, problem: GaitProblem, key_poses, *, batched: bool):
     return out
 
 
+@jax.custom_jvp
+def problem_cost(problem: GaitProblem, key_poses) -> jax.Array:
+    """Phi of one gait, whose derivatives XLA compiles fast in either mode.
+
+    The value is ``gait_report(problem, key_poses).cost``.  Its derivative
+    rule computes the whole gradient with respect to the inputs being
+    differentiated by forward mode (one ``jax.jvp`` per scalar, vmapped) and
+    returns its dot product with the tangent.  Reverse mode (``jax.grad``)
+    then only transposes that dot product, so it compiles what forward mode
+    compiles instead of the reverse pass of the cost, which XLA's CPU
+    compiler copies into each of its 108 reductions over the samples (about
+    6 times slower to compile: docs/performance.md).  Inputs with a zero
+    tangent (the problem, under ``jax.grad(problem.cost)``; the key poses,
+    under a gradient with respect to the problem) get no basis vectors.
+
+    Args:
+      problem: the gait problem (a pytree: every float field is an input);
+      key_poses: (3, 6) rad.
+    """
+    return gait_report(problem, key_poses).cost
+
+
+def _problem_cost_jvp(primals, tangents):
+    leaves, treedef = jax.tree_util.tree_flatten(primals)
+    tangent_leaves = treedef.flatten_up_to(tangents)
+    active = [
+        i
+        for i, t in enumerate(tangent_leaves)
+        if not isinstance(t, jax.custom_derivatives.SymbolicZero)
+    ]
+    if not active:
+        value = problem_cost(*primals)
+        return value, jnp.zeros_like(value)
+    flat, unravel = jax.flatten_util.ravel_pytree([leaves[i] for i in active])
+
+    def cost_of(v):
+        values = list(leaves)
+        for i, leaf in zip(active, unravel(v), strict=True):
+            values[i] = leaf
+        return gait_report(*jax.tree_util.tree_unflatten(treedef, values)).cost
+
+    def along(direction):
+        return jax.jvp(cost_of, (flat,), (direction,))
+
+    basis = jnp.eye(flat.size, dtype=flat.dtype)
+    value, slopes = jax.vmap(along, out_axes=(None, 0))(basis)
+    direction, _ = jax.flatten_util.ravel_pytree([tangent_leaves[i] for i in active])
+    return value, jnp.dot(slopes, direction.astype(slopes.dtype)).astype(value.dtype)
+
+
+problem_cost.defjvp(_problem_cost_jvp, symbolic_zeros=True)
+
 _evaluate = _with_finite_flag(gait_report)
-_cost = _with_finite_flag(lambda p, x: gait_report(p, x).cost)
+_cost = _with_finite_flag(problem_cost)
 _cost_and_aux = _with_finite_flag(gait_cost_and_aux)
 
 

@@ -14,7 +14,9 @@ from edaq_jax import bench
 
 def run_bench_small(out_dir: str) -> dict:
     """Every measurement at tiny sizes (seconds, not minutes): for tests."""
-    result = bench.run_bench(quick=True, repeats=1, populations=(16, 64), sweep_sizes=(4,))
+    result = bench.run_bench(
+        quick=True, repeats=1, populations=(16, 64), sweep_sizes=(4,), grad_populations=(16,)
+    )
     bench.write_outputs(result, out_dir)
     return result
 

@@ -232,7 +232,7 @@ def _hybrid_runner(
     The budget, population x generations, is split: EDA_Q gets half the
     generations, ranking the final population costs N evaluations, and the
     rest buys value-and-gradient steps at ``gradient_cost_ratio`` evaluations
-    each (measured on this machine), shared by the best so far and the Nb
+    each (XLA operation counts, gradient.gradient_cost_ratio), shared by the best so far and the Nb
     elites.
     """
     from edaq_jax import gradient
@@ -275,7 +275,7 @@ def _hybrid_runner(
         evaluations=float(out.budget.total_equivalents),
         note=(
             f"{eda_generations} EDA_Q generations, {steps} gradient steps x {starts} starts "
-            f"(1 gradient = {ratio:.2f} evaluations, measured)"
+            f"(1 gradient = {ratio:.2f} evaluations, XLA operation counts)"
         ),
         tail_evaluations=tail_x,
         tail_history=tail,

@@ -19,6 +19,10 @@ KEYS = (
     "compile_s",
     "sweep_runs_per_s",
     "edaq_vs_cmaes_overhead_ratio",
+    "grad_populations",
+    "grad_compile_s",
+    "grad_ratio",
+    "grad_ratio_flops",
 )
 
 
@@ -33,6 +37,15 @@ def test_small_bench_writes_all_keys(tmp_path):
     for rates in result["evals_per_s"].values():
         assert all(r > 0 and math.isfinite(r) for r in rates.values())
     assert result["transcendentals_per_gait"] > 0
+    assert 0 < result["floor_fraction"] and result["floor_population"] in (16, 64)
+    # Gradient rows: one per population, keyed by it; the ratio of medians of
+    # interleaved calls, and XLA's deterministic operation-count ratio.
+    assert result["grad_populations"] == [16]
+    for key in ("grad_compile_s", "grad_ratio", "grad_evals_per_s"):
+        assert set(result[key]) == {"16"}, key
+        assert all(v >= 0 and math.isfinite(v) for v in result[key].values()), key
+    assert result["grad_ratio"]["16"] > 0
+    assert result["grad_ratio_flops"] > 1  # a value-and-gradient also computes the value
     assert 0 < result["sweep_ask_tell_share"] <= 1
     assert (tmp_path / "bench.md").read_text().startswith("| measurement |")
     assert (tmp_path / "throughput.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

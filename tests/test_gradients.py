@@ -232,12 +232,21 @@ def test_cost_gradients_finite_at_the_straight_knee_singularity(x64, name):
 
 
 def test_grad_of_problem_cost_at_mid_range_default_dtype():
-    """The documented one-liner, in the default float32."""
+    """The documented one-liner, in the default float32, and the population form of it."""
     p = e.GaitProblem.paper()
     x = (p.lower + p.upper) / 2
     g = jax.grad(p.cost)(x)
     assert g.shape == (3, 6)
     assert bool(jnp.isfinite(g).all())
+    # population_value_and_grad: one call for a batch, each row the gradient
+    # of its own gait (float32, another fusion of the same sums: a few ulp).
+    batch = jnp.asarray(np.stack([x, GOOD_GAIT, p.lower + 0.25 * (p.upper - p.lower)]), g.dtype)
+    costs, grads = e.population_value_and_grad(p, batch)
+    assert costs.shape == (3,) and grads.shape == (3, 3, 6) and grads.dtype == g.dtype
+    np.testing.assert_allclose(costs, p.population_cost(batch), rtol=1e-5)
+    np.testing.assert_allclose(grads[0], g, rtol=0, atol=1e-5 * float(jnp.abs(g).max()))
+    with pytest.raises(ValueError, match="batch"):
+        e.population_value_and_grad(p, x)
 
 
 # refine ------------------------------------------------------------------

@@ -25,7 +25,12 @@ from nbclient import NotebookClient
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 NOTEBOOK_DIR = ROOT / "notebooks"
-EXPECTED = ("01_paper_reproduction", "02_differentiable_cost", "03_hybrid_and_sweeps")
+EXPECTED = (
+    "01_paper_reproduction",
+    "02_differentiable_cost",
+    "03_hybrid_and_sweeps",
+    "04_codesign",
+)
 NOTEBOOKS = sorted(NOTEBOOK_DIR.glob("*.ipynb"))
 KERNEL = "python3"
 
@@ -47,7 +52,7 @@ def _stdout(cell: nbformat.NotebookNode) -> str:
     return "".join(o.get("text", "") for o in cell.get("outputs", []) if o.output_type == "stream")
 
 
-def test_the_three_notebooks_exist():
+def test_the_four_notebooks_exist():
     assert {p.stem for p in NOTEBOOKS} >= set(EXPECTED), [p.name for p in NOTEBOOKS]
 
 

@@ -131,3 +131,49 @@ def test_grad_with_respect_to_every_problem_field_matches_central_differences(x6
         assert name not in nonzero
     missing = sorted(set(names) - nonzero - set(UNUSED_FIELDS))
     assert not missing, f"fields with a zero derivative at every point: {missing}"
+
+
+# Hessian-vector products ---------------------------------------------------
+
+# Central difference of the gradient along v: truncation O(h^2) ~ 1e-12 on a
+# twice-differentiable piece, round-off ~ 1e-13 |g| / h; the tolerance is
+# relative to the largest entry of H v with a margin for the gradient's own
+# float64 rounding (about 1e-9 |g|, tests/test_gradients.py).
+HVP_STEP = 1e-5
+HVP_RTOL = 1e-5
+
+
+def test_hessian_vector_product_matches_differences_of_the_gradient(x64):
+    from edaq_jax.gradient import hessian_vector_product
+
+    problem = _problem()
+    grad_x = jax.jit(jax.grad(lambda q, x: q.cost(x), argnums=1))
+    rng = np.random.default_rng(16)
+    x = _points()["near-feasible"]
+    forward, _ = _compiled_kinks()
+    compared = 0
+    for _ in range(4):
+        v = rng.normal(size=(3, 6))
+        v /= np.linalg.norm(v)
+        plus, minus = x + HVP_STEP * v, x - HVP_STEP * v
+        sig = np.asarray(forward(problem, jnp.asarray(np.stack([plus, x, minus]))))
+        if not (np.array_equal(sig[0], sig[1]) and np.array_equal(sig[1], sig[2])):
+            continue  # a kink of the cost (or of its derivative) inside the difference
+        hv = np.asarray(hessian_vector_product(problem, jnp.asarray(x), jnp.asarray(v)))
+        fd = (np.asarray(grad_x(problem, plus)) - np.asarray(grad_x(problem, minus))) / (
+            2 * HVP_STEP
+        )
+        assert hv.shape == (3, 6)
+        scale = np.abs(hv).max()
+        assert scale > 0
+        np.testing.assert_allclose(hv, fd, rtol=0, atol=HVP_RTOL * scale)
+        compared += 1
+    assert compared >= 2, "fewer than two kink-free directions"
+
+
+@functools.cache
+def _compiled_kinks():
+    def probe(problem, x):
+        return _kink_signature(problem, gait_report(problem, x))
+
+    return jax.jit(jax.vmap(probe, in_axes=(None, 0))), None

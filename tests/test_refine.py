@@ -215,11 +215,19 @@ def test_hybrid_budget_account_is_consistent():
     assert set(b.as_dict()) >= {"total_equivalents", "gradient_cost_ratio"}
 
 
-def test_gradient_cost_ratio_is_measured_once():
+def test_gradient_cost_ratio_is_deterministic():
+    """XLA's operation counts: the same on a recount, nearly the same at another batch."""
     p = _problem()
     r1 = gradient.gradient_cost_ratio(p)
-    assert math.isfinite(r1) and 0.2 < r1 < 50.0
+    # 18 tangents of the per-gait cost against one fused evaluation
+    # (19.2 at the time of writing, docs/differentiable.md).
+    assert math.isfinite(r1) and 2.0 < r1 < 100.0
     assert gradient.gradient_cost_ratio(p) == r1
+    assert gradient.gradient_cost_ratio(p, refresh=True) == r1
+    r2 = gradient.gradient_cost_ratio(p, batch_size=4)
+    assert r2 == pytest.approx(r1, rel=0.05)
+    with pytest.raises(ValueError, match="batch_size"):
+        gradient.gradient_cost_ratio(p, batch_size=0)
 
 
 def test_count_budget_without_refinement_and_bad_input():
