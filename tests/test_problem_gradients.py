@@ -4,7 +4,7 @@
 BipedModel, GaitSpec and CostWeights, so ``jax.grad(lambda q: q.cost(x))(p)``
 differentiates the cost with respect to all of them at once. Each field's
 derivative is checked against a central finite difference of that field
-alone, at gaits chosen so that every field but the unused hip width has a
+alone, at gaits chosen so that every field the cost reads has a
 nonzero derivative at one of them (so no field passes by being zero on both
 sides). The list of non-differentiable fields is docs/differentiable.md's.
 
@@ -36,8 +36,19 @@ FD_RTOL = 1e-5
 # the difference quotient carries an absolute error up to ROUNDOFF |cost| / h.
 ROUNDOFF = 1e-14
 
-# Fields the cost does not read: their derivative is exactly zero (docs/differentiable.md).
-UNUSED_FIELDS = ("model.hip_width_m",)
+# Fields this cost does not read: their derivative is exactly zero
+# (docs/differentiable.md). The hip width is out of the sagittal plane; the
+# ZMP margin, the sole tolerance and the weights of the dense check's ZM, GND
+# and SOLE are read only by the dense check, which is the cost only with
+# GaitSpec(dense_cost=True).
+UNUSED_FIELDS = (
+    "model.hip_width_m",
+    "gait.zmp_margin_m",
+    "gait.sole_tolerance_m",
+    "weights.zm",
+    "weights.gnd",
+    "weights.sole",
+)
 
 
 def _problem() -> e.GaitProblem:
