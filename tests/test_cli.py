@@ -101,6 +101,7 @@ def test_outputs_and_result_fields(paper_run: tuple[Path, dict]) -> None:
         "num_levels": 20,
         "constraint_handling": "penalty",
         "variant": "literal",
+        "regrid_every": 0,
     }
     assert set(r["parameters"]) == {"alpha", "gamma", "w_f", "w_g", "epsilon"}
     assert r["parameters"]["epsilon"] == pytest.approx(1e-3) and r["parameters"]["gamma"] == (

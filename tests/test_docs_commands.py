@@ -61,6 +61,12 @@ SMALL = {
     "experiments/edaq_diagnosis.py": [
         *("--budgets", "paper", "--seeds", "1", "--variants", "literal"),
     ],
+    # A tiny run is made in DIR first (test_doc_command_runs); one step, no extras.
+    "edaq_jax.replay": ["--steps", "1", "--no-robustness", "--no-render", "--overwrite"],
+    "experiments/walk_check.py": [
+        *("--seeds", "1", "--generations", "2", "--population-size", "80"),
+        *("--refine-steps", "2", "--steps", "1", "--no-robustness"),
+    ],
     "experiments/edaq_readings.py": [
         *("--seeds", "2", "--budgets", "paper", "--problems", "separable-sphere"),
         *("--strategies", "literal"),
@@ -75,6 +81,9 @@ SKIPPED = {
     "make test": "the test suite itself",
     "make clean": "deletes caches and build artefacts in the checkout",
     "jupyter": "starts an interactive server (tests/test_notebooks.py runs the notebooks)",
+    "srun": "needs a SLURM cluster (tests/test_sweep_processes.py starts real processes)",
+    "taskset": "pins processes of a multi-process measurement to cores "
+    "(tests/test_sweep_processes.py starts real processes)",
 }
 COMMAND_WORD = re.compile(
     r"^(?:time\s+)?(?:[A-Z_]+=\S+\s+)*"
@@ -180,8 +189,8 @@ def normalise(command: str) -> Invocation:
     head = head.removeprefix(".venv/bin/")
     if head in _console_scripts():
         return Invocation(_console_scripts()[head], tuple(rest))
-    if head == "jupyter":
-        return Invocation(None, skip=SKIPPED["jupyter"])
+    if head in ("jupyter", "srun", "taskset"):
+        return Invocation(None, skip=SKIPPED[head])
     if head == "pip":
         return Invocation(None, skip=SKIPPED["pip"])
     if head == "ruff":
@@ -335,6 +344,17 @@ def test_doc_command_runs(item: DocItem, scratch):
         args = [work if a == PLACEHOLDER else a for a in inv.args]
         # Tools that lint or read the checkout run in it; the rest in the scratch copy.
         cwd = REPO if program == "ruff" else root
+        if program == "edaq_jax.replay":  # it replays a run folder: make a tiny one
+            run = [sys.executable, "-m", "edaq_jax.run", "--preset", "paper", "--out", work]
+            made = subprocess.run(
+                [*run, *("--generations", "2", "--quiet")],
+                cwd=cwd,
+                env=env,
+                capture_output=True,
+                text=True,
+                timeout=1800,
+            )
+            assert made.returncode == 0, made.stderr[-3000:]
     before = {p: p.read_bytes() for p in (REPO / "docs").rglob("*") if p.is_file()}
     proc = subprocess.run(
         _argv(program, _small(program, args)),
