@@ -31,7 +31,7 @@ lint: venv
 
 test: venv
 	$(VENV)/bin/ruff check $(LINT_PATHS)
-	$(VPY) -m pytest -q $(PYTEST_ARGS)
+	$(VPY) -m pytest -q -n 2 --dist loadfile $(PYTEST_ARGS)
 
 bench: venv
 	$(VPY) -m edaq_jax.bench --quick
