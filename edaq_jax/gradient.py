@@ -522,14 +522,22 @@ def gradient_cost_ratio(
     measures that (``grad_ratio``, interleaved medians) beside it
     (docs/differentiable.md gives both).  Both counts grow linearly with the
     batch, so the ratio barely depends on it.  Cached once per process,
-    backend, dtype and batch size; ``refresh=True`` counts again.
+    backend, dtype, batch size and problem (its gait and weights decide the
+    programs: a dense cost or a weighted impact counts differently);
+    ``refresh=True`` counts again.
 
     Returns:
       the ratio (> 0).
     """
     batch_size = _check_steps(batch_size, "batch_size")
     dtype = jnp.result_type(float)
-    cache_key = (jax.default_backend(), str(dtype), batch_size)
+    cache_key = (
+        jax.default_backend(),
+        str(dtype),
+        batch_size,
+        repr(problem.gait),
+        repr(problem.weights),
+    )
     if not refresh and cache_key in _RATIO_CACHE:
         return _RATIO_CACHE[cache_key]
     batch = _in_bounds_batch(problem, batch_size, dtype)

@@ -170,7 +170,9 @@ def main(argv: list[str] | None = None) -> int:
         a.population_size, a.num_elites, a.generations, a.refine_steps, a.seed, out / "runs"
     )
     result = {"machine": machine(), "throughput": throughput, "search": search}
-    (out / "dense_check.json").write_text(json.dumps(result, indent=1))
+    # Numpy arrays and scalars (the refinement's per-step history) as lists and numbers.
+    as_json = lambda o: np.asarray(o).tolist()  # noqa: E731
+    (out / "dense_check.json").write_text(json.dumps(result, indent=1, default=as_json))
     table = markdown(throughput, search)
     (out / "dense_check.md").write_text(table)
     sys.stdout.write(table)

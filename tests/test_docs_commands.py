@@ -81,6 +81,8 @@ SKIPPED = {
     "make test": "the test suite itself",
     "make clean": "deletes caches and build artefacts in the checkout",
     "jupyter": "starts an interactive server (tests/test_notebooks.py runs the notebooks)",
+    "cluster": "a cluster's coordinator address or shared folder "
+    "(tests/test_sweep_processes.py starts real processes on localhost)",
     "srun": "needs a SLURM cluster (tests/test_sweep_processes.py starts real processes)",
     "taskset": "pins processes of a multi-process measurement to cores "
     "(tests/test_sweep_processes.py starts real processes)",
@@ -191,6 +193,8 @@ def normalise(command: str) -> Invocation:
         return Invocation(_console_scripts()[head], tuple(rest))
     if head in ("jupyter", "srun", "taskset"):
         return Invocation(None, skip=SKIPPED[head])
+    if "HOST:PORT" in rest or any(w.startswith("/shared/") for w in rest):
+        return Invocation(None, skip=SKIPPED["cluster"])
     if head == "pip":
         return Invocation(None, skip=SKIPPED["pip"])
     if head == "ruff":

@@ -257,7 +257,8 @@ def test_run_replay_flag(
     printed = capsys.readouterr().out
     report = json.loads((out / "replay.json").read_text())
     assert report["config"]["num_steps"] == 10
-    assert "robustness" in report
+    # run --replay leaves the robustness replays to python -m edaq_jax.replay DIR.
+    assert "robustness" not in report
     assert f"replay: {replay.summary_line(report)}" in printed
 
 

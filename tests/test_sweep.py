@@ -433,7 +433,7 @@ def _config(tmp_path: Path, text: str) -> str:
         (["--population-size", "16", "--num-elites", "16"], "num_elites = 16"),
         (["--strategies", "umda", "--gamma", "0.1,0.5"], "gamma: not a hyperparameter"),
         (["--seeds", "100000000", "--alpha", "0.1,0.2"], "host memory"),
-        (["--seeds", "1000", "--max-memory-gb", "0.0006"], "pass --chunk-size <="),
+        (["--seeds", "1000", "--max-memory-gb", "0.0009"], "pass --chunk-size <="),
         (["--heatmap", "alpha"], "heatmap = 'alpha'"),
         (["--resume", "NOWHERE"], "resume = "),
         (["--config", "CONFIG:beta = [0.1]"], "config.beta"),
