@@ -31,6 +31,7 @@ from typing import Any, NoReturn
 import numpy as np
 
 from edaq_jax import export
+from edaq_jax.dynamics import ABSOLUTE_FROM_JOINT
 from edaq_jax.gait import LEG_SWAP, GaitSpec, leg_swap_matrix, spline_operator
 from edaq_jax.mjcf import (
     BASE_JOINT_NAMES,
@@ -51,19 +52,7 @@ _NB = len(BASE_JOINT_NAMES)
 _SIGN = np.asarray(MUJOCO_JOINT_SIGN)
 _SWAP = np.asarray(LEG_SWAP)
 # theta = D^-1 q (docs/model.md): absolute angles of the stance chain.
-_THETA_FROM_Q = np.linalg.inv(
-    np.array(
-        [
-            [1, 0, 0, 0, 0, 0],
-            [1, -1, 0, 0, 0, 0],
-            [0, -1, 1, 0, 0, 0],
-            [0, 0, 1, -1, 0, 0],
-            [0, 0, 0, -1, 1, 0],
-            [0, 0, 0, 0, 1, -1],
-        ],
-        dtype=np.float64,
-    )
-)
+_THETA_FROM_Q = ABSOLUTE_FROM_JOINT
 
 
 @dataclasses.dataclass(frozen=True)
