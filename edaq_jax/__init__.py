@@ -11,56 +11,65 @@ SIGINT and SIGTERM before the seconds JAX takes to import.
 from __future__ import annotations
 
 import importlib
+import importlib.abc
+import importlib.machinery
+import importlib.util
+import sys
+import warnings
 from typing import TYPE_CHECKING, Any
 
 # name -> the submodule that defines it (the version too: reading the installed
 # metadata takes a moment)
 _LAZY = {
     "__version__": "_version",
-    "CONSTRAINTS": "cost",
-    "DENSE_CONSTRAINTS": "cost",
-    "CostWeights": "cost",
-    "GaitReport": "cost",
-    "evaluate_gait": "cost",
-    "GaitSpec": "gait",
-    "Budget": "gradient",
-    "HybridResult": "gradient",
-    "RefineResult": "gradient",
-    "count_budget": "gradient",
-    "forward_value_and_grad": "gradient",
-    "gradient_cost_ratio": "gradient",
-    "hybrid": "gradient",
-    "population_value_and_grad": "gradient",
-    "refine": "gradient",
-    "to_mjcf": "mjcf",
-    "JOINT_NAMES": "model",
-    "BipedModel": "model",
-    "OptimizeResult": "optimization",
-    "optimize": "optimization",
-    "GaitProblem": "problem",
+    "CONSTRAINTS": "biped.cost",
+    "DENSE_CONSTRAINTS": "biped.cost",
+    "CostWeights": "biped.cost",
+    "GaitReport": "biped.cost",
+    "evaluate_gait": "biped.cost",
+    "GaitSpec": "biped.gait",
+    "Budget": "search.gradient",
+    "HybridResult": "search.gradient",
+    "RefineResult": "search.gradient",
+    "count_budget": "search.gradient",
+    "forward_value_and_grad": "search.gradient",
+    "gradient_cost_ratio": "search.gradient",
+    "hybrid": "search.gradient",
+    "population_value_and_grad": "search.gradient",
+    "refine": "search.gradient",
+    "to_mjcf": "biped.mjcf",
+    "JOINT_NAMES": "biped.model",
+    "BipedModel": "biped.model",
+    "OptimizeResult": "search.fused",
+    "optimize": "search.fused",
+    "GaitProblem": "biped.problem",
     "EDAQ": "strategies",
     "UMDA": "strategies",
     "EDAQReading": "strategies",
     "GaussianEDA": "strategies",
     "RandomSearch": "strategies",
-    "SweepResult": "sweeps",
-    "merge_results": "sweeps",
-    "optimize_sweep": "sweeps",
-    "plan_sweep": "sweeps",
-    "process_runs": "sweeps",
+    "SweepResult": "search.sweeps",
+    "merge_results": "search.sweeps",
+    "optimize_sweep": "search.sweeps",
+    "plan_sweep": "search.sweeps",
+    "process_runs": "search.sweeps",
 }
 
 if TYPE_CHECKING:  # what static tools see: the eager imports
     from edaq_jax._version import __version__
-    from edaq_jax.cost import (
+    from edaq_jax.biped.cost import (
         CONSTRAINTS,
         DENSE_CONSTRAINTS,
         CostWeights,
         GaitReport,
         evaluate_gait,
     )
-    from edaq_jax.gait import GaitSpec
-    from edaq_jax.gradient import (
+    from edaq_jax.biped.gait import GaitSpec
+    from edaq_jax.biped.mjcf import to_mjcf
+    from edaq_jax.biped.model import JOINT_NAMES, BipedModel
+    from edaq_jax.biped.problem import GaitProblem
+    from edaq_jax.search.fused import OptimizeResult, optimize
+    from edaq_jax.search.gradient import (
         Budget,
         HybridResult,
         RefineResult,
@@ -71,18 +80,68 @@ if TYPE_CHECKING:  # what static tools see: the eager imports
         population_value_and_grad,
         refine,
     )
-    from edaq_jax.mjcf import to_mjcf
-    from edaq_jax.model import JOINT_NAMES, BipedModel
-    from edaq_jax.optimization import OptimizeResult, optimize
-    from edaq_jax.problem import GaitProblem
-    from edaq_jax.strategies import EDAQ, UMDA, EDAQReading, GaussianEDA, RandomSearch
-    from edaq_jax.sweeps import (
+    from edaq_jax.search.sweeps import (
         SweepResult,
         merge_results,
         optimize_sweep,
         plan_sweep,
         process_runs,
     )
+    from edaq_jax.strategies import EDAQ, UMDA, EDAQReading, GaussianEDA, RandomSearch
+
+
+# Modules that moved when the package was split into layers (docs/architecture.md):
+# the old dotted paths keep working for one release, with a DeprecationWarning.
+_MOVED = {
+    "model": "biped.model",
+    "gait": "biped.gait",
+    "dynamics": "biped.dynamics",
+    "cost": "biped.cost",
+    "problem": "biped.problem",
+    "mjcf": "biped.mjcf",
+    "reference_numpy": "biped.reference_numpy",
+    "_linalg": "biped._linalg",
+    "synthetic": "strategies.synthetic",
+    "optimization": "search.fused",
+    "sweeps": "search.sweeps",
+    "processes": "search.processes",
+    "gradient": "search.gradient",
+    "polish": "search.polish",
+    "export": "io.export",
+    "figures": "io.figures",
+    "compile_cache": "io.compile_cache",
+    "_cli": "cli.common",
+}
+
+
+class _MovedLoader(importlib.abc.Loader):
+    """Loads an old module path as the module it moved to (the same object)."""
+
+    def __init__(self, new: str) -> None:
+        self.new = new
+
+    def create_module(self, spec: importlib.machinery.ModuleSpec) -> Any:
+        warnings.warn(
+            f"{spec.name} moved to {self.new}; the old path is removed in the next release",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return importlib.import_module(self.new)
+
+    def exec_module(self, module: Any) -> None:  # already executed under its new name
+        pass
+
+
+class _MovedFinder(importlib.abc.MetaPathFinder):
+    def find_spec(self, fullname: str, path: Any, target: Any = None) -> Any:
+        head, _, tail = fullname.partition(".")
+        if head != __name__ or tail not in _MOVED:
+            return None
+        return importlib.util.spec_from_loader(fullname, _MovedLoader(f"{__name__}.{_MOVED[tail]}"))
+
+
+if not any(isinstance(f, _MovedFinder) for f in sys.meta_path):
+    sys.meta_path.append(_MovedFinder())
 
 
 def __getattr__(name: str) -> Any:
@@ -90,7 +149,7 @@ def __getattr__(name: str) -> Any:
         value = getattr(importlib.import_module(f"edaq_jax.{_LAZY[name]}"), name)
         globals()[name] = value
         return value
-    try:  # a submodule: edaq_jax.sweeps after a bare ``import edaq_jax``
+    try:  # a submodule: edaq_jax.search after a bare ``import edaq_jax``
         return importlib.import_module(f"edaq_jax.{name}")
     except ModuleNotFoundError as exc:
         if exc.name != f"edaq_jax.{name}":

@@ -6,7 +6,7 @@ Measures in one process, after warm-up, as medians of repeats:
 - the floor: XLA sin + cos throughput here times the implementation's
   transcendental count per gait (XLA cost analysis of the unoptimised
   single-gait cost), and the fraction of it reached;
-- the NumPy reference cost (edaq_jax.reference_numpy) on the same gaits;
+- the NumPy reference cost (edaq_jax.biped.reference_numpy) on the same gaits;
 - a fused paper-size run (16 x 100) after compile, and its compile time;
 - value-and-gradient of the population cost (``population_value_and_grad``):
   compile time, throughput and its time over the population cost's at each
@@ -108,7 +108,7 @@ def bench_floor(problem, population: int, repeats: int) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from edaq_jax.problem import gait_report
+    from edaq_jax.biped.problem import gait_report
 
     v = jnp.linspace(-3.0, 3.0, 1 << 22, dtype=jnp.float32)
     sincos = jax.jit(lambda v: jnp.sin(v) + jnp.cos(v))
@@ -146,7 +146,7 @@ def bench_gradient(problem, populations, repeats: int) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from edaq_jax import gradient
+    from edaq_jax.search import gradient
 
     out: dict[str, Any] = {
         "grad_populations": [int(n) for n in populations],
@@ -181,7 +181,7 @@ def bench_gradient(problem, populations, repeats: int) -> dict:
 
 
 def bench_numpy(problem, jax_rate: float, num: int) -> dict:
-    from edaq_jax.reference_numpy import reference_cost
+    from edaq_jax.biped.reference_numpy import reference_cost
 
     x = np.asarray(_gaits(problem, num, np.float32), dtype=np.float64)
     weights = _reference_weights(problem)
@@ -195,7 +195,7 @@ def bench_numpy(problem, jax_rate: float, num: int) -> dict:
 
 def _reference_weights(problem) -> dict:
     w = problem.weights
-    from edaq_jax.cost import CONSTRAINTS
+    from edaq_jax.biped.cost import CONSTRAINTS
 
     return {
         "w_f": float(w.w_f),
@@ -254,7 +254,7 @@ def _vmapped_runs(strategy, problem, num_runs: int, num_generations: int):
     import jax
     import jax.numpy as jnp
 
-    from edaq_jax import sweeps
+    from edaq_jax.search import sweeps
 
     batch = math.gcd(num_runs, SWEEP_BATCH)
     body = functools.partial(sweeps._local_lanes, strategy, problem, num_generations, batch)
@@ -485,7 +485,7 @@ def plot_throughput(result: dict, path: str) -> str:
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    from edaq_jax.export import save_figure
+    from edaq_jax.io.export import save_figure
 
     save_figure(fig, path, dpi=120)
     return path
@@ -517,8 +517,8 @@ PROG = "edaq_jax.bench"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from edaq_jax._cli import OneLineParser
     from edaq_jax._version import __version__
+    from edaq_jax.cli.common import OneLineParser
 
     parser = OneLineParser(
         prog=PROG,
@@ -590,7 +590,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def write_outputs(result: dict, out: str) -> None:
     """bench.json, bench.md and throughput.png, each written atomically."""
-    from edaq_jax.export import write_json_atomic, write_text_atomic
+    from edaq_jax.io.export import write_json_atomic, write_text_atomic
 
     os.makedirs(out, exist_ok=True)
     write_json_atomic(os.path.join(out, "bench.json"), result)

@@ -12,7 +12,7 @@ A run is a sequence of chunks of ``checkpoint_every`` generations (the last
 one shorter when the budget is not a multiple), each one jitted
 ``lax.scan`` compiled once per chunk length and reused. Chunk boundaries are
 the multiples of ``checkpoint_every``; a resumed run takes the same chunks
-from its checkpoint on, and the key schedule of ``edaq_jax.optimization``
+from its checkpoint on, and the key schedule of ``edaq_jax.search.fused``
 makes the result bit-identical to an uninterrupted run (and to
 ``edaq_jax.optimize`` with the same key).
 """
@@ -42,13 +42,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from edaq_jax import _cli
 from edaq_jax._version import __version__
-from edaq_jax.cost import CONSTRAINTS, CostWeights, GaitReport, dense_summary
-from edaq_jax.gait import GaitSpec
-from edaq_jax.model import JOINT_NAMES, BipedModel
-from edaq_jax.optimization import RunCarry, _ByIdentity, init_run, step
-from edaq_jax.problem import KEY_POSES_SHAPE, GaitProblem
+from edaq_jax.biped.cost import CONSTRAINTS, CostWeights, GaitReport, dense_summary
+from edaq_jax.biped.gait import GaitSpec
+from edaq_jax.biped.model import JOINT_NAMES, BipedModel
+from edaq_jax.biped.problem import KEY_POSES_SHAPE, GaitProblem
+from edaq_jax.cli import common as _cli
+from edaq_jax.search.fused import RunCarry, _ByIdentity, init_run, step
 from edaq_jax.strategies import EDAQ, UMDA, GaussianEDA, RandomSearch
 from edaq_jax.strategies.base import CONSTRAINT_HANDLING
 from edaq_jax.strategies.edaq import DEFAULT_VARIANT, READINGS
@@ -181,7 +181,7 @@ class RunConfig:
         the num_elites best of the final population after the run: the
         EDA_Q -> gradient hybrid; 0 (the paper) refines nothing.
       polish_iterations: SLSQP iterations of the constrained polish
-        (edaq_jax.polish) of the best gait after the refinement: eq. (10) on
+        (edaq_jax.search.polish) of the best gait after the refinement: eq. (10) on
         the dense grid subject to the dense check's constraints; its gait
         becomes the run's best when it passes the dense check (and the best
         so far does not, or costs more); 0 (the paper) polishes nothing.
@@ -727,7 +727,7 @@ def _is_inside(relative: str) -> bool:
 def record_written(out_dir: str | os.PathLike, *relative: str) -> None:
     """Add ``relative`` paths to ``out_dir``'s manifest (before writing them, so a
     crash mid-write still leaves them recorded)."""
-    from edaq_jax.export import write_json_atomic
+    from edaq_jax.io.export import write_json_atomic
 
     known = read_manifest(out_dir)
     new = [r for r in relative if r not in known]
@@ -770,7 +770,7 @@ def remove_recorded(out_dir: str | os.PathLike, *, checkpoints: bool) -> list[st
             else:
                 continue
             removed.append(str(path.relative_to(out)))
-    from edaq_jax.export import write_json_atomic
+    from edaq_jax.io.export import write_json_atomic
 
     write_json_atomic(out / MANIFEST_FILE, {"format": 1, "files": kept})
     return removed
@@ -1047,7 +1047,7 @@ def _size_value(config: RunConfig, field: str) -> Any:
 def check_run_size(config: RunConfig, out_dir: Path) -> SizeEstimate:
     """Refuse (``ConfigError``) a run whose estimate is above the memory limit or the
     free disk space under ``out_dir``; return the estimate."""
-    from edaq_jax import sweeps
+    from edaq_jax.search import sweeps
 
     est = estimate_run_size(config)
     host_limit = sweeps._host_memory_limit()
@@ -1208,7 +1208,7 @@ def _file_digests(step_dir: Path) -> dict[str, list[Any]]:
 
 def _seal(step_dir: Path, step: int) -> None:
     """Write the step's integrity record, last: a sealed step is complete and checkable."""
-    from edaq_jax.export import write_json_atomic
+    from edaq_jax.io.export import write_json_atomic
 
     record = {"format": 1, "step": step, "algorithm": "sha256", "files": _file_digests(step_dir)}
     write_json_atomic(step_dir / INTEGRITY_FILE, record)
@@ -1249,7 +1249,7 @@ def checkpoint_damage(step_dir: str | os.PathLike, step: int) -> str | None:
 
 def _move_aside(directory: Path, step: int, reason: str) -> Path:
     """Move a damaged step to ``<out>/checkpoints-damaged/<step>.damaged-<UTC time>``."""
-    from edaq_jax.export import write_text_atomic
+    from edaq_jax.io.export import write_text_atomic
 
     root = directory.parent / DAMAGED_SUBDIR
     root.mkdir(exist_ok=True)
@@ -1645,7 +1645,7 @@ def _refined(
     budget is counted in evaluation equivalents with the measured ratio of
     one value-and-gradient to one cost evaluation.
     """
-    from edaq_jax import gradient
+    from edaq_jax.search import gradient
 
     strategy = setup.strategy
     starts = [np.asarray(run.best_key_poses)[None]]
@@ -1705,14 +1705,14 @@ def _refined(
 
 
 def _polished(run: RunOutcome, problem: GaitProblem, config: RunConfig) -> RunOutcome:
-    """The constrained polish (edaq_jax.polish) of the best gait so far.
+    """The constrained polish (edaq_jax.search.polish) of the best gait so far.
 
     Its gait replaces the best when it passes the dense check and the best
     does not, or passes it at a lower cost; the cost is then the penalty
     cost of the problem like every best_cost (no penalty is left), so it may
     be above the infeasible gait's it replaces.
     """
-    from edaq_jax import polish
+    from edaq_jax.search import polish
 
     t0 = time.perf_counter()
     res = polish.polish(problem, run.best_key_poses, max_iterations=config.polish_iterations)
@@ -1723,7 +1723,7 @@ def _polished(run: RunOutcome, problem: GaitProblem, config: RunConfig) -> RunOu
     cost = float(report.cost)
     accept = res.dense_feasible and (not start_dense or cost < run.best_cost)
     info = {
-        "method": "SLSQP on the dense check's constraints (edaq_jax.polish)",
+        "method": "SLSQP on the dense check's constraints (edaq_jax.search.polish)",
         "iterations": res.iterations,
         "max_iterations": config.polish_iterations,
         "converged": res.converged,
@@ -2081,7 +2081,7 @@ def result_json(result: ExperimentResult) -> dict[str, Any]:
     compare = [r for n, r in result.runs.items() if n != c.strategy]
     if compare:
         out["compare"] = _run_json(compare[0], settings[compare[0].name])
-    from edaq_jax.export import to_strict_json
+    from edaq_jax.io.export import to_strict_json
 
     return to_strict_json(out)
 
@@ -2089,14 +2089,14 @@ def result_json(result: ExperimentResult) -> dict[str, Any]:
 def write_outputs(out_dir: str | os.PathLike, result: ExperimentResult) -> dict[str, Path]:
     """Write the figures, gait.xml, trajectory.csv and, last, result.json.
 
-    Every writer of ``edaq_jax.export`` and ``edaq_jax.figures`` writes to a
+    Every writer of ``edaq_jax.io.export`` and ``edaq_jax.io.figures`` writes to a
     temporary file and renames it, so no file is ever half-written; a
     result.json present means every other output is complete.
 
     Returns:
       name -> path of every file written.
     """
-    from edaq_jax import export, figures
+    from edaq_jax.io import export, figures
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

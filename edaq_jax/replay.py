@@ -31,11 +31,9 @@ from typing import Any
 
 import numpy as np
 
-from edaq_jax import export
-from edaq_jax._cli import OneLineParser
-from edaq_jax.dynamics import ABSOLUTE_FROM_JOINT
-from edaq_jax.gait import LEG_SWAP, GaitSpec, leg_swap_matrix, spline_operator
-from edaq_jax.mjcf import (
+from edaq_jax.biped.dynamics import ABSOLUTE_FROM_JOINT
+from edaq_jax.biped.gait import LEG_SWAP, GaitSpec, leg_swap_matrix, spline_operator
+from edaq_jax.biped.mjcf import (
     BASE_JOINT_NAMES,
     BODY_NAMES,
     FOOT_GEOM_NAMES,
@@ -43,7 +41,9 @@ from edaq_jax.mjcf import (
     SOLE_SITE_NAMES,
     walking_mjcf,
 )
-from edaq_jax.model import NUM_JOINTS, BipedModel
+from edaq_jax.biped.model import NUM_JOINTS, BipedModel
+from edaq_jax.cli.common import OneLineParser
+from edaq_jax.io import export
 
 PROG = "edaq_jax.replay"
 REPLAY_FILE = "replay.json"
@@ -191,7 +191,7 @@ def planned_zmp_x(model: BipedModel, q: Any, dq: Any, ddq: Any) -> np.ndarray:
     import jax
     import jax.numpy as jnp
 
-    from edaq_jax import dynamics
+    from edaq_jax.biped import dynamics
 
     th = np.asarray(q) @ _THETA_FROM_Q.T
     dth = np.asarray(dq) @ _THETA_FROM_Q.T

@@ -14,8 +14,8 @@ import sys
 from collections.abc import Sequence
 
 # Nothing here imports JAX: main() takes SIGINT/SIGTERM first, then imports it.
-from edaq_jax import _cli
-from edaq_jax._cli import OneLineParser
+from edaq_jax.cli import common as _cli
+from edaq_jax.cli.common import OneLineParser
 
 PROG = "edaq_jax.run"
 
@@ -171,7 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         metavar="N",
         help="after the refinement, up to N SLSQP iterations on the best gait: eq. (10) on "
-        "the dense grid subject to the dense check's constraints (edaq_jax.polish; the "
+        "the dense grid subject to the dense check's constraints (edaq_jax.search.polish; the "
         "walking preset's 200; default 0, the paper)",
     )
     r.add_argument(
@@ -201,7 +201,7 @@ class _Terminated(KeyboardInterrupt):
 
 def _on_signal(signum: int, frame: object) -> None:
     del frame
-    # Recorded, raised at the run's next safe point (edaq_jax._cli.check_stop).
+    # Recorded, raised at the run's next safe point (edaq_jax.cli.common.check_stop).
     _cli.request_stop(_Terminated() if signum == signal.SIGTERM else KeyboardInterrupt())
 
 
@@ -235,7 +235,8 @@ def _stopped(exc: KeyboardInterrupt, out_dir: object) -> int:
 
 
 def _main(argv: Sequence[str] | None) -> int:
-    from edaq_jax import compile_cache, experiment  # imports JAX (seconds)
+    from edaq_jax import experiment  # imports JAX (seconds)
+    from edaq_jax.io import compile_cache
 
     _cli.check_stop()
     parser = build_parser()

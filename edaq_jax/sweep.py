@@ -1,7 +1,7 @@
 """Command line: ``python -m edaq_jax.sweep``, many runs over seeds x hyperparameters.
 
 Parses the grid (flags, or a TOML/JSON ``--config`` file that the flags
-override), runs it with ``edaq_jax.sweeps`` chunk by chunk (a checkpoint
+override), runs it with ``edaq_jax.search.sweeps`` chunk by chunk (a checkpoint
 after each), and writes sweep.csv, history.npz, summary.json,
 convergence.png and heatmap.png into ``--out``. docs/sweeps.md describes
 the files; ``--help`` the flags.
@@ -28,8 +28,8 @@ from typing import Any
 
 import numpy as np
 
-from edaq_jax._cli import OneLineParser
-from edaq_jax.export import save_figure, write_npz_atomic
+from edaq_jax.cli.common import OneLineParser
+from edaq_jax.io.export import save_figure, write_npz_atomic
 
 PROG = "edaq_jax.sweep"
 
@@ -323,7 +323,7 @@ class SweepSpec:
       strategies: names in order; seeds: the seed list; grid: hyperparameter
         -> values, in the order given; sizes: population_size, num_elites,
         num_levels -> value lists; generations: G; chunk_size, batch_size,
-        max_memory_gb: as ``edaq_jax.sweeps.plan_sweep``; heatmap: two names
+        max_memory_gb: as ``edaq_jax.search.sweeps.plan_sweep``; heatmap: two names
         or None.
     """
 
@@ -529,14 +529,14 @@ class Group:
 @functools.lru_cache(maxsize=1)
 def paper_problem() -> Any:
     """The paper's gait problem, one object per process (so compiled programs are reused)."""
-    from edaq_jax.problem import GaitProblem
+    from edaq_jax.biped.problem import GaitProblem
 
     return GaitProblem.paper()
 
 
 def build_groups(spec: SweepSpec) -> list[Group]:
     """Validate the spec against the strategies and plan every group (computes nothing)."""
-    from edaq_jax import sweeps
+    from edaq_jax.search import sweeps
 
     problem = paper_problem()
     members = []  # (name, sizes, strategy, its hyperparameters)
@@ -699,7 +699,7 @@ def _record(out: Path, *paths: Path) -> None:
 
 
 def _write_atomic(path: Path, text: str) -> None:
-    from edaq_jax.export import write_text_atomic
+    from edaq_jax.io.export import write_text_atomic
 
     write_text_atomic(path, text)
 
@@ -713,7 +713,7 @@ DAMAGED_DIR = "checkpoints-damaged"
 
 def _intact_chunk(path: Path) -> bool:
     """True if the chunk file exists and reads back intact; a damaged one is moved aside."""
-    from edaq_jax import sweeps
+    from edaq_jax.search import sweeps
 
     if not path.exists():
         return False
@@ -742,7 +742,7 @@ def run_sweep(spec: SweepSpec, groups: Sequence[Group], out: Path, quiet: bool =
     """
     from tqdm import tqdm
 
-    from edaq_jax import sweeps
+    from edaq_jax.search import sweeps
 
     (out / CHECKPOINT_DIR).mkdir(parents=True, exist_ok=True)
     todo = [
@@ -896,7 +896,7 @@ def draw_convergence(
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from edaq_jax.figures import MAX_BANDS, integer_ticks
+    from edaq_jax.io.figures import MAX_BANDS, integer_ticks
 
     swept = [k for k, vs in spec.grid.items() if len(vs) > 1]
     show_sizes = any(len(vs) > 1 for vs in spec.sizes.values())
@@ -1008,7 +1008,7 @@ def draw_heatmap(
                 panels.append((_strategy_label(name), xv, yv, grid, x_name, y_name))
     if not panels:
         return False
-    from edaq_jax.figures import annotate_cells
+    from edaq_jax.io.figures import annotate_cells
 
     fig = Figure(figsize=(4.6 * len(panels), 3.8), constrained_layout=True)
     FigureCanvasAgg(fig)
@@ -1203,7 +1203,7 @@ def _read_layout(out: Path) -> dict[str, Any]:
 
 def process_share(groups: Sequence[Group], process: int, count: int) -> list[tuple[int, Any]]:
     """(group index, plan of the process's runs) for each group where it has runs."""
-    from edaq_jax import sweeps
+    from edaq_jax.search import sweeps
 
     share = []
     for gi, g in enumerate(groups):
@@ -1215,7 +1215,7 @@ def process_share(groups: Sequence[Group], process: int, count: int) -> list[tup
 
 def _load_part(path: Path, plan: Any, chunk: int) -> Any:
     """The chunk file's result if it is readable and holds exactly the chunk's runs; else None."""
-    from edaq_jax import sweeps
+    from edaq_jax.search import sweeps
 
     try:
         part = sweeps.SweepResult.load(path)
@@ -1272,7 +1272,7 @@ def merge_parts(out: Path, groups: Sequence[Group], count: int) -> list[Any]:
       PartsMissing: naming every process whose part has a chunk missing,
         unreadable or holding other runs than its share.
     """
-    from edaq_jax import sweeps
+    from edaq_jax.search import sweeps
 
     pieces: list[list[Any]] = [[] for _ in groups]
     missing: dict[int, list[int]] = {}
@@ -1413,7 +1413,7 @@ def main_processes(
 
     from jax.errors import JaxRuntimeError
 
-    from edaq_jax import processes
+    from edaq_jax.search import processes
 
     def timed_out(message: str) -> None:
         print(f"{PROG}: error: {message}", file=sys.stderr, flush=True)
@@ -1564,7 +1564,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     config_file = values.pop("config", None)
     resume = values.pop("resume", None)
     overwrite = values.pop("overwrite", False)
-    from edaq_jax import compile_cache
+    from edaq_jax.io import compile_cache
 
     compile_cache.configure(enabled=not values.pop("no_compile_cache", False))
     try:

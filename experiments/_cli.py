@@ -19,8 +19,8 @@ import shlex
 from collections.abc import Sequence
 from pathlib import Path
 
-from edaq_jax._cli import OneLineParser
-from edaq_jax.export import write_bytes_atomic, write_text_atomic
+from edaq_jax.cli.common import OneLineParser
+from edaq_jax.io.export import write_bytes_atomic, write_text_atomic
 
 REPO = Path(__file__).resolve().parent.parent
 DOCS = REPO / "docs"

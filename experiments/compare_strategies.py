@@ -5,7 +5,7 @@
 runs EDA_Q, UMDA (the paper's "classic EDA"), random search, the diagonal
 Gaussian EDA and CMA-ES (evosax) on the paper's gait problem, each with
 population 16 for 100 generations (1,600 cost evaluations) over 30 seeds, and,
-when ``edaq_jax.gradient`` is present, "edaq+refine" (EDA_Q then gradient
+when ``edaq_jax.search.gradient`` is present, "edaq+refine" (EDA_Q then gradient
 refinement, at the same budget in evaluation equivalents). It prints the
 table; ``--update-docs`` writes it between ``<!-- compare:start -->`` and
 ``<!-- compare:end -->`` in docs/results.md and figures into docs/figures/;
@@ -35,11 +35,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from edaq_jax import sweeps
 from edaq_jax._pytree import pytree_dataclass
-from edaq_jax.export import save_figure, write_text_atomic
-from edaq_jax.figures import MAX_BANDS, integer_ticks
-from edaq_jax.problem import GaitProblem
+from edaq_jax.biped.problem import GaitProblem
+from edaq_jax.io.export import save_figure, write_text_atomic
+from edaq_jax.io.figures import MAX_BANDS, integer_ticks
+from edaq_jax.search import sweeps
 from edaq_jax.strategies.base import (
     BoxStrategy,
     float_dtype,
@@ -236,7 +236,7 @@ def _hybrid_runner(
     each (XLA operation counts, gradient.gradient_cost_ratio), shared by the best so far and the Nb
     elites.
     """
-    from edaq_jax import gradient
+    from edaq_jax.search import gradient
 
     budget = population_size * num_generations
     eda_generations = max(1, num_generations // 2)
@@ -289,10 +289,10 @@ STRATEGY_RUNNERS: dict[str, Callable[..., StrategyOutcome]] = {
 
 
 def hybrid_available() -> bool:
-    """True when edaq_jax.gradient (with ``hybrid``) is installed beside this script."""
-    if importlib.util.find_spec("edaq_jax.gradient") is None:
+    """True when edaq_jax.search.gradient (with ``hybrid``) is installed beside this script."""
+    if importlib.util.find_spec("edaq_jax.search.gradient") is None:
         return False
-    from edaq_jax import gradient
+    from edaq_jax.search import gradient
 
     return hasattr(gradient, "hybrid") and hasattr(gradient, "gradient_cost_ratio")
 

@@ -31,8 +31,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from edaq_jax import cost
-from edaq_jax.problem import GaitProblem
+from edaq_jax.biped import cost
+from edaq_jax.biped.problem import GaitProblem
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _cli  # noqa: E402

@@ -38,9 +38,9 @@ import numpy as np
 
 from edaq_jax import experiment
 from edaq_jax.bench import _gaits, _median_time, machine
-from edaq_jax.cost import dense_summary
-from edaq_jax.export import write_text_atomic
-from edaq_jax.problem import GaitProblem
+from edaq_jax.biped.cost import dense_summary
+from edaq_jax.biped.problem import GaitProblem
+from edaq_jax.io.export import write_text_atomic
 
 
 def run_throughput(population_size: int = 256, repeats: int = 3) -> dict[str, Any]:

@@ -23,8 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import edaq_jax as e
-from edaq_jax.export import save_figure, write_npz_atomic, write_text_atomic
-from edaq_jax.optimization import init_run
+from edaq_jax.io.export import save_figure, write_npz_atomic, write_text_atomic
+from edaq_jax.search.fused import init_run
 from edaq_jax.strategies.base import select_elites
 from edaq_jax.strategies.edaq import READINGS, _reward_inputs, edaq_rewards
 

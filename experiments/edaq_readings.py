@@ -31,9 +31,9 @@ sys.path.insert(0, str(Path(__file__).parent))
 from compare_strategies import _environment, _g, write_block  # noqa: E402
 
 import edaq_jax as e  # noqa: E402
-from edaq_jax.export import write_text_atomic  # noqa: E402
-from edaq_jax.optimization import init_run, step  # noqa: E402
-from edaq_jax.synthetic import SYNTHETIC_PROBLEMS, SyntheticProblem, grid_optimum  # noqa: E402
+from edaq_jax.io.export import write_text_atomic  # noqa: E402
+from edaq_jax.search.fused import init_run, step  # noqa: E402
+from edaq_jax.strategies.synthetic import SYNTHETIC_PROBLEMS, SyntheticProblem, grid_optimum  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 RESULTS_MD = REPO / "docs" / "results.md"

@@ -31,7 +31,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).parent))
 from _cli import parser as script_parser  # noqa: E402
 
-from edaq_jax import GaitProblem, export, polish  # noqa: E402
+from edaq_jax import GaitProblem  # noqa: E402
+from edaq_jax.io import export  # noqa: E402
+from edaq_jax.search import polish  # noqa: E402
 
 
 def depth_table(

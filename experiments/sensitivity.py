@@ -30,10 +30,10 @@ from typing import Any
 
 import numpy as np
 
-from edaq_jax import sweeps
-from edaq_jax.export import save_figure
-from edaq_jax.figures import annotate_cells
-from edaq_jax.problem import GaitProblem
+from edaq_jax.biped.problem import GaitProblem
+from edaq_jax.io.export import save_figure
+from edaq_jax.io.figures import annotate_cells
+from edaq_jax.search import sweeps
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _cli  # noqa: E402

@@ -31,8 +31,9 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from edaq_jax import experiment, export, replay
-from edaq_jax._cli import OneLineParser
+from edaq_jax import experiment, replay
+from edaq_jax.cli.common import OneLineParser
+from edaq_jax.io import export
 
 DOCS_BEGIN = "<!-- walk_check:begin -->"
 DOCS_END = "<!-- walk_check:end -->"

@@ -29,7 +29,7 @@ KEYS = (
 def test_small_bench_writes_all_keys(tmp_path, monkeypatch):
     from bench import run_bench_small  # experiments/bench.py
 
-    from edaq_jax import export
+    from edaq_jax.io import export
 
     written, atomic = [], export.write_bytes_atomic
 

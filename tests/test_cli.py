@@ -23,8 +23,8 @@ import numpy as np
 import pytest
 
 from edaq_jax import experiment, run
-from edaq_jax.cost import CONSTRAINTS, DENSE_CONSTRAINTS
-from edaq_jax.model import JOINT_NAMES
+from edaq_jax.biped.cost import CONSTRAINTS, DENSE_CONSTRAINTS
+from edaq_jax.biped.model import JOINT_NAMES
 
 # The paper preset: small populations (the default walking preset is 1024 x 200).
 SMALL = ["--preset", "paper", "--generations", "6", "--checkpoint-every", "2"]

@@ -21,10 +21,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import edaq_jax.reference_numpy as ref
-from edaq_jax.cost import CONSTRAINTS, DENSE_CONSTRAINTS, dense_summary
-from edaq_jax.gait import GaitSpec
-from edaq_jax.problem import GaitProblem, gait_cost_and_aux
+import edaq_jax.biped.reference_numpy as ref
+from edaq_jax.biped.cost import CONSTRAINTS, DENSE_CONSTRAINTS, dense_summary
+from edaq_jax.biped.gait import GaitSpec
+from edaq_jax.biped.problem import GaitProblem, gait_cost_and_aux
 
 FIXTURE = json.loads(
     (Path(__file__).parent / "fixtures" / "dense_infeasible_gait.json").read_text()

@@ -9,8 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from edaq_jax import dynamics as dyn
-from edaq_jax.model import BipedModel
+from edaq_jax.biped import dynamics as dyn
+from edaq_jax.biped.model import BipedModel
 
 # float64 round-off over sums of ~20 terms of size O(10) N m.
 _ATOL = 1e-12

@@ -18,7 +18,7 @@ from hypothesis import given, settings
 import edaq_jax as e
 from edaq_jax.strategies.base import conditional_entropy, rank_normalize
 from edaq_jax.strategies.edaq import DEFAULT_VARIANT, READINGS, EDAQReading, propagate_marginals
-from edaq_jax.synthetic import SYNTHETIC_PROBLEMS, SyntheticProblem, grid_optimum
+from edaq_jax.strategies.synthetic import SYNTHETIC_PROBLEMS, SyntheticProblem, grid_optimum
 
 sys.path.insert(0, str(Path(__file__).parent))
 from toy_problem import ToyProblem  # noqa: E402
@@ -372,7 +372,7 @@ def test_regrid_keeps_distributions_and_refines_the_answer(name):
 
 
 def _final_best(strategy, problem, seeds, generations):
-    from edaq_jax.optimization import init_run, step
+    from edaq_jax.search.fused import init_run, step
 
     params = strategy.default_params()
 

@@ -86,7 +86,7 @@ def test_compare_table_and_figures(compare, tmp_path):
 
 def test_cmaes_adapter_is_reproducible():
     """CMA-ES through optimize_sweep: the same seed gives the same run; samples in bounds."""
-    from edaq_jax.sweeps import optimize_sweep
+    from edaq_jax.search.sweeps import optimize_sweep
 
     s = compare_strategies.CMAES.from_problem(TOY)
     a = optimize_sweep(s, TOY, [3, 3], None, 10)

@@ -26,7 +26,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from edaq_jax import compile_cache, experiment, run
+from edaq_jax import experiment, run
+from edaq_jax.io import compile_cache
 
 # The paper preset's sizes (the default walking preset is 1024 x 200 with refinement).
 ARGS = ["--preset", "paper", "--generations", "6", "--checkpoint-every", "2"]
@@ -338,7 +339,8 @@ def test_sweep_enospc_is_one_line_and_resumable(
     capsys: pytest.CaptureFixture[str],
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    from edaq_jax import sweep, sweeps
+    from edaq_jax import sweep
+    from edaq_jax.search import sweeps
 
     out = tmp_path / "sweep"
     save, calls = sweeps.SweepResult.save, []
@@ -476,7 +478,7 @@ def test_compiled_initial_state_equals_op_by_op(name: str) -> None:
     import jax
     import numpy as np
 
-    from edaq_jax.optimization import _ByIdentity, init_run
+    from edaq_jax.search.fused import _ByIdentity, init_run
 
     config = experiment.RunConfig(strategy=name)
     setup = experiment.build_runs(config)[name]
@@ -619,7 +621,7 @@ def test_size_estimate_counts_the_search_state_exactly(name: str) -> None:
     """The formula (no strategy is built at the run's size) equals the state's shapes."""
     import jax
 
-    from edaq_jax.optimization import init_run
+    from edaq_jax.search.fused import init_run
     from edaq_jax.strategies.base import float_dtype
 
     for n, nd in ((10, 7), (33, 12)):
@@ -773,7 +775,8 @@ def test_every_sweep_file_goes_through_the_atomic_writer(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Figures, tables, chunk files, plan and manifest: none is written in place."""
-    from edaq_jax import export, sweep
+    from edaq_jax import sweep
+    from edaq_jax.io import export
 
     written, atomic = [], export.write_bytes_atomic
 

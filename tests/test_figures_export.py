@@ -1,4 +1,4 @@
-"""Figures (edaq_jax.figures) and outputs for robots and replay (edaq_jax.export).
+"""Figures (edaq_jax.io.figures) and outputs for robots and replay (edaq_jax.io.export).
 
 Figures: each is written as a valid, non-trivial PNG from a real report
 (the paper problem at a mid-range pose) and a fake history.  Servo
@@ -17,11 +17,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from edaq_jax import export, figures
-from edaq_jax.gait import GaitSpec, spline_eval, spline_operator
-from edaq_jax.mjcf import qpos_to_joint
-from edaq_jax.model import JOINT_NAMES
-from edaq_jax.problem import GaitProblem
+from edaq_jax.biped.gait import GaitSpec, spline_eval, spline_operator
+from edaq_jax.biped.mjcf import qpos_to_joint
+from edaq_jax.biped.model import JOINT_NAMES
+from edaq_jax.biped.problem import GaitProblem
+from edaq_jax.io import export, figures
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 # A figure with axes, curves and text is tens of kB; an empty canvas a few.

@@ -22,8 +22,8 @@ import pytest
 from test_problem_gradients import _points  # tests/test_problem_gradients.py
 
 import edaq_jax as e
-from edaq_jax.cost import DENSE_CONSTRAINTS
-from edaq_jax.gradient import _fused_value_and_grad
+from edaq_jax.biped.cost import DENSE_CONSTRAINTS
+from edaq_jax.search.gradient import _fused_value_and_grad
 
 # Central difference in radians.  Round-off of the two float64 costs is about
 # 1e-14 |cost| / h = 1e-8 |cost|; truncation is O(h^2) on smooth pieces and

@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 
 import edaq_jax as e
-from edaq_jax import dynamics as dyn
-from edaq_jax.gradient import refine
-from edaq_jax.problem import gait_report
+from edaq_jax.biped import dynamics as dyn
+from edaq_jax.biped.problem import gait_report
+from edaq_jax.search.gradient import refine
 
 # Central-difference step (rad) and tolerance. With h = 1e-6 the float64
 # round-off of the difference is ~ 1e3 ulp * |f| / h ~ 2e-7 |f| (the cost
@@ -316,7 +316,7 @@ def test_refine_rejects_bad_steps(bad):
 
 
 def test_forward_value_and_grad_equals_reverse_mode():
-    from edaq_jax.gradient import forward_value_and_grad
+    from edaq_jax.search.gradient import forward_value_and_grad
 
     problem = e.GaitProblem.paper()
     rng = np.random.default_rng(12)

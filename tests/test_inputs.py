@@ -14,10 +14,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from edaq_jax.cost import CostWeights
-from edaq_jax.gait import GaitSpec
-from edaq_jax.model import BipedModel
-from edaq_jax.problem import GaitProblem, check_key_poses
+from edaq_jax.biped.cost import CostWeights
+from edaq_jax.biped.gait import GaitSpec
+from edaq_jax.biped.model import BipedModel
+from edaq_jax.biped.problem import GaitProblem, check_key_poses
 
 PROBLEM = GaitProblem.paper()
 

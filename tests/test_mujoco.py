@@ -1,4 +1,4 @@
-"""The JAX dynamics against MuJoCo on the same planar chain (edaq_jax.mjcf).
+"""The JAX dynamics against MuJoCo on the same planar chain (edaq_jax.biped.mjcf).
 
 Coordinates (docs/model.md): theta (6,) absolute angles of bodies 1..6 (stance
 shank, stance thigh, torso, swing thigh, swing shank, swing foot), joint
@@ -16,8 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from edaq_jax import dynamics
-from edaq_jax.mjcf import (
+from edaq_jax.biped import dynamics
+from edaq_jax.biped.mjcf import (
     BASE_JOINT_NAMES,
     BODY_NAMES,
     joint_to_mujoco_matrix,
@@ -28,7 +28,7 @@ from edaq_jax.mjcf import (
     theta_to_qpos,
     to_mjcf,
 )
-from edaq_jax.model import JOINT_NAMES, BipedModel
+from edaq_jax.biped.model import JOINT_NAMES, BipedModel
 
 mujoco = pytest.importorskip("mujoco")
 

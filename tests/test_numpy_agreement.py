@@ -15,11 +15,11 @@ import pytest
 
 sys.path.insert(0, os.path.dirname(__file__))
 
-import edaq_jax.reference_numpy as ref  # noqa: E402
-from edaq_jax.cost import CostWeights  # noqa: E402
-from edaq_jax.gait import GaitSpec  # noqa: E402
-from edaq_jax.model import BipedModel  # noqa: E402
-from edaq_jax.problem import GaitProblem  # noqa: E402
+import edaq_jax.biped.reference_numpy as ref  # noqa: E402
+from edaq_jax.biped.cost import CostWeights  # noqa: E402
+from edaq_jax.biped.gait import GaitSpec  # noqa: E402
+from edaq_jax.biped.model import BipedModel  # noqa: E402
+from edaq_jax.biped.problem import GaitProblem  # noqa: E402
 
 NUM_GAITS = 20
 # Cost: both sides are float64 with different formulas (dense spline solve vs

@@ -1,4 +1,4 @@
-"""Physical identities of the JAX dynamics and cost (edaq_jax.dynamics, cost, problem).
+"""Physical identities of the JAX dynamics and cost (edaq_jax.biped.dynamics, cost, problem).
 
 Each check uses a principle, not a second copy of the code: static balance
 (gravity moments of the links beyond a joint), momentum balance (ground
@@ -24,12 +24,12 @@ import pytest
 from hypothesis import assume, given
 from hypothesis import strategies as st
 
-import edaq_jax.problem as problem_module
-from edaq_jax import dynamics as dyn
-from edaq_jax.cost import CostWeights
-from edaq_jax.gait import GaitSpec, joint_trajectory, spline_eval
-from edaq_jax.model import BipedModel
-from edaq_jax.problem import GaitProblem, gait_report
+import edaq_jax.biped.problem as problem_module
+from edaq_jax.biped import dynamics as dyn
+from edaq_jax.biped.cost import CostWeights
+from edaq_jax.biped.gait import GaitSpec, joint_trajectory, spline_eval
+from edaq_jax.biped.model import BipedModel
+from edaq_jax.biped.problem import GaitProblem, gait_report
 
 # ------------------------------------------------------------- tolerances
 # Each float64 tolerance is set well above the round-off measured for it

@@ -1,4 +1,4 @@
-"""The constrained polish (edaq_jax.polish) and the signed constraint rows it uses.
+"""The constrained polish (edaq_jax.search.polish) and the signed constraint rows it uses.
 
 cost.constraint_margins restates the dense check's constraints as signed
 rows; the first tests keep it in step with the violations of
@@ -20,8 +20,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from edaq_jax import cost, experiment, polish, run
-from edaq_jax.problem import GaitProblem
+from edaq_jax import experiment, run
+from edaq_jax.biped import cost
+from edaq_jax.biped.problem import GaitProblem
+from edaq_jax.search import polish
 
 FIXTURES = Path(__file__).parent / "fixtures"
 

@@ -18,13 +18,18 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import edaq_jax.reference_numpy as ref
-from edaq_jax import dynamics as dyn
-from edaq_jax._linalg import fusible, stored_with_zero_row
-from edaq_jax.cost import CostWeights
-from edaq_jax.gait import GaitSpec, joint_rows, spline_operator, spline_pairs
-from edaq_jax.model import BipedModel
-from edaq_jax.problem import GaitProblem, gait_cost_and_aux, gait_report, population_cost_and_aux
+import edaq_jax.biped.reference_numpy as ref
+from edaq_jax.biped import dynamics as dyn
+from edaq_jax.biped._linalg import fusible, stored_with_zero_row
+from edaq_jax.biped.cost import CostWeights
+from edaq_jax.biped.gait import GaitSpec, joint_rows, spline_operator, spline_pairs
+from edaq_jax.biped.model import BipedModel
+from edaq_jax.biped.problem import (
+    GaitProblem,
+    gait_cost_and_aux,
+    gait_report,
+    population_cost_and_aux,
+)
 
 # float64 on both sides; the sums over samples run in another order and
 # grouping (XLA's library sum), so they agree to round-off of ~20-term sums

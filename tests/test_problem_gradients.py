@@ -23,7 +23,7 @@ import numpy as np
 from test_gradients import GOOD_GAIT, _kink_signature  # tests/test_gradients.py
 
 import edaq_jax as e
-from edaq_jax.problem import gait_report
+from edaq_jax.biped.problem import gait_report
 
 # Relative central-difference step: h = FD_REL_STEP * max(|field|, FD_ABS_FLOOR).
 # Round-off of the difference is ~ 1e3 ulp |f| / h ~ 2e-7 |f| / (h / |field|);
@@ -157,7 +157,7 @@ HVP_RTOL = 1e-5
 
 
 def test_hessian_vector_product_matches_differences_of_the_gradient(x64):
-    from edaq_jax.gradient import hessian_vector_product
+    from edaq_jax.search.gradient import hessian_vector_product
 
     problem = _problem()
     grad_x = jax.jit(jax.grad(lambda q, x: q.cost(x), argnums=1))

@@ -15,9 +15,9 @@ import pytest
 
 sys.path.insert(0, os.path.dirname(__file__))
 
-import edaq_jax.reference_numpy as ref  # noqa: E402
-from edaq_jax.gait import GaitSpec  # noqa: E402
-from edaq_jax.model import BipedModel  # noqa: E402
+import edaq_jax.biped.reference_numpy as ref  # noqa: E402
+from edaq_jax.biped.gait import GaitSpec  # noqa: E402
+from edaq_jax.biped.model import BipedModel  # noqa: E402
 
 # Spline identities are exact up to the dense 72 x 72 solve: a few hundred ulps
 # of the O(1) key poses and their (1/h, 1/h^2)-scaled derivatives.

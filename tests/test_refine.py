@@ -19,7 +19,7 @@ import optax
 import pytest
 
 import edaq_jax as e
-from edaq_jax import gradient
+from edaq_jax.search import gradient
 
 NUM_GENERATIONS = 4
 REFINE_STEPS = 12

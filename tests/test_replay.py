@@ -20,11 +20,12 @@ import mujoco  # a main dependency: the physics tests never skip
 import numpy as np
 import pytest
 
-from edaq_jax import export, replay, run
+from edaq_jax import replay, run
+from edaq_jax.biped.gait import GaitSpec, joint_trajectory
+from edaq_jax.biped.mjcf import SERVO_NAMES, walking_mjcf
+from edaq_jax.biped.model import JOINT_NAMES, BipedModel
 from edaq_jax.experiment import _fields
-from edaq_jax.gait import GaitSpec, joint_trajectory
-from edaq_jax.mjcf import SERVO_NAMES, walking_mjcf
-from edaq_jax.model import JOINT_NAMES, BipedModel
+from edaq_jax.io import export
 
 FIXTURES = json.loads((Path(__file__).parent / "fixtures" / "replay_gaits.json").read_text())
 WALKS = np.asarray(FIXTURES["walks"]["key_poses_rad"])
@@ -87,7 +88,7 @@ def test_spline_derivatives_match_joint_trajectory(x64):
 def test_swing_foot_points_match_forward_kinematics(x64):
     import jax.numpy as jnp
 
-    from edaq_jax import dynamics
+    from edaq_jax.biped import dynamics
 
     q, _, _ = replay.spline_derivatives(WALKS, GAIT, np.linspace(0.0, 0.99, 12))
     mine = replay.swing_foot_points(MODEL, q)

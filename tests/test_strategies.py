@@ -15,7 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from edaq_jax.optimization import (
+from edaq_jax.search.fused import (
     _run_generations_jit,
     concatenate_histories,
     finish,

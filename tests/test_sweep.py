@@ -22,8 +22,7 @@ import numpy as np
 import pytest
 
 from edaq_jax import optimize, sweep
-from edaq_jax.strategies import EDAQ, UMDA, RandomSearch
-from edaq_jax.sweeps import (
+from edaq_jax.search.sweeps import (
     SweepResult,
     check_hyperparameter,
     make_run_table,
@@ -32,6 +31,7 @@ from edaq_jax.sweeps import (
     plan_sweep,
     process_runs,
 )
+from edaq_jax.strategies import EDAQ, UMDA, RandomSearch
 
 TESTS = Path(__file__).parent
 REPO = TESTS.parent
@@ -156,7 +156,7 @@ _SHARDED_SCRIPT = textwrap.dedent(
     sys.path.insert(0, sys.argv[1])
     from toy_problem import ToyProblem
     from edaq_jax.strategies import EDAQ, RandomSearch
-    from edaq_jax.sweeps import plan_sweep
+    from edaq_jax.search.sweeps import plan_sweep
 
     assert len(jax.devices()) == 4, jax.devices()
     problem = ToyProblem()
@@ -336,7 +336,7 @@ def test_cli_must_show(must_show, gait_sweeps, tmp_path):
 
 def test_cli_kill_and_resume(must_show, tmp_path, monkeypatch, capsys):
     """Killed after the first chunk (and mid-write of the second), resumed: same outputs."""
-    from edaq_jax import sweeps
+    from edaq_jax.search import sweeps
 
     out = tmp_path / "resumed"
     argv = ["--strategies", "edaq,umda", "--seeds", str(SEEDS), "--alpha", "0.05,0.1,0.2"]

@@ -30,7 +30,7 @@ import numpy as np
 import pytest
 
 from edaq_jax import sweep
-from edaq_jax.sweeps import process_runs
+from edaq_jax.search.sweeps import process_runs
 
 REPO = Path(__file__).parent.parent
 SPEC = ["--strategies", "edaq,random", "--seeds", "5", "--generations", "2", "--chunk-size", "2"]

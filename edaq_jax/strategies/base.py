@@ -38,7 +38,7 @@ METRIC_NAMES = ("best_cost", "gen_best", "gen_mean", "entropy", "feasible_fracti
 
 
 class Strategy(Protocol):
-    """What ``edaq_jax.optimization`` needs from a strategy."""
+    """What ``edaq_jax.search.fused`` needs from a strategy."""
 
     population_size: int
 

@@ -25,12 +25,11 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from edaq_jax import cost as cost_module
 from edaq_jax._pytree import pytree_dataclass, static_field
-from edaq_jax.gait import LEG_SWAP, NUM_KEY_POSES, joint_rows, spline_pairs
-from edaq_jax.model import NUM_JOINTS, _is_concrete
-from edaq_jax.optimization import OptimizeResult, _ByIdentity, optimize
-from edaq_jax.problem import (
+from edaq_jax.biped import cost as cost_module
+from edaq_jax.biped.gait import LEG_SWAP, NUM_KEY_POSES, joint_rows, spline_pairs
+from edaq_jax.biped.model import NUM_JOINTS, _is_concrete
+from edaq_jax.biped.problem import (
     KEY_POSES_SHAPE,
     GaitProblem,
     _on_device,
@@ -38,7 +37,8 @@ from edaq_jax.problem import (
     gait_report,
     problem_cost,
 )
-from edaq_jax.problem import population_cost_and_aux as _population_cost_and_aux
+from edaq_jax.biped.problem import population_cost_and_aux as _population_cost_and_aux
+from edaq_jax.search.fused import OptimizeResult, _ByIdentity, optimize
 from edaq_jax.strategies.base import level_grid, levels_to_angles
 from edaq_jax.strategies.edaq import EDAQ
 

@@ -18,11 +18,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from edaq_jax import dynamics as dyn
-from edaq_jax._linalg import stored_with_zero_row
 from edaq_jax._pytree import pytree_dataclass
-from edaq_jax.gait import GaitSpec, joint_rows
-from edaq_jax.model import (
+from edaq_jax.biped import dynamics as dyn
+from edaq_jax.biped._linalg import stored_with_zero_row
+from edaq_jax.biped.gait import GaitSpec, joint_rows
+from edaq_jax.biped.model import (
     JOINT_KIND,
     BipedModel,
     _check_finite,
@@ -357,7 +357,7 @@ def constraint_margins(model: BipedModel, gait: GaitSpec, t: GaitTerms, key_pose
 
     The same constraints as the violations of ``gait_terms(..., dense=True)``,
     each one-sided inequality as its own row, so that a constrained solver
-    (``edaq_jax.polish``) sees a smooth function and its gradient instead of
+    (``edaq_jax.search.polish``) sees a smooth function and its gradient instead of
     a hinge that is flat where the constraint holds.  At every point a
     constraint's violation is 0 exactly where all its rows are >= 0, and its
     largest row deficit max(-margin) never exceeds the violation

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from edaq_jax._pytree import pytree_dataclass, static_field
-from edaq_jax.model import (
+from edaq_jax.biped.model import (
     NUM_JOINTS,
     _check_finite,
     _check_leaf_types,

@@ -16,8 +16,8 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from edaq_jax._linalg import cho_factor_rows, cho_solve_rows, cho_solve_spd, fusible
-from edaq_jax.model import BipedModel
+from edaq_jax.biped._linalg import cho_factor_rows, cho_solve_rows, cho_solve_spd, fusible
+from edaq_jax.biped.model import BipedModel
 
 NUM_LINKS = 9
 # The ZMP divides by the total normal force Fz, floored at this fraction of

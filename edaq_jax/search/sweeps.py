@@ -8,7 +8,7 @@ generations) share one compiled program; each run is a *lane* of it::
     lane(seed, params) = init_run(strategy, problem, key(seed), params)
                          -> run_generations(..., num_generations)
 
-so the key schedule is ``edaq_jax.optimization``'s, not a copy. On every
+so the key schedule is ``edaq_jax.search.fused``'s, not a copy. On every
 device the lanes run in a ``lax.map`` loop (``batch_size`` of them vmapped
 together per step); the run axis is sharded over the local devices with a
 ``Mesh`` and ``NamedSharding(P("runs"))`` (``jax.shard_map``), padded to a
@@ -44,8 +44,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from edaq_jax.optimization import _ByIdentity, init_run, run_generations
-from edaq_jax.problem import GaitProblem, gait_report
+from edaq_jax.biped.problem import GaitProblem, gait_report
+from edaq_jax.search.fused import _ByIdentity, init_run, run_generations
 from edaq_jax.strategies import EDAQ, UMDA, GaussianEDA, RandomSearch
 
 __all__ = [
@@ -439,7 +439,7 @@ class SweepResult:
         }
         arrays["meta"] = np.asarray(json.dumps(meta))
         arrays[_INTEGRITY_KEY] = np.asarray(_arrays_digest(arrays))
-        from edaq_jax.export import write_npz_atomic
+        from edaq_jax.io.export import write_npz_atomic
 
         write_npz_atomic(path, arrays)
         return path

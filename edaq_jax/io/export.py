@@ -21,9 +21,9 @@ from typing import Any
 
 import numpy as np
 
-from edaq_jax.gait import LEG_SWAP, GaitSpec, spline_eval
-from edaq_jax.mjcf import to_mjcf
-from edaq_jax.model import JOINT_NAMES, NUM_JOINTS, BipedModel
+from edaq_jax.biped.gait import LEG_SWAP, GaitSpec, spline_eval
+from edaq_jax.biped.mjcf import to_mjcf
+from edaq_jax.biped.model import JOINT_NAMES, NUM_JOINTS, BipedModel
 
 # Columns of a servo table, per physical joint (not stance/swing).
 PHYSICAL_JOINT_NAMES = (
@@ -289,7 +289,7 @@ def write_replay_mjcf(
 ) -> str:
     """The gait as MJCF with one ``<key>`` per instant of one step; returns the path.
 
-    The chain of ``edaq_jax.mjcf.to_mjcf`` (stance foot welded to the world),
+    The chain of ``edaq_jax.biped.mjcf.to_mjcf`` (stance foot welded to the world),
     with keyframes at the Ns sample instants t_k = k T / Ns (default), or,
     with ``servo_hz``, at the servo instants i / servo_hz in [0, T).  Each
     key's ``time`` is its instant in s and its ``qpos`` the spline's joint

@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from edaq_jax.model import JOINT_NAMES, NUM_JOINTS, BipedModel
+from edaq_jax.biped.model import JOINT_NAMES, NUM_JOINTS, BipedModel
 
 BODY_NAMES = (
     "stance_foot",

@@ -25,8 +25,8 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
-from edaq_jax.export import save_figure
-from edaq_jax.model import JOINT_NAMES, BipedModel
+from edaq_jax.biped.model import JOINT_NAMES, BipedModel
+from edaq_jax.io.export import save_figure
 
 _CM = 100.0  # m -> cm
 _DPI = 120

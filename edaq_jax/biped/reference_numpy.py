@@ -1,8 +1,8 @@
 """Independent plain-NumPy reference of the whole gait cost for one gait.
 
 A test oracle for the JAX implementation, written only from docs/model.md, the
-``BipedModel`` field names (edaq_jax/model.py) and the ``GaitSpec`` field
-names (edaq_jax/gait.py).  It deliberately takes other routes than the
+``BipedModel`` field names (edaq_jax/biped/model.py) and the ``GaitSpec`` field
+names (edaq_jax/biped/gait.py).  It deliberately takes other routes than the
 vectorised JAX code:
 
 - the leg-swap-periodic C2 cubic spline is one dense linear system in the

@@ -40,8 +40,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from edaq_jax import cost as cost_module
-from edaq_jax.problem import KEY_POSES_SHAPE, GaitProblem, check_key_poses
+from edaq_jax.biped import cost as cost_module
+from edaq_jax.biped.problem import KEY_POSES_SHAPE, GaitProblem, check_key_poses
 
 DEFAULT_BACKOFF = 0.005  # each constraint >= this fraction of its scale
 DEFAULT_BETA = 200.0  # soft-minimum sharpness, per scale unit

@@ -18,11 +18,11 @@ import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 
-from edaq_jax import cost as cost_module
 from edaq_jax._pytree import pytree_dataclass, static_field
-from edaq_jax.cost import CostWeights, GaitReport, evaluate_gait
-from edaq_jax.gait import NUM_KEY_POSES, GaitSpec
-from edaq_jax.model import NUM_JOINTS, BipedModel, _is_concrete
+from edaq_jax.biped import cost as cost_module
+from edaq_jax.biped.cost import CostWeights, GaitReport, evaluate_gait
+from edaq_jax.biped.gait import NUM_KEY_POSES, GaitSpec
+from edaq_jax.biped.model import NUM_JOINTS, BipedModel, _is_concrete
 
 KEY_POSES_SHAPE = (NUM_KEY_POSES, NUM_JOINTS)
 # Key-pose angles beyond this (one full turn either way) are refused for concrete
