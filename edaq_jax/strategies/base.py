@@ -174,6 +174,16 @@ class BoxStrategy:
     def _check(self) -> None:
         check_config(type(self).__name__, self.population_size)
 
+    @classmethod
+    def from_problem(cls, problem: Any, *args: Any, **kwargs: Any) -> Any:
+        """This strategy over ``problem.lower`` .. ``problem.upper`` (the joint limits).
+
+        The other arguments are the class's own fields after ``lower`` and
+        ``upper``, in order (``population_size``, then e.g. ``num_elites``,
+        ``num_levels``), and the keyword-only ``constraint_handling``.
+        """
+        return cls(*problem_bounds(problem), *args, **kwargs)
+
     @property
     def shape(self) -> tuple[int, int]:
         """(Nm, Nq): key poses x joints."""

@@ -38,7 +38,6 @@ from edaq_jax.strategies.base import (
     minmax_normalize,
     narrowed_window,
     normalize_distribution,
-    problem_bounds,
     rank_normalize,
     regrid_due,
     sanitize_fitness,
@@ -309,57 +308,16 @@ class EDAQ(BoxStrategy):
         return resolve_reading(self.variant)
 
     @classmethod
-    def from_problem(
-        cls,
-        problem: Any,
-        population_size: int = 16,
-        num_elites: int = 4,
-        num_levels: int = 20,
-        variant: str | EDAQReading = DEFAULT_VARIANT,
-        *,
-        constraint_handling: str = "penalty",
-        regrid_every: int = 0,
-    ) -> EDAQ:
-        """EDA_Q over ``problem.lower`` .. ``problem.upper`` (paper defaults)."""
-        return cls.from_bounds(
-            *problem_bounds(problem),
-            population_size,
-            num_elites,
-            num_levels,
-            variant,
-            constraint_handling=constraint_handling,
-            regrid_every=regrid_every,
-        )
-
-    @classmethod
-    def from_bounds(
-        cls,
-        lower: Any,
-        upper: Any,
-        population_size: int = 16,
-        num_elites: int = 4,
-        num_levels: int = 20,
-        variant: str | EDAQReading = DEFAULT_VARIANT,
-        *,
-        constraint_handling: str = "penalty",
-        regrid_every: int = 0,
-    ) -> EDAQ:
+    def from_bounds(cls, lower: Any, upper: Any, *args: Any, **kwargs: Any) -> EDAQ:
         """EDA_Q on any box objective: ``lower``, ``upper`` of shape (Nm, Nq).
 
         The chain runs along the first axis (Nm "poses", each with Nq
         variables): a chain over D scalar variables is shape (D, 1).
-        Populations have the box's shape with N in front.
+        Populations have the box's shape with N in front.  The other
+        arguments are the class's own, in order (``population_size``,
+        ``num_elites``, ``num_levels``, ``variant``, ``regrid_every``).
         """
-        return cls(
-            lower,
-            upper,
-            population_size,
-            num_elites,
-            num_levels,
-            variant,
-            regrid_every,
-            constraint_handling=constraint_handling,
-        )
+        return cls(lower, upper, *args, **kwargs)
 
     def default_params(self) -> EDAQParams:
         """The paper's hyperparameters plus the exploration floor 1e-3."""

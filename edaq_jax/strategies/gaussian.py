@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Mapping
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -22,7 +21,6 @@ from edaq_jax.strategies.base import (
     float_dtype,
     gaussian_entropy,
     generation_metrics,
-    problem_bounds,
     sanitize_fitness,
     select_elites,
     update_best,
@@ -70,21 +68,6 @@ class GaussianEDA(BoxStrategy):
 
     def _check(self) -> None:
         check_config(type(self).__name__, self.population_size, self.num_elites)
-
-    @classmethod
-    def from_problem(
-        cls,
-        problem: Any,
-        population_size: int = 16,
-        num_elites: int = 4,
-        *,
-        constraint_handling: str = "penalty",
-    ) -> GaussianEDA:
-        """Gaussian EDA over ``problem.lower`` .. ``problem.upper``."""
-        lower, upper = problem_bounds(problem)
-        return cls(
-            lower, upper, population_size, num_elites, constraint_handling=constraint_handling
-        )
 
     def default_params(self) -> GaussianEDAParams:
         dtype = float_dtype()

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Mapping
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -14,7 +13,6 @@ from edaq_jax.strategies.base import (
     BoxStrategy,
     float_dtype,
     generation_metrics,
-    problem_bounds,
     sanitize_fitness,
     update_best,
 )
@@ -44,12 +42,6 @@ class RandomSearch(BoxStrategy):
       lower, upper: (Nm, Nq) joint limits in radians (stored as tuples).
       population_size: N samples per generation.
     """
-
-    @classmethod
-    def from_problem(cls, problem: Any, population_size: int = 16) -> RandomSearch:
-        """Random search over ``problem.lower`` .. ``problem.upper``."""
-        lower, upper = problem_bounds(problem)
-        return cls(lower, upper, population_size)
 
     def default_params(self) -> RandomSearchParams:
         return RandomSearchParams()

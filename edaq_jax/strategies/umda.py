@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Mapping
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -27,7 +26,6 @@ from edaq_jax.strategies.base import (
     mean_entropy,
     narrowed_window,
     normalize_distribution,
-    problem_bounds,
     regrid_due,
     sanitize_fitness,
     select_elites,
@@ -85,29 +83,6 @@ class UMDA(BoxStrategy):
     def _check(self) -> None:
         check_config(type(self).__name__, self.population_size, self.num_elites, self.num_levels)
         check_regrid(type(self).__name__, self.regrid_every)
-
-    @classmethod
-    def from_problem(
-        cls,
-        problem: Any,
-        population_size: int = 16,
-        num_elites: int = 4,
-        num_levels: int = 20,
-        *,
-        constraint_handling: str = "penalty",
-        regrid_every: int = 0,
-    ) -> UMDA:
-        """UMDA over ``problem.lower`` .. ``problem.upper``."""
-        lower, upper = problem_bounds(problem)
-        return cls(
-            lower,
-            upper,
-            population_size,
-            num_elites,
-            num_levels,
-            regrid_every,
-            constraint_handling=constraint_handling,
-        )
 
     def default_params(self) -> UMDAParams:
         dtype = float_dtype()
