@@ -29,15 +29,15 @@ KEYS = (
 def test_small_bench_writes_all_keys(tmp_path, monkeypatch):
     from bench import run_bench_small  # experiments/bench.py
 
-    from edaq_jax.io import export
+    from edaq_jax.io import atomic as atomic_module
 
-    written, atomic = [], export.write_bytes_atomic
+    written, atomic = [], atomic_module.write_bytes_atomic
 
     def recording(path, data):
         written.append(os.path.abspath(path))
         return atomic(path, data)
 
-    monkeypatch.setattr(export, "write_bytes_atomic", recording)
+    monkeypatch.setattr(atomic_module, "write_bytes_atomic", recording)
     run_bench_small(str(tmp_path))
     # Every file through the one atomic writer (issue 18: bench.md, throughput.png).
     files = sorted(str(p) for p in tmp_path.rglob("*") if p.is_file())

@@ -776,15 +776,15 @@ def test_every_sweep_file_goes_through_the_atomic_writer(
 ) -> None:
     """Figures, tables, chunk files, plan and manifest: none is written in place."""
     from edaq_jax import sweep
-    from edaq_jax.io import export
+    from edaq_jax.io import atomic as atomic_module
 
-    written, atomic = [], export.write_bytes_atomic
+    written, atomic = [], atomic_module.write_bytes_atomic
 
     def recording(path, data):
         written.append(Path(path).resolve())
         return atomic(path, data)
 
-    monkeypatch.setattr(export, "write_bytes_atomic", recording)
+    monkeypatch.setattr(atomic_module, "write_bytes_atomic", recording)
     out = tmp_path / "sweep"
     assert sweep.main([*SWEEP_ARGS, "--out", str(out)]) == 0
     files = {p.resolve() for p in out.rglob("*") if p.is_file()}

@@ -8,9 +8,11 @@ traceback. ``OneLineParser`` is the one parser class that does it for
 from __future__ import annotations
 
 import argparse
-import contextlib
-from collections.abc import Iterator
 from typing import Any, NoReturn
+
+# The signal plumbing of every command line: the run and its checkpoint writer
+# call it too, so it lives in the io layer (edaq_jax.io.stop); re-exported here.
+from edaq_jax.io.stop import check_stop, clear_stop, request_stop, stop_deferred
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -34,53 +36,4 @@ class OneLineParser(argparse.ArgumentParser):
             2, f"{self.prog}: error: {text} (usage: {self.prog} {self.usage_hint}; see --help)\n"
         )
 
-
-# Signals ----------------------------------------------------------------------------
-#
-# A signal handler that raises can put its exception anywhere in Python code:
-# inside a gc callback (where "Exception ignored" swallows it and the run goes
-# on) or a callback from XLA's compiler (which crashed). So the handlers of the
-# command lines only record the signal; the command raises it at its next safe
-# point (``check_stop``): after the imports, after each compile, between
-# chunks, before the outputs. Nothing here imports JAX, so the handlers can be
-# installed before the seconds JAX takes to import.
-
-_STOP: dict[str, Any] = {"depth": 0, "pending": None}
-
-
-def request_stop(exc: BaseException) -> None:
-    """For a signal handler: keep ``exc`` for the next safe point.
-
-    A second signal while the first waits raises at once (an impatient
-    second Ctrl-C), except during a checkpoint write (``stop_deferred``).
-    """
-    if _STOP["pending"] is None or _STOP["depth"]:
-        if _STOP["pending"] is None:
-            _STOP["pending"] = exc
-        return
-    _STOP["pending"] = None
-    raise exc
-
-
-def check_stop() -> None:
-    """A safe point: raise the exception a signal left, if any (not inside
-    ``stop_deferred``)."""
-    if _STOP["pending"] is not None and not _STOP["depth"]:
-        exc, _STOP["pending"] = _STOP["pending"], None
-        raise exc
-
-
-def clear_stop() -> None:
-    """Forget a pending signal (a command's ``main`` starting afresh)."""
-    _STOP["pending"] = None
-
-
-@contextlib.contextmanager
-def stop_deferred() -> Iterator[None]:
-    """A block no signal interrupts (a checkpoint write); its end is a safe point."""
-    _STOP["depth"] += 1
-    try:
-        yield
-    finally:
-        _STOP["depth"] -= 1
-    check_stop()
+__all__ = ["OneLineParser", "check_stop", "clear_stop", "request_stop", "stop_deferred"]

@@ -3,20 +3,15 @@
 The optimiser's gait is one step in stance/swing labels (``JOINT_NAMES``).
 A servo needs physical joints over consecutive steps, with the legs taking
 turns; ``servo_trajectory`` does that relabelling.  Every writer here goes
-through ``write_bytes_atomic`` (temporary file in the target's folder, then
-``os.replace``), so a crash never leaves a half-written file under the
-target's name.
+through ``edaq_jax.io.atomic.write_bytes_atomic`` (temporary file in the
+target's folder, then ``os.replace``), so a crash never leaves a
+half-written file under the target's name.
 """
 
 from __future__ import annotations
 
-import contextlib
-import io
-import json
 import math
 import os
-import tempfile
-from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -24,6 +19,17 @@ import numpy as np
 from edaq_jax.biped.gait import LEG_SWAP, GaitSpec, spline_eval
 from edaq_jax.biped.mjcf import to_mjcf
 from edaq_jax.biped.model import JOINT_NAMES, NUM_JOINTS, BipedModel
+
+# The atomic writers live in edaq_jax.io.atomic; re-exported here, where they
+# were first (figures, bench, replay and the gradient tools import them from here).
+from edaq_jax.io.atomic import (
+    save_figure,
+    to_strict_json,
+    write_bytes_atomic,
+    write_json_atomic,
+    write_npz_atomic,
+    write_text_atomic,
+)
 
 # Columns of a servo table, per physical joint (not stance/swing).
 PHYSICAL_JOINT_NAMES = (
@@ -135,98 +141,6 @@ def servo_trajectory(
     )
     table = np.degrees(np.take_along_axis(q, columns, axis=1))
     return times, table
-
-
-def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> str:
-    """Write ``data`` to ``path`` atomically; returns the path as a string.
-
-    The bytes go to a temporary file in the same folder (same file system),
-    are flushed to disk, then ``os.replace`` puts the file under its name: a
-    reader sees the old file or the new one, never a part.  On any error the
-    temporary file is removed.  A new file gets mode 0o644; an existing
-    file keeps its mode.
-    """
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    try:
-        mode = os.stat(path).st_mode & 0o777
-    except FileNotFoundError:
-        mode = 0o644
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{os.path.basename(path)}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, mode)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.remove(tmp)
-        raise
-    return path
-
-
-def save_figure(fig: Any, path: str | os.PathLike, **savefig: Any) -> str:
-    """A Matplotlib figure as ``write_bytes_atomic`` of its PNG; returns the path.
-
-    The image is rendered in memory first, so an interrupted render leaves no
-    file; ``savefig`` are ``Figure.savefig``'s options (e.g. ``dpi``).
-    """
-    buf = io.BytesIO()
-    fig.savefig(buf, format=savefig.pop("format", "png"), **savefig)
-    return write_bytes_atomic(path, buf.getvalue())
-
-
-def write_npz_atomic(path: str | os.PathLike, arrays: Mapping[str, Any]) -> str:
-    """``np.savez`` of ``arrays`` through ``write_bytes_atomic``; returns the path."""
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    return write_bytes_atomic(path, buf.getvalue())
-
-
-def write_text_atomic(path: str | os.PathLike, text: str) -> str:
-    """``write_bytes_atomic`` of UTF-8 text with Unix newlines; returns the path."""
-    return write_bytes_atomic(path, text.encode("utf-8"))
-
-
-def to_strict_json(obj: Any) -> Any:
-    """``obj`` as plain JSON values: arrays to (nested) lists, non-finite floats to None.
-
-    Mappings become dicts with string keys, tuples and lists become lists,
-    NumPy and JAX scalars and arrays become Python numbers and nested lists
-    (booleans stay booleans).  NaN and +-inf have no JSON spelling, so they
-    become ``None`` (``null``).  Anything else is refused with ``TypeError``.
-    """
-    if obj is None or isinstance(obj, (bool, str)):
-        return obj
-    if isinstance(obj, (int, np.integer)) and not isinstance(obj, np.bool_):
-        return int(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    if isinstance(obj, (float, np.floating)):
-        x = float(obj)
-        return x if math.isfinite(x) else None
-    if isinstance(obj, Mapping):
-        return {str(k): to_strict_json(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [to_strict_json(v) for v in obj]
-    if hasattr(obj, "__array__") or isinstance(obj, np.ndarray):
-        a = np.asarray(obj)
-        if a.dtype.kind in "biuf":
-            return to_strict_json(a.tolist())
-    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
-
-
-def write_json_atomic(path: str | os.PathLike, obj: Any, *, indent: int | None = 2) -> str:
-    """Write ``obj`` as strict JSON (RFC 8259), atomically; returns the path.
-
-    Non-finite floats (NaN, +-inf, also inside arrays) are written as
-    ``null``, since strict JSON has no NaN; see ``to_strict_json`` for the
-    other conversions.  Keys keep their order.
-    """
-    text = json.dumps(to_strict_json(obj), indent=indent, allow_nan=False)
-    return write_text_atomic(path, text + "\n")
 
 
 def _check_table(times_s: Any, table: Any, width: int) -> tuple[np.ndarray, np.ndarray]:
