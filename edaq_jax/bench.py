@@ -552,20 +552,22 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from edaq_jax import experiment
+    from edaq_jax.cli.common import os_error_line, os_error_of
+    from edaq_jax.io.config import ConfigError
+    from edaq_jax.io.rundir import check_out_path, check_unlocked, lock_out_dir
 
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         # Before any measurement (they take minutes): a folder that can be written
         # and that no other run holds.
-        out = experiment.check_out_path(args.out, "out")
-        experiment.check_unlocked(out, "out")
+        out = check_out_path(args.out, "out")
+        check_unlocked(out, "out")
     except ValueError as exc:
         parser.error(str(exc))
     try:
         out.mkdir(parents=True, exist_ok=True)
-        with experiment.lock_out_dir(out):
+        with lock_out_dir(out):
             result = run_bench(
                 quick=args.quick,
                 repeats=args.repeats,
@@ -573,16 +575,16 @@ def main(argv: list[str] | None = None) -> int:
                 sweep_sizes=args.sweep_sizes,
             )
             write_outputs(result, str(out))
-    except experiment.ConfigError as exc:
+    except ConfigError as exc:
         parser.error(str(exc))
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted; nothing written to {out}", file=sys.stderr)
         return 130
     except Exception as exc:
-        err = experiment.os_error_of(exc)
+        err = os_error_of(exc)
         if err is None:
             raise
-        print(f"{PROG}: error: {experiment.os_error_line(err, None)}", file=sys.stderr)
+        print(f"{PROG}: error: {os_error_line(err, None)}", file=sys.stderr)
         return 1
     print(markdown_table(result))
     return 0

@@ -779,7 +779,7 @@ def replay_run(
         ladder = DEFAULT_PUSHES_NS if impulses_ns is None else impulses_ns
         report["robustness"] = robustness(model, gait, key_poses, config, ladder)
     title = summary_line(report)
-    from edaq_jax.experiment import record_written  # for the run's --overwrite
+    from edaq_jax.io.rundir import record_written  # for the run's --overwrite
 
     record_written(out, PLOT_FILE, REPLAY_FILE, *([ANIMATION_FILE] if render else []))
     plot_replay(sim, model, out / PLOT_FILE, title)

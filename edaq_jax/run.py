@@ -1,8 +1,9 @@
 """Command line: ``python -m edaq_jax.run`` runs the paper's experiment.
 
-Thin by design: it parses the flags and calls ``edaq_jax.experiment``
-(``prepare_run`` validates everything and writes nothing, ``execute`` runs
-and writes the outputs, ``format_summary`` gives the closing table).
+Thin by design: it parses the flags and calls the library
+(``edaq_jax.search.run_plan.prepare_run`` validates everything and writes
+nothing, ``edaq_jax.search.runs.execute`` runs and writes the outputs,
+``edaq_jax.cli.summary.format_summary`` gives the closing table).
 """
 
 from __future__ import annotations
@@ -75,12 +76,12 @@ files are written atomically, so none is left half-written.
 def build_parser() -> argparse.ArgumentParser:
     """The parser; a flag not given is absent from the namespace (so it can be
     told apart from a default and a --config file can fill it)."""
-    from edaq_jax import experiment
     from edaq_jax._version import __version__
+    from edaq_jax.io import run_config
     from edaq_jax.strategies.base import CONSTRAINT_HANDLING
     from edaq_jax.strategies.edaq import READINGS
 
-    d = experiment.preset_config(experiment.DEFAULT_PRESET)
+    d = run_config.preset_config(run_config.DEFAULT_PRESET)
     p = OneLineParser(
         prog=PROG,
         description="EDA_Q biped gait optimisation (Hu, Zhou, Sun, IROS 2006):\n"
@@ -94,13 +95,13 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("strategy (the walking preset by default)")
     g.add_argument(
         "--preset",
-        choices=tuple(experiment.PRESETS),
-        help=f"starting values of every setting below (default {experiment.DEFAULT_PRESET}; "
+        choices=tuple(run_config.PRESETS),
+        help=f"starting values of every setting below (default {run_config.DEFAULT_PRESET}; "
         "paper: the paper's 16 x 100 experiment)",
     )
     g.add_argument(
         "--strategy",
-        choices=experiment.STRATEGIES,
+        choices=run_config.STRATEGIES,
         help=f"optimiser (default: {d.strategy}; umda is the paper's classic EDA)",
     )
     g.add_argument(
@@ -225,9 +226,9 @@ def _stopped(exc: KeyboardInterrupt, out_dir: object) -> int:
     """The line and exit status of a run stopped by SIGINT (130) or SIGTERM (143)."""
     hint = "nothing to resume yet"
     if out_dir is not None:
-        from edaq_jax import experiment
+        from edaq_jax.io.checkpoints import latest_checkpoint
 
-        if experiment.latest_checkpoint(out_dir) is not None:
+        if latest_checkpoint(out_dir) is not None:
             hint = f"continue with: python -m edaq_jax.run --resume {out_dir}"
     what = "terminated" if isinstance(exc, _Terminated) else "interrupted"
     print(f"{PROG}: {what}; {hint}", file=sys.stderr)
@@ -235,8 +236,10 @@ def _stopped(exc: KeyboardInterrupt, out_dir: object) -> int:
 
 
 def _main(argv: Sequence[str] | None) -> int:
-    from edaq_jax import experiment  # imports JAX (seconds)
+    from edaq_jax.cli.summary import format_summary  # imports JAX (seconds)
     from edaq_jax.io import compile_cache
+    from edaq_jax.io.config import ConfigError
+    from edaq_jax.search import run_plan, runs
 
     _cli.check_stop()
     parser = build_parser()
@@ -247,26 +250,26 @@ def _main(argv: Sequence[str] | None) -> int:
     replay = values.pop("replay", False)
     compile_cache.configure(enabled=not values.pop("no_compile_cache", False))
     try:
-        plan = experiment.prepare_run(
+        plan = run_plan.prepare_run(
             values, config_file=config_file, resume=resume, overwrite=overwrite
         )
     except ValueError as exc:  # ConfigError, or a library check naming its field
         parser.error(str(exc))
     _cli.check_stop()
     try:
-        result = experiment.execute(plan)
-    except experiment.ConfigError as exc:
+        result = runs.execute(plan)
+    except ConfigError as exc:
         parser.error(str(exc))
     except KeyboardInterrupt as exc:
         return _stopped(exc, plan.out_dir)
     except Exception as exc:
-        err = experiment.os_error_of(exc)
+        err = _cli.os_error_of(exc)
         if err is None:
             raise
-        print(f"{PROG}: error: {experiment.os_error_line(err, plan.out_dir)}", file=sys.stderr)
+        print(f"{PROG}: error: {_cli.os_error_line(err, plan.out_dir)}", file=sys.stderr)
         return 1
     if not plan.quiet:
-        print(experiment.format_summary(result))
+        print(format_summary(result))
     if replay:
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering, before mujoco loads
         from edaq_jax import replay as replay_module

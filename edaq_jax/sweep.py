@@ -659,7 +659,7 @@ def _sweep_files(out: Path) -> list[str]:
 
 def _unrecorded(out: Path) -> list[str]:
     """Chunk and part files in ``out`` that no manifest records as a sweep's."""
-    from edaq_jax.experiment import read_manifest
+    from edaq_jax.io.rundir import read_manifest
 
     recorded = set(read_manifest(out))
 
@@ -676,7 +676,7 @@ def _clear(out: Path) -> list[str]:
     ``edaq_jax.run`` does); only those go, and folders left empty. Anything
     else (a file of the user's, checkpoints-damaged/) stays.
     """
-    from edaq_jax.experiment import remove_recorded
+    from edaq_jax.io.rundir import remove_recorded
 
     removed = remove_recorded(out, checkpoints=True)
     folders = [*(out / PARTS_DIR).glob("process*"), out / PARTS_DIR, out / CHECKPOINT_DIR]
@@ -693,7 +693,7 @@ def _report_cleared(out: Path, removed: Sequence[str]) -> None:
 
 def _record(out: Path, *paths: Path) -> None:
     """Record files this sweep is about to write in ``out`` (what --overwrite removes)."""
-    from edaq_jax.experiment import record_written
+    from edaq_jax.io.rundir import record_written
 
     record_written(out, *(str(Path(p).relative_to(out)) for p in paths))
 
@@ -1577,7 +1577,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         spec, groups, out, quiet = prepare(values, config_file, resume, overwrite)
     except ValueError as exc:
         parser.error(str(exc))
-    from edaq_jax.experiment import ConfigError, lock_out_dir, os_error_of
+    from edaq_jax.cli.common import os_error_of
+    from edaq_jax.io.config import ConfigError
+    from edaq_jax.io.rundir import lock_out_dir
 
     try:
         out.mkdir(parents=True, exist_ok=True)

@@ -36,11 +36,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from edaq_jax import experiment
 from edaq_jax.bench import _gaits, _median_time, machine
 from edaq_jax.biped.cost import dense_summary
 from edaq_jax.biped.problem import GaitProblem
+from edaq_jax.io import run_config
 from edaq_jax.io.export import write_text_atomic
+from edaq_jax.search import runs
 
 
 def run_throughput(population_size: int = 256, repeats: int = 3) -> dict[str, Any]:
@@ -99,7 +100,7 @@ def run_search(
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) if out is None else Path(out)
         for name, dense in (("paper", False), ("dense", True)):
-            config = experiment.RunConfig(
+            config = run_config.RunConfig(
                 strategy="umda",
                 population_size=population_size,
                 num_elites=num_elites,
@@ -110,7 +111,7 @@ def run_search(
                 robot={"model": {}, "gait": {"dense_cost": True} if dense else {}, "weights": {}},
             )
             t0 = time.perf_counter()
-            result = experiment.run_experiment(config, root / name, progress=False)
+            result = runs.run_experiment(config, root / name, progress=False)
             wall_s = time.perf_counter() - t0
             run = result.main
             results[name] = {

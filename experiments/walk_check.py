@@ -31,9 +31,11 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from edaq_jax import experiment, replay
+from edaq_jax import replay
 from edaq_jax.cli.common import OneLineParser
-from edaq_jax.io import export
+from edaq_jax.io import export, run_config
+from edaq_jax.io import results as run_results
+from edaq_jax.search import run_plan, runs
 
 DOCS_BEGIN = "<!-- walk_check:begin -->"
 DOCS_END = "<!-- walk_check:end -->"
@@ -50,7 +52,7 @@ def _dense_feasible(result: Mapping[str, Any]) -> bool | None:
 
 def _run_seed(seed: int, out: Path, run_overrides: Mapping[str, Any]) -> tuple[dict, float]:
     """(result.json, wall time s of the run; 0 if an earlier result was reused)."""
-    result_path = out / experiment.RESULT_FILE
+    result_path = out / run_results.RESULT_FILE
     if result_path.exists():
         result = json.loads(result_path.read_text())
         stored = result.get("config", {})
@@ -63,9 +65,9 @@ def _run_seed(seed: int, out: Path, run_overrides: Mapping[str, Any]) -> tuple[d
                 )
         return result, 0.0
     values = {**run_overrides, "seed": seed, "out": str(out), "quiet": True}
-    plan = experiment.prepare_run(values)
+    plan = run_plan.prepare_run(values)
     t0 = time.perf_counter()
-    experiment.execute(plan)
+    runs.execute(plan)
     elapsed = time.perf_counter() - t0
     return json.loads(result_path.read_text()), elapsed
 
@@ -85,7 +87,7 @@ def run_walk_check(
       num_seeds: seeds 0 .. num_seeds - 1.
       out_dir: one sub-folder per seed, and walk_check.json.
       run_overrides: run settings to change from the default preset, as
-        ``experiment.prepare_run`` takes them (e.g. ``{"preset": "paper",
+        ``run_plan.prepare_run`` takes them (e.g. ``{"preset": "paper",
         "generations": 2}`` for a small check); default none.
       num_steps: steps each replay walks (``ReplayConfig`` defaults otherwise,
         at the run's servo rate).
@@ -103,7 +105,7 @@ def run_walk_check(
     for key in ("seed", "out", "quiet"):
         if key in run_overrides:
             raise ValueError(f"run_overrides.{key}: set by walk_check itself; leave it out")
-    experiment.load_run_config(run_overrides)  # the preset merged and checked: before any run
+    run_config.load_run_config(run_overrides)  # the preset merged and checked: before any run
     out_root = Path(out_dir)
     rows = []
     for seed in range(num_seeds):
@@ -258,11 +260,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/walk_check", help="output folder (default %(default)s)")
     p.add_argument(
         "--preset",
-        choices=tuple(experiment.PRESETS),
+        choices=tuple(run_config.PRESETS),
         default=None,
-        help=f"run preset (default: the run's, {experiment.DEFAULT_PRESET})",
+        help=f"run preset (default: the run's, {run_config.DEFAULT_PRESET})",
     )
-    p.add_argument("--strategy", choices=experiment.STRATEGIES, default=None)
+    p.add_argument("--strategy", choices=run_config.STRATEGIES, default=None)
     p.add_argument("--population-size", type=int, default=None)
     p.add_argument("--num-elites", type=int, default=None)
     p.add_argument("--generations", type=int, default=None)

@@ -26,8 +26,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from edaq_jax import experiment, run
-from edaq_jax.io import compile_cache
+from edaq_jax import run
+from edaq_jax.cli import summary as cli_summary
+from edaq_jax.io import checkpoints, compile_cache, run_config, run_setup, rundir
+from edaq_jax.io import results as run_results
+from edaq_jax.io.config import ConfigError
+from edaq_jax.search import run_plan, runs
 
 # The paper preset's sizes (the default walking preset is 1024 x 200 with refinement).
 ARGS = ["--preset", "paper", "--generations", "6", "--checkpoint-every", "2"]
@@ -77,11 +81,11 @@ def _garbage_metadata(step_dir: Path) -> None:
 
 
 def _no_integrity_record(step_dir: Path) -> None:
-    (step_dir / experiment.INTEGRITY_FILE).unlink()
+    (step_dir / checkpoints.INTEGRITY_FILE).unlink()
 
 
 def _garbage_integrity_record(step_dir: Path) -> None:
-    (step_dir / experiment.INTEGRITY_FILE).write_text("[1, 2")
+    (step_dir / checkpoints.INTEGRITY_FILE).write_text("[1, 2")
 
 
 def _one_error_line(capsys: pytest.CaptureFixture[str], argv: list[str], status: int) -> str:
@@ -108,12 +112,12 @@ def test_damaged_newest_checkpoint_falls_back_bit_identically(
     out = _interrupted(reference, tmp_path / "run")
     damage(_step(out, 6))
     before = sorted(p.relative_to(_step(out, 6)) for p in _step(out, 6).rglob("*"))
-    assert experiment.checkpoint_damage(_step(out, 6), 6) is not None
-    assert experiment.checkpoint_damage(_step(out, 4), 4) is None
+    assert checkpoints.checkpoint_damage(_step(out, 6), 6) is not None
+    assert checkpoints.checkpoint_damage(_step(out, 4), 4) is None
     capsys.readouterr()
     assert run.main(["--resume", str(out), "--quiet"]) == 0
     err = capsys.readouterr().err
-    moved = sorted((out / experiment.DAMAGED_SUBDIR).glob("6.damaged-*[0-9Z]"))
+    moved = sorted((out / checkpoints.DAMAGED_SUBDIR).glob("6.damaged-*[0-9Z]"))
     assert len(moved) == 1
     assert "checkpoint 6 is damaged" in err and f"moved to {moved[0]}" in err
     assert "resuming from checkpoint 4" in err
@@ -126,7 +130,7 @@ def test_damaged_newest_checkpoint_falls_back_bit_identically(
     assert r["resumed_from_generation"] == 4
     assert r["resume"]["step_used"] == 4 and r["resume"]["damaged"][0]["step"] == 6
     # The recomputed step 6 is sealed and intact.
-    assert experiment.checkpoint_damage(_step(out, 6), 6) is None
+    assert checkpoints.checkpoint_damage(_step(out, 6), 6) is None
 
 
 def test_no_intact_checkpoint_is_refused_and_nothing_moves(
@@ -144,8 +148,8 @@ def test_no_intact_checkpoint_is_refused_and_nothing_moves(
 def test_resume_refuses_another_precision(
     reference: tuple[Path, dict], x64: None, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    with pytest.raises(experiment.ConfigError) as info:
-        experiment.prepare_run({}, resume=reference[0], overwrite=True)
+    with pytest.raises(ConfigError) as info:
+        run_plan.prepare_run({}, resume=reference[0], overwrite=True)
     text = str(info.value)
     assert info.value.field == "resume"
     assert "precision float32" in text and "float64" in text and "JAX_ENABLE_X64" in text
@@ -160,17 +164,17 @@ def test_resume_refuses_another_jax_version_or_strategy_options(
     meta = json.loads(metadata.read_text())
     meta["numerics"]["jax"] = "0.0.1"
     metadata.write_text(json.dumps(meta))
-    experiment._seal(_step(out, 6), 6)
+    checkpoints._seal(_step(out, 6), 6)
     line = _one_error_line(capsys, ["--resume", str(out)], 2)
     assert "jax version 0.0.1" in line and "resume: " in line
-    meta["numerics"]["jax"] = experiment.numerics(experiment.build_runs(experiment.RunConfig()))[
+    meta["numerics"]["jax"] = checkpoints.numerics(run_setup.build_runs(run_config.RunConfig()))[
         "jax"
     ]
     meta["numerics"]["strategies"]["edaq"] = meta["numerics"]["strategies"]["edaq"].replace(
         "num_levels=20", "num_levels=21"
     )
     metadata.write_text(json.dumps(meta))
-    experiment._seal(_step(out, 6), 6)
+    checkpoints._seal(_step(out, 6), 6)
     line = _one_error_line(capsys, ["--resume", str(out)], 2)
     assert "strategy static options" in line and "num_levels=21" in line
     assert not (out / "result.json").exists()
@@ -184,22 +188,22 @@ def test_enospc_while_checkpointing_is_one_line_and_resumable(
 ) -> None:
     """The disk fills while the second checkpoint is sealed: exit 1, the first stays."""
     out = tmp_path / "run"
-    seal, calls = experiment._seal, []
+    seal, calls = checkpoints._seal, []
 
     def full_disk(step_dir: Path, step: int) -> None:
         calls.append(step)
         if len(calls) == 2:
-            path = step_dir / experiment.INTEGRITY_FILE
+            path = step_dir / checkpoints.INTEGRITY_FILE
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
         seal(step_dir, step)
 
-    monkeypatch.setattr(experiment, "_seal", full_disk)
+    monkeypatch.setattr(checkpoints, "_seal", full_disk)
     line = _one_error_line(capsys, [*ARGS, "--out", str(out)], 1)
-    assert f"cannot write {_step(out, 4) / experiment.INTEGRITY_FILE}: " in line
+    assert f"cannot write {_step(out, 4) / checkpoints.INTEGRITY_FILE}: " in line
     assert "No space left on device (ENOSPC)" in line
     assert "generation 2 is intact" in line and f"--resume {out}" in line
-    monkeypatch.setattr(experiment, "_seal", seal)
-    assert experiment.latest_checkpoint(out) == 4  # finalised by orbax, never sealed
+    monkeypatch.setattr(checkpoints, "_seal", seal)
+    assert checkpoints.latest_checkpoint(out) == 4  # finalised by orbax, never sealed
     assert run.main(["--resume", str(out), "--quiet"]) == 0
     r = json.loads((out / "result.json").read_text())
     for key in SAME:
@@ -231,7 +235,7 @@ def test_full_tmpfs_is_one_line_and_resumable_after_freeing_space(
         assert "No space left on device (ENOSPC)" in line and f"cannot write {out}" in line
         assert "is intact" in line and f"--resume {out}" in line
         assert not (out / "result.json").exists()
-        step = experiment._newest_intact(out)
+        step = checkpoints.newest_intact(out)
         assert step is not None
         subprocess.run(["mount", "-o", "remount,size=16m", str(disk)], check=True)
         assert run.main(["--resume", str(out), "--quiet"]) == 0
@@ -251,10 +255,10 @@ def test_time_based_checkpoints_and_a_stale_lock(
     # The lock file a killed run left (its PID is gone): stale, taken over.
     dead = subprocess.Popen(["true"])
     dead.wait()
-    (out / experiment.LOCK_FILE).write_text(f"{dead.pid}\n")
+    (out / rundir.LOCK_FILE).write_text(f"{dead.pid}\n")
     argv = [*ARGS[:-3], "--checkpoint-seconds", "1e6", "--quiet", "--out", str(out)]
     assert run.main(argv) == 0
-    assert not (out / experiment.LOCK_FILE).exists()
+    assert not (out / rundir.LOCK_FILE).exists()
     r = json.loads((out / "result.json").read_text())
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["6"]
     assert r["checkpoints_written"] == 1
@@ -371,7 +375,7 @@ def test_second_run_on_a_locked_out_refuses_at_once(
 ) -> None:
     out = tmp_path / "run"
     out.mkdir()
-    with experiment.lock_out_dir(out) as lock:
+    with rundir.lock_out_dir(out) as lock:
         assert lock.read_text().strip() == str(os.getpid())
         line = _one_error_line(capsys, [*ARGS, "--out", str(out)], 2)
         assert f"locked by PID {os.getpid()}" in line and str(lock) in line
@@ -396,7 +400,7 @@ def test_two_cli_runs_on_one_out(tmp_path: Path) -> None:
     with open(log, "w") as stderr:
         first = subprocess.Popen(cli, stderr=stderr)
     try:
-        lock = out / experiment.LOCK_FILE
+        lock = out / rundir.LOCK_FILE
         while not (lock.exists() and lock.read_text().strip() == str(first.pid)):
             assert first.poll() is None, log.read_text()
             time.sleep(0.01)
@@ -432,7 +436,7 @@ def test_sigterm_stops_with_143_and_a_resumable_folder(tmp_path: Path) -> None:
             stderr=stderr,
         )
     try:
-        while experiment._newest_intact(out) is None:
+        while checkpoints.newest_intact(out) is None:
             assert proc.poll() is None, log.read_text()
             time.sleep(0.05)
         proc.send_signal(signal.SIGTERM)
@@ -447,8 +451,8 @@ def test_sigterm_stops_with_143_and_a_resumable_folder(tmp_path: Path) -> None:
         == f"edaq_jax.run: terminated; continue with: python -m edaq_jax.run --resume {out}"
     )
     assert "Traceback" not in log.read_text()
-    assert not (out / "result.json").exists() and not (out / experiment.LOCK_FILE).exists()
-    plan = experiment.prepare_run({}, resume=out)
+    assert not (out / "result.json").exists() and not (out / rundir.LOCK_FILE).exists()
+    plan = run_plan.prepare_run({}, resume=out)
     assert plan.resume and plan.config.generations == 100000
 
 
@@ -472,7 +476,7 @@ def test_refused_before_anything_is_written(
     assert not out.exists()
 
 
-@pytest.mark.parametrize("name", experiment.STRATEGIES)
+@pytest.mark.parametrize("name", run_config.STRATEGIES)
 def test_compiled_initial_state_equals_op_by_op(name: str) -> None:
     """The run's jitted init (one cacheable program) gives init_run's carry bit for bit."""
     import jax
@@ -480,11 +484,11 @@ def test_compiled_initial_state_equals_op_by_op(name: str) -> None:
 
     from edaq_jax.search.fused import _ByIdentity, init_run
 
-    config = experiment.RunConfig(strategy=name)
-    setup = experiment.build_runs(config)[name]
+    config = run_config.RunConfig(strategy=name)
+    setup = run_setup.build_runs(config)[name]
     key = jax.random.key(7)
     eager = init_run(setup.strategy, setup.problem, key, setup.params)
-    jitted = experiment._init_run(setup.strategy, _ByIdentity(setup.problem), key, setup.params)
+    jitted = runs._init_run(setup.strategy, _ByIdentity(setup.problem), key, setup.params)
     a, b = jax.tree.leaves(eager.state), jax.tree.leaves(jitted.state)
     assert len(a) == len(b) > 0
     for x, y in zip(a, b, strict=True):
@@ -535,7 +539,7 @@ def test_run_outputs_larger_than_the_free_disk_are_refused(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     usage = shutil.disk_usage(tmp_path)
-    monkeypatch.setattr(experiment.shutil, "disk_usage", lambda p: usage._replace(free=10_000))
+    monkeypatch.setattr(run_plan.shutil, "disk_usage", lambda p: usage._replace(free=10_000))
     out = tmp_path / "out"
     line = _one_error_line(capsys, [*ARGS, "--generations", "1000", "--out", str(out)], 2)
     assert "error: generations: 1000 (the outputs would take about " in line
@@ -609,14 +613,14 @@ def test_bench_checks_and_locks_out_before_measuring(
     for argv, fragment in cases:
         line = _cli_line(capsys, bench.main, argv, "edaq_jax.bench")
         assert fragment in line, line
-    with experiment.lock_out_dir(locked):
+    with rundir.lock_out_dir(locked):
         line = _cli_line(capsys, bench.main, ["--out", str(locked)], "edaq_jax.bench")
         assert f"locked by PID {os.getpid()}" in line
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file", "locked"]
     assert list(locked.iterdir()) == []
 
 
-@pytest.mark.parametrize("name", experiment.STRATEGIES)
+@pytest.mark.parametrize("name", run_config.STRATEGIES)
 def test_size_estimate_counts_the_search_state_exactly(name: str) -> None:
     """The formula (no strategy is built at the run's size) equals the state's shapes."""
     import jax
@@ -625,9 +629,9 @@ def test_size_estimate_counts_the_search_state_exactly(name: str) -> None:
     from edaq_jax.strategies.base import float_dtype
 
     for n, nd in ((10, 7), (33, 12)):
-        config = experiment.RunConfig(strategy=name, population_size=n, num_levels=nd)
+        config = run_config.RunConfig(strategy=name, population_size=n, num_levels=nd)
         config = config.replace(num_elites=3)
-        s = experiment.build_runs(config)[name]
+        s = run_setup.build_runs(config)[name]
         state = jax.eval_shape(
             lambda k, s=s: init_run(s.strategy, s.problem, k, s.params), jax.random.key(0)
         )
@@ -635,7 +639,7 @@ def test_size_estimate_counts_the_search_state_exactly(name: str) -> None:
             8 if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x.size * x.dtype.itemsize
             for x in jax.tree.leaves(state)
         )
-        assert experiment._state_bytes(name, n, nd, float_dtype().itemsize) == measured
+        assert run_plan._state_bytes(name, n, nd, float_dtype().itemsize) == measured
 
 
 def test_size_estimate_report_is_affine_in_num_samples() -> None:
@@ -643,16 +647,16 @@ def test_size_estimate_report_is_affine_in_num_samples() -> None:
     import jax
     import jax.numpy as jnp
 
-    config = experiment.RunConfig()
+    config = run_config.RunConfig()
     isz = jnp.zeros(()).dtype.itemsize
-    intercept, slope = experiment._report_bytes_per_sample(
+    intercept, slope = run_plan._report_bytes_per_sample(
         json.dumps(config.robot, sort_keys=True), isz
     )
-    problem = experiment.build_problem(config)
+    problem = run_config.build_problem(config)
     p = problem.replace(gait=dataclasses.replace(problem.gait, num_samples=60))
     x = jax.ShapeDtypeStruct((3, 6), jnp.asarray(p.lower).dtype)
-    assert experiment._leaf_bytes(jax.eval_shape(p.evaluate, x)) == intercept + slope * 60
-    est = experiment.estimate_run_size(config)  # the default run: a few tens of MiB
+    assert run_plan._leaf_bytes(jax.eval_shape(p.evaluate, x)) == intercept + slope * 60
+    est = run_plan.estimate_run_size(config)  # the default run: a few tens of MiB
     assert 0 < est.device_bytes < 2**30 and est.parts["population reports"] > 0
 
 
@@ -671,7 +675,7 @@ def test_no_finite_evaluation_is_reported_not_the_placeholder(
     out = tmp_path / "run"
     (out).mkdir()
     (out / "gait.xml").write_text("<mujoco/>")  # a stale best gait of an earlier run
-    experiment.record_written(out, "gait.xml")
+    rundir.record_written(out, "gait.xml")
     argv = ["--preset", "paper", "--generations", "2", "--checkpoint-every", "2"]
     argv += ["--model", str(model), "--out", str(out), "--overwrite"]
     capsys.readouterr()
@@ -684,7 +688,7 @@ def test_no_finite_evaluation_is_reported_not_the_placeholder(
     assert r["first_generation"]["best_key_poses_rad"] is None
     assert r["first_generation"]["note"] == "no finite evaluation in the first generation"
     assert r["history"]["best_cost"] == [None, None]
-    for name in experiment.BEST_GAIT_FILES:
+    for name in run_results.BEST_GAIT_FILES:
         assert not (out / name).exists(), name
     assert (out / "convergence.png").stat().st_size > 0
     best_row = next(line for line in summary.splitlines() if line.startswith("best cost"))
@@ -699,20 +703,20 @@ def test_no_finite_evaluation_is_reported_not_the_placeholder(
 def test_first_generation_without_a_finite_cost_is_not_reported_as_one(tmp_path: Path) -> None:
     """A run that found gaits later: result.json, the summary and torques.png say
     the first generation had none (its history entry made non-finite)."""
-    config = experiment.preset_config("paper").replace(generations=2, checkpoint_every=2)
-    result = experiment.run_experiment(config, None, progress=False)
+    config = run_config.preset_config("paper").replace(generations=2, checkpoint_every=2)
+    result = runs.run_experiment(config, None, progress=False)
     main = result.main
     main.history["best_cost"][0] = np.inf
     assert main.found and not main.first_found
-    r = experiment.result_json(result)
+    r = run_results.result_json(result)
     assert r["finite_evaluation"] is True and r["best_cost"] == main.best_cost
     assert r["first_generation"]["best_cost"] is None
     assert r["first_generation"]["note"] == "no finite evaluation in the first generation"
     line = next(
-        s for s in experiment.format_summary(result).splitlines() if s.startswith("first gen")
+        s for s in cli_summary.format_summary(result).splitlines() if s.startswith("first gen")
     )
     assert line.endswith("no finite evaluation")
-    paths = experiment.write_outputs(tmp_path, result)
+    paths = run_results.write_outputs(tmp_path, result)
     assert paths["torques.png"].stat().st_size > 0 and paths["gait.xml"].exists()
 
 
@@ -724,7 +728,7 @@ def test_overwrite_removes_only_what_a_run_recorded(
 ) -> None:
     out = tmp_path / "run"
     shutil.copytree(reference[0], out)
-    recorded = experiment.read_manifest(out)
+    recorded = rundir.read_manifest(out)
     assert "result.json" in recorded and "checkpoints/6" in recorded
     (out / "notes.txt").write_text("mine\n")
     (out / "checkpoints" / "my_file").write_text("mine too\n")
@@ -739,7 +743,7 @@ def test_overwrite_removes_only_what_a_run_recorded(
     for key in SAME:
         assert r[key] == reference[1][key], key
     # Checkpoint steps no run recorded (the manifest lost) are refused, not deleted.
-    (out / experiment.MANIFEST_FILE).unlink()
+    (out / rundir.MANIFEST_FILE).unlink()
     listing = sorted(p.relative_to(out) for p in out.rglob("*"))
     line = _one_error_line(capsys, [*ARGS, "--out", str(out), "--overwrite"], 2)
     assert "error: overwrite: True (checkpoint steps 4, 6 were not recorded" in line
@@ -762,7 +766,7 @@ def test_sweep_overwrite_removes_only_what_a_sweep_recorded(
     assert (out / "checkpoints" / "notes.txt").read_text() == "mine\n"
     assert (out / "sweep.csv").read_text() == (sweep_reference / "sweep.csv").read_text()
     # Chunk files no sweep recorded (the manifest lost) are refused, not deleted.
-    (out / experiment.MANIFEST_FILE).unlink()
+    (out / rundir.MANIFEST_FILE).unlink()
     listing = sorted(p.relative_to(out) for p in out.rglob("*"))
     line = _cli_line(
         capsys, sweep.main, [*SWEEP_ARGS, "--out", str(out), "--overwrite"], "edaq_jax.sweep"
@@ -825,7 +829,7 @@ def test_signal_before_a_checkpoint_exits_cleanly_leaving_nothing(
     point, exit 130/143, no --resume hint, and the folder it made is gone."""
     import signal
 
-    owner = experiment if where == "prepare_run" else experiment._Runner
+    owner = run_plan if where == "prepare_run" else runs._Runner
     _signal_during(monkeypatch, owner, where, getattr(signal, signame))
     out = tmp_path / "run"
     capsys.readouterr()
@@ -873,6 +877,6 @@ def test_sigint_at_fixed_moments_of_a_cli_run(tmp_path: Path) -> None:
             continue
         assert err.splitlines()[-1].startswith("edaq_jax.run: interrupted; "), err
         assert not (out / "result.json").exists()
-        if experiment.latest_checkpoint(out) is None:
+        if checkpoints.latest_checkpoint(out) is None:
             assert not out.exists(), sorted(out.rglob("*"))
             assert err.splitlines()[-1].endswith("nothing to resume yet")

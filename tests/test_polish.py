@@ -20,10 +20,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from edaq_jax import experiment, run
+from edaq_jax import run
 from edaq_jax.biped import cost
 from edaq_jax.biped.problem import GaitProblem
-from edaq_jax.search import polish
+from edaq_jax.io import results as run_results
+from edaq_jax.io import run_config
+from edaq_jax.search import polish, run_phases
 
 FIXTURES = Path(__file__).parent / "fixtures"
 
@@ -148,13 +150,13 @@ def test_feasible_depth_is_positive_with_the_default_torso_limit_and_negative_at
 def test_run_outcome_takes_the_polished_gait_only_when_it_is_dense_feasible(
     tmp_path: Path, capsys: pytest.CaptureFixture
 ) -> None:
-    """experiment._polished: the fixture gait (dense-infeasible) is replaced by the
+    """run_phases.polish_phase: the fixture gait (dense-infeasible) is replaced by the
     polished one, at a higher penalty cost; a 3-iteration polish of a 4-generation
     paper run is recorded in result.json and the summary but not taken."""
     problem = GaitProblem.paper()
     kp = jnp.asarray(_fixture_gait("walks"), dtype=jnp.float32)
-    report = experiment._numpy_report(problem.evaluate(kp))
-    run_outcome = experiment.RunOutcome(
+    report = run_results.numpy_report(problem.evaluate(kp))
+    run_outcome = run_results.RunOutcome(
         name="edaq",
         history={},
         best_key_poses=np.asarray(kp),
@@ -166,8 +168,8 @@ def test_run_outcome_takes_the_polished_gait_only_when_it_is_dense_feasible(
         compile_time_s=0.0,
         run_time_s=0.0,
     )
-    polished = experiment._polished(
-        run_outcome, problem, experiment.RunConfig(polish_iterations=200)
+    polished = run_phases.polish_phase(
+        run_outcome, problem, run_config.RunConfig(polish_iterations=200)
     )
     info = polished.polish
     assert info["accepted"] and info["dense_feasible"] and not info["dense_feasible_start"]

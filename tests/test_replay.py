@@ -24,8 +24,8 @@ from edaq_jax import replay, run
 from edaq_jax.biped.gait import GaitSpec, joint_trajectory
 from edaq_jax.biped.mjcf import SERVO_NAMES, walking_mjcf
 from edaq_jax.biped.model import JOINT_NAMES, BipedModel
-from edaq_jax.experiment import _fields
 from edaq_jax.io import export
+from edaq_jax.io.results import _fields
 
 FIXTURES = json.loads((Path(__file__).parent / "fixtures" / "replay_gaits.json").read_text())
 WALKS = np.asarray(FIXTURES["walks"]["key_poses_rad"])

@@ -1,0 +1,150 @@
+"""What ``edaq_jax.run`` prints: the closing table of a run.
+
+``format_summary`` is one column per strategy run: the best cost (and, with
+the refinement and the polish, each phase's), the constraints, the dense
+check, torque, energy, evaluations and timings.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import numpy as np
+
+from edaq_jax.biped.cost import CONSTRAINTS, dense_summary
+from edaq_jax.io.results import NO_FINITE, ExperimentResult
+from edaq_jax.io.run_config import STRATEGY_NAMES
+
+__all__ = ["format_summary"]
+
+
+def format_summary(result: ExperimentResult) -> str:
+    """The closing table: one column per strategy run."""
+    runs = list(result.runs.values())
+    rows: list[tuple[str, list[str]]] = []
+
+    def row(label: str, values: list[Any], fmt: str = "{:.6g}") -> None:
+        rows.append((label, [v if isinstance(v, str) else fmt.format(v) for v in values]))
+
+    def gait_row(label: str, values: list[Any], fmt: str = "{:.6g}") -> None:
+        """A row about the best gait: "-" for a run that found none."""
+        row(label, [v if r.found else "-" for v, r in zip(values, runs, strict=True)], fmt)
+
+    refined = any(r.refine is not None for r in runs)
+    if refined:
+        # The strategy's own result first, then the refinement as its own phase,
+        # so a refined run is never compared with an unrefined one on one row.
+        row(
+            "best cost, generations",
+            [r.best_cost if r.refine is None else r.refine["eda_best_cost"] for r in runs],
+        )
+        row(
+            "best cost, after refinement",
+            ["-" if r.refine is None else r.refine["refined_best_cost"] for r in runs],
+        )
+        row(
+            "refinement",
+            [
+                "-"
+                if r.refine is None
+                else f"{r.refine['steps']} steps x {r.refine['num_starts']} starts"
+                for r in runs
+            ],
+        )
+    if any(r.polish is not None for r in runs):
+        row(
+            "polish (SLSQP, dense constraints)",
+            [
+                "-"
+                if r.polish is None
+                else f"{r.polish['iterations']} iterations, "
+                + ("accepted" if r.polish["accepted"] else "not accepted")
+                for r in runs
+            ],
+        )
+        row(
+            "best cost, after polish",
+            ["-" if r.polish is None else r.polish["cost"] for r in runs],
+        )
+    row(
+        "best cost" + (" (of the whole run)" if refined else ""),
+        [r.best_cost if r.found else NO_FINITE for r in runs],
+    )
+    row(
+        "first generation best",
+        [float(r.first_report.cost) if r.first_found else NO_FINITE for r in runs],
+    )
+    gait_row("feasible", ["yes" if bool(r.report.feasible) else "no" for r in runs])
+    for name in CONSTRAINTS:
+        gait_row(
+            f"{name} max violation",
+            [
+                f"{float(r.report.max_violation[name]):.3g}"
+                + ("" if bool(r.report.satisfied[name]) else " !")
+                for r in runs
+            ],
+        )
+    gait_row("ZMP margin min (m)", [float(np.min(r.report.zmp_margin_m)) for r in runs], "{:.4g}")
+    dense = [dense_summary(r.report) for r in runs]
+    gait_row(
+        f"feasible, dense ({dense[0]['check_points_per_step']}/step)",
+        ["yes" if d["feasible"] else "no" for d in dense],
+    )
+    gait_row(
+        "dense: violated",
+        [
+            " ".join(k for k, v in d["constraints"].items() if not v["satisfied"]) or "-"
+            for d in dense
+        ],
+    )
+    for key in ("zmp_margin_min", "foot_height_min", "front_sole_lift", "front_sole_slide"):
+        gait_row(f"dense: {key.replace('_', ' ')} (m)", [d[f"{key}_m"] for d in dense], "{:.4g}")
+    gait_row("peak torque (N m)", [float(np.max(np.abs(r.report.tau))) for r in runs], "{:.4g}")
+    gait_row(
+        "impact energy loss (J)", [float(r.report.impact_energy_loss_j) for r in runs], "{:.4g}"
+    )
+    row("evaluations" + (", generations" if refined else ""), [r.evaluations for r in runs], "{:d}")
+    if refined:
+        row(
+            "evaluation equivalents, total",
+            [
+                r.evaluations if r.refine is None else r.refine["evaluation_equivalents"]
+                for r in runs
+            ],
+            "{:,.0f}",
+        )
+    row("compile time (s)", [r.compile_time_s for r in runs], "{:.2f}")
+    row("run time (s)", [r.run_time_s for r in runs], "{:.3f}")
+    header = ("", [STRATEGY_NAMES[r.name] for r in runs])
+    width = max(len(label) for label, _ in rows)
+    cols = [max(len(header[1][i]), *(len(vals[i]) for _, vals in rows)) for i in range(len(runs))]
+    lines = []
+    for label, vals in [header, *rows]:
+        cells = "  ".join(v.rjust(w) for v, w in zip(vals, cols, strict=True))
+        lines.append(f"{label.ljust(width)}  {cells}")
+    c = result.config
+    variant = f", EDA_Q reading {c.edaq_variant}" if c.strategy == "edaq" else ""
+    lines.append(
+        f"(preset {c.preset}: {c.generations} generations x {c.population_size} samples"
+        f"{variant}, seed {c.seed}; '!' marks a violated constraint)"
+    )
+    for r in runs:
+        if not r.found:
+            lines.append(
+                f"{STRATEGY_NAMES[r.name]}: {NO_FINITE} in {r.evaluations} samples: no best "
+                "gait (its rows are '-'; no gait figures, gait.xml or trajectory.csv)"
+            )
+    phases = ", ".join(f"{k} {v:.2f} s" for k, v in result.compile_phases.items())
+    if phases:
+        lines.append(f"compile: {phases} (cache: {_cache_text()})")
+    lines.append(
+        f"checkpoints: {result.checkpoints_written} written, "
+        f"{result.checkpoint_time_s:.2f} s waited for"
+    )
+    return "\n".join(lines)
+
+
+def _cache_text() -> str:
+    folder = jax.config.jax_compilation_cache_dir
+    return folder if folder and jax.config.jax_enable_compilation_cache else "off"

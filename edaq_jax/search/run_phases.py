@@ -1,0 +1,138 @@
+"""The phases after a run's generations: the gradient refinement and the polish.
+
+``refine_phase`` is the EDA -> gradient hybrid of ``--refine-steps``
+(``edaq_jax.search.gradient.refine`` from the best gait and the final elites);
+``polish_phase`` the SLSQP polish of ``--polish-iterations``
+(``edaq_jax.search.polish``). Each returns the run's ``RunOutcome`` with its
+record (``refine``, ``polish``) and, when it found a better gait, that gait.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from edaq_jax.biped.problem import GaitProblem
+from edaq_jax.io.results import RunOutcome, numpy_report
+from edaq_jax.io.run_config import RunConfig
+from edaq_jax.io.run_setup import RunSetup
+
+__all__ = ["polish_phase", "refine_phase"]
+
+
+def refine_phase(
+    run: RunOutcome, setup: RunSetup, state: Any, problem: GaitProblem, config: RunConfig
+) -> RunOutcome:
+    """The hybrid: gradient refinement of the best gait and the final elites.
+
+    Starts: the best so far, plus the ``num_elites`` best of the final
+    population for strategies that keep its levels (EDA_Q, UMDA).  The
+    budget is counted in evaluation equivalents with the measured ratio of
+    one value-and-gradient to one cost evaluation.
+    """
+    from edaq_jax.search import gradient
+
+    strategy = setup.strategy
+    starts = [np.asarray(run.best_key_poses)[None]]
+    ranking = 0
+    if hasattr(strategy, "num_levels") and hasattr(state, "levels"):
+        population = gradient.final_population(strategy, state)
+        costs = np.asarray(problem.population_cost(population))
+        order = np.argsort(np.where(np.isfinite(costs), costs, np.inf), kind="stable")
+        starts.append(np.asarray(population)[order[: strategy.num_elites]])
+        ranking = len(costs)
+    starts = jnp.asarray(np.concatenate(starts), dtype=jnp.asarray(run.best_key_poses).dtype)
+    t0 = time.perf_counter()
+    refined = gradient.refine(problem, starts, steps=config.refine_steps)
+    jax.block_until_ready(refined.cost)
+    refine_time_s = time.perf_counter() - t0
+    costs = np.asarray(refined.cost)
+    i = int(np.argmin(np.where(np.isfinite(costs), costs, np.inf)))
+    t0 = time.perf_counter()
+    ratio = gradient.gradient_cost_ratio(problem)
+    ratio_time_s = time.perf_counter() - t0
+    best = np.asarray(refined.key_poses[i])
+    num_starts = int(starts.shape[0])
+    step_equivalents = num_starts * ratio  # one value-and-gradient per start and step
+    # The phase's own curve: best over every start so far, after each step, on an
+    # axis of evaluation equivalents counted from the start of the run.
+    step_best = np.minimum.accumulate(
+        np.nanmin(np.asarray(refined.history["best_cost"], np.float64).reshape(num_starts, -1), 0)
+    )
+    info = {
+        "steps": config.refine_steps,
+        "num_starts": num_starts,
+        "eda_best_cost": run.best_cost,
+        "refined_best_cost": float(costs[i]),
+        "gradient_cost_ratio": ratio,
+        "ranking_evaluations": ranking,
+        "evaluation_equivalents": (
+            run.evaluations + ranking + config.refine_steps * step_equivalents
+        ),
+        "history": {
+            "best_cost": np.minimum(step_best, run.best_cost),
+            "evaluation_equivalents": run.evaluations
+            + ranking
+            + step_equivalents * np.arange(1, config.refine_steps + 1),
+        },
+        "run_time_s": refine_time_s,
+        "ratio_time_s": ratio_time_s,
+    }
+    if not costs[i] < run.best_cost:
+        return dataclasses.replace(run, refine=info)
+    return dataclasses.replace(
+        run,
+        best_key_poses=best,
+        best_cost=float(costs[i]),
+        report=numpy_report(problem.evaluate(best)),
+        refine=info,
+    )
+
+
+def polish_phase(run: RunOutcome, problem: GaitProblem, config: RunConfig) -> RunOutcome:
+    """The constrained polish (edaq_jax.search.polish) of the best gait so far.
+
+    Its gait replaces the best when it passes the dense check and the best
+    does not, or passes it at a lower cost; the cost is then the penalty
+    cost of the problem like every best_cost (no penalty is left), so it may
+    be above the infeasible gait's it replaces.
+    """
+    from edaq_jax.search import polish
+
+    t0 = time.perf_counter()
+    res = polish.polish(problem, run.best_key_poses, max_iterations=config.polish_iterations)
+    elapsed = time.perf_counter() - t0
+    start_dense = bool(run.report.dense_feasible)
+    kp = jnp.asarray(res.key_poses, dtype=jnp.asarray(run.best_key_poses).dtype)
+    report = numpy_report(problem.evaluate(kp))
+    cost = float(report.cost)
+    accept = res.dense_feasible and (not start_dense or cost < run.best_cost)
+    info = {
+        "method": "SLSQP on the dense check's constraints (edaq_jax.search.polish)",
+        "iterations": res.iterations,
+        "max_iterations": config.polish_iterations,
+        "converged": res.converged,
+        "message": res.message,
+        "objective_start": res.start_objective,
+        "objective": res.objective,
+        "min_margin": res.min_margin,
+        "backoff": polish.DEFAULT_BACKOFF,
+        "dense_feasible_start": start_dense,
+        "dense_feasible": res.dense_feasible,
+        "cost_start": run.best_cost,
+        "cost": cost,
+        "accepted": accept,
+        "evaluations": res.evaluations,
+        "solve_time_s": res.seconds,
+        "time_s": elapsed,
+    }
+    if not accept:
+        return dataclasses.replace(run, polish=info)
+    return dataclasses.replace(
+        run, best_key_poses=np.asarray(kp), best_cost=cost, report=report, polish=info
+    )
