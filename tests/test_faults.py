@@ -557,10 +557,13 @@ def test_sweep_bad_input_is_one_line_before_anything_is_made(
     config.write_text("out = 5\n")
     out = tmp_path / "sweep"
     cases = [
-        (["--max-memory-gb", "1e308", "--out", str(out)], "max_memory_gb = 1e+308: "),
-        (["--config", str(config)], "out = 5: must be a folder path"),
-        (["--out", str(tmp_path / "a_file" / "x")], "is a file, not a folder"),
-        (["--out", ""], "out = '': must be a folder path"),
+        (
+            ["--max-memory-gb", "1e308", "--out", str(out)],
+            "max_memory_gb: 1e+308; allowed: a number > 0",
+        ),
+        (["--config", str(config)], "config.out: 5; allowed: a path (a string)"),
+        (["--out", str(tmp_path / "a_file" / "x")], "a_file is a file); allowed: a directory path"),
+        (["--out", ""], "out: ''; allowed: a folder path"),
     ]
     for argv, fragment in cases:
         line = _cli_line(capsys, sweep.main, [*SWEEP_ARGS, *argv], "edaq_jax.sweep")
@@ -581,12 +584,12 @@ def test_sweep_resume_of_a_plan_missing_a_key_is_one_line(
     (out / "plan.json").write_text(json.dumps(plan))
     listing = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
     line = _cli_line(capsys, sweep.main, ["--resume", str(out)], "edaq_jax.sweep")
-    assert "plan.json: missing generations" in line
+    assert "plan.json (missing generations); allowed: " in line
     plan["generations"] = "two"
     (out / "plan.json").write_text(json.dumps(plan))
     listing[out / "plan.json"] = (out / "plan.json").read_bytes()
     line = _cli_line(capsys, sweep.main, ["--resume", str(out)], "edaq_jax.sweep")
-    assert "plan.json: unreadable (ValueError" in line
+    assert "plan.json (unreadable: ValueError" in line
     assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == listing
 
 

@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 
 from edaq_jax import optimize, sweep
+from edaq_jax.cli import sweep_outputs
 from edaq_jax.search.sweeps import (
     SweepResult,
     check_hyperparameter,
@@ -401,7 +402,7 @@ def test_cli_alpha_gamma_with_strategy_lacking_gamma(tmp_path, monkeypatch, caps
         raise RuntimeError("no display\nat all")
 
     (out / "heatmap.png").unlink()
-    monkeypatch.setattr(sweep, "draw_heatmap", broken)
+    monkeypatch.setattr(sweep_outputs, "draw_heatmap", broken)
     capsys.readouterr()
     assert sweep.main(["--resume", str(out), "--quiet"]) == 0
     err = capsys.readouterr().err.strip().splitlines()
@@ -422,24 +423,33 @@ def _config(tmp_path: Path, text: str) -> str:
 @pytest.mark.parametrize(
     ("argv", "needle"),
     [
-        (["--alpha", "0"], "alpha = 0.0: must be in (0, 1]"),
-        (["--alpha", "1.5"], "alpha = 1.5: must be in (0, 1]"),
-        (["--gamma", "-0.1"], "gamma = -0.1: must be in [0, 1]"),
+        (["--alpha", "0"], "edaq.alpha: 0.0; allowed: a value in (0, 1]"),
+        (["--alpha", "1.5"], "edaq.alpha: 1.5; allowed: a value in (0, 1]"),
+        (["--gamma", "-0.1"], "edaq.gamma: -0.1; allowed: a value in [0, 1]"),
         (["--alpha", "0.1,,0.2"], "no empty item"),
-        (["--alpha", "x"], "alpha = 'x': must be a number"),
-        (["--strategies", "edaq,foo"], "'foo' is not a strategy"),
-        (["--seeds", "0"], "seeds = '0'"),
-        (["--seeds", "5:5"], "seeds = '5:5'"),
-        (["--population-size", "16", "--num-elites", "16"], "num_elites = 16"),
-        (["--strategies", "umda", "--gamma", "0.1,0.5"], "gamma: not a hyperparameter"),
+        (["--alpha", "x"], "alpha: 'x'; allowed: a number"),
+        (["--strategies", "edaq,foo"], "strategies: 'foo' (not a strategy); allowed: edaq,"),
+        (["--seeds", "0"], "seeds: '0'; allowed: a count"),
+        (["--seeds", "5:5"], "seeds: '5:5'"),
+        (
+            ["--population-size", "16", "--num-elites", "16"],
+            "edaq.num_elites: 16; allowed: 1 <= num_elites < population_size = 16",
+        ),
+        (
+            ["--strategies", "umda", "--gamma", "0.1,0.5"],
+            "gamma: [0.1, 0.5] (not a hyperparameter of any selected strategy)",
+        ),
         (["--seeds", "100000000", "--alpha", "0.1,0.2"], "host memory"),
         (["--seeds", "1000", "--max-memory-gb", "0.0009"], "pass --chunk-size <="),
-        (["--heatmap", "alpha"], "heatmap = 'alpha'"),
-        (["--resume", "NOWHERE"], "resume = "),
+        (["--heatmap", "alpha"], "heatmap: 'alpha'; allowed: two different"),
+        (["--resume", "NOWHERE"], "resume: "),
         (["--config", "CONFIG:beta = [0.1]"], "config.beta"),
-        (["--config", "CONFIG:alpha = [0.1, 0.0]"], "alpha = 0.0"),
-        (["--config", "CONFIG:[grid]\nepsilon = 2.0"], "epsilon = 2.0: must be in [0, 1]"),
-        (["--config", "CONFIG:not toml {"], "must be TOML or JSON"),
+        (["--config", "CONFIG:alpha = [0.1, 0.0]"], "edaq.alpha: 0.0; allowed: "),
+        (
+            ["--config", "CONFIG:[grid]\nepsilon = 2.0"],
+            "edaq.epsilon: 2.0; allowed: a value in [0, 1]",
+        ),
+        (["--config", "CONFIG:not toml {"], "allowed: valid TOML or JSON"),
     ],
 )
 def test_cli_bad_input(tmp_path, capsys, argv, needle):
@@ -462,7 +472,7 @@ def test_cli_bad_generations(tmp_path, capsys):
     with pytest.raises(SystemExit) as err:
         sweep.main(["--generations", "0", "--out", str(tmp_path / "out")])
     assert err.value.code == 2
-    assert "generations = '0': must be an integer >= 1" in capsys.readouterr().err
+    assert "generations: '0'; allowed: an integer >= 1" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
 
 

@@ -300,11 +300,14 @@ def test_distributed_without_a_cluster_is_refused(env, tmp_path):
     ("argv", "needle"),
     [
         (["--coordinator", "127.0.0.1:1234"], "without --num-processes, --process-id"),
-        (["--num-processes", "2", "--process-id", "2", "--coordinator", "h:1"], "process_id = 2"),
+        (
+            ["--num-processes", "2", "--process-id", "2", "--coordinator", "h:1"],
+            "process_id: 2; allowed: an integer in [0, num_processes = 2)",
+        ),
         (["--coordinator", "nohost", "--num-processes", "2", "--process-id", "0"], "HOST:PORT"),
-        (["--distributed", "--num-processes", "0"], "num_processes = '0'"),
-        (["--distributed", "--init-timeout", "0"], "init_timeout = '0'"),
-        (["--distributed", "NO-OUT"], "out: required with many processes"),
+        (["--distributed", "--num-processes", "0"], "num_processes: '0'; allowed: an integer >= 1"),
+        (["--distributed", "--init-timeout", "0"], "init_timeout: '0'"),
+        (["--distributed", "NO-OUT"], "out (required with many processes"),
     ],
 )
 def test_process_flags_bad_input(tmp_path, capsys, argv, needle):
@@ -330,4 +333,4 @@ def test_resume_with_other_process_count_is_refused(tmp_path, capsys):
         sweep.main(["--resume", str(out), *flags, "--quiet"])
     assert err.value.code == 2
     (line,) = capsys.readouterr().err.strip().splitlines()
-    assert "num_processes = 3" in line and "was split over 2 processes" in line, line
+    assert "num_processes: 3 (" in line and "was split over 2 processes" in line, line

@@ -70,7 +70,7 @@ def _value_of(text: str) -> Any:
 
 
 # "alpha = 0.0: must be in (0, 1]", "BipedModel.torso_mass_kg = -1.0: must be > 0", ...
-_MUST = re.compile(r"^([\w.\[\]'/]+) = (.*?): must (?:be )?(.*)$", re.DOTALL)
+_MUST = re.compile(r"^([\w.\[\]'/]+) = (.*?): must (?:be |satisfy )?(.*)$", re.DOTALL)
 # "params_grid: 'beta' is not a hyperparameter of EDAQ; allowed: alpha, gamma"
 _ALLOWED = re.compile(r"^([\w.\[\]'/]+): (.*); allowed: (.*)$", re.DOTALL)
 
@@ -87,7 +87,9 @@ def library_error(
 
     A message ``"<name> = <value>: must be <what>"`` gives the field
     ``prefix + name`` (``rename`` maps a library name to the tool's, e.g.
-    ``params_grid`` -> ``grid``), the value and ``<what>`` as allowed; one
+    ``params_grid`` -> ``grid``; with a prefix, the class that owns the field,
+    ``EDAQ.`` in ``EDAQ.num_elites``, is dropped), the value and ``<what>`` as
+    allowed; one
     ``"<name>: <text>; allowed: <what>"`` keeps ``<text>`` as the reason. Any
     other message is the reason of an error on ``field`` with ``allowed``.
     """
@@ -95,14 +97,22 @@ def library_error(
         return exc
     text = " ".join(str(exc).split())
     rename = rename or {}
+
+    def name_of(library: str) -> str:
+        if prefix:
+            library = re.sub(r"^[A-Z]\w*\.", "", library)
+        for old, new in rename.items():
+            library = library.replace(old, new)
+        return prefix + library
+
     m = _MUST.match(text)
     if m is not None:
-        name = rename.get(m.group(1), m.group(1))
-        return ConfigError(prefix + name, _value_of(m.group(2)), m.group(3))
+        what = m.group(3)
+        what = f"a value {what}" if what.startswith("in ") else what  # "in (0, 1]"
+        return ConfigError(name_of(m.group(1)), _value_of(m.group(2)), what)
     m = _ALLOWED.match(text)
     if m is not None:
-        name = rename.get(m.group(1), m.group(1))
-        return ConfigError(prefix + name, NO_VALUE, m.group(3), reason=m.group(2))
+        return ConfigError(name_of(m.group(1)), NO_VALUE, m.group(3), reason=m.group(2))
     for old, new in rename.items():
         text = text.replace(old, new)
     return ConfigError(field, NO_VALUE, allowed, reason=text)

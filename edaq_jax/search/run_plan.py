@@ -162,6 +162,7 @@ def prepare_run(
     check_writable(out_dir, "out")
     return RunPlan(config, out_dir, resume is not None, overwrite, quiet)
 
+
 # trajectory.csv rows (two steps at servo_hz) above which a run is refused up front:
 # about 150 bytes a row, so 150 MB; a servo runs at well under 10 kHz.
 MAX_TRAJECTORY_ROWS = 1_000_000
@@ -179,6 +180,7 @@ def _check_output_sizes(config: RunConfig) -> None:
             f"(two steps of {period_s:g} s in at most {MAX_TRAJECTORY_ROWS:,} rows)",
             reason=f"trajectory.csv would have about {rows:.3g} rows",
         )
+
 
 # Bytes per history value: in result.json (a float's repr and ", ") and in Python
 # while result.json is built (a float object and its list slot).

@@ -1,0 +1,381 @@
+"""A finished sweep's files: sweep.csv, history.npz, summary.json and the figures.
+
+``write_outputs`` writes the tables first, then ``convergence.png`` and
+``heatmap.png``; a figure that cannot be drawn is reported and skipped, never
+fatal (the tables hold every number). ``format_summary`` is the closing table.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import sys
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from edaq_jax.cli.sweep_folder import (
+    CONVERGENCE_FILE,
+    CSV_FILE,
+    HEATMAP_FILE,
+    HISTORY_FILE,
+    OUTPUT_FILES,
+    PLAN_FILE,
+    SUMMARY_FILE,
+    record,
+    write_atomic,
+)
+from edaq_jax.cli.sweep_spec import (
+    METRICS,
+    SIZE_FIELDS,
+    Group,
+    SweepSpec,
+    _sizes_text,
+    _strategy_label,
+    hyperparameter_columns,
+)
+from edaq_jax.io.atomic import save_figure, write_npz_atomic
+
+__all__ = [
+    "draw_convergence",
+    "draw_heatmap",
+    "format_summary",
+    "heatmap_axes",
+    "summary",
+    "sweep_rows",
+    "write_outputs",
+]
+
+PROG = "edaq_jax.sweep"
+
+
+def _num(x: Any) -> str:
+    """A float at full precision (repr of the float64 value); '' for missing."""
+    x = float(x)
+    return "" if math.isnan(x) else repr(x)
+
+
+def sweep_rows(
+    spec: SweepSpec, groups: Sequence[Group], results: Sequence[Any]
+) -> tuple[list[str], list[list[str]]]:
+    """Header and rows of sweep.csv, one row per run."""
+    hp = hyperparameter_columns(groups)
+    header = ["run", "strategy", "seed", *SIZE_FIELDS, "generations", *hp]
+    header += ["best_cost", "feasible", "zmp_margin_min_m", "peak_torque_nm", "evaluations"]
+    header.append("best_gait")
+    rows = []
+    for g, res in zip(groups, results, strict=True):
+        t = res.table
+        for r in range(len(res)):
+            row = [str(g.offset + int(t.run_index[r])), g.strategy_name, str(int(t.seeds[r]))]
+            row += [str(g.sizes[f]) if f in g.sizes else "" for f in SIZE_FIELDS]
+            row.append(str(res.num_generations))
+            row += [_num(t.values[f][r]) if f in t.values else "" for f in hp]
+            row += [
+                _num(res.best_cost[r]),
+                str(bool(res.feasible[r])),
+                _num(res.zmp_margin_min_m[r]),
+                _num(res.peak_torque_nm[r]),
+                str(res.evaluations),
+                # Where the run's best key poses are: history.npz rows follow sweep.csv rows.
+                f"{HISTORY_FILE}:best_key_poses[{len(rows)}]",
+            ]
+            rows.append(row)
+    return header, rows
+
+
+def _configurations(groups: Sequence[Group], results: Sequence[Any]) -> list[dict[str, Any]]:
+    """One entry per (group, grid point): the rows it covers and its labels."""
+    out = []
+    for g, res in zip(groups, results, strict=True):
+        for c in np.unique(res.table.configuration):
+            idx = np.flatnonzero(res.table.configuration == c)
+            values = {f: float(res.table.values[f][idx[0]]) for f in res.table.fields}
+            out.append({"group": g, "result": res, "index": idx, "hyperparameters": values})
+    return out
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def summary(spec: SweepSpec, groups: Sequence[Group], results: Sequence[Any]) -> dict[str, Any]:
+    """summary.json: per configuration the median, quartiles, IQR and feasible fraction."""
+    entries = []
+    for c in _configurations(groups, results):
+        res, idx, g = c["result"], c["index"], c["group"]
+        cost = res.best_cost[idx].astype(np.float64)
+        q25, med, q75 = (
+            np.percentile(cost, [25, 50, 75])
+            if np.isfinite(cost).all()
+            else (
+                np.nan,
+                np.median(cost),
+                np.nan,
+            )
+        )
+        entries.append(
+            {
+                "strategy": g.strategy_name,
+                **{f: g.sizes.get(f) for f in SIZE_FIELDS},
+                "generations": res.num_generations,
+                "hyperparameters": c["hyperparameters"],
+                "n": int(idx.size),
+                "median": _finite_or_none(med),
+                "q25": _finite_or_none(q25),
+                "q75": _finite_or_none(q75),
+                "iqr": _finite_or_none(q75 - q25),
+                "min": _finite_or_none(np.min(cost)),
+                "feasible_fraction": float(np.mean(res.feasible[idx])),
+                "median_zmp_margin_min_m": _finite_or_none(np.median(res.zmp_margin_min_m[idx])),
+                "median_peak_torque_nm": _finite_or_none(np.median(res.peak_torque_nm[idx])),
+                "evaluations": res.evaluations,
+            }
+        )
+    return {"seeds": len(spec.seeds), "generations": spec.generations, "configurations": entries}
+
+
+def _label(c: Mapping[str, Any], swept: Sequence[str], show_sizes: bool) -> str:
+    """Legend text of a configuration: its swept values (and sizes, if they vary)."""
+    parts = [f"{k}={v:g}" for k, v in c["hyperparameters"].items() if k in swept]
+    if show_sizes:
+        parts.append(_sizes_text(c["group"].sizes))
+    return ", ".join(parts)
+
+
+def draw_convergence(
+    path: Path, spec: SweepSpec, groups: Sequence[Group], results: Sequence[Any]
+) -> None:
+    """convergence.png: median best-so-far across seeds, per configuration.
+
+    A panel per strategy, all on one y axis (they minimise the same cost). The
+    IQR band is drawn when a panel has at most ``figures.MAX_BANDS`` lines;
+    with more, the medians only (the quartiles are in summary.json).
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from edaq_jax.io.figures import MAX_BANDS, integer_ticks
+
+    swept = [k for k, vs in spec.grid.items() if len(vs) > 1]
+    show_sizes = any(len(vs) > 1 for vs in spec.sizes.values())
+    configs = _configurations(groups, results)
+    names = list(dict.fromkeys(g.strategy_name for g in groups))
+    fig = Figure(figsize=(5.0 * len(names), 4.0), constrained_layout=True)
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, len(names), squeeze=False, sharey=True)[0]
+    gens = np.arange(1, spec.generations + 1)
+    for ax, name in zip(axes, names, strict=True):
+        mine = [c for c in configs if c["group"].strategy_name == name]
+        bands = len(mine) <= MAX_BANDS
+        for c in mine:
+            h = c["result"].history["best_cost"][c["index"]].astype(np.float64)
+            h = np.where(np.isfinite(h), h, np.nan)
+            q25, med, q75 = np.nanpercentile(h, [25, 50, 75], axis=0)
+            label = _label(c, swept, show_sizes) or _strategy_label(name)
+            (line,) = ax.plot(gens, med, lw=1.5, label=label)
+            if bands:
+                ax.fill_between(gens, q25, q75, color=line.get_color(), alpha=0.2, lw=0)
+        what = "median, IQR" if bands else "median"
+        ax.set_title(f"{_strategy_label(name)} ({what} over {len(spec.seeds)} seeds)")
+        ax.set_xlabel("generation")
+        integer_ticks(ax.xaxis)
+        if ax is axes[0]:
+            ax.set_ylabel("best cost so far")
+        if all(np.all(r.best_cost > 0) for r in results):  # one scale for the shared axis
+            ax.set_yscale("log")
+        if len(mine) <= 12:
+            ax.legend(fontsize=7)
+    save_figure(fig, path, dpi=110)
+
+
+def heatmap_axes(spec: SweepSpec) -> tuple[str, ...]:
+    """The hyperparameters of heatmap.png: --heatmap, or the first two swept ones."""
+    if spec.heatmap:
+        return spec.heatmap
+    return tuple(k for k, vs in spec.grid.items() if len(vs) > 1)[:2]
+
+
+def draw_heatmap(
+    path: Path, spec: SweepSpec, groups: Sequence[Group], results: Sequence[Any]
+) -> bool:
+    """heatmap.png: median final cost over two hyperparameters, a panel per strategy.
+
+    With one swept hyperparameter the rows are the strategies. Medians are
+    over seeds and every other swept dimension. Returns False (and writes
+    nothing) when no hyperparameter is swept.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    axes_names = heatmap_axes(spec)
+    if not axes_names:
+        return False
+    names = list(dict.fromkeys(g.strategy_name for g in groups))
+
+    def cells(name: str, x_name: str, y_name: str | None) -> tuple[list, list, np.ndarray]:
+        xs_all, ys_all, cost = [], [], []
+        for g, res in zip(groups, results, strict=True):
+            if g.strategy_name != name or x_name not in res.table.values:
+                continue
+            xs_all.append(res.table.values[x_name])
+            # A strategy without y_name (UMDA has no gamma) gives one row of cells.
+            has_y = y_name is not None and y_name in res.table.values
+            ys_all.append(res.table.values[y_name] if has_y else np.zeros(len(res), np.float64))
+            cost.append(res.best_cost.astype(np.float64))
+        if not xs_all:
+            return [], [], np.zeros((0, 0))
+        x, y, c = np.concatenate(xs_all), np.concatenate(ys_all), np.concatenate(cost)
+        xv, yv = sorted(set(x.tolist())), sorted(set(y.tolist()))
+        grid = np.full((len(yv), len(xv)), np.nan)
+        for i, b in enumerate(yv):
+            for j, a in enumerate(xv):
+                sel = (x == a) & (y == b)
+                if sel.any():
+                    grid[i, j] = np.median(c[sel])
+        return xv, yv, grid
+
+    x_name = axes_names[0]
+    y_name = axes_names[1] if len(axes_names) > 1 else None
+    panels = []
+    if y_name is None:
+        rows, labels = [], []
+        for name in names:
+            xv, _, grid = cells(name, x_name, None)
+            if len(xv):
+                rows.append((xv, grid[0]))
+                labels.append(_strategy_label(name))
+        xv = sorted({v for r in rows for v in r[0]})
+        grid = np.full((len(rows), len(xv)), np.nan)
+        for i, (xs, vals) in enumerate(rows):
+            for a, val in zip(xs, vals, strict=True):
+                grid[i, xv.index(a)] = val
+        panels.append(("median final cost", xv, labels, grid, x_name, "strategy"))
+    else:
+        for name in names:
+            xv, yv, grid = cells(name, x_name, y_name)
+            has_y = any(
+                y_name in res.table.values
+                for g, res in zip(groups, results, strict=True)
+                if g.strategy_name == name
+            )
+            if not len(xv):
+                continue
+            if not has_y:
+                panels.append((_strategy_label(name), xv, ["-"], grid, x_name, f"({y_name} n/a)"))
+            else:
+                panels.append((_strategy_label(name), xv, yv, grid, x_name, y_name))
+    if not panels:
+        return False
+    from edaq_jax.io.figures import annotate_cells
+
+    fig = Figure(figsize=(4.6 * len(panels), 3.8), constrained_layout=True)
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, len(panels), squeeze=False)[0]
+    # One colour scale for every panel: they show the same cost.
+    finite = np.concatenate([g[np.isfinite(g)] for *_, g, _, _ in panels] or [np.zeros(0)])
+    vmin, vmax = (float(finite.min()), float(finite.max())) if finite.size else (None, None)
+    for ax, (title, xv, yv, grid, xlab, ylab) in zip(axes, panels, strict=True):
+        im = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis", vmin=vmin, vmax=vmax)
+        ax.set_xticks(range(len(xv)), [f"{v:g}" for v in xv])
+        ax.set_yticks(range(len(yv)), [v if isinstance(v, str) else f"{v:g}" for v in yv])
+        ax.set_xlabel(xlab)
+        ax.set_ylabel(ylab)
+        ax.set_title(title)
+        annotate_cells(ax, im, grid)
+    fig.colorbar(im, ax=list(axes), label="median best cost")
+    save_figure(fig, path, dpi=110)
+    return True
+
+
+def write_outputs(
+    out: Path,
+    spec: SweepSpec,
+    groups: Sequence[Group],
+    results: Sequence[Any],
+    warn: Any = None,
+) -> dict[str, Path]:
+    """The tables first (history.npz, summary.json, sweep.csv), then the figures.
+
+    A figure that cannot be drawn is reported through ``warn(message)``
+    (default: a line on stderr) and skipped: the tables hold every number,
+    so a plotting failure never loses a finished sweep.
+    """
+    record(out, *(out / f for f in OUTPUT_FILES if f != PLAN_FILE))
+    if warn is None:
+
+        def warn(message: str) -> None:
+            print(f"{PROG}: warning: {message}", file=sys.stderr)
+
+    written = {}
+    header, rows = sweep_rows(spec, groups, results)
+    strategy_col = np.concatenate(
+        [np.full(len(r), g.strategy_name) for g, r in zip(groups, results, strict=True)]
+    )
+    history = {
+        "run": np.concatenate(
+            [g.offset + r.table.run_index for g, r in zip(groups, results, strict=True)]
+        ),
+        "strategy": strategy_col.astype(str),
+        "seed": np.concatenate([r.table.seeds for r in results]).astype(np.int64),
+    }
+    # Every metric any strategy's tell returns (EDA_Q adds transfer_entropy);
+    # NaN in the rows of a strategy that does not return it.
+    names = list(METRICS) + sorted({m for r in results for m in r.history} - set(METRICS))
+    for m in names:
+        history[m] = np.concatenate(
+            [
+                r.history[m]
+                if m in r.history
+                else np.full((len(r), r.num_generations), np.nan, np.float32)
+                for r in results
+            ]
+        )
+    history["best_key_poses"] = np.concatenate([np.asarray(r.best_key_poses) for r in results])
+    write_npz_atomic(out / HISTORY_FILE, history)
+    written["history"] = out / HISTORY_FILE
+    write_atomic(out / SUMMARY_FILE, json.dumps(summary(spec, groups, results), indent=2) + "\n")
+    written["summary"] = out / SUMMARY_FILE
+    lines = []
+
+    class _Sink:
+        def write(self, s: str) -> None:
+            lines.append(s)
+
+    writer = csv.writer(_Sink(), lineterminator="\n")
+    writer.writerow(header)
+    writer.writerows(rows)
+    write_atomic(out / CSV_FILE, "".join(lines))
+    written["csv"] = out / CSV_FILE
+    figures = (
+        ("convergence", CONVERGENCE_FILE, draw_convergence),
+        ("heatmap", HEATMAP_FILE, draw_heatmap),
+    )
+    for key, name, draw in figures:
+        try:
+            drawn = draw(out / name, spec, groups, results)
+        except Exception as exc:  # noqa: BLE001 - a figure is never fatal; the tables are written
+            warn(f"{name} not drawn ({type(exc).__name__}: {' '.join(str(exc).split())})")
+            continue
+        if drawn is not False:
+            written[key] = out / name
+    return written
+
+
+def format_summary(summary_json: Mapping[str, Any], shown: Sequence[str] = ()) -> str:
+    """A closing table: one line per configuration, labelled by the ``shown`` fields."""
+    lines = [
+        f"{'strategy':<14} {'configuration':<34} {'n':>4} {'median':>12} {'IQR':>12} "
+        f"{'feasible':>8}"
+    ]
+    for e in summary_json["configurations"]:
+        hp = ", ".join(f"{k}={v:g}" for k, v in e["hyperparameters"].items() if k in shown)
+        fmt = lambda x: "-" if x is None else f"{x:.6g}"  # noqa: E731
+        lines.append(
+            f"{_strategy_label(e['strategy']):<14} {hp[:34]:<34} {e['n']:>4} "
+            f"{fmt(e['median']):>12} {fmt(e['iqr']):>12} {e['feasible_fraction']:>8.2f}"
+        )
+    return "\n".join(lines)

@@ -1,0 +1,178 @@
+"""The body of ``python -m edaq_jax.sweep``: validate, lock the folder, run, write.
+
+``prepare`` validates everything and writes nothing; ``run_sweep`` runs every
+chunk not yet checkpointed (a finished chunk is never rerun, a damaged one is
+moved aside and run again); ``main`` is what ``edaq_jax.sweep.main`` calls
+with its parser.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from edaq_jax.cli.common import cannot_write, os_error_of
+from edaq_jax.cli.sweep_folder import (
+    CHECKPOINT_DIR,
+    PLAN_FILE,
+    check_out,
+    chunk_path,
+    clear_recorded,
+    intact_chunk,
+    record,
+    report_cleared,
+    write_atomic,
+)
+from edaq_jax.cli.sweep_outputs import format_summary, summary, write_outputs
+from edaq_jax.cli.sweep_processes import is_split, main_processes, process_options
+from edaq_jax.cli.sweep_spec import (
+    Group,
+    SweepInputError,
+    SweepSpec,
+    _sizes_text,
+    build_groups,
+    resolve_request,
+)
+from edaq_jax.io.config import ConfigError
+from edaq_jax.io.rundir import lock_out_dir
+
+__all__ = ["main", "prepare", "run_sweep"]
+
+PROG = "edaq_jax.sweep"
+
+
+def run_sweep(spec: SweepSpec, groups: Sequence[Group], out: Path, quiet: bool = True) -> list[Any]:
+    """Run every chunk not yet checkpointed in ``out``; return each group's result.
+
+    A chunk's results are written to checkpoints/ atomically (temporary file,
+    fsync, rename) as soon as it finishes; a finished chunk is never rerun.
+    A damaged chunk file (truncated, failing its checksums) is moved to
+    checkpoints-damaged/ with a warning and its chunk is run again.
+    """
+    from tqdm import tqdm
+
+    from edaq_jax.search import sweeps
+
+    (out / CHECKPOINT_DIR).mkdir(parents=True, exist_ok=True)
+    todo = [
+        (gi, ci)
+        for gi, g in enumerate(groups)
+        for ci in range(g.plan.num_chunks)
+        if not intact_chunk(chunk_path(out, gi, ci))
+    ]
+    total = sum(g.plan.num_chunks for g in groups)
+    bar = tqdm(
+        total=total,
+        initial=total - len(todo),
+        unit="chunk",
+        desc="sweep",
+        file=sys.stderr,
+        disable=quiet,
+        dynamic_ncols=True,
+    )
+    with bar:
+        for gi, ci in todo:
+            g = groups[gi]
+            bar.set_postfix_str(f"{g.strategy_name} {_sizes_text(g.sizes)}")
+            record(out, chunk_path(out, gi, ci))
+            g.plan.run_chunk(ci).save(chunk_path(out, gi, ci))
+            bar.update(1)
+    results = []
+    for gi, g in enumerate(groups):
+        parts = [
+            sweeps.SweepResult.load(chunk_path(out, gi, ci)) for ci in range(g.plan.num_chunks)
+        ]
+        result = sweeps.merge_results(parts)
+        if not np.array_equal(result.table.seeds, g.plan.table.seeds):
+            raise SweepInputError(
+                "resume",
+                str(out),
+                f"a folder whose {CHECKPOINT_DIR}/ are its own {PLAN_FILE}'s (start a new sweep)",
+                reason=f"{CHECKPOINT_DIR}: group {gi} does not match {PLAN_FILE}",
+            )
+        results.append(result)
+    return results
+
+
+def prepare(
+    values: Mapping[str, Any],
+    config_file: str | None = None,
+    resume: str | None = None,
+    overwrite: bool = False,
+) -> tuple[SweepSpec, list[Group], Path, bool]:
+    """Validate everything and write nothing: (spec, groups, out dir, quiet)."""
+    spec, out, quiet = resolve_request(values, config_file, resume)
+    groups = build_groups(spec)
+    if resume is None:
+        check_out(out, overwrite)
+    return spec, groups, out, quiet
+
+
+def main(parser: argparse.ArgumentParser, argv: Sequence[str] | None = None) -> int:
+    """``python -m edaq_jax.sweep`` with ``parser`` (``edaq_jax.sweep.build_parser``)."""
+    values = vars(parser.parse_args(argv))
+    config_file = values.pop("config", None)
+    resume = values.pop("resume", None)
+    overwrite = values.pop("overwrite", False)
+    from edaq_jax.io import compile_cache
+
+    compile_cache.configure(enabled=not values.pop("no_compile_cache", False))
+    try:
+        processes = process_options(values)
+    except ValueError as exc:
+        parser.error(str(exc))
+    if processes is not None or (resume is not None and is_split(Path(resume))):
+        return main_processes(parser, values, config_file, resume, overwrite, processes)
+    try:
+        spec, groups, out, quiet = prepare(values, config_file, resume, overwrite)
+    except ValueError as exc:
+        parser.error(str(exc))
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with lock_out_dir(out):  # a second sweep on this --out refuses at once
+            return _execute(parser, spec, groups, out, quiet, resume, overwrite)
+    except ConfigError as exc:
+        parser.error(str(exc))
+    except Exception as exc:
+        err = os_error_of(exc)
+        if err is None:
+            raise
+        text = cannot_write(err, out)
+        if (out / PLAN_FILE).exists():
+            text += (
+                f"; finished chunks in {out / CHECKPOINT_DIR} are kept: fix the cause and "
+                f"continue with --resume {out}"
+            )
+        print(f"{PROG}: error: {' '.join(text.split())}", file=sys.stderr)
+        return 1
+
+
+def _execute(parser, spec, groups, out: Path, quiet: bool, resume, overwrite: bool) -> int:
+    """Create the folder, run every chunk not yet done, write the outputs."""
+    if resume is None:
+        if overwrite:
+            report_cleared(out, clear_recorded(out))
+        out.mkdir(parents=True, exist_ok=True)
+        record(out, out / PLAN_FILE)
+        write_atomic(out / PLAN_FILE, json.dumps(spec.to_json(), indent=2) + "\n")
+    try:
+        results = run_sweep(spec, groups, out, quiet)
+    except KeyboardInterrupt:
+        print(
+            f"{PROG}: interrupted; continue with: python -m {PROG} --resume {out}",
+            file=sys.stderr,
+        )
+        return 130
+    except SweepInputError as exc:
+        parser.error(str(exc))
+    write_outputs(out, spec, groups, results)
+    if not quiet:
+        print(format_summary(summary(spec, groups, results), list(spec.grid)))
+        print(f"outputs in {out}")
+    return 0
