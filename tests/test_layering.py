@@ -155,3 +155,52 @@ def test_the_old_module_paths_still_import_with_a_warning() -> None:
     with pytest.warns(DeprecationWarning, match="edaq_jax.sweeps moved to edaq_jax.search.sweeps"):
         old = importlib.import_module("edaq_jax.sweeps")
     assert old is sweeps
+
+
+def test_the_old_experiment_module_warns_and_re_exports_its_names() -> None:
+    """edaq_jax.experiment was split by concern; its public names still import
+    from it for one release (the same objects), with a DeprecationWarning."""
+    import importlib
+    import sys
+
+    from edaq_jax.cli import summary
+    from edaq_jax.io import config, rundir
+    from edaq_jax.search import run_plan, runs
+
+    sys.modules.pop("edaq_jax.experiment", None)
+    with pytest.warns(DeprecationWarning, match="edaq_jax.experiment is split into"):
+        old = importlib.import_module("edaq_jax.experiment")
+    assert old.prepare_run is run_plan.prepare_run and old.execute is runs.execute
+    assert old.ConfigError is config.ConfigError and old.MANIFEST_FILE == rundir.MANIFEST_FILE
+    assert old.format_summary is summary.format_summary
+    assert all(hasattr(old, name) for name in old.__all__)
+    sys.modules.pop("edaq_jax.experiment", None)
+
+
+def test_a_config_file_is_read_one_way_for_run_and_sweep(tmp_path: Path) -> None:
+    """One reader (io.config.read_config_file): paths relative to the file,
+    unknown keys refused naming the allowed ones, in the run's and the sweep's file."""
+    from edaq_jax.cli import sweep_spec
+    from edaq_jax.io import run_config
+    from edaq_jax.io.config import ConfigError
+
+    path = tmp_path / "sub" / "c.toml"
+    path.parent.mkdir()
+    path.write_text('out = "o"\nseeds = 2\n[grid]\nalpha = [0.1]\n')
+    assert sweep_spec.load_config_file(path) == {
+        "out": str(path.parent / "o"),
+        "seeds": 2,
+        "alpha": [0.1],
+    }
+    path.write_text('out = "o"\ngenerations = 2\n')
+    assert run_config.load_config_file(path) == {"out": str(path.parent / "o"), "generations": 2}
+    for text, load, field in [
+        ("beta = 1\n", run_config.load_config_file, "config.beta"),
+        ("beta = 1\n", sweep_spec.load_config_file, "config.beta"),
+        ("[grid]\nbeta = [1]\n", sweep_spec.load_config_file, "config.grid.beta"),
+    ]:
+        path.write_text(text)
+        with pytest.raises(ConfigError) as info:
+            load(path)
+        assert info.value.field == field
+        assert str(info.value).startswith(f"{field}: ") and "; allowed: " in str(info.value)
