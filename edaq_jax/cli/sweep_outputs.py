@@ -33,11 +33,10 @@ from edaq_jax.cli.sweep_spec import (
     SIZE_FIELDS,
     Group,
     SweepSpec,
-    _sizes_text,
-    _strategy_label,
     hyperparameter_columns,
 )
 from edaq_jax.io.atomic import save_figure, write_npz_atomic
+from edaq_jax.io.config import STRATEGY_NAMES
 
 __all__ = [
     "draw_convergence",
@@ -50,6 +49,17 @@ __all__ = [
 ]
 
 PROG = "edaq_jax.sweep"
+
+
+def strategy_label(name: str) -> str:
+    """``"EDA_Q"`` for edaq, ``"EDA_Q (pooled)"`` for edaq:pooled, ..."""
+    base, colon, variant = name.partition(":")
+    return STRATEGY_NAMES[base] + (f" ({variant})" if colon else "")
+
+
+def sizes_text(sizes: Mapping[str, int]) -> str:
+    short = {"population_size": "N", "num_elites": "Nb", "num_levels": "Nd"}
+    return " ".join(f"{short[k]}={v}" for k, v in sizes.items())
 
 
 def _num(x: Any) -> str:
@@ -142,7 +152,7 @@ def _label(c: Mapping[str, Any], swept: Sequence[str], show_sizes: bool) -> str:
     """Legend text of a configuration: its swept values (and sizes, if they vary)."""
     parts = [f"{k}={v:g}" for k, v in c["hyperparameters"].items() if k in swept]
     if show_sizes:
-        parts.append(_sizes_text(c["group"].sizes))
+        parts.append(sizes_text(c["group"].sizes))
     return ", ".join(parts)
 
 
@@ -175,12 +185,12 @@ def draw_convergence(
             h = c["result"].history["best_cost"][c["index"]].astype(np.float64)
             h = np.where(np.isfinite(h), h, np.nan)
             q25, med, q75 = np.nanpercentile(h, [25, 50, 75], axis=0)
-            label = _label(c, swept, show_sizes) or _strategy_label(name)
+            label = _label(c, swept, show_sizes) or strategy_label(name)
             (line,) = ax.plot(gens, med, lw=1.5, label=label)
             if bands:
                 ax.fill_between(gens, q25, q75, color=line.get_color(), alpha=0.2, lw=0)
         what = "median, IQR" if bands else "median"
-        ax.set_title(f"{_strategy_label(name)} ({what} over {len(spec.seeds)} seeds)")
+        ax.set_title(f"{strategy_label(name)} ({what} over {len(spec.seeds)} seeds)")
         ax.set_xlabel("generation")
         integer_ticks(ax.xaxis)
         if ax is axes[0]:
@@ -247,7 +257,7 @@ def draw_heatmap(
             xv, _, grid = cells(name, x_name, None)
             if len(xv):
                 rows.append((xv, grid[0]))
-                labels.append(_strategy_label(name))
+                labels.append(strategy_label(name))
         xv = sorted({v for r in rows for v in r[0]})
         grid = np.full((len(rows), len(xv)), np.nan)
         for i, (xs, vals) in enumerate(rows):
@@ -265,9 +275,9 @@ def draw_heatmap(
             if not len(xv):
                 continue
             if not has_y:
-                panels.append((_strategy_label(name), xv, ["-"], grid, x_name, f"({y_name} n/a)"))
+                panels.append((strategy_label(name), xv, ["-"], grid, x_name, f"({y_name} n/a)"))
             else:
-                panels.append((_strategy_label(name), xv, yv, grid, x_name, y_name))
+                panels.append((strategy_label(name), xv, yv, grid, x_name, y_name))
     if not panels:
         return False
     from edaq_jax.io.figures import annotate_cells
@@ -375,7 +385,7 @@ def format_summary(summary_json: Mapping[str, Any], shown: Sequence[str] = ()) -
         hp = ", ".join(f"{k}={v:g}" for k, v in e["hyperparameters"].items() if k in shown)
         fmt = lambda x: "-" if x is None else f"{x:.6g}"  # noqa: E731
         lines.append(
-            f"{_strategy_label(e['strategy']):<14} {hp[:34]:<34} {e['n']:>4} "
+            f"{strategy_label(e['strategy']):<14} {hp[:34]:<34} {e['n']:>4} "
             f"{fmt(e['median']):>12} {fmt(e['iqr']):>12} {e['feasible_fraction']:>8.2f}"
         )
     return "\n".join(lines)

@@ -21,7 +21,13 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from edaq_jax.io.config import NO_VALUE, ConfigError, library_error, read_config_file
+from edaq_jax.io.config import (
+    NO_VALUE,
+    STRATEGIES,
+    ConfigError,
+    library_error,
+    read_config_file,
+)
 from edaq_jax.io.rundir import default_out_dir
 
 __all__ = [
@@ -64,22 +70,6 @@ HYPERPARAMETERS = ("alpha", "gamma", "w_f", "w_g", "epsilon", "init_std", "std_f
 SIZE_FIELDS = ("population_size", "num_elites", "num_levels")
 
 METRICS = ("best_cost", "gen_best", "gen_mean", "entropy", "feasible_fraction")
-
-STRATEGIES = ("edaq", "umda", "random", "gaussian")
-
-STRATEGY_LABELS = {
-    "edaq": "EDA_Q",
-    "umda": "UMDA",
-    "random": "random search",
-    "gaussian": "Gaussian EDA",
-}
-
-
-def _strategy_label(name: str) -> str:
-    """``"EDA_Q"`` for edaq, ``"EDA_Q (pooled)"`` for edaq:pooled, ..."""
-    base, colon, variant = name.partition(":")
-    return STRATEGY_LABELS[base] + (f" ({variant})" if colon else "")
-
 
 DEFAULTS: dict[str, Any] = {
     "strategies": ["edaq"],
@@ -494,11 +484,6 @@ def hyperparameter_columns(groups: Sequence[Group]) -> tuple[str, ...]:
     return tuple(n for n in HYPERPARAMETERS if n in names) + tuple(
         sorted(names - set(HYPERPARAMETERS))
     )
-
-
-def _sizes_text(sizes: Mapping[str, int]) -> str:
-    short = {"population_size": "N", "num_elites": "Nb", "num_levels": "Nd"}
-    return " ".join(f"{short[k]}={v}" for k, v in sizes.items())
 
 
 def resolve_request(

@@ -29,13 +29,12 @@ from edaq_jax.cli.sweep_folder import (
     report_cleared,
     write_atomic,
 )
-from edaq_jax.cli.sweep_outputs import format_summary, summary, write_outputs
+from edaq_jax.cli.sweep_outputs import format_summary, sizes_text, summary, write_outputs
 from edaq_jax.cli.sweep_processes import is_split, main_processes, process_options
 from edaq_jax.cli.sweep_spec import (
     Group,
     SweepInputError,
     SweepSpec,
-    _sizes_text,
     build_groups,
     resolve_request,
 )
@@ -79,7 +78,7 @@ def run_sweep(spec: SweepSpec, groups: Sequence[Group], out: Path, quiet: bool =
     with bar:
         for gi, ci in todo:
             g = groups[gi]
-            bar.set_postfix_str(f"{g.strategy_name} {_sizes_text(g.sizes)}")
+            bar.set_postfix_str(f"{g.strategy_name} {sizes_text(g.sizes)}")
             record(out, chunk_path(out, gi, ci))
             g.plan.run_chunk(ci).save(chunk_path(out, gi, ci))
             bar.update(1)

@@ -27,6 +27,8 @@ import numpy as np
 
 __all__ = [
     "NO_VALUE",
+    "STRATEGIES",
+    "STRATEGY_NAMES",
     "ConfigError",
     "library_error",
     "read_config_file",
@@ -34,6 +36,16 @@ __all__ = [
 ]
 
 NO_VALUE = object()  # a ConfigError that names no single value
+
+# The strategies every tool knows (``--strategy``, ``--strategies``) and the name
+# each prints; here, free of JAX, so that a tool's ``--help`` imports none.
+STRATEGIES = ("edaq", "umda", "random", "gaussian")
+STRATEGY_NAMES = {
+    "edaq": "EDA_Q",
+    "umda": "UMDA",
+    "random": "random search",
+    "gaussian": "Gaussian EDA",
+}
 
 
 class ConfigError(ValueError):

@@ -25,6 +25,7 @@ from edaq_jax._version import __version__
 from edaq_jax.biped.cost import CONSTRAINTS, GaitReport, dense_summary
 from edaq_jax.biped.model import JOINT_NAMES
 from edaq_jax.biped.problem import GaitProblem
+from edaq_jax.io.atomic import to_strict_json, write_json_atomic
 from edaq_jax.io.checkpoints import package_version
 from edaq_jax.io.run_config import STRATEGY_NAMES, RunConfig
 from edaq_jax.io.run_setup import build_strategy, strategy_settings
@@ -275,8 +276,6 @@ def result_json(result: ExperimentResult) -> dict[str, Any]:
     compare = [r for n, r in result.runs.items() if n != c.strategy]
     if compare:
         out["compare"] = _run_json(compare[0], settings[compare[0].name])
-    from edaq_jax.io.export import to_strict_json
-
     return to_strict_json(out)
 
 
@@ -333,5 +332,5 @@ def write_outputs(out_dir: str | os.PathLike, result: ExperimentResult) -> dict[
         )
         times_s, table = export.servo_trajectory(main.best_key_poses, problem.gait, config.servo_hz)
         export.write_trajectory_csv(paths["trajectory.csv"], times_s, table)
-    export.write_json_atomic(paths[RESULT_FILE], result_json(result))
+    write_json_atomic(paths[RESULT_FILE], result_json(result))
     return paths

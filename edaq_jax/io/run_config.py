@@ -25,7 +25,14 @@ from edaq_jax.biped.cost import CostWeights
 from edaq_jax.biped.gait import GaitSpec
 from edaq_jax.biped.model import BipedModel
 from edaq_jax.biped.problem import GaitProblem
-from edaq_jax.io.config import NO_VALUE, ConfigError, read_config_file, read_table
+from edaq_jax.io.config import (
+    NO_VALUE,
+    STRATEGIES,
+    STRATEGY_NAMES,
+    ConfigError,
+    read_config_file,
+    read_table,
+)
 from edaq_jax.strategies.base import CONSTRAINT_HANDLING
 from edaq_jax.strategies.edaq import DEFAULT_VARIANT, READINGS
 
@@ -50,14 +57,6 @@ __all__ = [
 # EDA_Q's reading in the walking preset (the pre-registered comparison's winner).
 WALKING_VARIANT = DEFAULT_VARIANT
 
-STRATEGIES = ("edaq", "umda", "random", "gaussian")
-
-STRATEGY_NAMES = {
-    "edaq": "EDA_Q",
-    "umda": "UMDA",
-    "random": "random search",
-    "gaussian": "Gaussian EDA",
-}
 
 COMPARE_STRATEGY = "umda"
 
