@@ -2,7 +2,10 @@
 
 The modules ``edaq_jax.run``, ``edaq_jax.sweep``, ``edaq_jax.bench`` and
 ``edaq_jax.replay`` are the commands (``python -m edaq_jax.<tool>``); the
-one-line error, the exit codes and the signal handling they share live in
-``common``.  Nothing in ``biped``, ``strategies``, ``search`` or ``io``
-imports this package.
+one-line error, the exit codes, the file-system error line and the signal
+handling they share live in ``common``. ``summary`` prints a run's closing
+table; ``sweep_spec`` (flags, config file, plan), ``sweep_folder`` (the
+output folder), ``sweep_outputs`` (tables and figures), ``sweep_processes``
+(many processes) and ``sweep_tool`` (the command's body) are the sweep's.
+Nothing in ``biped``, ``strategies``, ``search`` or ``io`` imports this package.
 """

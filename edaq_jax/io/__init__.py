@@ -1,5 +1,12 @@
-"""What lands on disk: atomic writes, exports (result tables, CSV, MJCF),
-figures and the compilation cache.
+"""What lands on disk, and what is read from it.
+
+``config`` (bad input as ``ConfigError`` and the one config-file reader),
+``run_config`` and ``run_setup`` (a run's settings and the strategies they
+build), ``rundir`` (the output-folder rule: default, checks, manifest,
+``--overwrite``, lock), ``checkpoints`` (a run's orbax steps, sealed and
+checked), ``results`` (result.json and a run's files), ``atomic`` (the one
+atomic writer), ``export`` (CSV, MJCF), ``figures``, ``compile_cache`` and
+``stop`` (the safe points a signal waits for).
 
 This layer may import ``biped`` and ``strategies``; ``search`` and the
 command line use it, never the other way round.

@@ -112,7 +112,7 @@ def stored_checkpoint(out_dir: Path) -> tuple[RunConfig, dict[str, Any], int]:
     """(config, metadata, step) of the newest intact checkpoint; ``ConfigError`` if none.
 
     Reads only: a damaged step is skipped here and moved aside by the resumed
-    run (``_restore``).
+    run (``restore_newest``, from ``edaq_jax.search.runs``).
     """
     directory = Path(out_dir) / CHECKPOINT_SUBDIR
     steps = complete_steps(directory)

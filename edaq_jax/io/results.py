@@ -117,7 +117,7 @@ class ExperimentResult:
         (chunks per strategy summed over resumed sessions).
       checkpoints_written: checkpoints written in this session.
       resume: for a resumed run, the step used and the damaged steps moved
-        aside (``_restore``); None otherwise.
+        aside (``edaq_jax.io.checkpoints.restore_newest``); None otherwise.
     """
 
     config: RunConfig
