@@ -34,9 +34,9 @@ from edaq_jax.cli.sweep_spec import (
     Group,
     SweepInputError,
     SweepSpec,
-    _int,
     build_groups,
     load_config_file,
+    parse_int,
     resolve_request,
 )
 from edaq_jax.io.config import NO_VALUE
@@ -108,16 +108,16 @@ def process_options(values: dict[str, Any]) -> ProcessOptions | None:
         host, sep, port = coordinator.rpartition(":")
         if not (sep and host and port.isdigit() and 1 <= int(port) <= 65535):
             raise SweepInputError("coordinator", coordinator, "HOST:PORT with a port in 1..65535")
-    count = _int("num_processes", given["num_processes"]) if "num_processes" in given else None
-    index = _int("process_id", given["process_id"], 0) if "process_id" in given else None
+    count = parse_int("num_processes", given["num_processes"]) if "num_processes" in given else None
+    index = parse_int("process_id", given["process_id"], 0) if "process_id" in given else None
     if count is not None and index is not None and index >= count:
         raise SweepInputError("process_id", index, f"an integer in [0, num_processes = {count})")
     return ProcessOptions(
         coordinator=coordinator,
         num_processes=count,
         process_id=index,
-        init_timeout_s=_int("init_timeout", given.get("init_timeout", INIT_TIMEOUT_S)),
-        heartbeat_timeout_s=_int(
+        init_timeout_s=parse_int("init_timeout", given.get("init_timeout", INIT_TIMEOUT_S)),
+        heartbeat_timeout_s=parse_int(
             "heartbeat_timeout", given.get("heartbeat_timeout", HEARTBEAT_TIMEOUT_S)
         ),
     )
@@ -144,7 +144,7 @@ def _read_layout(out: Path) -> dict[str, Any]:
     path = out / PARTS_DIR / LAYOUT_FILE
     try:
         layout = json.loads(path.read_text())
-        _int("num_processes", layout["num_processes"])
+        parse_int("num_processes", layout["num_processes"])
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise SweepInputError(
             "resume",

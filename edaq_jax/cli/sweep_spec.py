@@ -119,7 +119,7 @@ def _float_list(field: str, value: Any) -> list[float]:
     return out
 
 
-def _int(field: str, value: Any, minimum: int = 1) -> int:
+def parse_int(field: str, value: Any, minimum: int = 1) -> int:
     if isinstance(value, bool):
         raise SweepInputError(field, value, f"an integer >= {minimum}")
     try:
@@ -134,7 +134,7 @@ def _int(field: str, value: Any, minimum: int = 1) -> int:
 def _int_list(field: str, value: Any) -> list[int]:
     out = []
     for item in _items(field, value):
-        x = _int(field, item)
+        x = parse_int(field, item)
         if x not in out:
             out.append(x)
     return out
@@ -353,9 +353,9 @@ def resolve_spec(values: Mapping[str, Any]) -> tuple[SweepSpec, dict[str, Any]]:
         seeds=parse_seeds(v["seeds"]),
         grid=grid,
         sizes=sizes,
-        generations=_int("generations", v["generations"]),
-        chunk_size=None if v["chunk_size"] is None else _int("chunk_size", v["chunk_size"]),
-        batch_size=None if v["batch_size"] is None else _int("batch_size", v["batch_size"]),
+        generations=parse_int("generations", v["generations"]),
+        chunk_size=None if v["chunk_size"] is None else parse_int("chunk_size", v["chunk_size"]),
+        batch_size=None if v["batch_size"] is None else parse_int("batch_size", v["batch_size"]),
         max_memory_gb=max_memory_gb,
         heatmap=heatmap,
     )
