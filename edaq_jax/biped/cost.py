@@ -12,7 +12,7 @@ fused pass (equal to ``jax.vmap`` of the per-gait cost, tested).
 from __future__ import annotations
 
 import functools
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -25,9 +25,9 @@ from edaq_jax.biped.gait import GaitSpec, joint_rows
 from edaq_jax.biped.model import (
     JOINT_KIND,
     BipedModel,
+    FieldTable,
     _check_finite,
     _check_leaf_types,
-    _from_dict,
     _is_concrete,
 )
 
@@ -45,7 +45,7 @@ GROUND_ROUNDING_M = 1e-6
 
 
 @pytree_dataclass
-class CostWeights:
+class CostWeights(FieldTable):
     """Weights of the cost terms: paper eq. (10) plus constraint penalties."""
 
     w_f: float = 0.5  # ZMP error term
@@ -72,14 +72,6 @@ class CostWeights:
             x = _check_finite("CostWeights", k, v)
             if x < 0.0:
                 raise ValueError(f"CostWeights.{k} = {x!r}: must be >= 0")
-
-    @classmethod
-    def paper(cls) -> CostWeights:
-        return cls()
-
-    @classmethod
-    def from_dict(cls, fields: dict[str, Any]) -> CostWeights:
-        return _from_dict(cls, cls.paper(), fields)
 
     def penalty(self, name: str) -> float:
         return getattr(self, name.lower())
@@ -714,18 +706,22 @@ def _population_flat_jvp(treedef, primals, tangents):
     return _population_flat(treedef, *primals), tangent_out
 
 
+def constraint_summary(max_violation: dict, satisfied: dict, names: tuple[str, ...]) -> dict:
+    """name -> {"max_violation": float, "satisfied": bool} (result.json's constraint tables)."""
+    return {
+        name: {"max_violation": float(max_violation[name]), "satisfied": bool(satisfied[name])}
+        for name in names
+    }
+
+
 def dense_summary(report: GaitReport) -> dict:
     """The dense check of one report as plain Python numbers (for result.json and tables)."""
     return {
         "check_points_per_step": int(np.shape(report.dense_times_s)[0]),
         "feasible": bool(report.dense_feasible),
-        "constraints": {
-            name: {
-                "max_violation": float(report.dense_max_violation[name]),
-                "satisfied": bool(report.dense_satisfied[name]),
-            }
-            for name in DENSE_CONSTRAINTS
-        },
+        "constraints": constraint_summary(
+            report.dense_max_violation, report.dense_satisfied, DENSE_CONSTRAINTS
+        ),
         "zmp_margin_min_m": float(report.dense_zmp_margin_min_m),
         "foot_height_min_m": float(report.dense_foot_height_min_m),
         "front_sole_lift_m": float(report.dense_front_sole_lift_m),

@@ -24,6 +24,7 @@ import numpy as np
 from edaq_jax._pytree import pytree_dataclass, static_field
 from edaq_jax.biped.model import (
     NUM_JOINTS,
+    FieldTable,
     _check_finite,
     _check_leaf_types,
     _from_dict,
@@ -39,7 +40,7 @@ LEG_SWAP = (5, 4, 3, 2, 1, 0)
 
 
 @pytree_dataclass
-class GaitSpec:
+class GaitSpec(FieldTable):
     """Timing and geometry of one step (paper section II-B, VI).
 
     ``num_samples`` and ``key_pose_samples`` are static: they fix array shapes
@@ -110,10 +111,6 @@ class GaitSpec:
                         raise ValueError(f"{name}.{field} = {v!r}: must be >= 0")
                 elif not v > 0.0:
                     raise ValueError(f"{name}.{field} = {v!r}: must be > 0")
-
-    @classmethod
-    def paper(cls) -> GaitSpec:
-        return cls()
 
     @classmethod
     def from_dict(cls, fields: dict[str, Any]) -> GaitSpec:

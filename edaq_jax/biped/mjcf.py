@@ -104,46 +104,52 @@ def _base_dofs(floating_base: bool) -> int:
     return NUM_BASE_DOF if floating_base else 0
 
 
+def _joint_vector(name: str, x: Any) -> np.ndarray:
+    """``x`` as float64 of shape (..., 6); ValueError naming ``name`` otherwise."""
+    x = np.asarray(x, dtype=np.float64)
+    if x.shape[-1:] != (NUM_JOINTS,):
+        raise ValueError(f"{name}: expected shape (..., {NUM_JOINTS}), got {x.shape}")
+    return x
+
+
+def _with_base(u: np.ndarray, floating_base: bool) -> np.ndarray:
+    """MuJoCo hinge coordinates u (..., 6) with the base's coordinates (at 0) in front."""
+    return np.concatenate([np.zeros(u.shape[:-1] + (_base_dofs(floating_base),)), u], axis=-1)
+
+
+def _hinges(qpos: Any, floating_base: bool) -> np.ndarray:
+    """The six hinge coordinates of a MuJoCo qpos (..., nq), base dropped."""
+    qpos = np.asarray(qpos, dtype=np.float64)
+    n = _base_dofs(floating_base) + NUM_JOINTS
+    if qpos.shape[-1:] != (n,):
+        raise ValueError(f"qpos: expected shape (..., {n}), got {qpos.shape}")
+    return qpos[..., -NUM_JOINTS:]
+
+
 def joint_to_qpos(q: Any, *, floating_base: bool = False) -> np.ndarray:
     """Joint angles q (..., 6) rad -> MuJoCo qpos (..., nq), base at rest at 0.
 
     Also maps rates and accelerations to qvel / qacc (the map is linear and
     nq = nv for this model).
     """
-    q = np.asarray(q, dtype=np.float64)
-    if q.shape[-1:] != (NUM_JOINTS,):
-        raise ValueError(f"q: expected shape (..., {NUM_JOINTS}), got {q.shape}")
-    u = q * np.asarray(MUJOCO_JOINT_SIGN) + 0.0  # + 0.0: no "-0" in the XML
-    base = np.zeros(q.shape[:-1] + (_base_dofs(floating_base),))
-    return np.concatenate([base, u], axis=-1)
+    q = _joint_vector("q", q)
+    return _with_base(q * np.asarray(MUJOCO_JOINT_SIGN) + 0.0, floating_base)  # no "-0" in XML
 
 
 def qpos_to_joint(qpos: Any, *, floating_base: bool = False) -> np.ndarray:
     """MuJoCo qpos (..., nq) -> joint angles q (..., 6) rad (the base is dropped)."""
-    qpos = np.asarray(qpos, dtype=np.float64)
-    n = _base_dofs(floating_base) + NUM_JOINTS
-    if qpos.shape[-1:] != (n,):
-        raise ValueError(f"qpos: expected shape (..., {n}), got {qpos.shape}")
-    return qpos[..., -NUM_JOINTS:] * np.asarray(MUJOCO_JOINT_SIGN)
+    return _hinges(qpos, floating_base) * np.asarray(MUJOCO_JOINT_SIGN)
 
 
 def theta_to_qpos(theta: Any, *, floating_base: bool = False) -> np.ndarray:
     """Absolute angles theta (..., 6) rad -> MuJoCo qpos (..., nq); also for rates."""
-    theta = np.asarray(theta, dtype=np.float64)
-    if theta.shape[-1:] != (NUM_JOINTS,):
-        raise ValueError(f"theta: expected shape (..., {NUM_JOINTS}), got {theta.shape}")
-    u = theta @ theta_to_mujoco_matrix().T
-    base = np.zeros(theta.shape[:-1] + (_base_dofs(floating_base),))
-    return np.concatenate([base, u], axis=-1)
+    theta = _joint_vector("theta", theta)
+    return _with_base(theta @ theta_to_mujoco_matrix().T, floating_base)
 
 
 def qpos_to_theta(qpos: Any, *, floating_base: bool = False) -> np.ndarray:
     """MuJoCo qpos (..., nq) -> absolute angles theta (..., 6) rad (base dropped)."""
-    qpos = np.asarray(qpos, dtype=np.float64)
-    n = _base_dofs(floating_base) + NUM_JOINTS
-    if qpos.shape[-1:] != (n,):
-        raise ValueError(f"qpos: expected shape (..., {n}), got {qpos.shape}")
-    return np.cumsum(qpos[..., -NUM_JOINTS:], axis=-1)
+    return np.cumsum(_hinges(qpos, floating_base), axis=-1)
 
 
 def _scalar_fields(model: BipedModel) -> dict[str, float]:

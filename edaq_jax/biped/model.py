@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 
@@ -94,8 +94,23 @@ def _check_finite(cls_name: str, name: str, value: Any) -> float:
     return v
 
 
+class FieldTable:
+    """``paper()`` and ``from_dict()`` of the tables a problem is made of
+    (BipedModel, GaitSpec, CostWeights): the paper's values are the defaults."""
+
+    @classmethod
+    def paper(cls) -> Self:
+        """The paper's values (section VI) with the documented choices (docs/model.md)."""
+        return cls()
+
+    @classmethod
+    def from_dict(cls, fields: dict[str, Any]) -> Self:
+        """The paper's table overridden field by field; unknown names are refused."""
+        return _from_dict(cls, cls.paper(), fields)
+
+
 @pytree_dataclass
-class BipedModel:
+class BipedModel(FieldTable):
     """Robot parameters (SI units). Leaves are floats, so sweeps can vmap them.
 
     Paper reference: section VI and Fig. 2.
@@ -168,16 +183,6 @@ class BipedModel:
                     f"{name}.{kind}_lower_rad/{kind}_upper_rad = ({lo!r}, {hi!r}): "
                     "joint limits must lie in [-pi/2, pi/2 + 1] rad"
                 )
-
-    @classmethod
-    def paper(cls) -> BipedModel:
-        """The paper's simplified Robo-Erectus (section VI) with our documented choices."""
-        return cls()
-
-    @classmethod
-    def from_dict(cls, fields: dict[str, Any]) -> BipedModel:
-        """Paper preset overridden field by field; unknown names are refused."""
-        return _from_dict(cls, cls.paper(), fields)
 
     # Derived quantities -------------------------------------------------
 

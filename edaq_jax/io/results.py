@@ -22,7 +22,7 @@ import jax
 import numpy as np
 
 from edaq_jax._version import __version__
-from edaq_jax.biped.cost import CONSTRAINTS, GaitReport, dense_summary
+from edaq_jax.biped.cost import CONSTRAINTS, GaitReport, constraint_summary, dense_summary
 from edaq_jax.biped.model import JOINT_NAMES
 from edaq_jax.biped.problem import GaitProblem
 from edaq_jax.io.atomic import to_strict_json, write_json_atomic
@@ -203,13 +203,7 @@ def _run_json_all(run: RunOutcome, settings: Mapping[str, Any]) -> dict[str, Any
         "best_key_poses_rad": run.best_key_poses,
         "best_key_poses_deg": np.degrees(run.best_key_poses.astype(np.float64)),
         "feasible": bool(r.feasible),
-        "constraints": {
-            name: {
-                "max_violation": float(r.max_violation[name]),
-                "satisfied": bool(r.satisfied[name]),
-            }
-            for name in CONSTRAINTS
-        },
+        "constraints": constraint_summary(r.max_violation, r.satisfied, CONSTRAINTS),
         "zmp_margin_min_m": float(np.min(r.zmp_margin_m)),
         "dense_check": dense_summary(r),
         "peak_torque_nm": float(np.max(np.abs(r.tau))),
