@@ -50,13 +50,15 @@ class CostWeights(FieldTable):
 
     w_f: float = 0.5  # ZMP error term
     w_g: float = 0.5  # torque term
-    gc1: float = 100.0
-    gc2: float = 100.0
-    fc1: float = 100.0
-    fc2: float = 100.0
-    vc: float = 100.0
-    tc: float = 100.0
-    zc: float = 100.0
+    # penalty weights, one per constraint: the field is the constraint's name in
+    # lower case (``penalty``), so DENSE_CONSTRAINTS and these fields stay in step
+    gc1: float = 100.0  # geometry: footholds, swing height, torso above hip
+    gc2: float = 100.0  # joint limits
+    fc1: float = 100.0  # ground force: unilateral, inside the friction cone
+    fc2: float = 100.0  # double support: each foot's centre of pressure on its sole
+    vc: float = 100.0  # joint speed
+    tc: float = 100.0  # joint torque
+    zc: float = 100.0  # ZMP inside the support
     zm: float = 100.0  # the dense check's constraints (used by the dense cost only)
     gnd: float = 100.0
     sole: float = 100.0

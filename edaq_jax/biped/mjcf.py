@@ -66,21 +66,10 @@ MUJOCO_JOINT_SIGN = (1.0, -1.0, 1.0, -1.0, 1.0, -1.0)
 _LIMB_RADIUS_M = 0.008
 _PLATE_HALF_THICKNESS_M = 0.003
 
-_USED_FIELDS = (
-    "heel_length_m",
-    "toe_length_m",
-    "ankle_height_m",
-    "shank_length_m",
-    "thigh_length_m",
-    "torso_length_m",
-    "hip_width_m",
-    "foot_mass_kg",
-    "ankle_mass_kg",
-    "shank_mass_kg",
-    "thigh_mass_kg",
-    "torso_mass_kg",
-    "gravity_m_s2",
-)
+# The geometry, the masses and gravity: every positive field of the model
+# except the servo's ratings and the friction, which need no check here.
+_NOT_GEOMETRY = ("torque_limit_nm", "joint_speed_limit_rad_s", "friction_coefficient")
+_USED_FIELDS = tuple(f for f in BipedModel._POSITIVE if f not in _NOT_GEOMETRY)
 
 
 def theta_to_mujoco_matrix() -> np.ndarray:

@@ -110,25 +110,29 @@ class RunConfig:
     """
 
     preset: str = "paper"
+    # the strategy and its hyperparameters (docs/edaq.md)
     strategy: str = "edaq"
-    population_size: int = 16
-    num_elites: int = 4
-    num_levels: int = 20
-    alpha: float = 0.1
-    gamma: float = 0.1
-    w_f: float = 0.5
-    w_g: float = 0.5
+    population_size: int = 16  # N
+    num_elites: int = 4  # Nb
+    num_levels: int = 20  # Nd, levels per joint angle
+    alpha: float = 0.1  # learning rate, eq. (12)
+    gamma: float = 0.1  # discount, eq. (12)
+    w_f: float = 0.5  # reward weight of the ZMP error, eq. (15)
+    w_g: float = 0.5  # reward weight of the torque, eq. (15)
     edaq_variant: str = "literal"
     constraint_handling: str = "penalty"
     regrid_every: int = 0
+    # the run: its length, seed and checkpoints
     generations: int = 100
     seed: int = 0
     checkpoint_every: int = 10
     checkpoint_seconds: float = 5.0
+    # after the search: the comparison run, the exported servo rate, refine and polish
     compare: bool = False
     servo_hz: float = 100.0
     refine_steps: int = 0
     polish_iterations: int = 0
+    # the robot: a model file, or field overrides by table
     model: str | None = None
     robot: Mapping[str, Mapping[str, Any]] = dataclasses.field(
         default_factory=lambda: {name: {} for name in ROBOT_TABLES}

@@ -367,6 +367,45 @@ def update_best(
     return best_cost, best_key_poses, gen_best
 
 
+def no_best_yet(lower: jax.Array, upper: jax.Array) -> dict[str, jax.Array]:
+    """The best-so-far fields of a fresh state: no cost yet (+inf), the box's
+    middle as the best key poses, generation 0."""
+    return dict(
+        best_cost=jnp.asarray(jnp.inf, dtype=lower.dtype),
+        best_key_poses=0.5 * (lower + upper),
+        generation=jnp.asarray(0, dtype=jnp.int32),
+    )
+
+
+def finish_generation(
+    state: Any,
+    population: jax.Array,
+    fitness: jax.Array,
+    finite: jax.Array,
+    aux: Mapping[str, jax.Array] | None,
+    entropy: jax.Array,
+    **model: jax.Array,
+) -> tuple[Any, dict[str, jax.Array]]:
+    """The end of every strategy's ``tell``: the new state and the metrics.
+
+    The new state is ``state`` with the model's new arrays (``model``, by
+    field name), the best so far updated from this generation
+    (``update_best``) and the generation counter advanced; the metrics are
+    ``generation_metrics`` with the model's ``entropy``.
+    """
+    best_cost, best_key_poses, gen_best = update_best(
+        state.best_cost, state.best_key_poses, population, fitness, finite
+    )
+    new_state = dataclasses.replace(
+        state,
+        best_cost=best_cost,
+        best_key_poses=best_key_poses,
+        generation=state.generation + 1,
+        **model,
+    )
+    return new_state, generation_metrics(fitness, finite, aux, best_cost, gen_best, entropy)
+
+
 def generation_metrics(
     fitness: jax.Array,
     finite: jax.Array,

@@ -30,20 +30,20 @@ from edaq_jax.strategies.base import (
     check_config,
     check_regrid,
     conditional_entropy,
+    finish_generation,
     float_dtype,
-    generation_metrics,
     inverse_cdf_levels,
     levels_to_angles,
     mean_entropy,
     minmax_normalize,
     narrowed_window,
+    no_best_yet,
     normalize_distribution,
     rank_normalize,
     regrid_due,
     sanitize_fitness,
     select_elites,
     strategy_grid,
-    update_best,
 )
 
 # The aux names any problem may supply for EDA_Q's rewards (lower is better,
@@ -341,9 +341,7 @@ class EDAQ(BoxStrategy):
             levels=jnp.zeros((self.population_size, nm, nq), dtype=jnp.int32),
             grid_lower=lower,
             grid_upper=upper,
-            best_cost=jnp.asarray(jnp.inf, dtype=dtype),
-            best_key_poses=0.5 * (lower + upper),
-            generation=jnp.asarray(0, dtype=jnp.int32),
+            **no_best_yet(lower, upper),
         )
 
     def ask(
@@ -370,6 +368,8 @@ class EDAQ(BoxStrategy):
         grid = strategy_grid(self, state)
         return levels_to_angles(levels, grid), dataclasses.replace(state, levels=levels)
 
+    # The signature of base.Strategy.tell, restated with this strategy's state and
+    # params types (a repeat the protocol asks for, not logic to share).
     def tell(
         self,
         key: jax.Array,
@@ -465,22 +465,18 @@ class EDAQ(BoxStrategy):
             )
             marginals = propagate_marginals(first, transfer)
 
-        best_cost, best_key_poses, gen_best = update_best(
-            state.best_cost, state.best_key_poses, population, fitness, finite
-        )
-        new_state = EDAQState(
+        new_state, metrics = finish_generation(
+            state,
+            population,
+            fitness,
+            finite,
+            aux,
+            mean_entropy(marginals),
             first_pose_marginal=first,
             transfer_table=transfer,
             marginals=marginals,
-            levels=state.levels,
             grid_lower=grid_lower,
             grid_upper=grid_upper,
-            best_cost=best_cost,
-            best_key_poses=best_key_poses,
-            generation=state.generation + 1,
-        )
-        metrics = generation_metrics(
-            fitness, finite, aux, best_cost, gen_best, mean_entropy(marginals)
         )
         metrics["transfer_entropy"] = conditional_entropy(marginals, transfer)
         return new_state, metrics
@@ -586,6 +582,8 @@ def _entry_update(
     return table
 
 
+# _entry_update's arguments plus the prior: EDAQReading.update picks one of the
+# two rules, and both take the same selected samples.
 def _pooled_update(
     table: jax.Array,
     s: jax.Array,

@@ -18,12 +18,12 @@ from edaq_jax._pytree import pytree_dataclass
 from edaq_jax.strategies.base import (
     BoxStrategy,
     check_config,
+    finish_generation,
     float_dtype,
     gaussian_entropy,
-    generation_metrics,
+    no_best_yet,
     sanitize_fitness,
     select_elites,
-    update_best,
 )
 
 
@@ -57,12 +57,8 @@ class GaussianEDAState:
 
 @dataclasses.dataclass(frozen=True)
 class GaussianEDA(BoxStrategy):
-    """Diagonal-Gaussian EDA (immutable config).
-
-    Attributes:
-      lower, upper: (Nm, Nq) joint limits in radians (stored as tuples).
-      population_size, num_elites: N and Nb.
-    """
+    """Diagonal-Gaussian EDA (immutable config): ``BoxStrategy``'s box and N,
+    and ``num_elites`` (Nb), the best samples the mean and std move towards."""
 
     num_elites: int = 4
 
@@ -84,9 +80,7 @@ class GaussianEDA(BoxStrategy):
         return GaussianEDAState(
             mean=0.5 * (lower + upper),
             std=jnp.maximum(init_std, std_floor) * width,
-            best_cost=jnp.asarray(jnp.inf, dtype=width.dtype),
-            best_key_poses=0.5 * (lower + upper),
-            generation=jnp.asarray(0, dtype=jnp.int32),
+            **no_best_yet(lower, upper),
         )
 
     def ask(
@@ -98,6 +92,8 @@ class GaussianEDA(BoxStrategy):
         z = jax.random.normal(key, (self.population_size, *self.shape), dtype=lower.dtype)
         return jnp.clip(state.mean + state.std * z, lower, upper), state
 
+    # The signature of base.Strategy.tell, restated with this strategy's state and
+    # params types (a repeat the protocol asks for, not logic to share).
     def tell(
         self,
         key: jax.Array,
@@ -139,17 +135,6 @@ class GaussianEDA(BoxStrategy):
         mean = jnp.where(jnp.isfinite(mean), jnp.clip(mean, lower, upper), state.mean)
         std = jnp.where(jnp.isfinite(std), jnp.clip(std, std_floor, width), state.std)
 
-        best_cost, best_key_poses, gen_best = update_best(
-            state.best_cost, state.best_key_poses, population, fitness, finite
+        return finish_generation(
+            state, population, fitness, finite, aux, gaussian_entropy(std), mean=mean, std=std
         )
-        new_state = GaussianEDAState(
-            mean=mean,
-            std=std,
-            best_cost=best_cost,
-            best_key_poses=best_key_poses,
-            generation=state.generation + 1,
-        )
-        metrics = generation_metrics(
-            fitness, finite, aux, best_cost, gen_best, gaussian_entropy(std)
-        )
-        return new_state, metrics

@@ -11,10 +11,9 @@ import jax.numpy as jnp
 from edaq_jax._pytree import pytree_dataclass
 from edaq_jax.strategies.base import (
     BoxStrategy,
-    float_dtype,
-    generation_metrics,
+    finish_generation,
+    no_best_yet,
     sanitize_fitness,
-    update_best,
 )
 
 
@@ -25,9 +24,8 @@ class RandomSearchParams:
 
 @pytree_dataclass
 class RandomSearchState:
-    """Attributes:
-    best_cost, best_key_poses (Nm, Nq), generation: as in ``EDAQState``.
-    """
+    """No model, only the best so far: ``best_cost``, ``best_key_poses``
+    (Nm, Nq) and ``generation``, as in ``EDAQState``."""
 
     best_cost: jax.Array
     best_key_poses: jax.Array
@@ -36,12 +34,8 @@ class RandomSearchState:
 
 @dataclasses.dataclass(frozen=True)
 class RandomSearch(BoxStrategy):
-    """Uniform continuous sampling in [lower, upper] (immutable config).
-
-    Attributes:
-      lower, upper: (Nm, Nq) joint limits in radians (stored as tuples).
-      population_size: N samples per generation.
-    """
+    """Uniform continuous sampling in [lower, upper] (immutable config); its
+    fields are ``BoxStrategy``'s: the box and N samples per generation."""
 
     def default_params(self) -> RandomSearchParams:
         return RandomSearchParams()
@@ -50,9 +44,7 @@ class RandomSearch(BoxStrategy):
         del key, params
         lower, upper = self.bounds()
         return RandomSearchState(
-            best_cost=jnp.asarray(jnp.inf, dtype=float_dtype()),
-            best_key_poses=0.5 * (lower + upper),
-            generation=jnp.asarray(0, dtype=jnp.int32),
+            **no_best_yet(lower, upper),
         )
 
     def ask(
@@ -65,6 +57,8 @@ class RandomSearch(BoxStrategy):
         population = jax.random.uniform(key, shape, dtype=lower.dtype, minval=lower, maxval=upper)
         return population, state
 
+    # The signature of base.Strategy.tell, restated with this strategy's state and
+    # params types (a repeat the protocol asks for, not logic to share).
     def tell(
         self,
         key: jax.Array,
@@ -78,13 +72,5 @@ class RandomSearch(BoxStrategy):
         """Track the best so far; the entropy metric is 0 (no model)."""
         del key, params
         fitness, finite = sanitize_fitness(fitness, self.population_size)
-        best_cost, best_key_poses, gen_best = update_best(
-            state.best_cost, state.best_key_poses, population, fitness, finite
-        )
-        new_state = RandomSearchState(
-            best_cost=best_cost, best_key_poses=best_key_poses, generation=state.generation + 1
-        )
-        metrics = generation_metrics(
-            fitness, finite, aux, best_cost, gen_best, jnp.zeros((), dtype=fitness.dtype)
-        )
-        return new_state, metrics
+        no_model = jnp.zeros((), dtype=fitness.dtype)  # the entropy metric: no model
+        return finish_generation(state, population, fitness, finite, aux, no_model)

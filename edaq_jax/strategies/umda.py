@@ -19,18 +19,18 @@ from edaq_jax.strategies.base import (
     BoxStrategy,
     check_config,
     check_regrid,
+    finish_generation,
     float_dtype,
-    generation_metrics,
     inverse_cdf_levels,
     levels_to_angles,
     mean_entropy,
     narrowed_window,
+    no_best_yet,
     normalize_distribution,
     regrid_due,
     sanitize_fitness,
     select_elites,
     strategy_grid,
-    update_best,
 )
 
 
@@ -68,9 +68,8 @@ class UMDAState:
 class UMDA(BoxStrategy):
     """Discrete univariate EDA on the EDA_Q level grid (immutable config).
 
-    Attributes:
-      lower, upper: (Nm, Nq) joint limits in radians (stored as tuples).
-      population_size, num_elites, num_levels: N, Nb, Nd as for ``EDAQ``.
+    Attributes (besides ``BoxStrategy``'s box and N):
+      num_elites, num_levels: Nb, Nd as for ``EDAQ``.
       regrid_every: multi-resolution grid (not in the paper): every this many
         generations each variable's levels are re-spread over a window around
         its distribution (``base.narrowed_window``); 0 keeps the fixed grid.
@@ -101,9 +100,7 @@ class UMDA(BoxStrategy):
             levels=jnp.zeros((self.population_size, nm, nq), dtype=jnp.int32),
             grid_lower=lower,
             grid_upper=upper,
-            best_cost=jnp.asarray(jnp.inf, dtype=dtype),
-            best_key_poses=0.5 * (lower + upper),
-            generation=jnp.asarray(0, dtype=jnp.int32),
+            **no_best_yet(lower, upper),
         )
 
     def ask(
@@ -117,6 +114,8 @@ class UMDA(BoxStrategy):
         grid = strategy_grid(self, state)
         return levels_to_angles(levels, grid), dataclasses.replace(state, levels=levels)
 
+    # The signature of base.Strategy.tell, restated with this strategy's state and
+    # params types (a repeat the protocol asks for, not logic to share).
     def tell(
         self,
         key: jax.Array,
@@ -158,19 +157,14 @@ class UMDA(BoxStrategy):
             marginals = jnp.where(due, moved, marginals)
             grid_lower = jnp.where(due, new_lo, grid_lower)
             grid_upper = jnp.where(due, new_hi, grid_upper)
-        best_cost, best_key_poses, gen_best = update_best(
-            state.best_cost, state.best_key_poses, population, fitness, finite
-        )
-        new_state = UMDAState(
+        return finish_generation(
+            state,
+            population,
+            fitness,
+            finite,
+            aux,
+            mean_entropy(marginals),
             marginals=marginals,
-            levels=state.levels,
             grid_lower=grid_lower,
             grid_upper=grid_upper,
-            best_cost=best_cost,
-            best_key_poses=best_key_poses,
-            generation=state.generation + 1,
         )
-        metrics = generation_metrics(
-            fitness, finite, aux, best_cost, gen_best, mean_entropy(marginals)
-        )
-        return new_state, metrics
