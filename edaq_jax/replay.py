@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from edaq_jax.biped.dynamics import ABSOLUTE_FROM_JOINT
-from edaq_jax.biped.gait import LEG_SWAP, GaitSpec, leg_swap_matrix, spline_operator
+from edaq_jax.biped.gait import LEG_SWAP, GaitSpec, trajectory_eval
 from edaq_jax.biped.mjcf import (
     BASE_JOINT_NAMES,
     BODY_NAMES,
@@ -153,37 +153,16 @@ def _positive(cls: str, field: str, value: Any) -> None:
 
 
 def spline_derivatives(
-    key_poses: Any, gait: GaitSpec, times_s: Any
+    key_poses: Any, gait: GaitSpec, times_s: Any, model: BipedModel | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """q, dq/dt, d2q/dt2 (len(times), 6) of the gait's spline at any instants, float64.
+    """q, dq/dt, d2q/dt2 (len(times), 6) of the gait's trajectory at any instants, float64.
 
     Times are taken modulo the period (one step, stance/swing labelling).
-    Same C2 cubic as ``gait.joint_trajectory`` (tests check the two agree at
-    the samples).
+    ``gait.trajectory_eval``: the C2 spline of ``gait.joint_trajectory``
+    (tests check the two agree at the samples), or the closed chain of
+    ``GaitSpec.trajectory = "closed_chain"``, which needs ``model``.
     """
-    ks = np.asarray(gait.key_pose_samples, dtype=np.float64)
-    period = float(gait.period_s)
-    knots = np.concatenate([ks / gait.num_samples, [1.0]]) * period
-    op = spline_operator(gait.num_samples, gait.key_pose_samples)
-    y = np.asarray(key_poses, dtype=np.float64)
-    acc = np.einsum("sjkl,kl->sj", op[2], y) / period**2
-    m = acc[list(gait.key_pose_samples)]  # knot second derivatives
-    s = leg_swap_matrix()
-    ys = np.concatenate([y, (s @ y[0])[None]])
-    ms = np.concatenate([m, (s @ m[0])[None]])
-    h = np.diff(knots)
-    tk = np.mod(np.asarray(times_s, dtype=np.float64), period)
-    i = np.minimum(np.searchsorted(knots, tk, side="right") - 1, len(ks) - 1)
-    a = (knots[i + 1] - tk)[:, None]
-    b = (tk - knots[i])[:, None]
-    hi = h[i][:, None]
-    y0, y1, m0, m1 = ys[i], ys[i + 1], ms[i], ms[i + 1]
-    c0 = y0 / hi - m0 * hi / 6
-    c1 = y1 / hi - m1 * hi / 6
-    q = m0 * a**3 / (6 * hi) + m1 * b**3 / (6 * hi) + c0 * a + c1 * b
-    dq = -m0 * a**2 / (2 * hi) + m1 * b**2 / (2 * hi) - c0 + c1
-    ddq = m0 * a / hi + m1 * b / hi
-    return q, dq, ddq
+    return trajectory_eval(key_poses, gait, times_s, model)
 
 
 def planned_zmp_x(model: BipedModel, q: Any, dq: Any, ddq: Any) -> np.ndarray:
@@ -252,12 +231,12 @@ def gait_diagnostics(
     period = float(gait.period_s)
     strike_t = gait.strike_sample / gait.num_samples * period
     t = np.arange(n) / n * period
-    q, dq, ddq = spline_derivatives(key_poses, gait, t)
+    q, dq, ddq = spline_derivatives(key_poses, gait, t, model)
     feet = swing_foot_points(model, q)
-    qs, dqs, _ = spline_derivatives(key_poses, gait, np.array([strike_t]))
+    qs, dqs, _ = spline_derivatives(key_poses, gait, np.array([strike_t]), model)
     h = 1e-6
-    ahead = swing_foot_points(model, spline_derivatives(key_poses, gait, [strike_t + h])[0])
-    behind = swing_foot_points(model, spline_derivatives(key_poses, gait, [strike_t - h])[0])
+    ahead = swing_foot_points(model, spline_derivatives(key_poses, gait, [strike_t + h], model)[0])
+    behind = swing_foot_points(model, spline_derivatives(key_poses, gait, [strike_t - h], model)[0])
     at_strike = swing_foot_points(model, qs)
     velocity = (ahead["sole"][0] - behind["sole"][0]) / (2 * h)
     double = t >= strike_t
@@ -381,9 +360,11 @@ def simulate(
     dt_tick = per_tick * float(m.opt.timestep)
     num_ticks = int(round(config.num_steps * period / dt_tick))
     t_ticks = np.arange(num_ticks) * dt_tick
-    q_plan, dq_plan, ddq_plan = spline_derivatives(key_poses, gait, t_ticks)
+    q_plan, dq_plan, ddq_plan = spline_derivatives(key_poses, gait, t_ticks, model)
     # The planned ZMP at mid-tick: the measured CoP is the mean over the tick.
-    zmp_plan = planned_zmp_x(model, *spline_derivatives(key_poses, gait, t_ticks + dt_tick / 2))
+    zmp_plan = planned_zmp_x(
+        model, *spline_derivatives(key_poses, gait, t_ticks + dt_tick / 2, model)
+    )
     theta_plan = q_plan @ _THETA_FROM_Q.T
     l2, l3, l4 = (
         float(model.ankle_height_m),
@@ -397,7 +378,7 @@ def simulate(
     )
 
     # Start: foot A flat with its sole point at the origin, the gait's first pose.
-    q0, dq0, _ = spline_derivatives(key_poses, gait, np.zeros(1))
+    q0, dq0, _ = spline_derivatives(key_poses, gait, np.zeros(1), model)
     d.qpos[:] = 0.0
     d.qvel[:] = 0.0
     d.qpos[_NB:] = _SIGN * q0[0]

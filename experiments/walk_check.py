@@ -271,6 +271,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--refine-steps", type=int, default=None)
     p.add_argument("--polish-iterations", type=int, default=None)
     p.add_argument(
+        "--model",
+        default=None,
+        metavar="FILE",
+        help="a --model file of the runs (robot, gait and weights fields, docs/model.md)",
+    )
+    p.add_argument(
         "--pitch-feedback",
         type=float,
         default=0.0,
@@ -310,6 +316,7 @@ def main(argv: list[str] | None = None) -> int:
             "generations": args.generations,
             "refine_steps": args.refine_steps,
             "polish_iterations": args.polish_iterations,
+            "model": args.model,
         }.items()
         if v is not None
     }

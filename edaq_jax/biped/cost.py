@@ -175,7 +175,7 @@ def strike_impact(model: BipedModel, gait: GaitSpec, key_poses) -> dyn.Impact:
 
     (Not a slice of the per-sample arrays: a separate small computation.)
     """
-    q, dq, _ = joint_rows(key_poses, gait, at=gait.strike_sample)
+    q, dq, _ = joint_rows(key_poses, gait, at=gait.strike_sample, model=model)
     theta, dtheta = dyn.absolute_rows(q), dyn.absolute_rows(dq)
     return dyn.impact_rows(model, [jnp.sin(x) for x in theta], [jnp.cos(x) for x in theta], dtheta)
 
@@ -186,7 +186,7 @@ def strike_sole_x(model: BipedModel, gait: GaitSpec, key_poses):
     A separate one-sample computation (slicing it out of the per-sample
     arrays would cut XLA's loop in two).
     """
-    q, _, _ = joint_rows(key_poses, gait, at=gait.strike_sample)
+    q, _, _ = joint_rows(key_poses, gait, at=gait.strike_sample, model=model)
     sin = [jnp.sin(t) for t in dyn.absolute_rows(q)]
     _, _, l2, l3, l4, _ = dyn._lengths(model)
     return l3 * sin[0] + l4 * sin[1] - l4 * sin[3] - l3 * sin[4] - l2 * sin[5]
@@ -212,7 +212,7 @@ def gait_terms(
       dense: at the M = ``gait.check_points_per_step`` check points instead of
         the Ns samples (``samples`` then indexes check points), with the
         dense check's constraints ZM, GND and SOLE added to the violations.
-      rows: ``joint_rows(key_poses, gait, samples=samples, dense=dense)``
+      rows: ``joint_rows(key_poses, gait, samples=samples, dense=dense, model=model)``
         computed by the caller (the fused gradient differentiates in them).
     """
     dtype = key_poses.dtype
@@ -227,7 +227,7 @@ def gait_terms(
     # or body, so that XLA can fuse the whole computation into one loop
     # (docs/performance.md says what breaks that and what it costs).
     if rows is None:
-        rows = joint_rows(key_poses, gait, samples=samples, dense=dense)
+        rows = joint_rows(key_poses, gait, samples=samples, dense=dense, model=model)
     q, dq, ddq = rows
     theta, dtheta, ddtheta = (dyn.absolute_rows(x) for x in (q, dq, ddq))
     sin = [jnp.sin(t) for t in theta]

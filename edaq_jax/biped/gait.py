@@ -16,12 +16,14 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import types
 from typing import Any
 
 import jax.numpy as jnp
 import numpy as np
 
 from edaq_jax._pytree import pytree_dataclass, static_field
+from edaq_jax.biped import closed_chain
 from edaq_jax.biped.model import (
     NUM_JOINTS,
     FieldTable,
@@ -60,6 +62,12 @@ class GaitSpec(FieldTable):
     key_pose_samples: tuple[int, ...] = static_field(default=(0, 15, 17))
     checks_per_sample: int = static_field(default=10)  # dense check points per sample interval
     dense_cost: bool = static_field(default=False)  # optimise against the dense check
+    # How key poses become joint angles: "spline", the paper's joint spline;
+    # "closed_chain", the spline with the feet held by inverse kinematics in
+    # double support and blended in and out over closed_chain_blend of the
+    # period before heel strike and after lift-off (edaq_jax.closed_chain).
+    trajectory: str = static_field(default="spline")
+    closed_chain_blend: float = static_field(default=0.1)  # fraction of the period
 
     _POSITIVE = (
         "period_s",
@@ -101,6 +109,23 @@ class GaitSpec(FieldTable):
         if not isinstance(self.dense_cost, (bool, np.bool_)):
             raise ValueError(f"{name}.dense_cost = {self.dense_cost!r}: must be true or false")
         object.__setattr__(self, "dense_cost", bool(self.dense_cost))
+        if not isinstance(self.trajectory, str) or self.trajectory not in closed_chain.TRAJECTORIES:
+            raise ValueError(
+                f"{name}.trajectory = {self.trajectory!r}: must be one of "
+                f"{', '.join(closed_chain.TRAJECTORIES)}"
+            )
+        blend = self.closed_chain_blend
+        strike = ks[-1] / ns
+        if (
+            isinstance(blend, bool)
+            or not isinstance(blend, (int, float, np.integer, np.floating))
+            or not (0.0 < blend <= strike / 2.0)
+        ):
+            raise ValueError(
+                f"{name}.closed_chain_blend = {blend!r}: must be a number in (0, {strike / 2.0:g}] "
+                "(a fraction of the period; the lift-off and landing blends must not overlap)"
+            )
+        object.__setattr__(self, "closed_chain_blend", float(blend))
         values = {f: getattr(self, f) for f in (*self._POSITIVE, "zmp_margin_m")}
         _check_leaf_types(name, values)
         if all(_is_concrete(v) and np.ndim(v) == 0 for v in values.values()):
@@ -292,28 +317,28 @@ def spline_pairs(
     return own, partner
 
 
-def joint_rows(
+def _points(gait: GaitSpec, dense: bool, at: int | None, samples: tuple[int, ...] | None):
+    """Instants u = t / T of the points ``joint_rows`` evaluates, (P,) or () for ``at``."""
+    n = gait.check_points_per_step if dense else gait.num_samples
+    u = np.arange(n) / n
+    if at is not None:
+        return np.asarray(u[at])
+    if samples is not None:
+        return u[[int(i) for i in samples]]
+    return u
+
+
+def spline_rows(
     key_poses: Any,
     gait: GaitSpec,
     at: int | None = None,
     samples: tuple[int, ...] | None = None,
     dense: bool = False,
 ) -> tuple[list, list, list]:
-    """Joint angles, velocities and accelerations at the samples, one array per joint.
+    """The joint spline's angles, velocities and accelerations, one array per joint.
 
-    Args:
-      key_poses: (3, 6) joint angles in radians at the key poses, or
-        (3, 6) + batch for many gaits at once.
-      gait: timing.
-      at: one sample index instead of all Ns: the arrays then have shape batch.
-      samples: sample indices instead of all Ns: the arrays then have shape
-        (len(samples),) + batch.
-      dense: at the M = ``gait.check_points_per_step`` check points instead
-        of the Ns samples (``at`` and ``samples`` then index check points).
-
-    Returns:
-      q, dq, ddq: each a list of 6 arrays (Ns,) + batch (or as ``at`` and
-      ``samples`` say), in rad, rad/s, rad/s^2.
+    Arguments and result as ``joint_rows``; always the spline (linear in the
+    key poses), whatever ``gait.trajectory`` says.
     """
     points = gait.check_points_per_step if dense else None
     own, partner = spline_pairs(gait.num_samples, gait.key_pose_samples, points)
@@ -349,25 +374,138 @@ def joint_rows(
     return out[0], out[1], out[2]
 
 
-def joint_trajectory(key_poses: Any, gait: GaitSpec) -> tuple[Any, Any, Any]:
+def closed_chain_weights(gait: GaitSpec, u: np.ndarray, batch_ndim: int = 0) -> dict:
+    """``closed_chain.phase_weights`` of instants u = t / T, shaped to broadcast over a batch."""
+    w = closed_chain.phase_weights(
+        u, gait.strike_sample / gait.num_samples, gait.closed_chain_blend
+    )
+    shape = np.shape(u) + (1,) * batch_ndim
+
+    def fit(x):
+        return np.reshape(x, shape)
+
+    return {
+        "swing": tuple(fit(x) for x in w["swing"]),
+        "hip": tuple(fit(x) for x in w["hip"]),
+        "ds": fit(w["ds"]),
+        "side": fit(w["side"]),
+    }
+
+
+def hold_feet(
+    model: Any, gait: GaitSpec, rows: tuple[list, list, list], u: np.ndarray, batch_ndim: int = 0
+) -> tuple[list, list, list]:
+    """``closed_chain.hold_rows`` from spline rows at the instants u = t / T."""
+    if model is None:
+        raise ValueError(
+            'GaitSpec.trajectory = "closed_chain": the joint trajectory needs the robot '
+            "(pass model=BipedModel)"
+        )
+    weights = closed_chain_weights(gait, u, batch_ndim)
+    return closed_chain.hold_rows(model, gait.step_length_m, gait.period_s, rows, weights)
+
+
+def joint_rows(
+    key_poses: Any,
+    gait: GaitSpec,
+    at: int | None = None,
+    samples: tuple[int, ...] | None = None,
+    dense: bool = False,
+    model: Any = None,
+) -> tuple[list, list, list]:
+    """Joint angles, velocities and accelerations at the samples, one array per joint.
+
+    Args:
+      key_poses: (3, 6) joint angles in radians at the key poses, or
+        (3, 6) + batch for many gaits at once.
+      gait: timing; ``gait.trajectory`` says spline or closed chain.
+      at: one sample index instead of all Ns: the arrays then have shape batch.
+      samples: sample indices instead of all Ns: the arrays then have shape
+        (len(samples),) + batch.
+      dense: at the M = ``gait.check_points_per_step`` check points instead
+        of the Ns samples (``at`` and ``samples`` then index check points).
+      model: the robot (``BipedModel``); needed by the closed chain (its
+        inverse kinematics uses the leg lengths), ignored by the spline.
+
+    Returns:
+      q, dq, ddq: each a list of 6 arrays (Ns,) + batch (or as ``at`` and
+      ``samples`` say), in rad, rad/s, rad/s^2.
+    """
+    rows = spline_rows(key_poses, gait, at=at, samples=samples, dense=dense)
+    if gait.trajectory == "spline":
+        return rows
+    u = _points(gait, dense, at, samples)
+    return hold_feet(model, gait, rows, u, key_poses.ndim - 2)
+
+
+def joint_trajectory(key_poses: Any, gait: GaitSpec, model: Any = None) -> tuple[Any, Any, Any]:
     """Joint angles, velocities and accelerations at the samples.
 
     Args:
       key_poses: (3, 6) joint angles in radians at the key poses.
       gait: timing.
+      model: the robot, for ``gait.trajectory = "closed_chain"``.
 
     Returns:
       q, dq, ddq: each (Ns, 6), in rad, rad/s, rad/s^2.
     """
-    return tuple(jnp.stack(rows, axis=-1) for rows in joint_rows(key_poses, gait))
+    return tuple(jnp.stack(rows, axis=-1) for rows in joint_rows(key_poses, gait, model=model))
 
 
-def spline_eval(key_poses: np.ndarray, gait: GaitSpec, times_s: np.ndarray) -> np.ndarray:
+def trajectory_eval(
+    key_poses: Any, gait: GaitSpec, times_s: Any, model: Any = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """q, dq/dt, d2q/dt2 (len(times), 6) of the gait's trajectory at any instants, NumPy float64.
+
+    Times are taken modulo the period (one step, stance/swing labelling).
+    The same trajectory as ``joint_trajectory`` (the spline, or with
+    ``gait.trajectory = "closed_chain"`` the closed chain, which needs
+    ``model``); used for servo-rate targets and replays.
+    """
+    ks = np.asarray(gait.key_pose_samples, dtype=np.float64)
+    period = float(gait.period_s)
+    knots = np.concatenate([ks / gait.num_samples, [1.0]]) * period
+    op = spline_operator(gait.num_samples, gait.key_pose_samples)
+    y = np.asarray(key_poses, dtype=np.float64)
+    acc = np.einsum("sjkl,kl->sj", op[2], y) / period**2
+    m = acc[list(gait.key_pose_samples)]  # knot second derivatives
+    s = leg_swap_matrix()
+    ys = np.concatenate([y, (s @ y[0])[None]])
+    ms = np.concatenate([m, (s @ m[0])[None]])
+    h = np.diff(knots)
+    tk = np.mod(np.asarray(times_s, dtype=np.float64).reshape(-1), period)
+    i = np.minimum(np.searchsorted(knots, tk, side="right") - 1, len(ks) - 1)
+    a = (knots[i + 1] - tk)[:, None]
+    b = (tk - knots[i])[:, None]
+    hi = h[i][:, None]
+    y0, y1, m0, m1 = ys[i], ys[i + 1], ms[i], ms[i + 1]
+    c0 = y0 / hi - m0 * hi / 6
+    c1 = y1 / hi - m1 * hi / 6
+    q = m0 * a**3 / (6 * hi) + m1 * b**3 / (6 * hi) + c0 * a + c1 * b
+    dq = -m0 * a**2 / (2 * hi) + m1 * b**2 / (2 * hi) - c0 + c1
+    ddq = m0 * a / hi + m1 * b / hi
+    if gait.trajectory == "spline":
+        return q, dq, ddq
+    if model is None:
+        hold_feet(None, gait, (q, dq, ddq), tk)  # raises: the robot is needed
+    lengths = ("ankle_height_m", "shank_length_m", "thigh_length_m")
+    concrete = types.SimpleNamespace(**{f: float(np.asarray(getattr(model, f))) for f in lengths})
+    weights = closed_chain_weights(gait, tk / period)
+    rows = tuple([x[:, j] for j in range(NUM_JOINTS)] for x in (q, dq, ddq))
+    out = closed_chain.hold_rows(concrete, float(gait.step_length_m), period, rows, weights, xp=np)
+    return tuple(np.stack(r, axis=-1) for r in out)
+
+
+def spline_eval(
+    key_poses: np.ndarray, gait: GaitSpec, times_s: np.ndarray, model: Any = None
+) -> np.ndarray:
     """Joint angles (len(times), 6) at arbitrary instants in [0, T), NumPy float64.
 
-    Used for servo-rate trajectories and smooth plots; same spline as
-    ``joint_trajectory``.
+    Used for servo-rate trajectories and smooth plots; same trajectory as
+    ``joint_trajectory`` (the closed chain needs ``model``).
     """
+    if gait.trajectory != "spline":
+        return trajectory_eval(key_poses, gait, times_s, model)[0]
     ks = np.asarray(gait.key_pose_samples, dtype=np.float64)
     period = float(gait.period_s)
     knots = np.concatenate([ks / gait.num_samples, [1.0]]) * period
@@ -396,6 +534,8 @@ def spline_eval(key_poses: np.ndarray, gait: GaitSpec, times_s: np.ndarray) -> n
 __all__ = [
     "GaitSpec",
     "LEG_SWAP",
+    "closed_chain_weights",
+    "hold_feet",
     "NUM_KEY_POSES",
     "joint_rows",
     "joint_trajectory",
@@ -403,4 +543,6 @@ __all__ = [
     "spline_eval",
     "spline_operator",
     "spline_pairs",
+    "spline_rows",
+    "trajectory_eval",
 ]

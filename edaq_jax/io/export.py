@@ -92,6 +92,7 @@ def servo_trajectory(
     servo_hz: float = 100.0,
     *,
     num_steps: int = 2,
+    model: BipedModel | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Joint angles per physical joint at the servo rate, over consecutive steps.
 
@@ -110,6 +111,7 @@ def servo_trajectory(
       servo_hz: servo update rate in Hz, > 0.
       num_steps: number of steps (paper: one step per gait cycle); default 2,
         one per leg.
+      model: the robot; needed by ``gait.trajectory = "closed_chain"``.
 
     Returns:
       times_s: (n,) instants i / servo_hz in [0, num_steps T), n ~ num_steps T servo_hz.
@@ -133,7 +135,7 @@ def servo_trajectory(
     step, local = np.where(late, step + 1, step), np.where(late, local - period, local)
     early = local < 0.0
     step, local = np.where(early, step - 1, step), np.where(early, local + period, local)
-    q = spline_eval(y, gait, local)
+    q = spline_eval(y, gait, local, model)
     columns = np.where(
         (step % 2 == 0)[:, None],
         np.asarray(_RIGHT_STANCE_COLUMNS)[None, :],
@@ -216,7 +218,7 @@ def write_replay_mjcf(
     else:
         rate = _positive_finite("servo_hz", servo_hz)
         times = np.arange(_num_ticks(period, rate), dtype=np.float64) / rate
-    q = spline_eval(y, gait, times)
+    q = spline_eval(y, gait, times, model)
     return write_text_atomic(path, to_mjcf(model, keyframes=q, key_times=times))
 
 

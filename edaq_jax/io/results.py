@@ -324,7 +324,9 @@ def write_outputs(out_dir: str | os.PathLike, result: ExperimentResult) -> dict[
         export.write_replay_mjcf(
             paths["gait.xml"], problem.model, main.best_key_poses, problem.gait
         )
-        times_s, table = export.servo_trajectory(main.best_key_poses, problem.gait, config.servo_hz)
+        times_s, table = export.servo_trajectory(
+            main.best_key_poses, problem.gait, config.servo_hz, model=problem.model
+        )
         export.write_trajectory_csv(paths["trajectory.csv"], times_s, table)
     write_json_atomic(paths[RESULT_FILE], result_json(result))
     return paths

@@ -27,7 +27,14 @@ import optax
 
 from edaq_jax._pytree import pytree_dataclass, static_field
 from edaq_jax.biped import cost as cost_module
-from edaq_jax.biped.gait import LEG_SWAP, NUM_KEY_POSES, joint_rows, spline_pairs
+from edaq_jax.biped.gait import (
+    LEG_SWAP,
+    NUM_KEY_POSES,
+    _points,
+    hold_feet,
+    spline_pairs,
+    spline_rows,
+)
 from edaq_jax.biped.model import NUM_JOINTS, _is_concrete
 from edaq_jax.biped.problem import (
     KEY_POSES_SHAPE,
@@ -488,7 +495,13 @@ def _fused_value_and_grad(problem: GaitProblem, batch: jax.Array, penalty_scale:
     n = batch.shape[0]
     scale = jnp.asarray(penalty_scale, dtype)
     key_poses = jnp.transpose(batch, (1, 2, 0))
-    rows = joint_rows(key_poses, gait, dense=dense)
+    rows = spline_rows(key_poses, gait, dense=dense)
+    held = None
+    if gait.trajectory != "spline":
+        # The closed chain is elementwise in the spline's rows: its pullback
+        # turns the rows' cotangents into the spline rows' (below).
+        u = _points(gait, dense, None, None)
+        rows, held = jax.vjp(lambda r: hold_feet(model, gait, r, u, 1), rows)
 
     def per_sample(rows, key_poses):
         t = cost_module.gait_terms(
@@ -500,6 +513,8 @@ def _fused_value_and_grad(problem: GaitProblem, batch: jax.Array, penalty_scale:
 
     objective, pullback, total = jax.vjp(per_sample, rows, key_poses, has_aux=True)
     row_cotangents, direct = pullback(jnp.full((ns, n), 1.0 / ns, dtype))
+    if held is not None:
+        (row_cotangents,) = held(row_cotangents)
     # Each key-pose entry (k, m) feeds joint m's rows through its own
     # coefficients and joint LEG_SWAP[m]'s through the partner coefficients.
     own, partner = spline_pairs(gait.num_samples, gait.key_pose_samples, ns if dense else None)
