@@ -11,6 +11,9 @@ the table::
 
     .venv/bin/python experiments/feasible_depth.py --start runs/walk_check/seed_0/result.json
 
+``--trajectory closed_chain`` measures the closed-chain trajectory's set
+(docs/model.md, "The closed-chain trajectory") from its runs' gaits.
+
 With ``--out DIR`` the rows also go to DIR/feasible_depth.json.
 Importable: ``depth_table(problem, starts, limits)``.
 """
@@ -32,6 +35,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from _cli import parser as script_parser  # noqa: E402
 
 from edaq_jax import GaitProblem  # noqa: E402
+from edaq_jax.biped.closed_chain import TRAJECTORIES  # noqa: E402
 from edaq_jax.io import export  # noqa: E402
 from edaq_jax.search import polish  # noqa: E402
 
@@ -73,6 +77,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="a run's result.json whose best gait is a start (repeatable)",
     )
     p.add_argument(
+        "--trajectory",
+        choices=TRAJECTORIES,
+        default="spline",
+        help="GaitSpec.trajectory of the problem (default %(default)s; docs/model.md)",
+    )
+    p.add_argument(
         "--limits",
         default="3.2,0.5,0.35,0.2",
         help="torso pitch limits in rad, comma-separated (default %(default)s; 3.2: free)",
@@ -95,7 +105,9 @@ def main(argv: list[str] | None = None) -> int:
             starts.append(np.asarray(json.loads(Path(path).read_text())["best_key_poses_rad"]))
         except (OSError, ValueError, KeyError) as exc:
             parser.error(f"--start = {path!r}: not a run's result.json ({exc})")
-    rows = depth_table(GaitProblem.paper(), starts, limits)
+    problem = GaitProblem.paper()
+    problem = problem.replace(gait=dataclasses.replace(problem.gait, trajectory=args.trajectory))
+    rows = depth_table(problem, starts, limits)
     print(
         "| torso limit (rad) | start | depth (scale units) | polished cost "
         "| dense feasible | torso range (rad) |"

@@ -10,6 +10,12 @@ q(T) = S q(0), q'(T) = S q'(0), q''(T) = S q''(0), with S the permutation
 that relabels stance and swing leg.  For fixed timing the map from key poses
 to (q, q', q'') at the samples is linear; ``spline_operator`` precomputes it
 once and a gait is one matmul.
+
+``GaitSpec.trajectory = "closed_chain"`` changes the spline where a foot
+must stand still: in double support both legs follow the inverse
+kinematics that holds the front sole flat where it lands, and the swing
+leg blends into and out of the held poses (``edaq_jax.biped.closed_chain``,
+docs/model.md); the map is then nonlinear and needs the robot's lengths.
 """
 
 from __future__ import annotations

@@ -480,7 +480,9 @@ def _fused_value_and_grad(problem: GaitProblem, batch: jax.Array, penalty_scale:
     per-sample cost back to the 18 joint rows (q, dq, ddq of each joint at
     each sample), which is elementwise; the rows are linear in the key poses,
     so each key-pose entry's gradient is a sum over the samples of the rows'
-    cotangents times the spline coefficients.  The 18 sums and the two values
+    cotangents times the spline coefficients.  (With the closed chain,
+    ``GaitSpec.trajectory = "closed_chain"``, the rows are an elementwise
+    function of the spline's rows; its pullback comes first.)  The 18 sums and the two values
     are one variadic reduction over the samples, so XLA computes the whole
     reverse pass in one loop per sample and gait instead of copying it into
     one loop per sum (108 of them in plain reverse mode: docs/performance.md).
