@@ -250,3 +250,22 @@ def test_closed_chain_needs_the_robot():
         joint_rows(jnp.asarray(GAITS[0], jnp.float32), CLOSED)
     with pytest.raises(ValueError, match="needs the robot"):
         trajectory_eval(GAITS[0], CLOSED, [0.1])
+
+
+def test_servo_table_plays_the_closed_chain():
+    """The servo table (trajectory.csv) and the replay's targets follow the closed
+    chain, not the spline; without the robot the table is refused."""
+    from edaq_jax import replay
+    from edaq_jax.io import export
+
+    with pytest.raises(ValueError, match="needs the robot"):
+        export.servo_trajectory(GAITS[0], CLOSED, 100.0)
+    times, table = export.servo_trajectory(GAITS[0], CLOSED, 100.0, num_steps=1, model=MODEL)
+    q = trajectory_eval(GAITS[0], CLOSED, times, MODEL)[0]
+    spline = trajectory_eval(GAITS[0], GaitSpec.paper(), times)[0]
+    # Step 0 stands on the right leg: columns left hip, knee, ankle = swing
+    # hip, knee, ankle (JOINT_NAMES 3, 4, 5).
+    np.testing.assert_allclose(table[:, :3], np.degrees(q[:, 3:]), atol=1e-9)
+    assert np.abs(table[:, :3] - np.degrees(spline[:, 3:])).max() > 1.0
+    planned = replay.spline_derivatives(GAITS[0], CLOSED, times, MODEL)
+    np.testing.assert_allclose(planned[0], q, atol=0)
