@@ -15,6 +15,7 @@ import importlib.abc
 import importlib.machinery
 import importlib.util
 import sys
+import types
 import warnings
 from typing import TYPE_CHECKING, Any
 
@@ -28,15 +29,15 @@ _LAZY = {
     "GaitReport": "biped.cost",
     "evaluate_gait": "biped.cost",
     "GaitSpec": "biped.gait",
-    "Budget": "search.gradient",
-    "HybridResult": "search.gradient",
-    "RefineResult": "search.gradient",
-    "count_budget": "search.gradient",
+    "Budget": "search.hybrid",
+    "HybridResult": "search.hybrid",
+    "RefineResult": "search.refine",
+    "count_budget": "search.hybrid",
     "forward_value_and_grad": "search.gradient",
-    "gradient_cost_ratio": "search.gradient",
-    "hybrid": "search.gradient",
+    "gradient_cost_ratio": "search.hybrid",
+    "hybrid": "search.hybrid",
     "population_value_and_grad": "search.gradient",
-    "refine": "search.gradient",
+    "refine": "search.refine",
     "to_mjcf": "biped.mjcf",
     "JOINT_NAMES": "biped.model",
     "BipedModel": "biped.model",
@@ -69,17 +70,9 @@ if TYPE_CHECKING:  # what static tools see: the eager imports
     from edaq_jax.biped.model import JOINT_NAMES, BipedModel
     from edaq_jax.biped.problem import GaitProblem
     from edaq_jax.search.fused import OptimizeResult, optimize
-    from edaq_jax.search.gradient import (
-        Budget,
-        HybridResult,
-        RefineResult,
-        count_budget,
-        forward_value_and_grad,
-        gradient_cost_ratio,
-        hybrid,
-        population_value_and_grad,
-        refine,
-    )
+    from edaq_jax.search.gradient import forward_value_and_grad, population_value_and_grad
+    from edaq_jax.search.hybrid import Budget, HybridResult, count_budget, gradient_cost_ratio, hybrid
+    from edaq_jax.search.refine import RefineResult, refine
     from edaq_jax.search.sweeps import (
         SweepResult,
         merge_results,
@@ -92,7 +85,9 @@ if TYPE_CHECKING:  # what static tools see: the eager imports
 
 # Modules that moved when the package was split into layers (docs/architecture.md):
 # the old dotted paths keep working for one release, with a DeprecationWarning.
-_MOVED = {
+# A tuple: the module was split, and its old path serves the names of all the
+# pieces (looked up in order on first use).
+_MOVED: dict[str, str | tuple[str, ...]] = {
     "model": "biped.model",
     "gait": "biped.gait",
     "dynamics": "biped.dynamics",
@@ -105,7 +100,7 @@ _MOVED = {
     "optimization": "search.fused",
     "sweeps": "search.sweeps",
     "processes": "search.processes",
-    "gradient": "search.gradient",
+    "gradient": ("search.gradient", "search.refine", "search.hybrid"),
     "polish": "search.polish",
     "export": "io.export",
     "figures": "io.figures",
@@ -114,19 +109,42 @@ _MOVED = {
 }
 
 
-class _MovedLoader(importlib.abc.Loader):
-    """Loads an old module path as the module it moved to (the same object)."""
+def _split_module(name: str, pieces: tuple[str, ...]) -> types.ModuleType:
+    """A module ``name`` whose attributes are those of ``pieces`` (the first that has it)."""
+    module = types.ModuleType(name, f"Moved: {', '.join(pieces)} (this path is deprecated).")
 
-    def __init__(self, new: str) -> None:
+    def attribute(attr: str) -> Any:
+        if not (attr.startswith("__") and attr.endswith("__")):
+            for piece in pieces:
+                found = importlib.import_module(piece)
+                if hasattr(found, attr):
+                    return getattr(found, attr)
+        raise AttributeError(f"module {name!r} has no attribute {attr!r}")
+
+    module.__getattr__ = attribute  # PEP 562
+    module.__all__ = sorted(
+        {n for piece in pieces for n in getattr(importlib.import_module(piece), "__all__", ())}
+    )
+    return module
+
+
+class _MovedLoader(importlib.abc.Loader):
+    """Loads an old module path as the module it moved to (the same object),
+    or, for a module that was split, as one serving the names of its pieces."""
+
+    def __init__(self, new: str | tuple[str, ...]) -> None:
         self.new = new
 
     def create_module(self, spec: importlib.machinery.ModuleSpec) -> Any:
+        where = self.new if isinstance(self.new, str) else ", ".join(self.new)
         warnings.warn(
-            f"{spec.name} moved to {self.new}; the old path is removed in the next release",
+            f"{spec.name} moved to {where}; the old path is removed in the next release",
             DeprecationWarning,
             stacklevel=2,
         )
-        return importlib.import_module(self.new)
+        if isinstance(self.new, str):
+            return importlib.import_module(self.new)
+        return _split_module(spec.name, self.new)
 
     def exec_module(self, module: Any) -> None:  # already executed under its new name
         pass
@@ -137,7 +155,11 @@ class _MovedFinder(importlib.abc.MetaPathFinder):
         head, _, tail = fullname.partition(".")
         if head != __name__ or tail not in _MOVED:
             return None
-        return importlib.util.spec_from_loader(fullname, _MovedLoader(f"{__name__}.{_MOVED[tail]}"))
+        new = _MOVED[tail]
+        if isinstance(new, str):
+            return importlib.util.spec_from_loader(fullname, _MovedLoader(f"{__name__}.{new}"))
+        pieces = tuple(f"{__name__}.{piece}" for piece in new)
+        return importlib.util.spec_from_loader(fullname, _MovedLoader(pieces))
 
 
 if not any(isinstance(f, _MovedFinder) for f in sys.meta_path):

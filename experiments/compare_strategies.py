@@ -5,7 +5,7 @@
 runs EDA_Q, UMDA (the paper's "classic EDA"), random search, the diagonal
 Gaussian EDA and CMA-ES (evosax) on the paper's gait problem, each with
 population 16 for 100 generations (1,600 cost evaluations) over 30 seeds, and,
-when ``edaq_jax.search.gradient`` is present, "edaq+refine" (EDA_Q then gradient
+when ``edaq_jax.search.hybrid`` is present, "edaq+refine" (EDA_Q then gradient
 refinement, at the same budget in evaluation equivalents). It prints the
 table; ``--update-docs`` writes it between ``<!-- compare:start -->`` and
 ``<!-- compare:end -->`` in docs/results.md and figures into docs/figures/;
@@ -233,20 +233,20 @@ def _hybrid_runner(
     The budget, population x generations, is split: EDA_Q gets half the
     generations, ranking the final population costs N evaluations, and the
     rest buys value-and-gradient steps at ``gradient_cost_ratio`` evaluations
-    each (XLA operation counts, gradient.gradient_cost_ratio), shared by the best so far and the Nb
-    elites.
+    each (XLA operation counts, hybrid.gradient_cost_ratio), shared by the best
+    so far and the Nb elites.
     """
-    from edaq_jax.search import gradient
+    from edaq_jax.search import hybrid
 
     budget = population_size * num_generations
     eda_generations = max(1, num_generations // 2)
     strategy = sweeps.make_strategy("edaq", problem, population_size)
     starts = strategy.num_elites + 1
-    ratio = gradient.gradient_cost_ratio(problem)
+    ratio = hybrid.gradient_cost_ratio(problem)
     left = budget - eda_generations * population_size - population_size
     steps = max(0, int(left // (starts * ratio)))
     keys = jax.vmap(jax.random.key)(jnp.asarray(list(seeds), dtype=jnp.uint32))
-    out = gradient.hybrid(
+    out = hybrid.hybrid(
         problem,
         keys,
         strategy,
@@ -289,12 +289,12 @@ STRATEGY_RUNNERS: dict[str, Callable[..., StrategyOutcome]] = {
 
 
 def hybrid_available() -> bool:
-    """True when edaq_jax.search.gradient (with ``hybrid``) is installed beside this script."""
-    if importlib.util.find_spec("edaq_jax.search.gradient") is None:
+    """True when edaq_jax.search.hybrid (with ``hybrid``) is installed beside this script."""
+    if importlib.util.find_spec("edaq_jax.search.hybrid") is None:
         return False
-    from edaq_jax.search import gradient
+    from edaq_jax.search import hybrid
 
-    return hasattr(gradient, "hybrid") and hasattr(gradient, "gradient_cost_ratio")
+    return hasattr(hybrid, "hybrid") and hasattr(hybrid, "gradient_cost_ratio")
 
 
 if hybrid_available():

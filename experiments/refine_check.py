@@ -1,7 +1,7 @@
 """Does gradient refinement lower the cost of the EDA_Q best gait?
 
 For each seed: EDA_Q at the paper's budget (population 16, 100 generations),
-then ``edaq_jax.search.gradient.hybrid``'s refinement (200 steps, the default Adam
+then ``edaq_jax.search.hybrid.hybrid``'s refinement (200 steps, the default Adam
 and penalty continuation) of its best gait and of the Nb = 4 best of its
 final population. The check is on the best gait's own refinement
 (``refined.cost[:, 0]``); the hybrid's best over all five is reported too.
@@ -43,7 +43,8 @@ import optax
 
 from edaq_jax.biped.problem import GaitProblem, gait_report
 from edaq_jax.io.export import write_text_atomic
-from edaq_jax.search.gradient import DEFAULT_LEARNING_RATE, PARAMETERIZATIONS, hybrid, refine
+from edaq_jax.search.hybrid import hybrid
+from edaq_jax.search.refine import DEFAULT_LEARNING_RATE, PARAMETERIZATIONS, refine
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _cli  # noqa: E402

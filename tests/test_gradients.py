@@ -20,7 +20,7 @@ import pytest
 import edaq_jax as e
 from edaq_jax.biped import dynamics as dyn
 from edaq_jax.biped.problem import gait_report
-from edaq_jax.search.gradient import refine
+from edaq_jax.search.refine import refine
 
 # Central-difference step (rad) and tolerance. With h = 1e-6 the float64
 # round-off of the difference is ~ 1e3 ulp * |f| / h ~ 2e-7 |f| (the cost

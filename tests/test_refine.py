@@ -19,7 +19,8 @@ import optax
 import pytest
 
 import edaq_jax as e
-from edaq_jax.search import gradient
+from edaq_jax.search import hybrid as hybrid_module
+from edaq_jax.search import refine as refine_module
 
 NUM_GENERATIONS = 4
 REFINE_STEPS = 12
@@ -34,8 +35,8 @@ def _problem() -> e.GaitProblem:
 
 
 @functools.cache
-def _hybrid() -> gradient.HybridResult:
-    return gradient.hybrid(
+def _hybrid() -> hybrid_module.HybridResult:
+    return hybrid_module.hybrid(
         _problem(), jax.random.key(3), num_generations=NUM_GENERATIONS, refine_steps=REFINE_STEPS
     )
 
@@ -48,14 +49,14 @@ def _starts(seed: int = 0) -> np.ndarray:
 
 def test_refine_shapes_with_leading_axes():
     starts = _starts().reshape(1, NUM_STARTS, 3, 6)
-    out = gradient.refine(_problem(), starts, steps=REFINE_STEPS)
+    out = refine_module.refine(_problem(), starts, steps=REFINE_STEPS)
     assert out.key_poses.shape == (1, NUM_STARTS, 3, 6)
     assert out.cost.shape == out.initial_cost.shape == (1, NUM_STARTS)
     for name in ("cost", "best_cost", "penalty_scale"):
         assert out.history[name].shape == (1, NUM_STARTS, REFINE_STEPS)
     # Geometric continuation from the default 1e-3 to the full penalty weight.
     scale = np.asarray(out.history["penalty_scale"][0, 0])
-    np.testing.assert_allclose(scale[[0, -1]], [gradient.DEFAULT_PENALTY_SCHEDULE, 1.0], rtol=1e-5)
+    np.testing.assert_allclose(scale[[0, -1]], [refine_module.DEFAULT_PENALTY_SCHEDULE, 1.0], rtol=1e-5)
     assert np.all(np.diff(scale) > 0)
     assert np.all(np.asarray(out.cost) < np.asarray(out.initial_cost))
 
@@ -64,10 +65,10 @@ def test_refine_clips_starts_outside_the_limits():
     p = _problem()
     starts = _starts()
     starts[0] = p.upper + 0.5
-    out = gradient.refine(p, starts, steps=REFINE_STEPS)
+    out = refine_module.refine(p, starts, steps=REFINE_STEPS)
     x = np.asarray(out.key_poses)
     assert np.all(x >= p.lower - 1e-7) and np.all(x <= p.upper + 1e-7)
-    clipped = gradient.refine(p, np.clip(starts, p.lower, p.upper), steps=REFINE_STEPS)
+    clipped = refine_module.refine(p, np.clip(starts, p.lower, p.upper), steps=REFINE_STEPS)
     np.testing.assert_array_equal(out.initial_cost, clipped.initial_cost)
     np.testing.assert_array_equal(out.key_poses, clipped.key_poses)
 
@@ -75,7 +76,7 @@ def test_refine_clips_starts_outside_the_limits():
 def test_sigmoid_parameterization_and_callable_schedule():
     p = _problem()
     schedule = optax.linear_schedule(0.01, 1.0, REFINE_STEPS - 1)
-    out = gradient.refine(
+    out = refine_module.refine(
         p, _starts(1), steps=REFINE_STEPS, parameterization="sigmoid", penalty_schedule=schedule
     )
     x = np.asarray(out.key_poses)
@@ -92,16 +93,16 @@ def test_equal_optimizers_share_one_compiled_program():
     (The STYLE.md no-recompile check: the jitted function's cache does not grow.)
     """
     p = _problem()
-    first = gradient.refine(p, _starts(2), optax.adam(gradient.DEFAULT_LEARNING_RATE), 3)
-    size = gradient._refine_batch._cache_size()
-    again = gradient.refine(p, _starts(2), optax.adam(gradient.DEFAULT_LEARNING_RATE), 3)
-    assert gradient._refine_batch._cache_size() == size
+    first = refine_module.refine(p, _starts(2), optax.adam(refine_module.DEFAULT_LEARNING_RATE), 3)
+    size = refine_module._refine_batch._cache_size()
+    again = refine_module.refine(p, _starts(2), optax.adam(refine_module.DEFAULT_LEARNING_RATE), 3)
+    assert refine_module._refine_batch._cache_size() == size
     np.testing.assert_array_equal(np.asarray(first.key_poses), np.asarray(again.key_poses))
 
 
 def test_optimizer_key_is_structural():
     """Equal by code and captured values; different values or transforms differ."""
-    key = gradient._OptimizerKey
+    key = refine_module._OptimizerKey
 
     def chained(lr):
         return optax.chain(
@@ -116,8 +117,8 @@ def test_optimizer_key_is_structural():
     assert key(optax.lbfgs()) == key(optax.lbfgs())
     # A captured mutable object is compared by identity, never by its current contents.
     box = [0.02]
-    assert gradient._structure(box, []) == gradient._structure(box, [])
-    assert gradient._structure(box, []) != gradient._structure([0.02], [])
+    assert refine_module._structure(box, []) == refine_module._structure(box, [])
+    assert refine_module._structure(box, []) != refine_module._structure([0.02], [])
 
 
 @pytest.mark.slow
@@ -137,7 +138,7 @@ def test_refine_with_extra_args_optimizers(name):
             optax.clip_by_global_norm(1.0), optax.adam(optax.exponential_decay(0.05, 4, 0.5))
         ),
     }
-    out = gradient.refine(_problem(), _starts(3), optimizers[name](), REFINE_STEPS)
+    out = refine_module.refine(_problem(), _starts(3), optimizers[name](), REFINE_STEPS)
     cost, initial = np.asarray(out.cost), np.asarray(out.initial_cost)
     assert np.all(np.isfinite(cost)) and np.all(cost <= initial)
     assert np.any(cost < initial)  # the optimiser moved at least one start downhill
@@ -147,7 +148,7 @@ def test_refine_with_extra_args_optimizers(name):
 
 def test_refine_rejects_a_non_optax_optimizer():
     with pytest.raises(ValueError, match="optimizer"):
-        gradient.refine(_problem(), _starts(), optimizer="adam", steps=3)
+        refine_module.refine(_problem(), _starts(), optimizer="adam", steps=3)
 
 
 @pytest.mark.parametrize(
@@ -162,12 +163,12 @@ def test_refine_rejects_a_non_optax_optimizer():
 def test_refine_rejects_bad_options(kwargs, match):
     p = _problem()
     with pytest.raises(ValueError, match=match):
-        gradient.refine(p, (p.lower + p.upper) / 2, steps=3, **kwargs)
+        refine_module.refine(p, (p.lower + p.upper) / 2, steps=3, **kwargs)
 
 
 def test_refine_rejects_bad_shape():
     with pytest.raises(ValueError, match="key_poses"):
-        gradient.refine(_problem(), np.zeros((3, 5)))
+        refine_module.refine(_problem(), np.zeros((3, 5)))
 
 
 # hybrid ------------------------------------------------------------------
@@ -180,7 +181,7 @@ def test_hybrid_refines_the_elites_and_returns_the_best():
     np.testing.assert_array_equal(h.starts[0], h.eda.best_key_poses)
     np.testing.assert_allclose(h.start_costs[0], h.eda.best_cost, rtol=COST_RTOL)
     # The elites are the best of the final population, best first.
-    population = gradient.final_population(e.EDAQ.from_problem(p), h.eda.final_state)
+    population = hybrid_module.final_population(e.EDAQ.from_problem(p), h.eda.final_state)
     pop_cost = np.sort(np.asarray(p.population_cost(population)))
     np.testing.assert_allclose(h.start_costs[1:], pop_cost[: NUM_STARTS - 1], rtol=COST_RTOL)
     # Refinement: each start gets better, and the hybrid returns the best.
@@ -198,7 +199,7 @@ def test_hybrid_refines_the_elites_and_returns_the_best():
 def test_hybrid_budget_account_is_consistent():
     h = _hybrid()
     b = h.budget
-    ratio = gradient.gradient_cost_ratio(_problem())  # cached: the one hybrid used
+    ratio = hybrid_module.gradient_cost_ratio(_problem())  # cached: the one hybrid used
     assert b.gradient_cost_ratio == ratio
     assert b.eda_evaluations == NUM_GENERATIONS * 16
     assert b.rank_evaluations == 16  # the final population, ranked once
@@ -208,7 +209,7 @@ def test_hybrid_budget_account_is_consistent():
         b.eda_evaluations + b.rank_evaluations + b.gradient_equivalents
     )
     assert b.num_runs == 1
-    again = gradient.count_budget(
+    again = hybrid_module.count_budget(
         NUM_GENERATIONS, 16, REFINE_STEPS, NUM_STARTS, ratio, rank_evaluations=16
     )
     assert again == b
@@ -218,31 +219,31 @@ def test_hybrid_budget_account_is_consistent():
 def test_gradient_cost_ratio_is_deterministic():
     """XLA's operation counts: the same on a recount, nearly the same at another batch."""
     p = _problem()
-    r1 = gradient.gradient_cost_ratio(p)
+    r1 = hybrid_module.gradient_cost_ratio(p)
     # 18 tangents of the per-gait cost against one fused evaluation
     # (19.2 at the time of writing, docs/differentiable.md).
     assert math.isfinite(r1) and 2.0 < r1 < 100.0
-    assert gradient.gradient_cost_ratio(p) == r1
-    assert gradient.gradient_cost_ratio(p, refresh=True) == r1
-    r2 = gradient.gradient_cost_ratio(p, batch_size=4)
+    assert hybrid_module.gradient_cost_ratio(p) == r1
+    assert hybrid_module.gradient_cost_ratio(p, refresh=True) == r1
+    r2 = hybrid_module.gradient_cost_ratio(p, batch_size=4)
     assert r2 == pytest.approx(r1, rel=0.05)
     with pytest.raises(ValueError, match="batch_size"):
-        gradient.gradient_cost_ratio(p, batch_size=0)
+        hybrid_module.gradient_cost_ratio(p, batch_size=0)
 
 
 def test_count_budget_without_refinement_and_bad_input():
-    b = gradient.count_budget(100, 16, 0, 0, 2.0)
+    b = hybrid_module.count_budget(100, 16, 0, 0, 2.0)
     assert b.total_equivalents == 1600 and b.gradient_equivalents == 0
     with pytest.raises(ValueError, match="ratio"):
-        gradient.count_budget(100, 16, 10, 1, -1.0)
+        hybrid_module.count_budget(100, 16, 10, 1, -1.0)
     with pytest.raises(ValueError, match="num_generations"):
-        gradient.count_budget(-1, 16, 10, 1, 2.0)
+        hybrid_module.count_budget(-1, 16, 10, 1, 2.0)
 
 
 def test_hybrid_rejects_bad_num_refine():
     p = _problem()
     with pytest.raises(ValueError, match="num_refine"):
-        gradient.hybrid(p, jax.random.key(0), num_generations=1, num_refine=17)
+        hybrid_module.hybrid(p, jax.random.key(0), num_generations=1, num_refine=17)
 
 
 # experiments/refine_check.py ---------------------------------------------

@@ -1,7 +1,7 @@
 """The phases after a run's generations: the gradient refinement and the polish.
 
 ``refine_phase`` is the EDA -> gradient hybrid of ``--refine-steps``
-(``edaq_jax.search.gradient.refine`` from the best gait and the final elites);
+(``edaq_jax.search.refine.refine`` from the best gait and the final elites);
 ``polish_phase`` the SLSQP polish of ``--polish-iterations``
 (``edaq_jax.search.polish``). Each returns the run's ``RunOutcome`` with its
 record (``refine``, ``polish``) and, when it found a better gait, that gait.
@@ -35,26 +35,27 @@ def refine_phase(
     budget is counted in evaluation equivalents with the measured ratio of
     one value-and-gradient to one cost evaluation.
     """
-    from edaq_jax.search import gradient
+    from edaq_jax.search.hybrid import final_population, gradient_cost_ratio
+    from edaq_jax.search.refine import refine
 
     strategy = setup.strategy
     starts = [np.asarray(run.best_key_poses)[None]]
     ranking = 0
     if hasattr(strategy, "num_levels") and hasattr(state, "levels"):
-        population = gradient.final_population(strategy, state)
+        population = final_population(strategy, state)
         costs = np.asarray(problem.population_cost(population))
         order = np.argsort(np.where(np.isfinite(costs), costs, np.inf), kind="stable")
         starts.append(np.asarray(population)[order[: strategy.num_elites]])
         ranking = len(costs)
     starts = jnp.asarray(np.concatenate(starts), dtype=jnp.asarray(run.best_key_poses).dtype)
     t0 = time.perf_counter()
-    refined = gradient.refine(problem, starts, steps=config.refine_steps)
+    refined = refine(problem, starts, steps=config.refine_steps)
     jax.block_until_ready(refined.cost)
     refine_time_s = time.perf_counter() - t0
     costs = np.asarray(refined.cost)
     i = int(np.argmin(np.where(np.isfinite(costs), costs, np.inf)))
     t0 = time.perf_counter()
-    ratio = gradient.gradient_cost_ratio(problem)
+    ratio = gradient_cost_ratio(problem)
     ratio_time_s = time.perf_counter() - t0
     best = np.asarray(refined.key_poses[i])
     num_starts = int(starts.shape[0])

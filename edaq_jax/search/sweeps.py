@@ -23,20 +23,21 @@ matrix products across runs, and XLA then rounds some float32 sums
 differently: results agree to float rounding, not bitwise (docs/sweeps.md).
 (The lane calls ``run_generations`` itself, not a copy of its scan: XLA then
 compiles the same nested computation, which is what makes the bits agree.)
+
+The run table (seeds x hyperparameters, their checks) is
+``edaq_jax.search.run_table``; what a sweep returns (``SweepResult``, its
+file, ``merge_results``) is ``edaq_jax.search.sweep_results``.  This module
+plans (memory estimate, chunks, devices) and runs; it re-exports the public
+names of both, so a user imports a sweep from here alone.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-import hashlib
-import itertools
-import json
 import math
 import os
-import zipfile
-from collections.abc import Callable, Iterable, Mapping, Sequence
-from pathlib import Path
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import jax
@@ -44,14 +45,32 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from edaq_jax.biped.problem import GaitProblem, gait_report
 from edaq_jax.search.fused import _ByIdentity, init_run, run_generations
-from edaq_jax.strategies import EDAQ, UMDA, GaussianEDA, RandomSearch
+from edaq_jax.search.run_table import (
+    HYPERPARAMETER_RANGES,
+    STRATEGY_NAMES,
+    RunTable,
+    _check_seeds,
+    _grid_points,
+    _lane_params,
+    _seed_range,
+    check_hyperparameter,
+    hyperparameter_names,
+    make_run_table,
+    make_strategy,
+)
+from edaq_jax.search.sweep_results import (
+    DamagedFileError,
+    SweepResult,
+    best_gait_summary,
+    merge_results,
+)
 
 __all__ = [
     "HYPERPARAMETER_RANGES",
     "RUN_AXIS",
     "STRATEGY_NAMES",
+    "DamagedFileError",
     "MemoryEstimate",
     "RunTable",
     "SweepPlan",
@@ -70,514 +89,6 @@ __all__ = [
 ]
 
 RUN_AXIS = "runs"
-
-# Allowed values of every known Params field: (low, high, low_closed, high_closed).
-# A field not listed here (a new strategy's) must only be finite.
-HYPERPARAMETER_RANGES: dict[str, tuple[float, float, bool, bool]] = {
-    "alpha": (0.0, 1.0, False, True),  # learning rate, eq. (12), (13); UMDA; Gaussian EDA
-    "gamma": (0.0, 1.0, True, True),  # discount of eq. (12)
-    "w_f": (0.0, math.inf, True, False),  # reward weights of eq. (15)
-    "w_g": (0.0, math.inf, True, False),
-    "epsilon": (0.0, 1.0, True, True),  # exploration floor
-    "init_std": (0.0, 1.0, False, True),  # Gaussian EDA, fractions of a joint's range
-    "std_floor": (0.0, 1.0, True, True),
-}
-
-# The order of hyperparameter columns in tables; others follow alphabetically.
-_FIELD_ORDER = tuple(HYPERPARAMETER_RANGES)
-
-STRATEGY_NAMES = ("edaq", "umda", "random", "gaussian")
-
-_SEED_LIMIT = 2**32
-
-
-def make_strategy(
-    name: str,
-    problem: Any,
-    population_size: int = 16,
-    num_elites: int = 4,
-    num_levels: int = 20,
-) -> Any:
-    """The strategy ``name`` (one of ``STRATEGY_NAMES``, or ``"edaq:<variant>"``).
-
-    Sizes a strategy does not have (random search: elites and levels; the
-    Gaussian EDA: levels) are ignored.
-    """
-    base, colon, variant = name.partition(":")
-    if base == "edaq":
-        if colon:  # "edaq:<variant>", an EDA_Q reading by name
-            return EDAQ.from_problem(problem, population_size, num_elites, num_levels, variant)
-        return EDAQ.from_problem(problem, population_size, num_elites, num_levels)
-    if name == "umda":
-        return UMDA.from_problem(problem, population_size, num_elites, num_levels)
-    if name == "gaussian":
-        return GaussianEDA.from_problem(problem, population_size, num_elites)
-    if name == "random":
-        return RandomSearch.from_problem(problem, population_size)
-    raise ValueError(f"strategy = {name!r}: must be one of {', '.join(STRATEGY_NAMES)}")
-
-
-# Hyperparameters -----------------------------------------------------------
-
-
-def hyperparameter_names(strategy: Any, params: Any = None) -> tuple[str, ...]:
-    """The sweepable fields of the strategy's Params: scalar float leaves."""
-    if params is None:
-        params = strategy.default_params()
-    names = []
-    for field in dataclasses.fields(params):
-        value = getattr(params, field.name)
-        if np.ndim(value) == 0 and jnp.issubdtype(jnp.asarray(value).dtype, jnp.floating):
-            names.append(field.name)
-    return _ordered(names)
-
-
-def _ordered(names: Iterable[str]) -> tuple[str, ...]:
-    names = set(names)
-    known = [n for n in _FIELD_ORDER if n in names]
-    return tuple(known + sorted(names - set(known)))
-
-
-def _range_text(name: str) -> str:
-    lo, hi, lo_closed, hi_closed = HYPERPARAMETER_RANGES[name]
-    left = "[" if lo_closed else "("
-    right = "]" if hi_closed else ")"
-    hi_text = "inf" if math.isinf(hi) else f"{hi:g}"
-    return f"{left}{lo:g}, {hi_text}{right}"
-
-
-def check_hyperparameter(name: str, value: Any) -> float:
-    """``value`` as a float, or ``ValueError`` naming the field, value and range."""
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise ValueError(f"{name} = {value!r}: must be a number")
-    x = float(value)
-    if name in HYPERPARAMETER_RANGES:
-        lo, hi, lo_closed, hi_closed = HYPERPARAMETER_RANGES[name]
-        ok = math.isfinite(x) and (x >= lo if lo_closed else x > lo)
-        ok = ok and (x <= hi if hi_closed else x < hi)
-        if not ok:
-            raise ValueError(f"{name} = {x!r}: must be in {_range_text(name)}")
-    elif not math.isfinite(x):
-        raise ValueError(f"{name} = {x!r}: must be finite")
-    return x
-
-
-def _shortest(value: Any) -> float:
-    """The shortest decimal that rounds to ``value`` in its own dtype, as a float.
-
-    A float32 default 0.1 is recorded as 0.1 (not 0.10000000149011612):
-    casting it back to float32 gives the value the run used.
-    """
-    x = np.asarray(value)
-    return float(np.format_float_positional(x[()], unique=True, trim="-"))
-
-
-# The run table ---------------------------------------------------------------
-
-
-@dataclasses.dataclass(frozen=True)
-class RunTable:
-    """The runs of one strategy's sweep, in run order.
-
-    Attributes:
-      seeds: (R,) uint32 seeds; run r uses ``jax.random.key(seeds[r])``.
-      values: field -> (R,) float64, the value of every hyperparameter
-        (``hyperparameter_names``) in every run, swept or not.
-      swept: the fields the grid set, in the order given.
-      configuration: (R,) int, index of the run's grid point (its
-        hyperparameter combination); runs of one configuration differ only
-        in the seed.
-      run_index: (R,) int, the run's row in the full table (a slice of a
-        table keeps its rows' indices).
-    """
-
-    seeds: np.ndarray
-    values: dict[str, np.ndarray]
-    swept: tuple[str, ...]
-    configuration: np.ndarray
-    run_index: np.ndarray
-
-    def __len__(self) -> int:
-        return int(self.seeds.shape[0])
-
-    @property
-    def fields(self) -> tuple[str, ...]:
-        return tuple(self.values)
-
-    def take(self, index: Any) -> RunTable:
-        """The runs ``index`` (a slice or integer array) of this table."""
-        return RunTable(
-            seeds=self.seeds[index],
-            values={k: v[index] for k, v in self.values.items()},
-            swept=self.swept,
-            configuration=self.configuration[index],
-            run_index=self.run_index[index],
-        )
-
-    def rows(self) -> list[dict[str, Any]]:
-        """One dict per run: run, seed, configuration and every hyperparameter."""
-        out = []
-        for r in range(len(self)):
-            row = {
-                "run": int(self.run_index[r]),
-                "seed": int(self.seeds[r]),
-                "configuration": int(self.configuration[r]),
-            }
-            row.update({k: float(v[r]) for k, v in self.values.items()})
-            out.append(row)
-        return out
-
-
-def _seed_range(seeds: Any) -> range | None:
-    """A count or a range as a checked range (not enumerated); None for other input."""
-    if isinstance(seeds, (int, np.integer)) and not isinstance(seeds, bool):
-        if seeds < 1:
-            raise ValueError(f"seeds = {seeds!r}: a count must be >= 1")
-        seeds = range(int(seeds))
-    if not isinstance(seeds, range):
-        return None
-    if len(seeds) == 0:
-        raise ValueError(f"seeds = {seeds!r}: must hold at least one seed")
-    for s in (seeds[0], seeds[-1]):
-        if not 0 <= s < _SEED_LIMIT:
-            raise ValueError(f"seeds = {seeds!r}: {s} is outside [0, 2**32)")
-    return seeds
-
-
-def _check_seeds(seeds: Any) -> np.ndarray:
-    as_range = _seed_range(seeds)
-    if as_range is not None:
-        return np.arange(as_range.start, as_range.stop, as_range.step, dtype=np.int64).astype(
-            np.uint32
-        )
-    try:
-        array = np.asarray(list(seeds) if not isinstance(seeds, np.ndarray) else seeds)
-    except TypeError:
-        raise ValueError(f"seeds = {seeds!r}: must be a count or a sequence of integers") from None
-    if array.ndim != 1 or array.size == 0:
-        raise ValueError(f"seeds = {seeds!r}: must hold at least one seed (a 1-D sequence)")
-    if array.dtype == bool or not np.issubdtype(array.dtype, np.integer):
-        raise ValueError(f"seeds = {seeds!r}: must be integers")
-    bad = (array < 0) | (array >= _SEED_LIMIT)
-    if bad.any():
-        raise ValueError(
-            f"seeds[{int(np.argmax(bad))}] = {int(array[bad][0])}: must be in [0, 2**32)"
-        )
-    return array.astype(np.uint32)
-
-
-def _grid_points(
-    params_grid: Mapping[str, Sequence[float]] | Sequence[Mapping[str, float]] | None,
-    names: tuple[str, ...],
-    strategy_name: str,
-) -> tuple[tuple[str, ...], list[dict[str, float]]]:
-    """(swept fields, list of configurations) from a grid or an explicit list."""
-
-    def check_name(name: Any) -> str:
-        if name not in names:
-            allowed = ", ".join(names) if names else "none (it has no float hyperparameters)"
-            raise ValueError(
-                f"params_grid: {name!r} is not a hyperparameter of {strategy_name}; "
-                f"allowed: {allowed}"
-            )
-        return name
-
-    if params_grid is None:
-        return (), [{}]
-    if isinstance(params_grid, Mapping):
-        swept = tuple(check_name(k) for k in params_grid)
-        axes = []
-        for name in swept:
-            values = params_grid[name]
-            if isinstance(values, (str, bytes)) or not isinstance(values, Iterable):
-                values = [values]
-            values = [check_hyperparameter(name, v) for v in values]
-            if not values:
-                raise ValueError(f"params_grid[{name!r}] = []: must hold at least one value")
-            axes.append(values)
-        return swept, [dict(zip(swept, combo, strict=True)) for combo in itertools.product(*axes)]
-    points = list(params_grid)
-    if not points:
-        raise ValueError("params_grid = []: must hold at least one configuration")
-    swept: list[str] = []
-    out = []
-    for i, point in enumerate(points):
-        if not isinstance(point, Mapping):
-            raise ValueError(f"params_grid[{i}] = {point!r}: must be a mapping field -> value")
-        for name in point:
-            check_name(name)
-            if name not in swept:
-                swept.append(name)
-        out.append({k: check_hyperparameter(k, v) for k, v in point.items()})
-    return tuple(swept), out
-
-
-def make_run_table(
-    strategy: Any,
-    seeds: Any,
-    params_grid: Mapping[str, Sequence[float]] | Sequence[Mapping[str, float]] | None = None,
-    params: Any = None,
-) -> RunTable:
-    """Every configuration of the grid, each with every seed (seeds vary fastest).
-
-    Args:
-      seeds: a count n (seeds 0 .. n - 1) or a sequence of integers in [0, 2**32).
-      params_grid: ``{field: values}`` (the Cartesian product of the value
-        lists), or a sequence of ``{field: value}`` configurations (for paired
-        values such as (w_f, w_g)), or None (one configuration: ``params``).
-      params: the values of the fields the grid leaves alone; default
-        ``strategy.default_params()``.
-
-    Raises:
-      ValueError: empty seeds or grid, an unknown field, a value out of range.
-    """
-    if params is None:
-        params = strategy.default_params()
-    names = hyperparameter_names(strategy, params)
-    seeds = _check_seeds(seeds)
-    swept, points = _grid_points(params_grid, names, type(strategy).__name__)
-    base = {name: _shortest(getattr(params, name)) for name in names}
-    n_seeds, n_points = seeds.size, len(points)
-    values = {
-        name: np.repeat([p.get(name, base[name]) for p in points], n_seeds).astype(np.float64)
-        for name in names
-    }
-    return RunTable(
-        seeds=np.tile(seeds, n_points),
-        values=values,
-        swept=swept,
-        configuration=np.repeat(np.arange(n_points), n_seeds),
-        run_index=np.arange(n_seeds * n_points),
-    )
-
-
-def _lane_params(strategy: Any, params: Any, table: RunTable) -> Any:
-    """Params with a leading run axis: swept fields from the table, others broadcast."""
-    if params is None:
-        params = strategy.default_params()
-    names = set(table.values)
-    changes = {}
-    r = len(table)
-    for field in dataclasses.fields(params):
-        leaf = jnp.asarray(getattr(params, field.name))
-        if field.name in names:
-            changes[field.name] = np.asarray(table.values[field.name], dtype=leaf.dtype)
-        else:
-            changes[field.name] = np.broadcast_to(np.asarray(leaf), (r, *leaf.shape))
-    return dataclasses.replace(params, **changes)
-
-
-# Results -------------------------------------------------------------------
-
-
-@dataclasses.dataclass
-class SweepResult:
-    """Outcome of a sweep (or of a slice of one); numpy arrays, run order.
-
-    Attributes:
-      table: the runs (seed and hyperparameters of each).
-      best_cost: (R,) best cost of each run (+inf if none was finite).
-      best_key_poses: (R, Nm, Nq) radians, each run's best gait.
-      feasible: (R,) bool, the best gait satisfies every constraint.
-      zmp_margin_min_m: (R,) min over samples of the best gait's distance
-        from the ZMP to the nearer support edge (NaN for a problem that is not
-        a ``GaitProblem``).
-      peak_torque_nm: (R,) max |tau| over samples and joints (NaN likewise).
-      history: metric -> (R, G), each run's per-generation ``tell`` metrics
-        (``best_cost`` is the best so far).
-      num_generations, population_size: G and N (evaluations = N * G per run).
-    """
-
-    table: RunTable
-    best_cost: np.ndarray
-    best_key_poses: np.ndarray
-    feasible: np.ndarray
-    zmp_margin_min_m: np.ndarray
-    peak_torque_nm: np.ndarray
-    history: dict[str, np.ndarray]
-    num_generations: int
-    population_size: int
-
-    def __len__(self) -> int:
-        return len(self.table)
-
-    @property
-    def evaluations(self) -> int:
-        """Cost evaluations per run: population size x generations."""
-        return self.population_size * self.num_generations
-
-    _ARRAYS = ("best_cost", "best_key_poses", "feasible", "zmp_margin_min_m", "peak_torque_nm")
-
-    def take(self, index: Any) -> SweepResult:
-        """The runs ``index`` (slice or integer array) of this result."""
-        return dataclasses.replace(
-            self,
-            table=self.table.take(index),
-            history={k: v[index] for k, v in self.history.items()},
-            **{k: getattr(self, k)[index] for k in self._ARRAYS},
-        )
-
-    def save(self, path: str | os.PathLike) -> Path:
-        """Write to an .npz atomically (a temporary file, fsync, then rename).
-
-        The file holds a sha256 of all its arrays (``integrity``), which
-        ``load`` checks besides the zip format's CRC-32 of each array.
-        """
-        path = Path(path)
-        arrays = {k: getattr(self, k) for k in self._ARRAYS}
-        arrays.update({f"history/{k}": v for k, v in self.history.items()})
-        arrays.update({f"values/{k}": v for k, v in self.table.values.items()})
-        arrays.update(
-            seeds=self.table.seeds,
-            configuration=self.table.configuration,
-            run_index=self.table.run_index,
-        )
-        meta = {
-            "swept": list(self.table.swept),
-            "num_generations": self.num_generations,
-            "population_size": self.population_size,
-        }
-        arrays["meta"] = np.asarray(json.dumps(meta))
-        arrays[_INTEGRITY_KEY] = np.asarray(_arrays_digest(arrays))
-        from edaq_jax.io.export import write_npz_atomic
-
-        write_npz_atomic(path, arrays)
-        return path
-
-    @classmethod
-    def load(cls, path: str | os.PathLike) -> SweepResult:
-        """Read a result written by ``save``.
-
-        Raises:
-          DamagedFileError: the file is truncated, fails a CRC-32 or its sha256
-            record, or lacks an array (``OSError`` if it cannot be read at all).
-        """
-        try:
-            # Our own file object: np.load leaks its own when the zip is unreadable.
-            with open(path, "rb") as f, np.load(f, allow_pickle=False) as npz:
-                data = {k: npz[k] for k in npz.files}
-            if _INTEGRITY_KEY in data:
-                recorded = str(data.pop(_INTEGRITY_KEY))
-                if recorded != _arrays_digest(data):
-                    raise DamagedFileError(f"{path}: arrays differ from their sha256 record")
-            return cls._from_arrays(data)
-        except (zipfile.BadZipFile, EOFError, KeyError, TypeError, ValueError) as exc:
-            if isinstance(exc, DamagedFileError):
-                raise
-            raise DamagedFileError(f"{path}: damaged ({type(exc).__name__}: {exc})") from None
-
-    @classmethod
-    def _from_arrays(cls, data: Mapping[str, np.ndarray]) -> SweepResult:
-        files = list(data)
-        meta = json.loads(str(data["meta"]))
-        table = RunTable(
-            seeds=data["seeds"],
-            values={k.split("/", 1)[1]: data[k] for k in files if k.startswith("values/")},
-            swept=tuple(meta["swept"]),
-            configuration=data["configuration"],
-            run_index=data["run_index"],
-        )
-        return cls(
-            table=table,
-            history={k.split("/", 1)[1]: data[k] for k in files if k.startswith("history/")},
-            num_generations=int(meta["num_generations"]),
-            population_size=int(meta["population_size"]),
-            **{k: data[k] for k in cls._ARRAYS},
-        )
-
-
-_INTEGRITY_KEY = "integrity"
-
-
-class DamagedFileError(ValueError):
-    """A sweep result file that is truncated or whose bytes changed since ``save``."""
-
-
-def _arrays_digest(arrays: Mapping[str, Any]) -> str:
-    """sha256 over every array's name, dtype, shape and bytes, in name order."""
-    h = hashlib.sha256()
-    for name in sorted(arrays):
-        a = np.ascontiguousarray(arrays[name])
-        h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
-        h.update(a.tobytes())
-    return h.hexdigest()
-
-
-def merge_results(parts: Sequence[SweepResult]) -> SweepResult:
-    """Join results of one table's slices (chunks, processes) in run-index order."""
-    if not parts:
-        raise ValueError("parts = []: must hold at least one SweepResult")
-    first = parts[0]
-    for p in parts[1:]:
-        if (p.num_generations, p.population_size, p.table.fields) != (
-            first.num_generations,
-            first.population_size,
-            first.table.fields,
-        ):
-            raise ValueError("merge_results: parts come from different sweeps")
-    cat = lambda xs: np.concatenate(list(xs))  # noqa: E731
-    index = cat(p.table.run_index for p in parts)
-    order = np.argsort(index, kind="stable")
-    if np.any(np.diff(index[order]) == 0):
-        raise ValueError("merge_results: a run appears in more than one part")
-    table = RunTable(
-        seeds=cat(p.table.seeds for p in parts)[order],
-        values={k: cat(p.table.values[k] for p in parts)[order] for k in first.table.fields},
-        swept=first.table.swept,
-        configuration=cat(p.table.configuration for p in parts)[order],
-        run_index=index[order],
-    )
-    return SweepResult(
-        table=table,
-        history={k: cat(p.history[k] for p in parts)[order] for k in first.history},
-        num_generations=first.num_generations,
-        population_size=first.population_size,
-        **{k: cat(getattr(p, k) for p in parts)[order] for k in SweepResult._ARRAYS},
-    )
-
-
-# Best-gait summaries ---------------------------------------------------------
-
-_SUMMARY_BLOCK = 256
-
-
-@jax.jit
-def _gait_summary(problem: GaitProblem, key_poses: jax.Array) -> dict[str, jax.Array]:
-    report = jax.vmap(gait_report, in_axes=(None, 0))(problem, key_poses)
-    return {
-        "feasible": report.feasible,
-        "zmp_margin_min_m": jnp.min(report.zmp_margin_m, axis=-1),
-        "peak_torque_nm": jnp.max(jnp.abs(report.tau), axis=(-2, -1)),
-    }
-
-
-def best_gait_summary(problem: Any, key_poses: Any) -> dict[str, np.ndarray]:
-    """Feasibility, minimum ZMP margin and peak torque of a batch of gaits.
-
-    One jitted ``jax.vmap(gait_report)`` per block of 256 gaits (the last
-    block padded, so one compilation serves any batch size).
-
-    Args:
-      key_poses: (R, Nm, Nq) radians.
-
-    Returns:
-      ``feasible`` (R,) bool, ``zmp_margin_min_m`` (R,) m, ``peak_torque_nm``
-      (R,) N m. For a problem that is not a ``GaitProblem`` ``feasible`` comes
-      from ``problem.population_cost_and_aux`` (False where it has none) and
-      the other two are NaN.
-    """
-    key_poses = np.asarray(key_poses)
-    r = key_poses.shape[0]
-    if not isinstance(problem, GaitProblem):
-        _, aux = problem.population_cost_and_aux(jnp.asarray(key_poses))
-        feasible = np.asarray(aux.get("feasible", np.zeros(r, bool)), dtype=bool).reshape(r)
-        nan = np.full(r, np.nan)
-        return {"feasible": feasible, "zmp_margin_min_m": nan, "peak_torque_nm": nan.copy()}
-    block = _SUMMARY_BLOCK
-    padded = -(-r // block) * block
-    x = np.concatenate([key_poses, np.repeat(key_poses[-1:], padded - r, axis=0)])
-    parts = [_gait_summary(problem, jnp.asarray(x[i : i + block])) for i in range(0, padded, block)]
-    return {k: np.concatenate([np.asarray(p[k]) for p in parts])[:r] for k in parts[0]}
 
 
 # Memory ----------------------------------------------------------------------

@@ -1,0 +1,370 @@
+"""The EDA_Q -> gradient hybrid and its budget in cost-evaluation equivalents.
+
+``hybrid`` runs EDA_Q (``edaq_jax.optimize``) and refines its elites
+(``edaq_jax.search.refine``), and accounts for the whole budget in
+cost-evaluation equivalents (``Budget``, ``count_budget``: one
+value-and-gradient = ``gradient_cost_ratio`` evaluations, counted from XLA's
+operation counts).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from edaq_jax._pytree import pytree_dataclass, static_field
+from edaq_jax.biped.problem import KEY_POSES_SHAPE, GaitProblem, gait_report
+from edaq_jax.search.fused import OptimizeResult, _ByIdentity, optimize
+from edaq_jax.search.gradient import _population_cost, _population_value_and_grad
+from edaq_jax.search.refine import (
+    DEFAULT_PARAMETERIZATION,
+    DEFAULT_PENALTY_SCHEDULE,
+    RefineResult,
+    _check_steps,
+    refine,
+)
+from edaq_jax.strategies.base import level_grid, levels_to_angles
+from edaq_jax.strategies.edaq import EDAQ
+
+__all__ = [
+    "RATIO_BATCH",
+    "Budget",
+    "HybridResult",
+    "count_budget",
+    "final_population",
+    "gradient_cost_ratio",
+    "hybrid",
+]
+
+# Budget -------------------------------------------------------------------
+
+_RATIO_CACHE: dict[tuple, float] = {}
+# The batch at which the ratio is counted: XLA's operation count of both
+# programs grows linearly with it, so the ratio does not depend on it.
+RATIO_BATCH = 16
+
+
+def _flops(fn: Callable, *args: Any) -> float:
+    """XLA's operation count of ``fn(*args)``, from the lowered (unoptimised) program."""
+    analysis = jax.jit(fn).lower(*args).cost_analysis()
+    if isinstance(analysis, list):  # older jax: one dict per computation
+        analysis = analysis[0]
+    return float(analysis.get("flops", 0.0)) + float(analysis.get("transcendentals", 0.0))
+
+
+def _in_bounds_batch(problem: GaitProblem, batch_size: int, dtype: Any) -> jax.Array:
+    lower = jnp.asarray(problem.lower, dtype)
+    upper = jnp.asarray(problem.upper, dtype)
+    u = jax.random.uniform(jax.random.key(0), (batch_size,) + KEY_POSES_SHAPE, dtype)
+    return lower + (upper - lower) * u
+
+
+def gradient_cost_ratio(
+    problem: GaitProblem, batch_size: int = RATIO_BATCH, *, refresh: bool = False
+) -> float:
+    """One value-and-gradient in cost-evaluation equivalents, counted deterministically.
+
+    The ratio of XLA's operation counts (flops plus transcendentals, from
+    its cost analysis of the lowered programs) of ``population_value_and_grad``
+    and of the fused population cost (``GaitProblem.population_cost``) on
+    the same batch of ``batch_size`` gaits.  It depends on the code and the
+    dtype only, never on the machine or its load, which is what a budget
+    compared across runs needs; the ratio of wall times differs from it by
+    how well XLA fuses each program, and ``python -m edaq_jax.bench``
+    measures that (``grad_ratio``, interleaved medians) beside it
+    (docs/differentiable.md gives both).  Both counts grow linearly with the
+    batch, so the ratio barely depends on it.  Cached once per process,
+    backend, dtype, batch size and problem (its gait and weights decide the
+    programs: a dense cost or a weighted impact counts differently);
+    ``refresh=True`` counts again.
+
+    Returns:
+      the ratio (> 0).
+    """
+    batch_size = _check_steps(batch_size, "batch_size")
+    dtype = jnp.result_type(float)
+    cache_key = (
+        jax.default_backend(),
+        str(dtype),
+        batch_size,
+        repr(problem.gait),
+        repr(problem.weights),
+    )
+    if not refresh and cache_key in _RATIO_CACHE:
+        return _RATIO_CACHE[cache_key]
+    batch = _in_bounds_batch(problem, batch_size, dtype)
+    ratio = _flops(_population_value_and_grad, problem, batch) / _flops(
+        _population_cost, problem, batch
+    )
+    if not (math.isfinite(ratio) and ratio > 0):  # pragma: no cover - XLA always counts
+        raise RuntimeError(f"gradient_cost_ratio: XLA's operation counts gave {ratio!r}")
+    _RATIO_CACHE[cache_key] = float(ratio)
+    return float(ratio)
+
+
+@dataclasses.dataclass(frozen=True)
+class Budget:
+    """Evaluation budget of a hybrid run, in cost-evaluation equivalents.
+
+    Attributes:
+      eda_evaluations: num_generations * population_size (per run).
+      rank_evaluations: cost evaluations to rank the final population
+        (population_size when it is re-derived, else 0).
+      gradient_steps: refine_steps * num_refined value-and-gradient calls.
+      gradient_cost_ratio: one value-and-gradient in evaluations
+        (``gradient_cost_ratio``: XLA's operation counts, deterministic).
+      gradient_equivalents: gradient_steps * gradient_cost_ratio.
+      total_equivalents: eda_evaluations + rank_evaluations +
+        gradient_equivalents (refine's step 0 evaluates each start with the
+        gradient, so it adds no plain cost evaluations).
+      num_runs: how many independent runs (seeds) this budget is for; the
+        counts above are per run.
+    """
+
+    eda_evaluations: int
+    rank_evaluations: int
+    gradient_steps: int
+    gradient_cost_ratio: float
+    gradient_equivalents: float
+    total_equivalents: float
+    num_runs: int = 1
+
+    def as_dict(self) -> dict[str, float]:
+        return dataclasses.asdict(self)
+
+
+def count_budget(
+    num_generations: int,
+    population_size: int,
+    refine_steps: int,
+    num_refined: int,
+    ratio: float,
+    *,
+    rank_evaluations: int = 0,
+    num_runs: int = 1,
+) -> Budget:
+    """The budget of EDA_Q then refinement, in cost-evaluation equivalents.
+
+    Args:
+      num_generations, population_size: the EDA run.
+      refine_steps: gradient steps per refined gait; num_refined: how many.
+      ratio: ``gradient_cost_ratio(problem)``.
+      rank_evaluations: evaluations to rank the final population (hybrid:
+        population_size when it refines final-population elites, else 0).
+    """
+    for name, v in (
+        ("num_generations", num_generations),
+        ("population_size", population_size),
+        ("refine_steps", refine_steps),
+        ("num_refined", num_refined),
+    ):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+            raise ValueError(f"{name} = {v!r}: must be an integer >= 0")
+    if not (math.isfinite(ratio) and ratio > 0):
+        raise ValueError(f"ratio = {ratio!r}: must be a finite number > 0")
+    eda = int(num_generations) * int(population_size)
+    grad_steps = int(refine_steps) * int(num_refined)
+    grad_eq = grad_steps * float(ratio)
+    return Budget(
+        eda_evaluations=eda,
+        rank_evaluations=int(rank_evaluations),
+        gradient_steps=grad_steps,
+        gradient_cost_ratio=float(ratio),
+        gradient_equivalents=grad_eq,
+        total_equivalents=eda + int(rank_evaluations) + grad_eq,
+        num_runs=int(num_runs),
+    )
+
+
+# Hybrid -------------------------------------------------------------------
+
+
+def final_population(strategy: EDAQ, state: Any) -> jax.Array:
+    """The last generation's population, re-derived from the levels in the state.
+
+    Args:
+      strategy: EDA_Q (or any strategy with ``lower``, ``upper`` and
+        ``num_levels``); state: its state, holding ``levels`` (..., N, 3, 6).
+
+    Returns:
+      (..., N, 3, 6) key poses, rad.
+    """
+    grid = level_grid(strategy.lower, strategy.upper, strategy.num_levels)
+    return levels_to_angles(state.levels, grid)
+
+
+@functools.partial(
+    jax.jit, static_argnames=("strategy", "problem_ref", "num_generations", "num_refine")
+)
+def _eda_and_starts(
+    strategy: Any,
+    problem_ref: _ByIdentity,
+    keys: jax.Array,
+    params: Any,
+    num_generations: int,
+    num_refine: int,
+) -> tuple[OptimizeResult, jax.Array, jax.Array]:
+    """EDA_Q over a batch of keys (one vmap) and the starts to refine, in one compile."""
+    problem = problem_ref.value
+
+    def one(key: jax.Array) -> tuple[OptimizeResult, jax.Array, jax.Array]:
+        eda = optimize(strategy, problem, key, params, num_generations)
+        best = eda.best_key_poses[None]
+        best_cost = eda.best_cost[None]
+        if num_refine == 0:
+            return eda, best, best_cost
+        population = final_population(strategy, eda.final_state).astype(best.dtype)
+        pop_cost = jax.vmap(lambda x: gait_report(problem, x).cost)(population)
+        order = jnp.argsort(jnp.where(jnp.isfinite(pop_cost), pop_cost, jnp.inf))[:num_refine]
+        starts = jnp.concatenate([best, population[order]])
+        return eda, starts, jnp.concatenate([best_cost, pop_cost[order]])
+
+    return jax.vmap(one)(keys)
+
+
+@pytree_dataclass
+class HybridResult:
+    """Outcome of ``hybrid``; with a batch of keys every array has a leading seed axis.
+
+    Attributes:
+      best_key_poses: (..., 3, 6) the best refined gait.
+      best_cost: (...) its cost.
+      eda: the ``OptimizeResult`` of EDA_Q (``eda.best_cost`` is the cost
+        before refinement).
+      starts: (..., K, 3, 6) the refined starting gaits: the best so far,
+        then the best ``num_refine`` of the final population.
+      start_costs: (..., K) their costs.
+      refined: ``RefineResult`` with leading axes (..., K).
+      budget: ``Budget`` (per run), static.
+    """
+
+    best_key_poses: jax.Array
+    best_cost: jax.Array
+    eda: OptimizeResult
+    starts: jax.Array
+    start_costs: jax.Array
+    refined: RefineResult
+    budget: Budget = static_field()
+
+    @property
+    def history(self) -> dict:
+        """EDA_Q's per-generation history and the refinement's per-step history."""
+        return {"eda": self.eda.history, "refine": self.refined.history}
+
+
+def hybrid(
+    problem: GaitProblem,
+    key: jax.Array,
+    strategy: EDAQ | None = None,
+    params: Any = None,
+    num_generations: int = 100,
+    refine_steps: int = 100,
+    num_refine: int | None = None,
+    *,
+    optimizer: optax.GradientTransformation | None = None,
+    parameterization: str = DEFAULT_PARAMETERIZATION,
+    penalty_schedule: float | Callable[[jax.Array], jax.Array] | None = DEFAULT_PENALTY_SCHEDULE,
+    ratio: float | None = None,
+) -> HybridResult:
+    """EDA_Q, then gradient refinement of its elites.
+
+    The refined starts are the best gait so far and the ``num_refine`` best of
+    the final population (default: the strategy's ``num_elites``, the paper's
+    Nb; 0 refines the best so far only). The final population is re-derived
+    from the levels in EDA_Q's state and evaluated once to rank it.
+
+    Args:
+      key: one PRNG key, or a batch (S,) of keys: the S EDA_Q runs are one
+        vmapped call and all their starts one ``refine`` call.
+      strategy: default ``EDAQ.from_problem(problem)``; params: its params.
+      refine_steps: gradient steps per start (0: EDA_Q only).
+      ratio: one value-and-gradient in cost evaluations, for the budget
+        (default: ``gradient_cost_ratio(problem)``, the deterministic ratio
+        of XLA's operation counts, once per process).
+
+    Returns:
+      ``HybridResult``, whose ``budget`` counts per run in evaluation
+      equivalents.
+    """
+    if strategy is None:
+        strategy = EDAQ.from_problem(problem)
+    if refine_steps != 0:
+        refine_steps = _check_steps(refine_steps, "refine_steps")
+    derive = hasattr(strategy, "num_levels")
+    if num_refine is None:
+        num_refine = getattr(strategy, "num_elites", 0) if derive else 0
+    if isinstance(num_refine, bool) or not isinstance(num_refine, (int, np.integer)):
+        raise ValueError(f"num_refine = {num_refine!r}: must be an integer >= 0")
+    if not 0 <= num_refine <= strategy.population_size:
+        raise ValueError(
+            f"num_refine = {num_refine}: must be in [0, population_size = "
+            f"{strategy.population_size}]"
+        )
+    if num_refine > 0 and not derive:
+        raise ValueError(
+            f"num_refine = {num_refine}: strategy {type(strategy).__name__} keeps no "
+            "population levels in its state; use num_refine=0 (refine the best so far)"
+        )
+    key = jnp.asarray(key)
+    typed = jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
+    batched = key.ndim == (1 if typed else 2)
+    keys = key if batched else key[None]
+    if params is None:
+        params = strategy.default_params()
+    eda, starts, start_costs = _eda_and_starts(
+        strategy, _ByIdentity(problem), keys, params, num_generations, num_refine
+    )
+    if not batched:
+        eda, starts, start_costs = jax.tree_util.tree_map(
+            lambda a: a[0], (eda, starts, start_costs)
+        )
+
+    if refine_steps > 0:
+        refined = refine(
+            problem,
+            starts,
+            optimizer,
+            refine_steps,
+            parameterization=parameterization,
+            penalty_schedule=penalty_schedule,
+        )
+        if ratio is None:
+            ratio = gradient_cost_ratio(problem)
+    else:
+        refined = RefineResult(
+            key_poses=starts,
+            cost=start_costs,
+            initial_cost=start_costs,
+            history={},
+            final_key_poses=starts,
+        )
+        ratio = 1.0 if ratio is None else ratio
+    costs = jnp.where(jnp.isfinite(refined.cost), refined.cost, jnp.inf)
+    i = jnp.argmin(costs, axis=-1)
+    best_key_poses = jnp.take_along_axis(refined.key_poses, i[..., None, None, None], axis=-3)
+    budget = count_budget(
+        num_generations,
+        strategy.population_size,
+        refine_steps,
+        starts.shape[-3] if refine_steps > 0 else 0,
+        ratio,
+        rank_evaluations=strategy.population_size if num_refine > 0 else 0,
+        num_runs=int(keys.shape[0]),
+    )
+    return HybridResult(
+        best_key_poses=best_key_poses[..., 0, :, :],
+        best_cost=jnp.take_along_axis(costs, i[..., None], axis=-1)[..., 0],
+        eda=eda,
+        starts=starts,
+        start_costs=start_costs,
+        refined=refined,
+        budget=budget,
+    )
