@@ -38,7 +38,7 @@ import numpy as np
 from edaq_jax._pytree import pytree_dataclass
 from edaq_jax.biped.problem import GaitProblem
 from edaq_jax.io.export import save_figure, write_text_atomic
-from edaq_jax.io.figures import MAX_BANDS, integer_ticks
+from edaq_jax.io.plotting import MAX_BANDS, integer_ticks
 from edaq_jax.search import sweeps
 from edaq_jax.strategies.base import (
     BoxStrategy,

@@ -32,7 +32,7 @@ import numpy as np
 
 from edaq_jax.biped.problem import GaitProblem
 from edaq_jax.io.export import save_figure
-from edaq_jax.io.figures import annotate_cells
+from edaq_jax.io.plotting import annotate_cells
 from edaq_jax.search import sweeps
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

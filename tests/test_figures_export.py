@@ -21,7 +21,7 @@ from edaq_jax.biped.gait import GaitSpec, spline_eval, spline_operator
 from edaq_jax.biped.mjcf import qpos_to_joint
 from edaq_jax.biped.model import JOINT_NAMES
 from edaq_jax.biped.problem import GaitProblem
-from edaq_jax.io import export, figures
+from edaq_jax.io import export, figures, plotting
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 # A figure with axes, curves and text is tens of kB; an empty canvas a few.
@@ -137,13 +137,13 @@ def test_heatmap_text_colour_has_the_better_contrast_on_every_colour():
     cmap = colormaps["viridis"]
     for x in np.linspace(0.0, 1.0, 101):
         rgba = cmap(x)
-        chosen = figures.text_color_on(rgba)
+        chosen = plotting.text_color_on(rgba)
         lum = _luminance(rgba)
         black, white = _contrast(lum, 0.0), _contrast(lum, 1.0)
         # Exact ties are impossible on this grid; the chosen colour wins.
         assert (black > white) == (chosen == "k"), (x, chosen, black, white)
         assert max(black, white) >= 4.5  # WCAG AA for text: legible on every cell
-    assert figures.text_color_on(cmap(0.0)) == "w" and figures.text_color_on(cmap(1.0)) == "k"
+    assert plotting.text_color_on(cmap(0.0)) == "w" and plotting.text_color_on(cmap(1.0)) == "k"
 
 
 def test_plot_gait_writes_png(tmp_path, reports, problem):

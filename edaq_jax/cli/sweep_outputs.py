@@ -162,13 +162,13 @@ def draw_convergence(
     """convergence.png: median best-so-far across seeds, per configuration.
 
     A panel per strategy, all on one y axis (they minimise the same cost). The
-    IQR band is drawn when a panel has at most ``figures.MAX_BANDS`` lines;
+    IQR band is drawn when a panel has at most ``plotting.MAX_BANDS`` lines;
     with more, the medians only (the quartiles are in summary.json).
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from edaq_jax.io.figures import MAX_BANDS, integer_ticks
+    from edaq_jax.io.plotting import MAX_BANDS, integer_ticks
 
     swept = [k for k, vs in spec.grid.items() if len(vs) > 1]
     show_sizes = any(len(vs) > 1 for vs in spec.sizes.values())
@@ -280,7 +280,7 @@ def draw_heatmap(
                 panels.append((strategy_label(name), xv, yv, grid, x_name, y_name))
     if not panels:
         return False
-    from edaq_jax.io.figures import annotate_cells
+    from edaq_jax.io.plotting import annotate_cells
 
     fig = Figure(figsize=(4.6 * len(panels), 3.8), constrained_layout=True)
     FigureCanvasAgg(fig)
