@@ -71,7 +71,13 @@ if TYPE_CHECKING:  # what static tools see: the eager imports
     from edaq_jax.biped.problem import GaitProblem
     from edaq_jax.search.fused import OptimizeResult, optimize
     from edaq_jax.search.gradient import forward_value_and_grad, population_value_and_grad
-    from edaq_jax.search.hybrid import Budget, HybridResult, count_budget, gradient_cost_ratio, hybrid
+    from edaq_jax.search.hybrid import (
+        Budget,
+        HybridResult,
+        count_budget,
+        gradient_cost_ratio,
+        hybrid,
+    )
     from edaq_jax.search.refine import RefineResult, refine
     from edaq_jax.search.sweeps import (
         SweepResult,
@@ -109,19 +115,43 @@ _MOVED: dict[str, str | tuple[str, ...]] = {
 }
 
 
-def _split_module(name: str, pieces: tuple[str, ...]) -> types.ModuleType:
-    """A module ``name`` whose attributes are those of ``pieces`` (the first that has it)."""
-    module = types.ModuleType(name, f"Moved: {', '.join(pieces)} (this path is deprecated).")
+def _lookup(name: str, pieces: tuple[str, ...], warn: bool) -> Any:
+    """A module ``__getattr__`` (PEP 562) serving the attributes of ``pieces``
+    (the first that has it), with a DeprecationWarning each time if ``warn``."""
 
     def attribute(attr: str) -> Any:
         if not (attr.startswith("__") and attr.endswith("__")):
             for piece in pieces:
                 found = importlib.import_module(piece)
                 if hasattr(found, attr):
+                    if warn:
+                        warnings.warn(
+                            f"{name}.{attr} moved to {piece}.{attr}; the old name is removed "
+                            "in the next release",
+                            DeprecationWarning,
+                            stacklevel=2,
+                        )
                     return getattr(found, attr)
         raise AttributeError(f"module {name!r} has no attribute {attr!r}")
 
-    module.__getattr__ = attribute  # PEP 562
+    return attribute
+
+
+def _moved_names(name: str, *pieces: str) -> Any:
+    """``__getattr__`` for a command module whose library code moved to ``pieces``:
+    its old names keep working for one release, with a DeprecationWarning.
+
+    List the pieces bottom layer first, so a name is reported where it is
+    defined, not where a later piece imports it.
+    """
+    return _lookup(name, pieces, warn=True)
+
+
+def _split_module(name: str, pieces: tuple[str, ...]) -> types.ModuleType:
+    """A module ``name`` whose attributes are those of ``pieces`` (the first that has
+    it: list them in import order, as ``_moved_names``)."""
+    module = types.ModuleType(name, f"Moved: {', '.join(pieces)} (this path is deprecated).")
+    module.__getattr__ = _lookup(name, pieces, warn=False)  # PEP 562; the import warned
     module.__all__ = sorted(
         {n for piece in pieces for n in getattr(importlib.import_module(piece), "__all__", ())}
     )

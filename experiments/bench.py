@@ -10,14 +10,15 @@ from __future__ import annotations
 import sys
 
 from edaq_jax import bench
+from edaq_jax.cli import bench_tool
 
 
 def run_bench_small(out_dir: str) -> dict:
     """Every measurement at tiny sizes (seconds, not minutes): for tests."""
-    result = bench.run_bench(
+    result = bench_tool.run_bench(
         quick=True, repeats=1, populations=(16, 64), sweep_sizes=(4,), grad_populations=(16,)
     )
-    bench.write_outputs(result, out_dir)
+    bench_tool.write_outputs(result, out_dir)
     return result
 
 

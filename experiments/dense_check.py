@@ -36,9 +36,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from edaq_jax.bench import _gaits, _median_time, machine
 from edaq_jax.biped.cost import dense_summary
 from edaq_jax.biped.problem import GaitProblem
+from edaq_jax.cli.bench_tool import _gaits, _median_time, machine
 from edaq_jax.io import run_config
 from edaq_jax.io.export import write_text_atomic
 from edaq_jax.search import runs

@@ -1,0 +1,500 @@
+"""The benchmark's measurements and outputs; the command is ``python -m edaq_jax.bench``.
+
+Measures in one process, after warm-up, as medians of repeats (the list is
+``edaq_jax.bench``'s help): population-cost throughput, the sin/cos floor,
+the NumPy reference, a fused paper-size run, value-and-gradient, sweeps, and
+EDA_Q's ask + tell against evosax CMA-ES.  ``run_bench`` returns the
+bench.json dictionary; ``write_outputs`` writes bench.json, bench.md and
+throughput.png.  Speed is shown, never asserted in tests.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import platform
+import sys
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "POPULATIONS_FULL",
+    "POPULATIONS_QUICK",
+    "SWEEP_BATCH",
+    "machine",
+    "markdown_table",
+    "plot_throughput",
+    "run_bench",
+    "write_outputs",
+]
+
+POPULATIONS_FULL = (16, 256, 4096, 65536)
+POPULATIONS_QUICK = (16, 256, 4096)
+# Lanes vmapped together in the sweep measurement (optimize_sweep's
+# batch_size): about 2x faster than one lane at a time on this CPU and
+# no faster beyond (docs/performance.md).
+SWEEP_BATCH = 100
+
+
+def _median_time(fn: Callable[[], Any], repeats: int, min_time_s: float = 0.0) -> float:
+    """Median wall time of ``fn()`` (which must block) over ``repeats`` calls."""
+    times = []
+    start = time.perf_counter()
+    while len(times) < repeats or (time.perf_counter() - start < min_time_s and len(times) < 50):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))
+
+
+def _gaits(problem, n: int, dtype, seed: int = 0):
+    import jax
+
+    return jax.random.uniform(
+        jax.random.key(seed), (n, 3, 6), dtype=dtype, minval=problem.lower, maxval=problem.upper
+    )
+
+
+def bench_throughput(problem, populations, repeats: int) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    out: dict[str, dict[str, float]] = {}
+    for dtype in (jnp.float32, jnp.float64):
+        name = jnp.dtype(dtype).name
+        out[name] = {}
+        with _x64(dtype == jnp.float64):
+            for n in populations:
+                x = _gaits(problem, n, dtype)
+                jax.block_until_ready(problem.population_cost(x))  # compile + warm-up
+                t = _median_time(
+                    lambda x=x: jax.block_until_ready(problem.population_cost(x)), repeats, 0.5
+                )
+                out[name][str(n)] = n / t
+    return out
+
+
+class _x64:
+    """Float64 enabled inside the block (float64 on request), restored after."""
+
+    def __init__(self, enable: bool) -> None:
+        self.enable = enable
+
+    def __enter__(self) -> None:
+        import jax
+
+        self.previous = jax.config.jax_enable_x64
+        jax.config.update("jax_enable_x64", self.enable or self.previous)
+
+    def __exit__(self, *exc: Any) -> None:
+        import jax
+
+        jax.config.update("jax_enable_x64", self.previous)
+
+
+def bench_floor(problem, population: int, repeats: int) -> dict:
+    """sin+cos rate of XLA here, the transcendental count of one gait, and the fraction reached.
+
+    The sin+cos kernel and the population cost (at ``population``) are
+    warmed up alike and then timed alternately, and the fraction of the
+    floor comes from the medians of those interleaved calls, so a change of
+    the machine's load between two separate measurements cannot push it
+    above what the code reaches.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from edaq_jax.biped.problem import gait_report
+
+    v = jnp.linspace(-3.0, 3.0, 1 << 22, dtype=jnp.float32)
+    sincos = jax.jit(lambda v: jnp.sin(v) + jnp.cos(v))
+    x = _gaits(problem, population, jnp.float32)
+    sincos(v).block_until_ready()
+    jax.block_until_ready(problem.population_cost(x))
+    t_sincos, t_cost = [], []
+    start = time.perf_counter()
+    while len(t_cost) < repeats or (time.perf_counter() - start < 1.0 and len(t_cost) < 50):
+        t = time.perf_counter()
+        sincos(v).block_until_ready()
+        t_sincos.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        jax.block_until_ready(problem.population_cost(x))
+        t_cost.append(time.perf_counter() - t)
+    per_s = 2 * v.size / float(np.median(t_sincos))
+    one = jnp.asarray((problem.lower + problem.upper) / 2, jnp.float32)
+    lowered = jax.jit(lambda k: gait_report(problem, k).cost).lower(one)
+    analysis = lowered.cost_analysis()
+    if isinstance(analysis, list):
+        analysis = analysis[0]
+    count = float(analysis.get("transcendentals", 0.0))
+    floor = per_s / count if count else float("nan")
+    return {
+        "sincos_per_s": per_s,
+        "transcendentals_per_gait": count,
+        "floor_evals_per_s": floor,
+        "floor_population": int(population),
+        "floor_fraction": population / float(np.median(t_cost)) / floor,
+    }
+
+
+def bench_gradient(problem, populations, repeats: int) -> dict:
+    """Value-and-gradient of the population cost against the cost itself, per population."""
+    import jax
+    import jax.numpy as jnp
+
+    from edaq_jax.search import gradient, hybrid
+
+    out: dict[str, Any] = {
+        "grad_populations": [int(n) for n in populations],
+        "grad_compile_s": {},
+        "grad_ratio": {},
+        "grad_evals_per_s": {},
+    }
+    for n in populations:
+        x = _gaits(problem, n, jnp.float32)
+        jax.block_until_ready(problem.population_cost(x))  # the cost's compile + warm-up
+        # A fresh jit: its first call compiles this population's program here.
+        fn = jax.jit(gradient._population_value_and_grad)
+        on_device = jax.tree.map(jnp.asarray, problem)
+        t = time.perf_counter()
+        jax.block_until_ready(fn(on_device, x))
+        first = time.perf_counter() - t
+        t_cost, t_grad = [], []
+        start = time.perf_counter()
+        while len(t_cost) < repeats or (time.perf_counter() - start < 0.5 and len(t_cost) < 50):
+            t = time.perf_counter()
+            jax.block_until_ready(problem.population_cost(x))
+            t_cost.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            jax.block_until_ready(fn(on_device, x))
+            t_grad.append(time.perf_counter() - t)
+        grad_s = float(np.median(t_grad))
+        out["grad_compile_s"][str(n)] = max(first - grad_s, 0.0)
+        out["grad_ratio"][str(n)] = grad_s / float(np.median(t_cost))
+        out["grad_evals_per_s"][str(n)] = n / grad_s
+    out["grad_ratio_flops"] = hybrid.gradient_cost_ratio(problem)
+    return out
+
+
+def bench_numpy(problem, jax_rate: float, num: int) -> dict:
+    from edaq_jax.biped.reference_numpy import reference_cost
+
+    x = np.asarray(_gaits(problem, num, np.float32), dtype=np.float64)
+    weights = _reference_weights(problem)
+    reference_cost(x[0], problem.model, problem.gait, weights)
+    t = time.perf_counter()
+    for g in x:
+        reference_cost(g, problem.model, problem.gait, weights)
+    rate = num / (time.perf_counter() - t)
+    return {"numpy_evals_per_s": rate, "numpy_ratio": jax_rate / rate}
+
+
+def _reference_weights(problem) -> dict:
+    w = problem.weights
+    from edaq_jax.biped.cost import CONSTRAINTS
+
+    return {
+        "w_f": float(w.w_f),
+        "w_g": float(w.w_g),
+        "penalty": {k: float(w.penalty(k)) for k in CONSTRAINTS},
+        "impact": float(w.impact),
+    }
+
+
+def bench_paper_run(problem, repeats: int) -> dict:
+    import jax
+
+    import edaq_jax as e
+
+    strategy = e.EDAQ.from_problem(problem)
+    t = time.perf_counter()
+    e.optimize(strategy, problem, jax.random.key(0)).best_cost.block_until_ready()
+    first = time.perf_counter() - t
+    run = _median_time(
+        lambda: e.optimize(strategy, problem, jax.random.key(1)).best_cost.block_until_ready(),
+        repeats,
+    )
+    return {"paper_run_s": run, "compile_s": max(first - run, 0.0)}
+
+
+class _FreeProblem:
+    """Same interface as GaitProblem with a near-free cost: isolates ask + tell."""
+
+    def __init__(self, problem) -> None:
+        self.lower, self.upper = problem.lower, problem.upper
+
+    def population_cost_and_aux(self, batch):
+        import jax.numpy as jnp
+
+        cost = jnp.sum(batch**2, axis=(1, 2))
+        aux = {
+            "key_pose_torque_nm": batch,
+            "key_pose_zmp_error_m": jnp.sum(batch, axis=2),
+            "feasible": cost < 0.0,
+        }
+        return cost, aux
+
+    def population_cost(self, batch):
+        return self.population_cost_and_aux(batch)[0]
+
+
+def _vmapped_runs(strategy, problem, num_runs: int, num_generations: int):
+    """A function running ``num_runs`` paper-size runs in one jitted call.
+
+    The very program ``optimize_sweep(batch_size=SWEEP_BATCH)`` compiles
+    (``sweeps._local_lanes``): blocks of lanes vmapped together in a lax.map
+    loop, each lane keeping its whole history of metrics.
+    """
+    import functools
+
+    import jax
+    import jax.numpy as jnp
+
+    from edaq_jax.search import sweeps
+
+    batch = math.gcd(num_runs, SWEEP_BATCH)
+    body = functools.partial(sweeps._local_lanes, strategy, problem, num_generations, batch)
+    params = jax.tree.map(
+        lambda x: jnp.broadcast_to(x, (num_runs, *jnp.shape(x))), strategy.default_params()
+    )
+    seeds = jnp.arange(num_runs, dtype=jnp.uint32)
+    fn = jax.jit(body)
+    # Every output (best gait, whole history) is waited for, so none is dead code.
+    return lambda: jax.block_until_ready(fn(seeds, params))
+
+
+def bench_sweep(problem, sizes, repeats: int) -> dict:
+    import edaq_jax as e
+
+    strategy = e.EDAQ.from_problem(problem)
+    out: dict[str, Any] = {}
+    for n in sizes:
+        runs = _vmapped_runs(strategy, problem, n, 100)
+        runs()  # compile
+        t = _median_time(runs, repeats)
+        free = _vmapped_runs(strategy, _FreeProblem(problem), n, 100)
+        free()
+        tf = _median_time(free, repeats)
+        out[str(n)] = {
+            "seconds": t,
+            "runs_per_s": n / t,
+            "evals_per_s": n * 16 * 100 / t,
+            "ask_tell_share": min(tf / t, 1.0),
+        }
+    return out
+
+
+def _checksum(tree):
+    """Sum of every float leaf: keeps all of a scanned state live (no dead-code removal)."""
+    import jax
+    import jax.numpy as jnp
+
+    leaves = [
+        jnp.sum(x) for x in jax.tree_util.tree_leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)
+    ]
+    return sum(leaves, jnp.zeros(()))
+
+
+def bench_edaq_vs_cmaes(problem, repeats: int) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    import edaq_jax as e
+
+    generations = 100
+    strategy = e.EDAQ.from_problem(problem)
+    params = strategy.default_params()
+    fitness = jax.random.uniform(jax.random.key(5), (generations, 16))
+    aux_t = jax.random.uniform(jax.random.key(6), (generations, 16, 3, 6))
+    aux_z = jax.random.uniform(jax.random.key(7), (generations, 16, 3))
+
+    @jax.jit
+    def edaq_loop(key):
+        state = strategy.init(key, params)
+
+        def body(s, inp):
+            k, f, t, z = inp
+            ka, kt = jax.random.split(k)
+            pop, s = strategy.ask(ka, s, params)
+            aux = {"key_pose_torque_nm": t, "key_pose_zmp_error_m": z, "feasible": f < 0}
+            s, _ = strategy.tell(kt, pop, f, s, params, aux=aux)
+            return s, None
+
+        keys = jax.random.split(key, generations)
+        state, _ = jax.lax.scan(body, state, (keys, fitness, aux_t, aux_z))
+        return _checksum(state)
+
+    out = {"generations": generations, "population_size": 16, "num_dims": 18}
+    edaq_loop(jax.random.key(0)).block_until_ready()
+    t_edaq = _median_time(lambda: edaq_loop(jax.random.key(1)).block_until_ready(), repeats)
+    out["edaq_ask_tell_s_per_gen"] = t_edaq / generations
+    try:
+        from evosax.algorithms import CMA_ES
+    except ImportError:  # evosax is an experiments extra
+        out["cmaes_ask_tell_s_per_gen"] = None
+        out["edaq_vs_cmaes_overhead_ratio"] = None
+        return out
+    mean0 = jnp.zeros(18)
+    cma = CMA_ES(population_size=16, solution=mean0)
+    cparams = cma.default_params
+
+    @jax.jit
+    def cma_loop(key):
+        state = cma.init(key, mean0, cparams)
+
+        def body(s, inp):
+            k, f = inp
+            ka, kt = jax.random.split(k)
+            pop, s = cma.ask(ka, s, cparams)
+            s, _ = cma.tell(kt, pop, f, s, cparams)
+            return s, None
+
+        keys = jax.random.split(key, generations)
+        state, _ = jax.lax.scan(body, state, (keys, fitness))
+        return _checksum(state)
+
+    cma_loop(jax.random.key(0)).block_until_ready()
+    t_cma = _median_time(lambda: cma_loop(jax.random.key(1)).block_until_ready(), repeats)
+    out["cmaes_ask_tell_s_per_gen"] = t_cma / generations
+    out["edaq_vs_cmaes_overhead_ratio"] = t_edaq / t_cma
+    return out
+
+
+def machine() -> dict:
+    import jax
+
+    return {
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "jax": jax.__version__,
+        "backend": jax.default_backend(),
+        "devices": [str(d) for d in jax.devices()],
+        "python": sys.version.split()[0],
+    }
+
+
+def run_bench(
+    quick: bool = True,
+    repeats: int | None = None,
+    populations: tuple[int, ...] | None = None,
+    sweep_sizes: tuple[int, ...] | None = None,
+    grad_populations: tuple[int, ...] | None = None,
+) -> dict:
+    """Run every measurement; returns the bench.json dictionary.
+
+    ``populations``, ``sweep_sizes`` and ``grad_populations`` (default: the
+    first three populations) override the preset sizes (tests use tiny ones).
+    """
+    # Everything in the default float32 except the float64 throughput rows,
+    # which switch float64 on for themselves and restore the flag.
+    return _run_bench(quick, repeats, populations, sweep_sizes, grad_populations)
+
+
+def _run_bench(quick, repeats, populations, sweep_sizes, grad_populations) -> dict:
+    import edaq_jax as e
+
+    repeats = repeats or (3 if quick else 7)
+    problem = e.GaitProblem.paper()
+    pops = populations or (POPULATIONS_QUICK if quick else POPULATIONS_FULL)
+    result: dict[str, Any] = {"quick": quick, "repeats": repeats, "machine": machine()}
+    result["evals_per_s"] = bench_throughput(problem, pops, repeats)
+    rates = result["evals_per_s"]["float32"]
+    best = max(rates, key=rates.get)  # the population of the best float32 rate
+    result.update(bench_floor(problem, int(best), repeats))
+    headline = rates[best]
+    result.update(bench_numpy(problem, headline, 10 if quick else 50))
+    result.update(bench_paper_run(problem, repeats))
+    result.update(bench_gradient(problem, grad_populations or pops[:3], repeats))
+    sizes = sweep_sizes or ((100,) if quick else (1000, 10000))
+    sweep = bench_sweep(problem, sizes, repeats if quick else 1)
+    result["sweep"] = sweep
+    largest = sweep[max(sweep, key=int)]
+    result["sweep_runs_per_s"] = largest["runs_per_s"]
+    result["sweep_ask_tell_share"] = largest["ask_tell_share"]
+    result.update(bench_edaq_vs_cmaes(problem, repeats))
+    return result
+
+
+def markdown_table(result: dict) -> str:
+    """The bench.json numbers as a markdown table."""
+    lines = ["| measurement | value |", "|---|---|"]
+    for dtype, rates in result["evals_per_s"].items():
+        for n, r in rates.items():
+            lines.append(f"| population_cost {dtype}, population {n} | {r:,.0f} gaits/s |")
+    lines += [
+        f"| XLA sin+cos throughput | {result['sincos_per_s']:,.3g} /s |",
+        "| transcendentals per gait (XLA cost analysis) | "
+        f"{result['transcendentals_per_gait']:.0f} |",
+        f"| floor | {result['floor_evals_per_s']:,.0f} gaits/s |",
+        f"| fraction of floor reached (population {result['floor_population']}, "
+        f"timed interleaved with sin+cos) | {result['floor_fraction']:.1%} |",
+        f"| NumPy reference | {result['numpy_evals_per_s']:,.1f} gaits/s |",
+        f"| JAX / NumPy | {result['numpy_ratio']:,.0f}x |",
+        f"| fused paper run (16 x 100), after compile | {result['paper_run_s'] * 1e3:.1f} ms |",
+        f"| compile time of the fused run | {result['compile_s']:.2f} s |",
+    ]
+    for n in result["grad_populations"]:
+        k = str(n)
+        lines.append(
+            f"| value-and-gradient, population {n} | compile {result['grad_compile_s'][k]:.1f} s, "
+            f"{result['grad_evals_per_s'][k]:,.0f} gaits/s, "
+            f"{result['grad_ratio'][k]:.1f}x the cost's time |"
+        )
+    lines.append(
+        "| value-and-gradient / cost, XLA operation counts (the hybrid's budget) | "
+        f"{result['grad_ratio_flops']:.2f} |"
+    )
+    for n, s in result["sweep"].items():
+        lines.append(
+            f"| sweep of {n} paper-size runs | {s['seconds']:.2f} s, "
+            f"{s['runs_per_s']:,.0f} runs/s, {s['evals_per_s']:,.0f} evals/s, "
+            f"ask+tell {s['ask_tell_share']:.0%} |"
+        )
+    ratio = result.get("edaq_vs_cmaes_overhead_ratio")
+    lines.append(
+        f"| EDA_Q ask+tell per generation | {result['edaq_ask_tell_s_per_gen'] * 1e6:.1f} us |"
+    )
+    if ratio is not None:
+        lines.append(
+            f"| CMA-ES (evosax) ask+tell per generation | "
+            f"{result['cmaes_ask_tell_s_per_gen'] * 1e6:.1f} us |"
+        )
+        lines.append(f"| EDA_Q / CMA-ES ask+tell time | {ratio:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_throughput(result: dict, path: str) -> str:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6, 4))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    for dtype, rates in result["evals_per_s"].items():
+        ns = sorted(int(n) for n in rates)
+        ax.loglog(ns, [rates[str(n)] for n in ns], "o-", label=dtype)
+    ax.axhline(result["floor_evals_per_s"], color="k", ls="--", label="sin/cos floor")
+    ax.set_xlabel("population (gaits per call)")
+    ax.set_ylabel("gait evaluations per second")
+    ax.set_title("population_cost throughput")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    from edaq_jax.io.export import save_figure
+
+    save_figure(fig, path, dpi=120)
+    return path
+
+
+def write_outputs(result: dict, out: str) -> None:
+    """bench.json, bench.md and throughput.png, each written atomically."""
+    from edaq_jax.io.export import write_json_atomic, write_text_atomic
+
+    os.makedirs(out, exist_ok=True)
+    write_json_atomic(os.path.join(out, "bench.json"), result)
+    write_text_atomic(os.path.join(out, "bench.md"), markdown_table(result))
+    plot_throughput(result, os.path.join(out, "throughput.png"))
