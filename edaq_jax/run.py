@@ -272,7 +272,7 @@ def _main(argv: Sequence[str] | None) -> int:
         print(format_summary(result))
     if replay:
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering, before mujoco loads
-        from edaq_jax import replay as replay_module
+        from edaq_jax.cli import replay_tool as replay_module
 
         try:
             report = replay_module.replay_run(plan.out_dir, overwrite=True, with_robustness=False)

@@ -31,9 +31,10 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from edaq_jax import replay
+from edaq_jax.biped import simulate as sim
+from edaq_jax.cli import replay_tool
 from edaq_jax.cli.common import OneLineParser
-from edaq_jax.io import export, run_config
+from edaq_jax.io import export, replay_files, run_config
 from edaq_jax.io import results as run_results
 from edaq_jax.search import run_plan, runs
 
@@ -77,7 +78,7 @@ def run_walk_check(
     out_dir: str | os.PathLike = "runs/walk_check",
     run_overrides: Mapping[str, Any] | None = None,
     num_steps: int = 10,
-    impulses_ns: Sequence[float] = replay.DEFAULT_PUSHES_NS,
+    impulses_ns: Sequence[float] = sim.DEFAULT_PUSHES_NS,
     with_robustness: bool = True,
     pitch_feedback: float = 0.0,
 ) -> dict[str, Any]:
@@ -111,13 +112,13 @@ def run_walk_check(
     for seed in range(num_seeds):
         out = out_root / f"seed_{seed}"
         result, run_time_s = _run_seed(seed, out, run_overrides)
-        config = replay.ReplayConfig(
+        config = sim.ReplayConfig(
             num_steps=num_steps,
             servo_hz=float(result["config"]["servo_hz"]),
             pitch_feedback=float(pitch_feedback),
         )
         t0 = time.perf_counter()
-        rep = replay.replay_run(
+        rep = replay_tool.replay_run(
             out,
             config,
             with_robustness=with_robustness,
@@ -286,7 +287,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=10, help="replay steps (default 10)")
     p.add_argument(
         "--pushes",
-        default=",".join(f"{x:g}" for x in replay.DEFAULT_PUSHES_NS),
+        default=",".join(f"{x:g}" for x in sim.DEFAULT_PUSHES_NS),
         help="push ladder in N s, comma-separated, increasing (default %(default)s)",
     )
     p.add_argument(
@@ -331,7 +332,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.seeds < 1:
         parser.error(f"--seeds = {args.seeds}: must be an integer >= 1")
     try:
-        replay.ReplayConfig(num_steps=args.steps, pitch_feedback=args.pitch_feedback)
+        sim.ReplayConfig(num_steps=args.steps, pitch_feedback=args.pitch_feedback)
         check = run_walk_check(
             args.seeds,
             args.out,
@@ -349,10 +350,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.update_docs:
         update_docs(table, ROOT / "docs" / "results.md")
         os.environ.setdefault("MUJOCO_GL", "egl")
-        model, gait, key_poses, _ = replay.load_run(Path(args.out) / "seed_0")
+        model, gait, key_poses, _ = replay_files.load_run(Path(args.out) / "seed_0")
         strip = ROOT / "docs" / "figures" / "walk_strip.png"
-        strip_config = replay.ReplayConfig(pitch_feedback=args.pitch_feedback)
-        reason = replay.frame_strip(model, gait, key_poses, strip_config, strip)
+        strip_config = sim.ReplayConfig(pitch_feedback=args.pitch_feedback)
+        reason = replay_files.frame_strip(model, gait, key_poses, strip_config, strip)
         print(f"frame strip: {strip}" if reason is None else f"frame strip: {reason}")
     return 0
 

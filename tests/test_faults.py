@@ -671,7 +671,7 @@ def test_no_finite_evaluation_is_reported_not_the_placeholder(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """Weights of 1e308 (inf in float32) make every cost inf: nothing was found."""
-    from edaq_jax import replay
+    from edaq_jax.io import replay_files
 
     model = tmp_path / "inf.toml"
     model.write_text("[weights]\nw_f = 1e308\nw_g = 1e308\n")
@@ -700,7 +700,7 @@ def test_no_finite_evaluation_is_reported_not_the_placeholder(
     assert peak_row.split()[-1] == "-"
     assert "EDA_Q: no finite evaluation in 32 samples: no best gait" in summary
     with pytest.raises(ValueError, match="no finite evaluation, so it has no best gait"):
-        replay.load_run(out)
+        replay_files.load_run(out)
 
 
 def test_first_generation_without_a_finite_cost_is_not_reported_as_one(tmp_path: Path) -> None:

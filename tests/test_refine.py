@@ -56,7 +56,9 @@ def test_refine_shapes_with_leading_axes():
         assert out.history[name].shape == (1, NUM_STARTS, REFINE_STEPS)
     # Geometric continuation from the default 1e-3 to the full penalty weight.
     scale = np.asarray(out.history["penalty_scale"][0, 0])
-    np.testing.assert_allclose(scale[[0, -1]], [refine_module.DEFAULT_PENALTY_SCHEDULE, 1.0], rtol=1e-5)
+    np.testing.assert_allclose(
+        scale[[0, -1]], [refine_module.DEFAULT_PENALTY_SCHEDULE, 1.0], rtol=1e-5
+    )
     assert np.all(np.diff(scale) > 0)
     assert np.all(np.asarray(out.cost) < np.asarray(out.initial_cost))
 

@@ -1,4 +1,4 @@
-"""Walking in MuJoCo (edaq_jax.replay, mjcf.walking_mjcf): physics checks and replays.
+"""Walking in MuJoCo (biped.simulate, edaq_jax.replay, walking_mjcf): physics checks, replays.
 
 The two gaits of tests/fixtures/replay_gaits.json come from real runs (the
 command is stored with them): one feasible at the 20 samples of a step (UMDA
@@ -21,9 +21,12 @@ import numpy as np
 import pytest
 
 from edaq_jax import replay, run
+from edaq_jax.biped import planned
+from edaq_jax.biped import simulate as sim
 from edaq_jax.biped.gait import GaitSpec, joint_trajectory
 from edaq_jax.biped.mjcf import SERVO_NAMES, walking_mjcf
 from edaq_jax.biped.model import JOINT_NAMES, BipedModel
+from edaq_jax.cli import replay_tool
 from edaq_jax.io import export
 from edaq_jax.io.results import _fields
 
@@ -71,16 +74,16 @@ def test_fixture_gaits_are_what_they_say():
 
 def test_spline_derivatives_match_joint_trajectory(x64):
     times = np.arange(GAIT.num_samples) * GAIT.period_s / GAIT.num_samples
-    q, dq, ddq = replay.spline_derivatives(WALKS, GAIT, times)
+    q, dq, ddq = planned.spline_derivatives(WALKS, GAIT, times)
     ref = [np.asarray(a) for a in joint_trajectory(np.asarray(WALKS, np.float64), GAIT)]
     for mine, theirs in zip((q, dq, ddq), ref, strict=True):
         np.testing.assert_allclose(mine, theirs, rtol=0, atol=_SPLINE_ATOL)
     # dq and ddq are the derivatives of q (and dq) at arbitrary instants.
     t = np.linspace(0.013, 0.987, 37)
     h = 1e-5
-    qp, dqp, _ = replay.spline_derivatives(WALKS, GAIT, t + h)
-    qm, dqm, _ = replay.spline_derivatives(WALKS, GAIT, t - h)
-    _, dq_t, ddq_t = replay.spline_derivatives(WALKS, GAIT, t)
+    qp, dqp, _ = planned.spline_derivatives(WALKS, GAIT, t + h)
+    qm, dqm, _ = planned.spline_derivatives(WALKS, GAIT, t - h)
+    _, dq_t, ddq_t = planned.spline_derivatives(WALKS, GAIT, t)
     np.testing.assert_allclose((qp - qm) / (2 * h), dq_t, rtol=0, atol=_FD_ATOL)
     np.testing.assert_allclose((dqp - dqm) / (2 * h), ddq_t, rtol=0, atol=_FD_ATOL * 1e2)
 
@@ -90,24 +93,24 @@ def test_swing_foot_points_match_forward_kinematics(x64):
 
     from edaq_jax.biped import dynamics
 
-    q, _, _ = replay.spline_derivatives(WALKS, GAIT, np.linspace(0.0, 0.99, 12))
-    mine = replay.swing_foot_points(MODEL, q)
+    q, _, _ = planned.spline_derivatives(WALKS, GAIT, np.linspace(0.0, 0.99, 12))
+    mine = planned.swing_foot_points(MODEL, q)
     for k in range(q.shape[0]):
-        fk = dynamics.forward_kinematics(MODEL, jnp.asarray(q[k] @ replay._THETA_FROM_Q.T))
+        fk = dynamics.forward_kinematics(MODEL, jnp.asarray(q[k] @ planned._THETA_FROM_Q.T))
         for name, ref in (("sole", fk.swing_sole), ("heel", fk.swing_heel), ("toe", fk.swing_toe)):
             np.testing.assert_allclose(mine[name][k], np.asarray(ref), rtol=0, atol=1e-12)
 
 
 def test_gait_diagnostics_of_the_fixtures():
-    walks = replay.gait_diagnostics(MODEL, GAIT, WALKS)
-    falls = replay.gait_diagnostics(MODEL, GAIT, FALLS)
+    walks = planned.gait_diagnostics(MODEL, GAIT, WALKS)
+    falls = planned.gait_diagnostics(MODEL, GAIT, FALLS)
     # The walking gait lands nearly flat a few mm up; the falling one lands
     # on its heel with the toe 5 cm up, and its ZMP leaves the sole by 5 cm.
     assert abs(walks["strike_foot_angle_deg"]) < 5.0 < abs(falls["strike_foot_angle_deg"])
     assert walks["single_support_zmp_margin_min_m"] > 0.0 > falls["single_support_zmp_margin_min_m"]
     assert walks["double_support_front_foot_lowest_m"] < 0.0  # the foothold box lets it sink
     with pytest.raises(ValueError, match="points_per_step"):
-        replay.gait_diagnostics(MODEL, GAIT, WALKS, points_per_step=3)
+        planned.gait_diagnostics(MODEL, GAIT, WALKS, points_per_step=3)
 
 
 def test_walking_mjcf_masses_servos_and_bad_input():
@@ -147,8 +150,8 @@ def test_standing_robot_carries_its_weight_at_its_centre_of_mass():
     d.ctrl[:] = 0.0
     for _ in range(1000):
         mujoco.mj_step(m, d)
-    ids = replay._Ids(mujoco, m)
-    fz, moment, other = replay._ground_contacts(mujoco, m, d, ids, np.zeros(6))
+    ids = sim._Ids(mujoco, m)
+    fz, moment, other = sim._ground_contacts(mujoco, m, d, ids, np.zeros(6))
     assert other is None
     weight = MODEL.total_mass_kg * MODEL.gravity_m_s2
     np.testing.assert_allclose(fz, weight, rtol=_WEIGHT_RTOL)
@@ -157,7 +160,7 @@ def test_standing_robot_carries_its_weight_at_its_centre_of_mass():
 
 
 def test_feasible_gait_walks_ten_steps():
-    out = replay.simulate(MODEL, GAIT, WALKS)
+    out = sim.simulate(MODEL, GAIT, WALKS)
     mt = out["metrics"]
     assert mt["walked"] and not mt["fell"], mt["fall_reason"]
     assert mt["steps_completed"] == 10
@@ -171,31 +174,31 @@ def test_feasible_gait_walks_ten_steps():
 
 
 def test_infeasible_gait_falls_within_three_steps():
-    mt = replay.simulate(MODEL, GAIT, FALLS, replay.ReplayConfig(num_steps=3))["metrics"]
+    mt = sim.simulate(MODEL, GAIT, FALLS, sim.ReplayConfig(num_steps=3))["metrics"]
     assert mt["fell"] and not mt["walked"]
     assert mt["steps_completed"] < 3
     assert mt["fall_reason"]
 
 
 def test_replay_is_deterministic():
-    cfg = replay.ReplayConfig(num_steps=2)
-    a = replay.simulate(MODEL, GAIT, WALKS, cfg)
-    b = replay.simulate(MODEL, GAIT, WALKS, cfg)
+    cfg = sim.ReplayConfig(num_steps=2)
+    a = sim.simulate(MODEL, GAIT, WALKS, cfg)
+    b = sim.simulate(MODEL, GAIT, WALKS, cfg)
     assert a["metrics"] == b["metrics"]
     for name, values in a["series"].items():
         np.testing.assert_array_equal(values, b["series"][name], err_msg=name)
 
 
 def test_a_hard_push_fells_it_and_robustness_fields():
-    cfg = replay.ReplayConfig(num_steps=3, push_step=1)
+    cfg = sim.ReplayConfig(num_steps=3, push_step=1)
     # 3 N s on 2.2 kg: a 1.4 m/s kick, far beyond what the 1.5 s left can absorb.
-    hard = replay.largest_push(MODEL, GAIT, WALKS, cfg, -1.0, impulses_ns=(3.0,))
+    hard = sim.largest_push(MODEL, GAIT, WALKS, cfg, -1.0, impulses_ns=(3.0,))
     assert hard == {
         "largest_survived_ns": 0.0,
         "first_fall_ns": 3.0,
         "tried": [{"impulse_ns": 3.0, "fell": True}],
     }
-    rob = replay.robustness(MODEL, GAIT, WALKS, cfg, impulses_ns=(0.1,))
+    rob = sim.robustness(MODEL, GAIT, WALKS, cfg, impulses_ns=(0.1,))
     for name in ("torso_mass_x1.2", "friction_0.4", "start_from_rest"):
         assert set(rob[name]) == {"walked", "fall_reason", "steps_completed", "distance_m"}
     assert rob["push_forward"]["tried"][0]["impulse_ns"] == 0.1
@@ -211,9 +214,9 @@ def test_replay_config_rejects_bad_values():
         (dict(push_phase=1.0), "push_phase"),
     ]:
         with pytest.raises(ValueError, match=field):
-            replay.ReplayConfig(**kwargs)
+            sim.ReplayConfig(**kwargs)
     with pytest.raises(ValueError, match="key_poses"):
-        replay.simulate(MODEL, GAIT, np.zeros((3, 5)))
+        sim.simulate(MODEL, GAIT, np.zeros((3, 5)))
 
 
 def _cli_error(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
@@ -250,7 +253,7 @@ def test_cli_writes_outputs_and_refuses_bad_input(
 def test_run_replay_flag(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ):
-    monkeypatch.setattr(replay, "DEFAULT_PUSHES_NS", (0.2,))  # one rung: a small test
+    monkeypatch.setattr(replay_tool, "DEFAULT_PUSHES_NS", (0.2,))  # one rung: a small test
     out = tmp_path / "out"
     argv = ["--preset", "paper", "--generations", "2", "--checkpoint-every", "2"]
     argv += ["--out", str(out), "--replay"]
@@ -260,7 +263,7 @@ def test_run_replay_flag(
     assert report["config"]["num_steps"] == 10
     # run --replay leaves the robustness replays to python -m edaq_jax.replay DIR.
     assert "robustness" not in report
-    assert f"replay: {replay.summary_line(report)}" in printed
+    assert f"replay: {replay_tool.summary_line(report)}" in printed
 
 
 def test_cli_renders_a_gif_where_headless_rendering_works(tmp_path: Path):

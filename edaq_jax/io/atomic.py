@@ -12,13 +12,16 @@ from __future__ import annotations
 import contextlib
 import io
 import json
-import math
 import os
 import tempfile
 from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
+
+# In the base layer (the physics' MuJoCo replay returns JSON-ready metrics too);
+# re-exported here beside the writer that uses it.
+from edaq_jax._json import to_strict_json
 
 __all__ = [
     "save_figure",
@@ -81,34 +84,6 @@ def write_npz_atomic(path: str | os.PathLike, arrays: Mapping[str, Any]) -> str:
 def write_text_atomic(path: str | os.PathLike, text: str) -> str:
     """``write_bytes_atomic`` of UTF-8 text with Unix newlines; returns the path."""
     return write_bytes_atomic(path, text.encode("utf-8"))
-
-
-def to_strict_json(obj: Any) -> Any:
-    """``obj`` as plain JSON values: arrays to (nested) lists, non-finite floats to None.
-
-    Mappings become dicts with string keys, tuples and lists become lists,
-    NumPy and JAX scalars and arrays become Python numbers and nested lists
-    (booleans stay booleans).  NaN and +-inf have no JSON spelling, so they
-    become ``None`` (``null``).  Anything else is refused with ``TypeError``.
-    """
-    if obj is None or isinstance(obj, (bool, str)):
-        return obj
-    if isinstance(obj, (int, np.integer)) and not isinstance(obj, np.bool_):
-        return int(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    if isinstance(obj, (float, np.floating)):
-        x = float(obj)
-        return x if math.isfinite(x) else None
-    if isinstance(obj, Mapping):
-        return {str(k): to_strict_json(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [to_strict_json(v) for v in obj]
-    if hasattr(obj, "__array__") or isinstance(obj, np.ndarray):
-        a = np.asarray(obj)
-        if a.dtype.kind in "biuf":
-            return to_strict_json(a.tolist())
-    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
 
 
 def write_json_atomic(path: str | os.PathLike, obj: Any, *, indent: int | None = 2) -> str:

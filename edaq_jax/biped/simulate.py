@@ -1,0 +1,451 @@
+"""A gait played on a floating-base MuJoCo biped, and the walk measured.
+
+``simulate`` builds ``mjcf.walking_mjcf`` of the robot (free in the plane,
+contacts against a ground plane, position servos clamped at the model's
+torque limit) and plays the gait open loop (or with torso-pitch feedback)
+for N steps with the legs alternating, from the gait's first pose and joint
+velocities; ``largest_push`` and ``robustness`` replay it perturbed.  No
+files: ``edaq_jax.io.replay_files`` writes the plots and the command is
+``python -m edaq_jax.replay``.  MuJoCo is imported on the first simulation.
+docs/walking.md describes the model, the servo choices and the measurements.
+
+Leg labelling: MuJoCo's chain runs foot A -> leg A -> torso -> leg B -> foot
+B.  The gait's joint vector q is labelled stance/swing; in step k (k = 0, 1,
+...) leg A is the stance leg for even k, so the servo targets of legs A, B
+are q for even k and S q (``gait.LEG_SWAP``) for odd k.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from edaq_jax._json import to_strict_json
+from edaq_jax.biped.gait import LEG_SWAP, GaitSpec
+from edaq_jax.biped.mjcf import (
+    BASE_JOINT_NAMES,
+    BODY_NAMES,
+    FOOT_GEOM_NAMES,
+    MUJOCO_JOINT_SIGN,
+    SOLE_SITE_NAMES,
+    walking_mjcf,
+)
+from edaq_jax.biped.model import NUM_JOINTS, BipedModel
+from edaq_jax.biped.planned import _THETA_FROM_Q, planned_zmp_x, spline_derivatives
+
+__all__ = ["DEFAULT_PUSHES_NS", "ReplayConfig", "largest_push", "robustness", "simulate"]
+
+_NB = len(BASE_JOINT_NAMES)
+_SIGN = np.asarray(MUJOCO_JOINT_SIGN)
+_SWAP = np.asarray(LEG_SWAP)
+
+
+@dataclasses.dataclass(frozen=True)
+class ReplayConfig:
+    """How a gait is played and when the robot counts as fallen.
+
+    Attributes:
+      num_steps: steps to walk (legs alternating), >= 1.
+      servo_hz: rate at which the servo targets change (zero-order hold), Hz.
+      kp_nm_rad, kv_nm_s_rad: position-servo stiffness and damping.
+      timestep_s: physics step (a whole number of them per servo period).
+      armature_kg_m2: rotor inertia per joint (0: the planning model has none).
+      pitch_feedback: gain (rad of stance hip per rad of torso pitch error)
+        of the optional torso-pitch feedback on the stance hip; 0 (default)
+        plays the gait open loop.
+      max_torso_pitch_rad: fallen once |torso pitch| exceeds it.
+      min_hip_height_fraction: fallen once the hip is lower than this
+        fraction of the leg length l2 + l3 + l4.
+      start_from_rest: start with zero joint velocities instead of the gait's.
+      friction: sliding friction (None: the model's friction_coefficient).
+      torque_limit_nm: servo torque clamp (None: the model's torque_limit_nm;
+        a larger one is a diagnostic, not the robot).
+      torso_mass_scale: the simulated torso's mass over the model's (the gait
+        is unchanged: a model-mismatch check).
+      push_impulse_ns: horizontal impulse on the torso (N s, + forward),
+        applied as a constant force over push_duration_s from
+        push_step + push_phase of a period.
+    """
+
+    num_steps: int = 10
+    servo_hz: float = 100.0
+    kp_nm_rad: float = 30.0
+    kv_nm_s_rad: float = 0.1
+    timestep_s: float = 0.0005
+    armature_kg_m2: float = 0.0
+    pitch_feedback: float = 0.0
+    max_torso_pitch_rad: float = 0.8
+    min_hip_height_fraction: float = 0.5
+    start_from_rest: bool = False
+    friction: float | None = None
+    torque_limit_nm: float | None = None
+    torso_mass_scale: float = 1.0
+    push_impulse_ns: float = 0.0
+    push_step: int = 2
+    push_phase: float = 0.3
+    push_duration_s: float = 0.05
+
+    def __post_init__(self) -> None:
+        name = type(self).__name__
+        n = self.num_steps
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise ValueError(f"{name}.num_steps = {n!r}: must be an integer >= 1")
+        for field in ("servo_hz", "kp_nm_rad", "timestep_s", "torso_mass_scale"):
+            _positive(name, field, getattr(self, field))
+        _positive(name, "push_duration_s", self.push_duration_s)
+        for field in ("kv_nm_s_rad", "armature_kg_m2", "pitch_feedback"):
+            v = getattr(self, field)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"{name}.{field} = {v!r}: must be a finite number >= 0")
+        _positive(name, "max_torso_pitch_rad", self.max_torso_pitch_rad)
+        f = self.min_hip_height_fraction
+        if not (isinstance(f, (int, float)) and 0.0 <= f < 1.0):
+            raise ValueError(f"{name}.min_hip_height_fraction = {f!r}: must be in [0, 1)")
+        if self.friction is not None:
+            _positive(name, "friction", self.friction)
+        if self.torque_limit_nm is not None:
+            _positive(name, "torque_limit_nm", self.torque_limit_nm)
+        if not (
+            isinstance(self.push_impulse_ns, (int, float)) and math.isfinite(self.push_impulse_ns)
+        ):
+            raise ValueError(f"{name}.push_impulse_ns = {self.push_impulse_ns!r}: must be finite")
+        if not 0.0 <= self.push_phase < 1.0:
+            raise ValueError(f"{name}.push_phase = {self.push_phase!r}: must be in [0, 1)")
+        ps = self.push_step
+        if isinstance(ps, bool) or not isinstance(ps, (int, np.integer)) or ps < 0:
+            raise ValueError(f"{name}.push_step = {ps!r}: must be an integer >= 0")
+        ticks = 1.0 / (self.servo_hz * self.timestep_s)
+        if abs(ticks - round(ticks)) > 1e-6 or round(ticks) < 1:
+            raise ValueError(
+                f"{name}.servo_hz = {self.servo_hz!r} with timestep_s = {self.timestep_s!r}: "
+                "a servo period must be a whole number (>= 1) of physics steps"
+            )
+
+    @property
+    def physics_steps_per_tick(self) -> int:
+        return int(round(1.0 / (self.servo_hz * self.timestep_s)))
+
+
+def _positive(cls: str, field: str, value: Any) -> None:
+    ok = isinstance(value, (int, float, np.floating)) and not isinstance(value, bool)
+    if not (ok and math.isfinite(value) and value > 0.0):
+        raise ValueError(f"{cls}.{field} = {value!r}: must be a finite number > 0")
+
+
+class _Ids:
+    """MuJoCo ids the replay reads."""
+
+    def __init__(self, mujoco: Any, m: Any) -> None:
+        def obj(kind, name):
+            i = mujoco.mj_name2id(m, kind, name)
+            if i < 0:  # pragma: no cover - the MJCF defines them
+                raise RuntimeError(f"walking MJCF lacks {name}")
+            return i
+
+        self.torso = obj(mujoco.mjtObj.mjOBJ_BODY, BODY_NAMES[3])
+        self.ground = obj(mujoco.mjtObj.mjOBJ_GEOM, "ground")
+        self.feet = tuple(obj(mujoco.mjtObj.mjOBJ_GEOM, g) for g in FOOT_GEOM_NAMES)
+        self.soles = tuple(obj(mujoco.mjtObj.mjOBJ_SITE, s) for s in SOLE_SITE_NAMES)
+
+
+def _ground_contacts(mujoco: Any, m: Any, d: Any, ids: _Ids, buf: np.ndarray):
+    """(sum of normal forces N, their moment sum(Fn x) N m, name of a non-foot geom
+    touching the ground or None) of the ground contacts now."""
+    fz_sum, moment, other = 0.0, 0.0, None
+    for c in range(d.ncon):
+        con = d.contact[c]
+        g1, g2 = int(con.geom1), int(con.geom2)
+        if ids.ground not in (g1, g2):
+            continue
+        g = g2 if g1 == ids.ground else g1
+        if g not in ids.feet:
+            other = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g)
+            continue
+        mujoco.mj_contactForce(m, d, c, buf)
+        fz_sum += buf[0]  # the contact frame's first axis is the normal
+        moment += buf[0] * float(con.pos[0])
+    return fz_sum, moment, other
+
+
+def _build(model: BipedModel, config: ReplayConfig) -> tuple[Any, Any, Any]:
+    import mujoco
+
+    sim_model = model
+    if config.torso_mass_scale != 1.0:
+        sim_model = dataclasses.replace(
+            sim_model, torso_mass_kg=float(model.torso_mass_kg) * config.torso_mass_scale
+        )
+    if config.torque_limit_nm is not None:
+        sim_model = dataclasses.replace(sim_model, torque_limit_nm=float(config.torque_limit_nm))
+    xml = walking_mjcf(
+        sim_model,
+        kp_nm_rad=config.kp_nm_rad,
+        kv_nm_s_rad=config.kv_nm_s_rad,
+        timestep_s=config.timestep_s,
+        friction=config.friction,
+        armature_kg_m2=config.armature_kg_m2,
+    )
+    m = mujoco.MjModel.from_xml_string(xml)
+    return mujoco, m, mujoco.MjData(m)
+
+
+def _to_legs(q_stance: np.ndarray, step: int) -> np.ndarray:
+    """Stance/swing-labelled joint vector -> legs A, B (A stance on even steps)."""
+    return q_stance if step % 2 == 0 else q_stance[_SWAP]
+
+
+def simulate(
+    model: BipedModel,
+    gait: GaitSpec,
+    key_poses: Any,
+    config: ReplayConfig | None = None,
+    *,
+    frame_callback: Any = None,
+    frame_hz: float = 25.0,
+) -> dict[str, Any]:
+    """Play the gait on the walking MJCF; the measurements and per-tick series.
+
+    Args:
+      model, gait: the robot and the step timing of the optimisation.
+      key_poses: (3, 6) key poses in rad (``JOINT_NAMES`` order).
+      config: how to play it (default ``ReplayConfig()``).
+      frame_callback: optional f(mujoco, m, data) called at ``frame_hz``
+        (rendering).
+
+    Returns:
+      A dict: ``metrics`` (JSON-ready numbers, see docs/walking.md) and
+      ``series`` (NumPy arrays per servo tick: t_s, torso_pitch_rad and
+      planned, hip_height_m and planned, cop_x_m and zmp_x_m in the stance
+      sole's frame, normal_force_n).
+    """
+    config = config or ReplayConfig()
+    key_poses = np.asarray(key_poses, dtype=np.float64)
+    if key_poses.shape != (3, NUM_JOINTS) or not np.all(np.isfinite(key_poses)):
+        raise ValueError(f"key_poses: expected finite (3, {NUM_JOINTS}) rad, got {key_poses.shape}")
+    mujoco, m, d = _build(model, config)
+    ids = _Ids(mujoco, m)
+    period = float(gait.period_s)
+    step_length = float(gait.step_length_m)
+    strike_phase = gait.strike_sample / gait.num_samples  # double support from here
+    per_tick = config.physics_steps_per_tick
+    dt_tick = per_tick * float(m.opt.timestep)
+    num_ticks = int(round(config.num_steps * period / dt_tick))
+    t_ticks = np.arange(num_ticks) * dt_tick
+    q_plan, dq_plan, ddq_plan = spline_derivatives(key_poses, gait, t_ticks, model)
+    # The planned ZMP at mid-tick: the measured CoP is the mean over the tick.
+    zmp_plan = planned_zmp_x(
+        model, *spline_derivatives(key_poses, gait, t_ticks + dt_tick / 2, model)
+    )
+    theta_plan = q_plan @ _THETA_FROM_Q.T
+    l2, l3, l4 = (
+        float(model.ankle_height_m),
+        float(model.shank_length_m),
+        float(model.thigh_length_m),
+    )
+    hip_plan = l2 + l3 * np.cos(theta_plan[:, 0]) + l4 * np.cos(theta_plan[:, 1])
+    leg_length = l2 + l3 + l4
+    limit = float(
+        model.torque_limit_nm if config.torque_limit_nm is None else config.torque_limit_nm
+    )
+
+    # Start: foot A flat with its sole point at the origin, the gait's first pose.
+    q0, dq0, _ = spline_derivatives(key_poses, gait, np.zeros(1), model)
+    d.qpos[:] = 0.0
+    d.qvel[:] = 0.0
+    d.qpos[_NB:] = _SIGN * q0[0]
+    if not config.start_from_rest:
+        d.qvel[_NB:] = _SIGN * dq0[0]
+    mujoco.mj_forward(m, d)
+    hip_x0 = float(d.xpos[ids.torso][0])
+
+    push_force = config.push_impulse_ns / config.push_duration_s
+    push_t0 = (config.push_step + config.push_phase) * period
+    push_t1 = push_t0 + config.push_duration_s
+
+    n = num_ticks
+    series = {
+        "t_s": t_ticks,
+        "torso_pitch_rad": np.full(n, np.nan),
+        "torso_pitch_planned_rad": theta_plan[:, 2],
+        "hip_height_m": np.full(n, np.nan),
+        "hip_height_planned_m": hip_plan,
+        "cop_x_m": np.full(n, np.nan),
+        "zmp_x_m": zmp_plan,
+        "normal_force_n": np.full(n, np.nan),
+    }
+    tracking = np.full((n, NUM_JOINTS), np.nan)
+    slip = np.zeros(config.num_steps)
+    rock = np.zeros(config.num_steps)
+    peak_torque = 0.0
+    saturated_steps = 0
+    physics_steps = 0
+    fell, fall_reason, fall_time = False, None, None
+    sole_x0 = None
+    frame_every = max(1, int(round(1.0 / (frame_hz * dt_tick))))
+    contact_force = np.zeros(6)
+    other_contact = None
+
+    for k in range(n):
+        t = t_ticks[k]
+        step = min(int(math.floor(t / period + 1e-9)), config.num_steps - 1)
+        phase = t / period - step
+        stance = step % 2  # 0: foot A, 1: foot B
+        qpos = d.qpos
+        u = np.asarray(qpos[_NB:])
+        legs = _SIGN * u  # joint angles of legs A, B
+        q_meas = _to_legs(legs, step)  # stance/swing labelled (the swap is its own inverse)
+        base_pitch = float(qpos[2])
+        chain = base_pitch + np.cumsum(u)
+        torso_pitch = float(chain[2])
+        hip_z = float(d.xpos[ids.torso][2])
+        foot_pitch = base_pitch if stance == 0 else float(chain[5])
+        sole_x = float(d.site_xpos[ids.soles[stance]][0])
+        if phase < 1e-9 or sole_x0 is None:
+            sole_x0 = sole_x
+        slip[step] = max(slip[step], abs(sole_x - sole_x0))
+        if phase < strike_phase:
+            rock[step] = max(rock[step], abs(foot_pitch))
+        tracking[k] = q_meas - q_plan[k]
+        series["torso_pitch_rad"][k] = torso_pitch
+        series["hip_height_m"][k] = hip_z
+
+        if abs(torso_pitch) > config.max_torso_pitch_rad:
+            fell, fall_reason = True, f"torso pitch {math.degrees(torso_pitch):.0f} deg"
+        elif hip_z < config.min_hip_height_fraction * leg_length:
+            fell, fall_reason = True, f"hip height {hip_z * 100:.1f} cm"
+        elif other_contact is not None:
+            fell, fall_reason = True, f"{other_contact} touched the ground"
+        if fell:
+            fall_time = float(t)
+            break
+
+        if frame_callback is not None and k % frame_every == 0:
+            frame_callback(mujoco, m, d)
+
+        # Servo targets for this tick (zero-order hold over the servo period).
+        target = q_plan[k].copy()
+        if config.pitch_feedback > 0.0:
+            target[2] -= config.pitch_feedback * (torso_pitch - theta_plan[k, 2])
+        d.ctrl[:] = _SIGN * _to_legs(target, step)
+        fz_sum, moment = 0.0, 0.0
+        for _ in range(per_tick):
+            t_now = float(d.time)
+            if push_force != 0.0 and push_t0 <= t_now < push_t1:
+                d.xfrc_applied[ids.torso, 0] = push_force
+            else:
+                d.xfrc_applied[ids.torso, 0] = 0.0
+            mujoco.mj_step(m, d)
+            force = np.abs(d.actuator_force)
+            peak = float(force.max())
+            peak_torque = max(peak_torque, peak)
+            saturated_steps += int(peak >= limit * (1.0 - 1e-9))
+            physics_steps += 1
+            fz, mom, other = _ground_contacts(mujoco, m, d, ids, contact_force)
+            fz_sum += fz
+            moment += mom
+            other_contact = other_contact or other
+        # The tick's CoP: force-weighted over its physics steps (a force plate
+        # read at the servo rate), from the stance sole point at the tick start.
+        series["normal_force_n"][k] = fz_sum / per_tick
+        if fz_sum > 1e-6:
+            series["cop_x_m"][k] = moment / fz_sum - sole_x
+
+    end_time = fall_time if fell else float(num_ticks * dt_tick)
+    if not fell:
+        mujoco.mj_forward(m, d)
+    hip_x_end = float(d.xpos[ids.torso][0])
+    done = np.isfinite(tracking[:, 0])
+    steps_done = int(math.floor(end_time / period + 1e-9))
+    planned_distance = config.num_steps * step_length
+    distance = hip_x_end - hip_x0
+    cop_err = series["cop_x_m"] - series["zmp_x_m"]
+    cop_ok = np.isfinite(cop_err)
+    pitch_err = series["torso_pitch_rad"] - series["torso_pitch_planned_rad"]
+    mid_phase = np.mod((t_ticks + dt_tick / 2) / period, 1.0)
+    single = cop_ok & (mid_phase < strike_phase)
+    metrics = {
+        "fell": bool(fell),
+        "fall_reason": fall_reason,
+        "fall_time_s": fall_time,
+        "steps_completed": steps_done if fell else config.num_steps,
+        "walked": bool(not fell),
+        "distance_m": distance,
+        "planned_distance_m": planned_distance,
+        "distance_ratio": distance / planned_distance,
+        "tracking_rms_deg": float(np.degrees(np.sqrt(np.mean(tracking[done] ** 2)))),
+        "tracking_max_deg": float(np.degrees(np.max(np.abs(tracking[done])))),
+        "peak_torque_nm": peak_torque,
+        "torque_limit_nm": limit,
+        "saturated_fraction": saturated_steps / max(physics_steps, 1),
+        "foot_slip_max_m": float(slip[: max(steps_done, 1)].max()),
+        "stance_foot_rock_max_deg": float(np.degrees(rock[: max(steps_done, 1)].max())),
+        "torso_pitch_error_max_deg": float(np.degrees(np.nanmax(np.abs(pitch_err)))),
+        "cop_vs_zmp_rms_m": float(np.sqrt(np.mean(cop_err[cop_ok] ** 2))) if cop_ok.any() else None,
+        "cop_vs_zmp_max_m": float(np.max(np.abs(cop_err[cop_ok]))) if cop_ok.any() else None,
+        "cop_vs_zmp_single_support_rms_m": (
+            float(np.sqrt(np.mean(cop_err[single] ** 2))) if single.any() else None
+        ),
+    }
+    return {"metrics": to_strict_json(metrics), "series": series}
+
+
+# N s, increasing: 0.1 steps to 1 N s (the issue's 0.8 N s is a rung), then 0.2 steps.
+DEFAULT_PUSHES_NS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.2, 1.4, 1.6, 1.8, 2.0)
+
+
+def largest_push(
+    model: BipedModel,
+    gait: GaitSpec,
+    key_poses: Any,
+    config: ReplayConfig,
+    direction: float,
+    impulses_ns: Sequence[float] = DEFAULT_PUSHES_NS,
+) -> dict[str, Any]:
+    """Largest impulse of the increasing ladder survived before the first fall.
+
+    ``direction`` +1 pushes forward, -1 backward.  Returns ``largest_survived_ns``
+    (0 if the first rung fells it), ``first_fall_ns`` (None if none did) and
+    the rungs tried.
+    """
+    survived, first_fall, tried = 0.0, None, []
+    for impulse in impulses_ns:
+        cfg = dataclasses.replace(config, push_impulse_ns=direction * float(impulse))
+        fell = simulate(model, gait, key_poses, cfg)["metrics"]["fell"]
+        tried.append({"impulse_ns": float(impulse), "fell": fell})
+        if fell:
+            first_fall = float(impulse)
+            break
+        survived = float(impulse)
+    return {"largest_survived_ns": survived, "first_fall_ns": first_fall, "tried": tried}
+
+
+def robustness(
+    model: BipedModel,
+    gait: GaitSpec,
+    key_poses: Any,
+    config: ReplayConfig,
+    impulses_ns: Sequence[float] = DEFAULT_PUSHES_NS,
+) -> dict[str, Any]:
+    """The replay with the torso 20 % heavier, friction 0.4, from rest, and pushes."""
+
+    def variant(**changes: Any) -> dict[str, Any]:
+        mt = simulate(model, gait, key_poses, dataclasses.replace(config, **changes))["metrics"]
+        return {k: mt[k] for k in ("walked", "fall_reason", "steps_completed", "distance_m")}
+
+    return {
+        "torso_mass_x1.2": variant(torso_mass_scale=1.2 * config.torso_mass_scale),
+        "friction_0.4": variant(friction=0.4),
+        "start_from_rest": variant(start_from_rest=True),
+        "push_forward": largest_push(model, gait, key_poses, config, +1.0, impulses_ns),
+        "push_backward": largest_push(model, gait, key_poses, config, -1.0, impulses_ns),
+        "push": {
+            "step": config.push_step,
+            "phase": config.push_phase,
+            "duration_s": config.push_duration_s,
+            "body": BODY_NAMES[3],
+        },
+    }

@@ -1,0 +1,100 @@
+"""The replay's body: play a run folder's best gait in MuJoCo and write what it measured.
+
+``replay_run`` reads DIR/result.json, simulates (``edaq_jax.biped.simulate``)
+and writes DIR/replay.json, DIR/replay.png and, where rendering works,
+DIR/replay.gif (``edaq_jax.io.replay_files``); ``summary_line`` is the line
+the commands print.  The command is ``python -m edaq_jax.replay DIR``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from edaq_jax.biped.planned import gait_diagnostics
+from edaq_jax.biped.simulate import DEFAULT_PUSHES_NS, ReplayConfig, robustness, simulate
+from edaq_jax.io import export
+from edaq_jax.io.replay_files import (
+    ANIMATION_FILE,
+    PLOT_FILE,
+    REPLAY_FILE,
+    load_run,
+    plot_replay,
+    render_gif,
+)
+
+__all__ = ["replay_run", "summary_line"]
+
+
+def replay_run(
+    run_dir: str | os.PathLike,
+    config: ReplayConfig | None = None,
+    *,
+    with_robustness: bool = True,
+    render: bool = True,
+    overwrite: bool = False,
+    impulses_ns: Sequence[float] | None = None,
+) -> dict[str, Any]:
+    """Replay a run folder's best gait; writes replay.json, replay.png (and replay.gif).
+
+    ``config.servo_hz`` defaults to the run's servo_hz.  Refuses (ValueError)
+    to replace an existing replay.json unless ``overwrite``.  Returns the
+    content of replay.json.
+    """
+    out = Path(run_dir)
+    model, gait, key_poses, result = load_run(out)
+    if (out / REPLAY_FILE).exists() and not overwrite:
+        raise ValueError(
+            f"DIR = {str(run_dir)!r}: {REPLAY_FILE} exists there; pass --overwrite to replace it"
+        )
+    if config is None:
+        servo_hz = float(result.get("config", {}).get("servo_hz", ReplayConfig.servo_hz))
+        config = ReplayConfig(servo_hz=servo_hz)
+    sim = simulate(model, gait, key_poses, config)
+    report: dict[str, Any] = {
+        "gait_feasible": result.get("feasible"),
+        "seed": result.get("seed"),
+        "config": dataclasses.asdict(config),
+        **sim["metrics"],
+        "gait_diagnostics": gait_diagnostics(model, gait, key_poses),
+    }
+    if with_robustness:
+        ladder = DEFAULT_PUSHES_NS if impulses_ns is None else impulses_ns
+        report["robustness"] = robustness(model, gait, key_poses, config, ladder)
+    title = summary_line(report)
+    from edaq_jax.io.rundir import record_written  # for the run's --overwrite
+
+    record_written(out, PLOT_FILE, REPLAY_FILE, *([ANIMATION_FILE] if render else []))
+    plot_replay(sim, model, out / PLOT_FILE, title)
+    report["plot"] = PLOT_FILE
+    report["animation"] = None
+    if render:
+        reason = render_gif(model, gait, key_poses, config, out / ANIMATION_FILE)
+        report["animation"] = ANIMATION_FILE if reason is None else reason
+    report = export.to_strict_json(report)
+    export.write_json_atomic(out / REPLAY_FILE, report)
+    return report
+
+
+def summary_line(report: dict[str, Any]) -> str:
+    """One line: walked N steps (distance, tracking, torque) or fell."""
+    n = report["config"]["num_steps"]
+    if report["walked"]:
+        head = f"walked {n} steps"
+    else:
+        head = f"fell in step {report['steps_completed'] + 1} of {n} ({report['fall_reason']})"
+    text = (
+        f"{head}: {report['distance_m']:.3f} m of {report['planned_distance_m']:.3f} m, "
+        f"tracking rms {report['tracking_rms_deg']:.1f} deg, "
+        f"peak torque {report['peak_torque_nm']:.2f} / {report['torque_limit_nm']:.2f} N m"
+    )
+    rob = report.get("robustness")
+    if rob:
+        text += (
+            f"; pushes survived: {rob['push_forward']['largest_survived_ns']:.1f} N s forward, "
+            f"{rob['push_backward']['largest_survived_ns']:.1f} N s backward"
+        )
+    return text
