@@ -296,6 +296,25 @@ def test_distributed_without_a_cluster_is_refused(env, tmp_path):
     assert not out.exists()
 
 
+def test_library_start_timeout_is_logged_not_printed(env):
+    """processes.start's default on_timeout logs (CRITICAL) and exits 2; with logging
+    unconfigured the message still reaches stderr, through logging's last resort."""
+    code = (
+        "import logging, sys\n"
+        "from edaq_jax.search import processes\n"
+        "if sys.argv[1] == 'quiet':\n"
+        "    logging.getLogger('edaq_jax').addHandler(logging.NullHandler())\n"
+        "processes._default_on_timeout('start timed out')\n"
+    )
+    for mode, expected in (("plain", "start timed out"), ("quiet", "")):
+        done = subprocess.run(
+            [sys.executable, "-c", code, mode], env=env, capture_output=True, text=True, timeout=120
+        )
+        assert done.returncode == 2, done.stderr[-3000:]
+        assert done.stdout == ""
+        assert done.stderr.strip() == expected, mode
+
+
 @pytest.mark.parametrize(
     ("argv", "needle"),
     [

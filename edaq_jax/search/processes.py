@@ -27,8 +27,8 @@ store or ``get_live_nodes``); tested with jax 0.10.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import os
-import sys
 import threading
 from collections.abc import Callable
 from typing import Any
@@ -36,6 +36,8 @@ from typing import Any
 import jax
 
 __all__ = ["ProcessGroup", "start"]
+
+_log = logging.getLogger(__name__)
 
 _PREFIX = "edaq_jax/"
 # jax's own initialisation timeout, after the watchdog's, so that the
@@ -47,7 +49,9 @@ _MERGE_WAIT_S = 7 * 24 * 3600
 
 
 def _default_on_timeout(message: str) -> None:
-    print(message, file=sys.stderr, flush=True)
+    # Logged, not printed (a library prints nothing of its own); with no handler
+    # configured, logging's last-resort handler still puts it on stderr.
+    _log.critical(message)
     os._exit(2)
 
 
