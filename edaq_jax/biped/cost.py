@@ -7,6 +7,11 @@ that it takes one gait or, with a trailing batch axis, a whole population.
 eq. (10) with the normalisation and penalties of docs/model.md;
 ``population_cost_and_aux`` turns it into the costs of a population in one
 fused pass (equal to ``jax.vmap`` of the per-gait cost, tested).
+
+One concept, so one module over 500 lines: the single source of the cost and
+its two readers (the report of one gait, the fused pass over a population)
+share the private per-sample terms, and a change to a constraint touches all
+three, side by side.
 """
 
 from __future__ import annotations

@@ -7,6 +7,13 @@ rates.  Conventions are in docs/model.md.  Every link centre is a linear
 combination p_i = sum_b A_ib e(theta_b) + B_ib f(theta_b) of the bodies' up
 and forward directions e = (sin, cos), f = (cos, -sin), so positions,
 accelerations and Jacobians share one sin/cos per body.
+
+One concept in two forms, so one module over 500 lines: the per-sample
+vector form (``forward_kinematics``, ``inverse_dynamics``, ``impact_map``)
+and the row form the fused cost runs elementwise over samples
+(``chain_rows``, ``double_support_rows``, ``impact_rows``) share the link
+tables, and a change to the robot must change both, which the tests check
+against each other (tests/test_dynamics_forms.py).
 """
 
 from __future__ import annotations

@@ -27,6 +27,10 @@ stance shank, stance thigh, torso, swing thigh, swing shank, swing foot; the
 arrays ``theta`` hold bodies 1..6.  Links 0..8 = stance plate, stance ankle
 block, stance shank, stance thigh, torso, swing thigh, swing shank, swing
 ankle block, swing plate.
+
+One module over 500 lines on purpose: an oracle must stand alone, importing
+nothing of the JAX implementation it checks (only field names), so it is not
+split into pieces that other modules could start to share.
 """
 
 from __future__ import annotations

@@ -13,6 +13,11 @@ and ``Params`` pytrees, in the evosax shape::
 Fitness is minimised. A non-finite fitness value (NaN, +inf or -inf) marks a
 failed evaluation: it ranks worst, never becomes the best so far and gives no
 reward.
+
+One concept (what every strategy shares: the protocol, the level grids,
+selection, the best so far, the distributions' normalisation and entropy),
+kept whole at about 500 lines so a new strategy finds every shared piece in
+one place.
 """
 
 from __future__ import annotations

@@ -12,6 +12,10 @@ eq. (12) is and how Q-values become probabilities; each defensible answer is
 an ``EDAQReading`` and the named ones are in ``READINGS`` (``"literal"`` is
 the reading of the paper's text the project started from). docs/edaq.md maps
 every equation to the code and gives the reason for each reading.
+
+One concept, so one module over 500 lines: the paper's section V-C, every
+equation of it here, so docs/edaq.md maps each equation to lines of this one
+file and a reading's switches sit beside the updates they change.
 """
 
 from __future__ import annotations
