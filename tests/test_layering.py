@@ -204,3 +204,53 @@ def test_a_config_file_is_read_one_way_for_run_and_sweep(tmp_path: Path) -> None
             load(path)
         assert info.value.field == field
         assert str(info.value).startswith(f"{field}: ") and "; allowed: " in str(info.value)
+
+
+def test_a_split_module_s_old_path_serves_every_piece() -> None:
+    import importlib
+    import sys
+
+    from edaq_jax.search import gradient, hybrid, refine
+
+    sys.modules.pop("edaq_jax.gradient", None)
+    with pytest.warns(DeprecationWarning, match="edaq_jax.gradient moved to edaq_jax.search"):
+        old = importlib.import_module("edaq_jax.gradient")
+    assert old.refine is refine.refine and old.RefineResult is refine.RefineResult
+    assert old.hybrid is hybrid.hybrid and old.count_budget is hybrid.count_budget
+    assert old.forward_value_and_grad is gradient.forward_value_and_grad
+    assert {"refine", "hybrid", "population_value_and_grad"} <= set(old.__all__)
+    with pytest.raises(AttributeError, match="no attribute 'nothing'"):
+        old.nothing  # noqa: B018
+
+
+def test_a_command_module_s_moved_names_warn() -> None:
+    from edaq_jax import bench, replay
+    from edaq_jax.biped import planned, simulate
+    from edaq_jax.cli import bench_tool
+
+    with pytest.warns(DeprecationWarning, match="replay.simulate moved to edaq_jax.biped.simulate"):
+        assert replay.simulate is simulate.simulate
+    # Reported where it is defined, not where another piece imports it.
+    with pytest.warns(DeprecationWarning, match="moved to edaq_jax.biped.planned.spline_deriv"):
+        assert replay.spline_derivatives is planned.spline_derivatives
+    with pytest.warns(DeprecationWarning, match="bench.SWEEP_BATCH moved to edaq_jax.cli"):
+        assert bench.SWEEP_BATCH == bench_tool.SWEEP_BATCH
+    with pytest.raises(AttributeError, match="no attribute 'nothing'"):
+        replay.nothing  # noqa: B018
+
+
+# Modules that another change of issue 17 is splitting; drop each once split.
+_BEING_SPLIT = {"edaq_jax.experiment", "edaq_jax.sweep"}
+LONG_MODULE_LINES = 550
+
+
+def test_a_long_module_says_why_it_stays_whole() -> None:
+    """Issue 17: no module over ~500 lines unless it is one concept, and its docstring says so."""
+    long = {}
+    for module, text in package_sources().items():
+        if module in _BEING_SPLIT or text.count("\n") <= LONG_MODULE_LINES:
+            continue
+        doc = ast.get_docstring(ast.parse(text)) or ""
+        if "over 500 lines" not in " ".join(doc.split()):
+            long[module] = text.count("\n")
+    assert long == {}
