@@ -6,6 +6,8 @@ one-line error, the exit codes, the file-system error line and the signal
 handling they share live in ``common``. ``summary`` prints a run's closing
 table; ``sweep_spec`` (flags, config file, plan), ``sweep_folder`` (the
 output folder), ``sweep_outputs`` (tables and figures), ``sweep_processes``
-(many processes) and ``sweep_tool`` (the command's body) are the sweep's.
-Nothing in ``biped``, ``strategies``, ``search`` or ``io`` imports this package.
+(many processes) and ``sweep_tool`` (the command's body) are the sweep's;
+``bench_tool`` and ``replay_tool`` are the bodies of the bench and the
+replay.  Nothing in ``biped``, ``strategies``, ``search`` or ``io`` imports
+this package.
 """
