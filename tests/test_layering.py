@@ -239,8 +239,6 @@ def test_a_command_module_s_moved_names_warn() -> None:
         replay.nothing  # noqa: B018
 
 
-# Modules that another change of issue 17 is splitting; drop each once split.
-_BEING_SPLIT = {"edaq_jax.experiment", "edaq_jax.sweep"}
 LONG_MODULE_LINES = 550
 
 
@@ -248,7 +246,7 @@ def test_a_long_module_says_why_it_stays_whole() -> None:
     """Issue 17: no module over ~500 lines unless it is one concept, and its docstring says so."""
     long = {}
     for module, text in package_sources().items():
-        if module in _BEING_SPLIT or text.count("\n") <= LONG_MODULE_LINES:
+        if text.count("\n") <= LONG_MODULE_LINES:
             continue
         doc = ast.get_docstring(ast.parse(text)) or ""
         if "over 500 lines" not in " ".join(doc.split()):

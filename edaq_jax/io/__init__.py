@@ -5,13 +5,10 @@
 build), ``rundir`` (the output-folder rule: default, checks, manifest,
 ``--overwrite``, lock), ``checkpoints`` (a run's orbax steps, sealed and
 checked), ``results`` (result.json and a run's files), ``atomic`` (the one
-atomic writer), ``export`` (CSV, MJCF), ``figures``, ``compile_cache`` and
-``stop`` (the safe points a signal waits for).
-
-``export`` (atomic writers, strict JSON, CSV, MJCF), ``figures`` (the paper's
-Figs. 4-7 of a run), ``gait_figure`` (stick figures), ``plotting`` (the
-drawing pieces they share), ``replay_files`` (the MuJoCo replay's inputs and
-outputs) and ``compile_cache``.  This layer may import ``biped`` and
-``strategies``; ``search`` and the command line use it, never the other way
-round.
+atomic writer), ``export`` (CSV, MJCF), ``figures`` (the paper's Figs. 4-7
+of a run), ``gait_figure`` (stick figures), ``plotting`` (the drawing pieces
+they share), ``replay_files`` (the MuJoCo replay's inputs and outputs),
+``compile_cache`` and ``stop`` (the safe points a signal waits for).  This
+layer may import ``biped`` and ``strategies``; ``search`` and the command
+line use it, never the other way round.
 """
