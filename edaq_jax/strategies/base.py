@@ -15,9 +15,9 @@ failed evaluation: it ranks worst, never becomes the best so far and gives no
 reward.
 
 One concept (what every strategy shares: the protocol, the level grids,
-selection, the best so far, the distributions' normalisation and entropy),
-kept whole at about 500 lines so a new strategy finds every shared piece in
-one place.
+selection, the best so far, the end of a generation, the distributions'
+normalisation and entropy), so one module over 500 lines: a new strategy
+finds every shared piece in one place.
 """
 
 from __future__ import annotations
