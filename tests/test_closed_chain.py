@@ -255,7 +255,7 @@ def test_closed_chain_needs_the_robot():
 def test_servo_table_plays_the_closed_chain():
     """The servo table (trajectory.csv) and the replay's targets follow the closed
     chain, not the spline; without the robot the table is refused."""
-    from edaq_jax import replay
+    from edaq_jax.biped.planned import spline_derivatives
     from edaq_jax.io import export
 
     with pytest.raises(ValueError, match="needs the robot"):
@@ -267,5 +267,5 @@ def test_servo_table_plays_the_closed_chain():
     # hip, knee, ankle (JOINT_NAMES 3, 4, 5).
     np.testing.assert_allclose(table[:, :3], np.degrees(q[:, 3:]), atol=1e-9)
     assert np.abs(table[:, :3] - np.degrees(spline[:, 3:])).max() > 1.0
-    planned = replay.spline_derivatives(GAITS[0], CLOSED, times, MODEL)
+    planned = spline_derivatives(GAITS[0], CLOSED, times, MODEL)
     np.testing.assert_allclose(planned[0], q, atol=0)
