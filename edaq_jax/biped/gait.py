@@ -16,6 +16,10 @@ must stand still: in double support both legs follow the inverse
 kinematics that holds the front sole flat where it lands, and the swing
 leg blends into and out of the held poses (``edaq_jax.biped.closed_chain``,
 docs/model.md); the map is then nonlinear and needs the robot's lengths.
+
+One concept, so one module over 500 lines: the gait's specification
+(``GaitSpec``: timing, samples, the trajectory it selects) and the maps from
+key poses to trajectories that read it, side by side.
 """
 
 from __future__ import annotations
