@@ -46,6 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=d.kp_nm_rad,
         help=f"servo stiffness N m/rad (default {d.kp_nm_rad:g})",
     )
+    # One add_argument a ReplayConfig field: argparse's shape, repeated per flag.
     p.add_argument(
         "--kv",
         type=float,
@@ -100,6 +101,7 @@ def config_from_args(args: argparse.Namespace, run_dir: str) -> ReplayConfig:
     if servo_hz is None:
         _, _, _, result = load_run(run_dir)
         servo_hz = float(result.get("config", {}).get("servo_hz", ReplayConfig.servo_hz))
+    # The flags into the config, one keyword a field.
     return ReplayConfig(
         num_steps=args.steps,
         servo_hz=servo_hz,

@@ -547,6 +547,7 @@ def evaluate_gait(model: BipedModel, gait: GaitSpec, weights: CostWeights, key_p
     (_, heel_z), (_, toe_z) = d.chain.marks["swing_heel"], d.chain.marks["swing_toe"]
     low_z, high_z = jnp.minimum(heel_z, toe_z), jnp.maximum(heel_z, toe_z)
     ds = d.double_support
+    # Keyword by keyword, as every report built from named fields reads.
     return GaitReport(
         times_s=gait.sample_times().astype(dtype),
         q=stack(t.q),

@@ -415,6 +415,7 @@ def hold_feet(
     return closed_chain.hold_rows(model, gait.step_length_m, gait.period_s, rows, weights)
 
 
+# spline_rows' arguments and the robot: joint_rows picks the spline or the closed chain.
 def joint_rows(
     key_poses: Any,
     gait: GaitSpec,

@@ -72,14 +72,18 @@ class ReplayConfig:
     """
 
     num_steps: int = 10
+    # The servos and the physics step.  (A field list like RunConfig's: each
+    # config is its own table, alike in shape only.)
     servo_hz: float = 100.0
     kp_nm_rad: float = 30.0
     kv_nm_s_rad: float = 0.1
     timestep_s: float = 0.0005
     armature_kg_m2: float = 0.0
+    # The torso-pitch feedback, and when the robot counts as fallen.
     pitch_feedback: float = 0.0
     max_torso_pitch_rad: float = 0.8
     min_hip_height_fraction: float = 0.5
+    # The robustness variants: start, friction, servo clamp, torso mass, push.
     start_from_rest: bool = False
     friction: float | None = None
     torque_limit_nm: float | None = None
@@ -423,6 +427,7 @@ def largest_push(
     return {"largest_survived_ns": survived, "first_fall_ns": first_fall, "tried": tried}
 
 
+# largest_push's arguments without the direction: robustness runs the ladder both ways.
 def robustness(
     model: BipedModel,
     gait: GaitSpec,

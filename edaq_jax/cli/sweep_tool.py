@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+# The imports read like cli/sweep_processes.py's: both drive a sweep folder end to end.
 from edaq_jax.cli.common import cannot_write, os_error_of
 from edaq_jax.cli.sweep_folder import (
     CHECKPOINT_DIR,

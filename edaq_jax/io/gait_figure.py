@@ -207,6 +207,9 @@ def plot_gait(report: Any, model: BipedModel, path: str | os.PathLike) -> str:
     ax = fig.add_subplot(grid[0, 1])
     _mark_phases(ax, cycle)
     q = np.degrees(np.asarray(report.q, dtype=np.float64))
+    # One line a joint in the style of the torque panel (figures._torque_panel):
+    # colour by joint kind, solid for the stance leg; the two figures differ in
+    # what they plot, so each keeps its loop.
     for j, name in enumerate(JOINT_NAMES):
         leg, kind = name.split("_")
         ax.plot(

@@ -133,6 +133,7 @@ def render_gif(
     return None
 
 
+# render_gif's arguments, plus how many frames over how many steps: both render the walk.
 def frame_strip(
     model: BipedModel,
     gait: GaitSpec,

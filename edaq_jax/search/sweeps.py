@@ -457,6 +457,7 @@ def plan_sweep(
     )
 
 
+# The arguments of plan_sweep, on purpose: optimize_sweep plans the sweep, then runs it.
 def optimize_sweep(
     strategy: Any,
     problem: Any,
