@@ -257,7 +257,8 @@ def _main(argv: Sequence[str] | None) -> int:
         parser.error(str(exc))
     _cli.check_stop()
     try:
-        result = runs.execute(plan)
+        with _cli.library_messages(quiet=plan.quiet):
+            result = runs.execute(plan)
     except ConfigError as exc:
         parser.error(str(exc))
     except KeyboardInterrupt as exc:

@@ -559,3 +559,34 @@ def test_presets(tmp_path: Path) -> None:
     assert mixed.population_size == 64 and mixed.generations == 100
     with pytest.raises(ConfigError, match="preset: 'fast'"):
         run_plan.prepare_run({"preset": "fast"})
+
+
+@pytest.mark.parametrize(
+    ("message", "line"),
+    [
+        (
+            "argument --preset: invalid choice: 'x' (choose from 'paper', 'walking')",
+            "preset: 'x'; allowed: paper, walking",
+        ),
+        (
+            "argument --population-size: invalid int value: 'x'",
+            "population_size: 'x'; allowed: an integer",
+        ),
+        ("argument --alpha: invalid float value: 'a'", "alpha: 'a'; allowed: a number"),
+        (
+            "argument --repeats: '0': must be an integer >= 1",
+            "repeats: '0'; allowed: an integer >= 1",
+        ),
+        (
+            "ReplayConfig.kp_nm_rad = -1.0: must be a finite number > 0",
+            "kp_nm_rad: -1.0; allowed: a finite number > 0",
+        ),
+        # already in the form, or naming no value: kept as they are
+        ("alpha: 0.0; allowed: 0 < alpha <= 1", "alpha: 0.0; allowed: 0 < alpha <= 1"),
+        ("unrecognized arguments: --bogus", "unrecognized arguments: --bogus"),
+    ],
+)
+def test_every_tool_writes_one_error_form(message: str, line: str) -> None:
+    from edaq_jax.cli.common import error_text
+
+    assert error_text(message) == line

@@ -609,8 +609,8 @@ def test_bench_checks_and_locks_out_before_measuring(
         (["--out", str(tmp_path / "a_file")], "out: "),
         (["--out", str(tmp_path / "a_file" / "x")], "a_file is a file"),
         (["--out", ""], "out: ''; allowed: a folder path"),
-        (["--repeats", "0"], "argument --repeats: '0': must be an integer >= 1"),
-        (["--populations", "8,x"], "argument --populations: '8,x': must be a comma list"),
+        (["--repeats", "0"], "repeats: '0'; allowed: an integer >= 1"),
+        (["--populations", "8,x"], "populations: '8,x'; allowed: a comma list"),
         (["--quick", "--bogus"], "unrecognized arguments: --bogus"),
     ]
     for argv, fragment in cases:

@@ -12,14 +12,82 @@ imports JAX at import time.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import errno
+import logging
 import os
+import re
+import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, NoReturn
 
 # The signal plumbing of every command line: the run and its checkpoint writer
 # call it too, so it lives in the io layer (edaq_jax.io.stop); re-exported here.
 from edaq_jax.io.stop import check_stop, clear_stop, request_stop, stop_deferred
+
+# argparse's own messages and the library's "<name> = <value>: must be <what>",
+# each rewritten into every tool's one form "<field>: <value>; allowed: <what>".
+_ARGPARSE_FORMS = (
+    (
+        re.compile(r"^argument (\S+): invalid choice: (.*) \(choose from (.*)\)$"),
+        lambda m: f"{_field(m[1])}: {m[2]}; allowed: {m[3].replace(chr(39), '')}",
+    ),
+    (
+        re.compile(r"^argument (\S+): invalid (int|float) value: (.*)$"),
+        lambda m: (
+            f"{_field(m[1])}: {m[3]}; allowed: " + ("an integer" if m[2] == "int" else "a number")
+        ),
+    ),
+    (
+        re.compile(r"^argument (\S+): (.+?): must be (.*)$"),
+        lambda m: f"{_field(m[1])}: {m[2]}; allowed: {m[3]}",
+    ),
+    (
+        re.compile(r"^(?:[A-Z]\w*\.)?([a-z_]\w*) = (.+?): must be (.*)$"),
+        lambda m: f"{m[1]}: {m[2]}; allowed: {m[3]}",
+    ),
+)
+
+
+def _field(argument: str) -> str:
+    """``--population-size`` -> ``population_size`` (the config key); ``DIR`` stays."""
+    name = argument.split("/")[0]
+    return name.lstrip("-").replace("-", "_") if name.startswith("-") else name
+
+
+def error_text(message: str) -> str:
+    """One line of a bad-input error, in the form every tool uses:
+    ``<field>: <value>; allowed: <what>`` where the message names a value
+    (argparse's type and choice errors and the library's "must be"
+    messages are rewritten into it); any other message as it is, on one line.
+    """
+    text = " ".join(str(message).split())
+    for pattern, form in _ARGPARSE_FORMS:
+        m = pattern.match(text)
+        if m:
+            return form(m)
+    return text
+
+
+@contextlib.contextmanager
+def library_messages(*, quiet: bool) -> Iterator[None]:
+    """The library's log messages (``logging.getLogger("edaq_jax")``) on stderr
+    while a command runs: its notes (INFO) unless ``quiet``, its warnings always,
+    each as its bare message.  The library itself prints nothing."""
+    log = logging.getLogger("edaq_jax")
+    handler = logging.StreamHandler(sys.stderr)  # the stderr of this call
+    handler.setFormatter(logging.Formatter("%(message)s"))
+    saved = log.level, log.propagate
+    log.addHandler(handler)
+    log.setLevel(logging.WARNING if quiet else logging.INFO)
+    log.propagate = False  # not twice where the caller configured the root logger
+    try:
+        yield
+    finally:
+        handler.flush()
+        log.removeHandler(handler)
+        log.level, log.propagate = saved
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -38,7 +106,7 @@ class OneLineParser(argparse.ArgumentParser):
         self.usage_hint = usage_hint
 
     def error(self, message: str) -> NoReturn:
-        text = " ".join(str(message).split())
+        text = error_text(message)
         self.exit(
             2, f"{self.prog}: error: {text} (usage: {self.prog} {self.usage_hint}; see --help)\n"
         )
@@ -46,6 +114,8 @@ class OneLineParser(argparse.ArgumentParser):
 
 __all__ = [
     "OneLineParser",
+    "library_messages",
+    "error_text",
     "cannot_write",
     "check_stop",
     "clear_stop",

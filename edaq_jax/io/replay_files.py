@@ -24,6 +24,7 @@ from edaq_jax.biped.gait import GaitSpec
 from edaq_jax.biped.model import NUM_JOINTS, BipedModel
 from edaq_jax.biped.simulate import ReplayConfig, simulate
 from edaq_jax.io import export
+from edaq_jax.io.config import ConfigError
 
 __all__ = [
     "ANIMATION_FILE",
@@ -44,7 +45,9 @@ def load_run(run_dir: str | os.PathLike) -> tuple[BipedModel, GaitSpec, np.ndarr
     """(model, gait, best key poses (3, 6) rad, result) of a run folder's result.json."""
     path = Path(run_dir) / "result.json"
     if not path.is_file():
-        raise ValueError(f"DIR = {str(run_dir)!r}: no result.json there (a run's output folder)")
+        raise ConfigError(
+            "DIR", str(run_dir), "a run's output folder", reason="no result.json there"
+        )
     try:
         result = json.loads(path.read_text())
         model = BipedModel.from_dict(dict(result["model"]))

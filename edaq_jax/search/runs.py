@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import logging
 import os
 import sys
 import time
@@ -47,6 +48,8 @@ from edaq_jax.io.stop import check_stop
 from edaq_jax.search.fused import RunCarry, _ByIdentity, init_run, step
 from edaq_jax.search.run_phases import polish_phase, refine_phase
 from edaq_jax.search.run_plan import RunPlan
+
+logger = logging.getLogger(__name__)
 
 __all__ = ["ASYNC_CHECKPOINTS", "chunk_lengths", "execute", "run_experiment"]
 
@@ -198,22 +201,22 @@ def run_experiment(
             for name, (compile_s, run_s) in timings.items():
                 runners[name].compile_time_s, runners[name].run_time_s = compile_s, run_s
             for note in resume_info["damaged"]:
-                print(
-                    f"warning: checkpoint {note['step']} is damaged ({note['reason']}); "
-                    f"moved to {note['moved_to']}",
-                    file=sys.stderr,
+                logger.warning(
+                    "warning: checkpoint %s is damaged (%s); moved to %s",
+                    note["step"],
+                    note["reason"],
+                    note["moved_to"],
                 )
-            if progress or resume_info["damaged"]:
-                print(f"resuming from checkpoint {generation}", file=sys.stderr, flush=True)
+            # A note, unless a damaged checkpoint made the resume start earlier.
+            note = logger.warning if resume_info["damaged"] else logger.info
+            note("resuming from checkpoint %d", generation)
         checkpointer = Checkpointer(directory, config.checkpoint_seconds, async_checkpoints)
     lengths = chunk_lengths(generation, total, config.checkpoint_every)
-    if progress:
-        print(
-            f"compiling {' and '.join(STRATEGY_NAMES[n] for n in setups)} "
-            f"({lengths[0] if lengths else 0} generations per chunk) and the gait report ...",
-            file=sys.stderr,
-            flush=True,
-        )
+    logger.info(
+        "compiling %s (%d generations per chunk) and the gait report ...",
+        " and ".join(STRATEGY_NAMES[n] for n in setups),
+        lengths[0] if lengths else 0,
+    )
     for name, runner in runners.items():
         if lengths:
             runner.compile(lengths[0], carries[name])
@@ -410,11 +413,7 @@ def _execute_locked(plan: RunPlan, out: Path) -> ExperimentResult:
             # the outputs but not the checkpoints it continues from.
             removed = remove_recorded(out, checkpoints=not plan.resume)
             if removed:
-                print(
-                    f"--overwrite removed from {out}: {', '.join(removed)}",
-                    file=sys.stderr,
-                    flush=True,
-                )
+                logger.warning("--overwrite removed from %s: %s", out, ", ".join(removed))
         result = run_experiment(plan.config, out, resume=plan.resume, progress=not plan.quiet)
         check_stop()
         write_outputs(out, result)
