@@ -125,14 +125,16 @@ class GaitSpec(FieldTable):
                 f"{', '.join(closed_chain.TRAJECTORIES)}"
             )
         blend = self.closed_chain_blend
-        strike = ks[-1] / ns
+        # The blends' bound matters only where they are used: a spline gait with
+        # many samples (a late strike sample of a fine grid) keeps the default.
+        limit = ks[-1] / ns / 2.0 if self.trajectory == "closed_chain" else 0.5
         if (
             isinstance(blend, bool)
             or not isinstance(blend, (int, float, np.integer, np.floating))
-            or not (0.0 < blend <= strike / 2.0)
+            or not (0.0 < blend <= limit)
         ):
             raise ValueError(
-                f"{name}.closed_chain_blend = {blend!r}: must be a number in (0, {strike / 2.0:g}] "
+                f"{name}.closed_chain_blend = {blend!r}: must be a number in (0, {limit:g}] "
                 "(a fraction of the period; the lift-off and landing blends must not overlap)"
             )
         object.__setattr__(self, "closed_chain_blend", float(blend))
