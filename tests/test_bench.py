@@ -74,5 +74,5 @@ def test_bad_repeats_is_one_line_exit_2(tmp_path, bad):
     )
     assert proc.returncode == 2
     assert len(proc.stderr.strip().splitlines()) == 1
-    assert "--repeats" in proc.stderr
+    assert f"repeats: '{bad}'; allowed: an integer >= 1" in proc.stderr
     assert not out.exists()

@@ -258,7 +258,8 @@ def test_bad_flag_values(
 ) -> None:
     out = tmp_path / "out"
     line = _main_error([*argv, "--out", str(out)], capsys)
-    assert f" {field}" in line
+    # the one error form names the field as its config key: --population-size -> population_size
+    assert f" {field.lstrip('-').replace('-', '_')}: " in line or f" {field}" in line
     assert not out.exists()
 
 
