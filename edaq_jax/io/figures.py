@@ -22,13 +22,11 @@ import numpy as np
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
-from edaq_jax.biped.model import JOINT_NAMES
 from edaq_jax.io.gait_figure import plot_gait
 from edaq_jax.io.plotting import (
     _CM,
     _DS_SHADE,
     _IMPACT_COLOR,
-    _KIND_COLOR,
     _LOG_RATIO,
     _SUPPORT_COLOR,
     _ZMP_COLOR,
@@ -37,9 +35,9 @@ from edaq_jax.io.plotting import (
     _figure,
     _finite_range,
     _mark_phases,
-    _pretty,
     _save,
     integer_ticks,
+    plot_joints,
 )
 
 __all__ = ["plot_convergence", "plot_gait", "plot_torques", "plot_zmp"]
@@ -142,18 +140,7 @@ def _torque_panel(ax: Any, report: Any, torque_limit_nm: float, subtitle: str) -
     cycle = _Cycle(report)
     tau = np.asarray(report.tau, dtype=np.float64)
     _mark_phases(ax, cycle, label=False)
-    for j, name in enumerate(JOINT_NAMES):
-        leg, kind = name.split("_")
-        ax.plot(
-            cycle.times,
-            tau[:, j],
-            color=_KIND_COLOR[kind],
-            ls="-" if leg == "stance" else "--",
-            marker="o" if leg == "stance" else "s",
-            ms=3,
-            lw=1.5,
-            label=_pretty(name),
-        )
+    plot_joints(ax, cycle.times, tau, lw=1.5)
     for sign in (1.0, -1.0):
         ax.axhline(
             sign * torque_limit_nm,

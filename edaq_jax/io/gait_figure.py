@@ -14,18 +14,17 @@ import numpy as np
 from matplotlib.cm import ScalarMappable
 from matplotlib.colors import Normalize
 
-from edaq_jax.biped.model import JOINT_NAMES, BipedModel
+from edaq_jax.biped.model import BipedModel
 from edaq_jax.io.plotting import (
     _CM,
-    _KIND_COLOR,
     _SUPPORT_COLOR,
     _ZMP_COLOR,
     _Cycle,
     _figure,
     _finite_range,
     _mark_phases,
-    _pretty,
     _save,
+    plot_joints,
 )
 
 __all__ = ["plot_gait"]
@@ -207,20 +206,7 @@ def plot_gait(report: Any, model: BipedModel, path: str | os.PathLike) -> str:
     ax = fig.add_subplot(grid[0, 1])
     _mark_phases(ax, cycle)
     q = np.degrees(np.asarray(report.q, dtype=np.float64))
-    # One line a joint in the style of the torque panel (figures._torque_panel):
-    # colour by joint kind, solid for the stance leg; the two figures differ in
-    # what they plot, so each keeps its loop.
-    for j, name in enumerate(JOINT_NAMES):
-        leg, kind = name.split("_")
-        ax.plot(
-            cycle.times,
-            q[:, j],
-            color=_KIND_COLOR[kind],
-            ls="-" if leg == "stance" else "--",
-            marker="o" if leg == "stance" else "s",
-            ms=3,
-            label=_pretty(name),
-        )
+    plot_joints(ax, cycle.times, q)
     ax.axhline(0.0, color="0.6", lw=0.6)
     ax.set_xlabel("time in the cycle (s)")
     ax.set_ylabel("joint angle (deg, flexion / dorsiflexion > 0)")

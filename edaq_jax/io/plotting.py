@@ -14,9 +14,10 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from edaq_jax.biped.model import JOINT_NAMES
 from edaq_jax.io.export import save_figure
 
-__all__ = ["MAX_BANDS", "annotate_cells", "integer_ticks", "text_color_on"]
+__all__ = ["MAX_BANDS", "annotate_cells", "integer_ticks", "plot_joints", "text_color_on"]
 
 _CM = 100.0  # m -> cm
 _DPI = 120
@@ -146,3 +147,20 @@ def _finite_range(a: np.ndarray, default: tuple[float, float]) -> tuple[float, f
 
 def _pretty(name: str) -> str:
     return name.replace("_", " ")
+
+
+def plot_joints(ax: Any, times: np.ndarray, table: np.ndarray, **style: Any) -> None:
+    """One line a joint of a (T, 6) table: colour by joint kind, solid with
+    circles for the stance leg, dashed with squares for the swing leg."""
+    for j, name in enumerate(JOINT_NAMES):
+        leg, kind = name.split("_")
+        ax.plot(
+            times,
+            table[:, j],
+            color=_KIND_COLOR[kind],
+            ls="-" if leg == "stance" else "--",
+            marker="o" if leg == "stance" else "s",
+            ms=3,
+            label=_pretty(name),
+            **style,
+        )
