@@ -7,13 +7,15 @@ the fused population cost (float64), on the paper cost and on the dense
 cost with a weighted impact (the branches the hand-written sums and the
 impact term take), with and without refine's penalty scaling.
 
-Compiles: the fused value-and-gradient and the population cost, once per
-problem (two problems).
+Compiles: the fused value-and-gradient (in blocks of 2, so that the blocked
+layout and its padding are what is checked) and the population cost, once
+per problem (two problems).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -60,11 +62,14 @@ def _problems() -> dict[str, e.GaitProblem]:
 def test_fused_gradient_matches_central_differences(x64, name):
     problem = _problems()[name]
     points = {k: v for k, v in _points().items() if k in CHECKED_POINTS}
-    batch = np.stack(list(points.values()))  # (2, 3, 6)
-    fused = jax.jit(_fused_value_and_grad)
+    # The checked points and the first again, in blocks of 2: the blocked
+    # layout (two blocks vmapped, the second padded) that populations larger
+    # than GRADIENT_BLOCK take, with no compile more than a batch of 2.
+    batch = np.stack([*points.values(), points[CHECKED_POINTS[0]]])  # (3, 3, 6)
+    fused = jax.jit(functools.partial(_fused_value_and_grad, block=2))
     cost = jax.jit(lambda p, x: p.population_cost(x))
     steps = FD_STEP * np.eye(18).reshape(18, 1, 3, 6)
-    shifted = np.concatenate([batch[None] + steps, batch[None] - steps])  # (36, 2, 3, 6)
+    shifted = np.concatenate([batch[None] + steps, batch[None] - steps])  # (36, 3, 3, 6)
     for scale in (1.0, 1e-2):
         weights = {k: getattr(problem.weights, k) * scale for k in PENALTY_FIELDS}
         scaled = problem.replace(weights=dataclasses.replace(problem.weights, **weights))
@@ -73,7 +78,7 @@ def test_fused_gradient_matches_central_differences(x64, name):
         np.testing.assert_allclose(objective, scaled.population_cost(batch), rtol=1e-12)
         values = np.asarray(cost(scaled, jnp.asarray(shifted.reshape(-1, 3, 6)))).reshape(36, -1)
         fd = ((values[:18] - values[18:]) / (2 * FD_STEP)).T.reshape(-1, 3, 6)
-        for i, point in enumerate(points):
+        for i, point in enumerate([*points, f"{CHECKED_POINTS[0]} (again)"]):
             g = np.asarray(grad[i])
             assert np.abs(g).max() > 0, f"{name}, {point}: zero gradient"
             np.testing.assert_allclose(

@@ -15,6 +15,7 @@ elementwise expression, which XLA fuses into one loop.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from jax import lax
 
@@ -32,6 +33,45 @@ def fusible(x):
     """
     info = jnp.finfo(x.dtype)
     return lax.reduce_precision(x, exponent_bits=info.nexp, mantissa_bits=info.nmant)
+
+
+def stored(x):
+    """Identity that XLA computes once and stores, however many loops read it.
+
+    XLA's CPU fusion copies a cheap elementwise producer (sin and cos
+    included) into every loop that reads it, and stores only the result of
+    an op it deems expensive (a divide, square root or exponential) that has
+    several users.  ``x / 1``, with the 1 computed at run time from ``x`` so
+    that XLA cannot fold it, is such an op and an exact identity (NaN,
+    infinities and -0.0 included).  Used where a value is read by many
+    loops, e.g. the sin and cos of the fused gradient's reverse pass
+    (``stored_sincos``); measured effect: docs/performance.md.
+    """
+    one = 1.0 + 0.0 * (x != x).astype(x.dtype)  # 1 everywhere, not a constant to XLA
+    return x / one
+
+
+@jax.custom_jvp
+def stored_sincos(t):
+    """``(sin t, cos t)``, each stored once (``stored``); derivatives reuse the stored pair.
+
+    The derivative rule reads the same stored values (``jnp.sin``'s rule
+    would make a fresh cos that XLA copies into every loop of a reverse
+    pass).
+    """
+    return stored(jnp.sin(t)), stored(jnp.cos(t))
+
+
+@stored_sincos.defjvp
+def _stored_sincos_jvp(primals, tangents):
+    (t,), (dt,) = primals, tangents
+    s, c = stored_sincos(t)
+    return (s, c), (c * dt, -s * dt)
+
+
+def plain_sincos(t):
+    """``(sin t, cos t)`` as two plain ops (the default of ``cost.gait_terms``)."""
+    return jnp.sin(t), jnp.cos(t)
 
 
 def stored_with_zero_row(x):

@@ -25,7 +25,7 @@ import numpy as np
 
 from edaq_jax._pytree import pytree_dataclass
 from edaq_jax.biped import dynamics as dyn
-from edaq_jax.biped._linalg import stored_with_zero_row
+from edaq_jax.biped._linalg import plain_sincos, stored_with_zero_row
 from edaq_jax.biped.gait import GaitSpec, joint_rows
 from edaq_jax.biped.model import (
     JOINT_KIND,
@@ -175,24 +175,26 @@ class GaitTerms(NamedTuple):
     front_sole_slide: jnp.ndarray | None  # dense only: sole x minus its x at heel strike, m
 
 
-def strike_impact(model: BipedModel, gait: GaitSpec, key_poses) -> dyn.Impact:
+def strike_impact(model: BipedModel, gait: GaitSpec, key_poses, sincos=plain_sincos) -> dyn.Impact:
     """The heel-strike impact, from the spline evaluated at the strike sample alone.
 
     (Not a slice of the per-sample arrays: a separate small computation.)
+    ``sincos`` as in ``gait_terms``.
     """
     q, dq, _ = joint_rows(key_poses, gait, at=gait.strike_sample, model=model)
     theta, dtheta = dyn.absolute_rows(q), dyn.absolute_rows(dq)
-    return dyn.impact_rows(model, [jnp.sin(x) for x in theta], [jnp.cos(x) for x in theta], dtheta)
+    sin, cos = zip(*(sincos(x) for x in theta), strict=True)
+    return dyn.impact_rows(model, list(sin), list(cos), dtheta)
 
 
-def strike_sole_x(model: BipedModel, gait: GaitSpec, key_poses):
+def strike_sole_x(model: BipedModel, gait: GaitSpec, key_poses, sincos=plain_sincos):
     """x of the swing sole point at heel strike (key pose 3), m; shape batch.
 
     A separate one-sample computation (slicing it out of the per-sample
-    arrays would cut XLA's loop in two).
+    arrays would cut XLA's loop in two).  ``sincos`` as in ``gait_terms``.
     """
     q, _, _ = joint_rows(key_poses, gait, at=gait.strike_sample, model=model)
-    sin = [jnp.sin(t) for t in dyn.absolute_rows(q)]
+    sin = [sincos(t)[0] for t in dyn.absolute_rows(q)]
     _, _, l2, l3, l4, _ = dyn._lengths(model)
     return l3 * sin[0] + l4 * sin[1] - l4 * sin[3] - l3 * sin[4] - l2 * sin[5]
 
@@ -205,6 +207,7 @@ def gait_terms(
     samples: tuple[int, ...] | None = None,
     dense: bool = False,
     rows: tuple[list, list, list] | None = None,
+    sincos=plain_sincos,
 ) -> GaitTerms:
     """Trajectory, dynamics, ZMP, support and constraint violations per sample.
 
@@ -219,6 +222,9 @@ def gait_terms(
         dense check's constraints ZM, GND and SOLE added to the violations.
       rows: ``joint_rows(key_poses, gait, samples=samples, dense=dense, model=model)``
         computed by the caller (the fused gradient differentiates in them).
+      sincos: ``t -> (sin t, cos t)`` of the bodies' angles; the fused
+        gradient passes ``_linalg.stored_sincos`` (computed once and stored
+        instead of copied into each loop of its reverse pass).
     """
     dtype = key_poses.dtype
     # On the dense grid sample k is check point k * per; every index below
@@ -235,8 +241,7 @@ def gait_terms(
         rows = joint_rows(key_poses, gait, samples=samples, dense=dense, model=model)
     q, dq, ddq = rows
     theta, dtheta, ddtheta = (dyn.absolute_rows(x) for x in (q, dq, ddq))
-    sin = [jnp.sin(t) for t in theta]
-    cos = [jnp.cos(t) for t in theta]
+    sin, cos = (list(v) for v in zip(*(sincos(t) for t in theta), strict=True))
 
     chain = dyn.chain_rows(model, sin, cos, dtheta, ddtheta)
 
@@ -261,7 +266,7 @@ def gait_terms(
 
     cop_front = jnp.where(ds, x_front / _safe(front_fz), jnp.zeros((), dtype))
 
-    impact = strike_impact(model, gait, key_poses) if with_impact else None
+    impact = strike_impact(model, gait, key_poses, sincos) if with_impact else None
 
     # Support interval and desired ZMP (its middle line).
     la, lb = model.heel_length_m, model.toe_length_m
@@ -323,7 +328,7 @@ def gait_terms(
         # where it landed (sole point within sole_tolerance_m of its x at
         # heel strike).
         sole_tol = gait.sole_tolerance_m
-        slide = sole_x - strike_sole_x(model, gait, key_poses)
+        slide = sole_x - strike_sole_x(model, gait, key_poses, sincos)
         lift = _hinge(heel_z - sole_tol) + _hinge(toe_z - sole_tol)
         violations["SOLE"] = jnp.where(ds, lift + _hinge(jnp.abs(slide) - sole_tol), 0.0)
         # TP: the torso (body 2) within the limit of upright, both ways.

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from edaq_jax.biped import cost as cost_module
+from edaq_jax.biped._linalg import stored_sincos
 from edaq_jax.biped.gait import (
     LEG_SWAP,
     NUM_KEY_POSES,
@@ -86,8 +87,39 @@ def forward_value_and_grad(fun: Callable, has_aux: bool = False) -> Callable:
     return value_and_grad
 
 
-def _fused_value_and_grad(problem: GaitProblem, batch: jax.Array, penalty_scale: Any = 1.0):
+#: Gaits per block of the fused gradient's layout (``_fused_value_and_grad``).
+GRADIENT_BLOCK = 8
+
+
+def _fused_value_and_grad(
+    problem: GaitProblem, batch: jax.Array, penalty_scale: Any = 1.0, block: int = GRADIENT_BLOCK
+):
     """Objective, cost and the objective's gradient of a batch (N, 3, 6), in one fused pass.
+
+    Blocks of ``block`` gaits (the batch padded with copies of its first
+    gait to a whole number of blocks; a static size) vmapped over, so that every
+    per-sample array is laid out (block, sample, gait in block): the one
+    reduction over the samples, whose loop runs over the gaits outermost,
+    then reads nearby memory instead of one row per sample N floats apart
+    (at N = 4,096 the per-gait time was twice that at 256; docs/performance.md).
+    """
+    n = batch.shape[0]
+    size = int(block)
+    if n <= size:
+        return _fused_block(problem, batch, penalty_scale)
+    blocks = -(-n // size)
+    pad = blocks * size - n
+    if pad:
+        batch = jnp.concatenate([batch, jnp.broadcast_to(batch[:1], (pad,) + batch.shape[1:])])
+    out = jax.vmap(_fused_block, in_axes=(None, 0, None))(
+        problem, batch.reshape((blocks, size) + batch.shape[1:]), penalty_scale
+    )
+    objective, total, grad = (v.reshape((blocks * size,) + v.shape[2:])[:n] for v in out)
+    return objective, total, grad
+
+
+def _fused_block(problem: GaitProblem, batch: jax.Array, penalty_scale: Any = 1.0):
+    """``_fused_value_and_grad`` of one block (or of a batch of at most one block).
 
     The objective is the cost with its penalties scaled by ``penalty_scale``
     (refine's continuation; 1 gives the cost itself).  The population is the
@@ -123,7 +155,7 @@ def _fused_value_and_grad(problem: GaitProblem, batch: jax.Array, penalty_scale:
 
     def per_sample(rows, key_poses):
         t = cost_module.gait_terms(
-            model, gait, key_poses, with_impact=False, dense=dense, rows=rows
+            model, gait, key_poses, with_impact=False, dense=dense, rows=rows, sincos=stored_sincos
         )
         total, zmp, torque, penalties = cost_module._per_sample_cost(model, gait, weights, t)
         objective = zmp + torque + scale * sum(penalties.values())
@@ -159,14 +191,24 @@ def _fused_value_and_grad(problem: GaitProblem, batch: jax.Array, penalty_scale:
     )
     grad = jnp.stack(sums[2:]).reshape(KEY_POSES_SHAPE + (n,)) + direct
 
-    # The impact term (0 in the paper preset) only when weighted, as in the cost.
+    # The impact term (0 in the paper preset) only when weighted, as in the
+    # cost; its gradient by forward mode, one jvp per key-pose entry vmapped
+    # (the 6 x 6 impact solve's reverse pass alone took about 35 s to compile
+    # and 12 ms to run at population 256, forward mode 8 s and 0.5 ms:
+    # docs/performance.md).
     def impact(key_poses):
         def term(y):
-            strike = cost_module.strike_impact(model, gait, y)
+            strike = cost_module.strike_impact(model, gait, y, stored_sincos)
             return cost_module._impact_term(model, weights, strike)
 
-        value, pull = jax.vjp(term, key_poses)
-        return value, pull(jnp.ones_like(value))[0]
+        basis = jnp.eye(key_poses.shape[0] * key_poses.shape[1], dtype=dtype)
+        basis = basis.reshape((-1,) + KEY_POSES_SHAPE + (1,))
+
+        def along(tangent):
+            return jax.jvp(term, (key_poses,), (jnp.broadcast_to(tangent, key_poses.shape),))
+
+        value, slopes = jax.vmap(along, out_axes=(None, 0))(basis)
+        return value, slopes.reshape(key_poses.shape)
 
     impact_value, impact_grad = jax.lax.cond(
         weights.impact != 0.0,
