@@ -8,8 +8,10 @@ cost with a weighted impact (the branches the hand-written sums and the
 impact term take), with and without refine's penalty scaling.
 
 Compiles: the fused value-and-gradient (in blocks of 2, so that the blocked
-layout and its padding are what is checked) and the population cost, once
-per problem (two problems).
+layout and its padding are what is checked; without the impact branch for
+the paper problem, whose impact weight is 0, as population_value_and_grad
+and refine compile it) and the population cost, once per problem (two
+problems).
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from test_problem_gradients import _points  # tests/test_problem_gradients.py
 
 import edaq_jax as e
 from edaq_jax.biped.cost import DENSE_CONSTRAINTS
-from edaq_jax.search.gradient import _fused_value_and_grad
+from edaq_jax.search.gradient import _fused_value_and_grad, impact_branch
 
 # Central difference in radians.  Round-off of the two float64 costs is about
 # 1e-14 |cost| / h = 1e-8 |cost|; truncation is O(h^2) on smooth pieces and
@@ -66,7 +68,11 @@ def test_fused_gradient_matches_central_differences(x64, name):
     # layout (two blocks vmapped, the second padded) that populations larger
     # than GRADIENT_BLOCK take, with no compile more than a batch of 2.
     batch = np.stack([*points.values(), points[CHECKED_POINTS[0]]])  # (3, 3, 6)
-    fused = jax.jit(functools.partial(_fused_value_and_grad, block=2))
+    # The paper problem (impact weight 0) without the impact branch, as
+    # population_value_and_grad and refine compile it; the weighted one with it.
+    fused = jax.jit(
+        functools.partial(_fused_value_and_grad, block=2, impact_branch=impact_branch(problem))
+    )
     cost = jax.jit(lambda p, x: p.population_cost(x))
     steps = FD_STEP * np.eye(18).reshape(18, 1, 3, 6)
     shifted = np.concatenate([batch[None] + steps, batch[None] - steps])  # (36, 3, 3, 6)
@@ -84,3 +90,12 @@ def test_fused_gradient_matches_central_differences(x64, name):
             np.testing.assert_allclose(
                 g, fd[i], rtol=0, atol=FD_RTOL * np.abs(g).max(), err_msg=f"{name}, {point}"
             )
+
+
+def test_impact_branch_is_left_out_only_for_a_concrete_zero_weight():
+    paper = e.GaitProblem.paper()
+    assert not impact_branch(paper)
+    assert impact_branch(paper.replace(weights=e.CostWeights(impact=1.0)))
+    seen = []
+    jax.jit(lambda p: seen.append(impact_branch(p)) or 0.0)(paper)
+    assert seen == [True]  # traced: the weight could be anything

@@ -20,7 +20,13 @@ import pytest
 
 import edaq_jax.biped.reference_numpy as ref
 from edaq_jax.biped import dynamics as dyn
-from edaq_jax.biped._linalg import fusible, stored_with_zero_row
+from edaq_jax.biped._linalg import (
+    fusible,
+    plain_sincos,
+    stored,
+    stored_sincos,
+    stored_with_zero_row,
+)
 from edaq_jax.biped.cost import CostWeights
 from edaq_jax.biped.gait import GaitSpec, joint_rows, spline_operator, spline_pairs
 from edaq_jax.biped.model import BipedModel
@@ -202,6 +208,52 @@ def test_fusible_is_an_exact_identity(x64, dtype):
     out = np.asarray(jax.jit(fusible)(jnp.asarray(values)))
     assert out.dtype == values.dtype
     np.testing.assert_array_equal(out.view(f"u{out.itemsize}"), values.view(f"u{values.itemsize}"))
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_stored_is_an_exact_identity(x64, dtype):
+    info = np.finfo(dtype)
+    special = [0.0, -0.0, 1.0, -3.5, info.tiny, info.tiny / 4, info.max, -info.max, np.inf, -np.inf]
+    rng = np.random.default_rng(1)
+    values = np.concatenate([np.array(special + [np.nan], dtype), rng.standard_normal(1000) * 1e3])
+    values = values.astype(dtype)
+    out = np.asarray(jax.jit(stored)(jnp.asarray(values)))
+    assert out.dtype == values.dtype
+    np.testing.assert_array_equal(
+        out[:-1001].view(f"u{out.itemsize}"), values[:-1001].view(f"u{out.itemsize}")
+    )
+    assert np.isnan(out[len(special)])
+    np.testing.assert_array_equal(out[len(special) + 1 :], values[len(special) + 1 :])
+
+
+def _transcendentals_per_element(fn, x):
+    analysis = jax.jit(fn).lower(x).compile().cost_analysis()
+    analysis = analysis[0] if isinstance(analysis, list) else analysis
+    return analysis.get("transcendentals", 0.0) / x.size
+
+
+def test_stored_sincos_values_derivative_and_one_evaluation():
+    t = jnp.linspace(-4.0, 4.0, 4096, dtype=jnp.float32)
+    s, c = jax.jit(stored_sincos)(t)
+    np.testing.assert_array_equal(np.asarray(s), np.asarray(jax.jit(jnp.sin)(t)))
+    np.testing.assert_array_equal(np.asarray(c), np.asarray(jax.jit(jnp.cos)(t)))
+    dt = jnp.full_like(t, 0.5)
+    _, (ds, dc) = jax.jvp(stored_sincos, (t,), (dt,))
+    np.testing.assert_allclose(np.asarray(ds), 0.5 * np.cos(np.asarray(t)), rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(dc), -0.5 * np.sin(np.asarray(t)), rtol=1e-6, atol=1e-7)
+
+    # Three loops read sin and cos: XLA copies plain ones into each (6 per
+    # element), the stored pair is computed once (sin, cos, two divides).
+    def three(sincos):
+        def f(x):
+            a, b = sincos(x)
+            return a * b, a + 3.0 * b, jnp.maximum(a, b) * x
+
+        return f
+
+    plain = _transcendentals_per_element(three(plain_sincos), t)
+    once = _transcendentals_per_element(three(stored_sincos), t)
+    assert once <= 4.0 < plain, (once, plain)
 
 
 @pytest.mark.parametrize("ns,kps", [(20, (0, 15, 17)), (24, (0, 14, 19)), (7, (0, 3, 5))])

@@ -10,6 +10,7 @@ throughput.png.  Speed is shown, never asserted in tests.
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import platform
@@ -157,7 +158,14 @@ def bench_gradient(problem, populations, repeats: int) -> dict:
         x = _gaits(problem, n, jnp.float32)
         jax.block_until_ready(problem.population_cost(x))  # the cost's compile + warm-up
         # A fresh jit: its first call compiles this population's program here.
-        fn = jax.jit(gradient._population_value_and_grad)
+        # The program population_value_and_grad runs for this problem
+        # (without the impact branch where its weight is 0).
+        fn = jax.jit(
+            functools.partial(
+                gradient._population_value_and_grad,
+                impact_branch=gradient.impact_branch(problem),
+            )
+        )
         on_device = jax.tree.map(jnp.asarray, problem)
         t = time.perf_counter()
         jax.block_until_ready(fn(on_device, x))

@@ -41,6 +41,7 @@ from edaq_jax.biped.problem import population_cost_and_aux as _population_cost_a
 __all__ = [
     "forward_value_and_grad",
     "hessian_vector_product",
+    "impact_branch",
     "population_value_and_grad",
 ]
 
@@ -91,8 +92,26 @@ def forward_value_and_grad(fun: Callable, has_aux: bool = False) -> Callable:
 GRADIENT_BLOCK = 8
 
 
+def impact_branch(problem: GaitProblem) -> bool:
+    """Whether the fused gradient must compile the impact term's branch.
+
+    False only where the problem's impact weight is a concrete 0 (the paper
+    preset): the caller then passes ``impact_branch=False`` as a static
+    argument and the program leaves the branch out (it would not run, but
+    compiling it took about 45 % of the gradient's compile time:
+    docs/performance.md).  A traced weight (a derivative with respect to
+    the problem, a problem traced by an enclosing jit) keeps it.
+    """
+    weight = problem.weights.impact
+    return not (_is_concrete(weight) and float(weight) == 0.0)
+
+
 def _fused_value_and_grad(
-    problem: GaitProblem, batch: jax.Array, penalty_scale: Any = 1.0, block: int = GRADIENT_BLOCK
+    problem: GaitProblem,
+    batch: jax.Array,
+    penalty_scale: Any = 1.0,
+    block: int = GRADIENT_BLOCK,
+    impact_branch: bool = True,
 ):
     """Objective, cost and the objective's gradient of a batch (N, 3, 6), in one fused pass.
 
@@ -102,23 +121,27 @@ def _fused_value_and_grad(
     reduction over the samples, whose loop runs over the gaits outermost,
     then reads nearby memory instead of one row per sample N floats apart
     (at N = 4,096 the per-gait time was twice that at 256; docs/performance.md).
+    ``impact_branch=False`` (static) leaves out the impact term, for a
+    problem whose impact weight is 0 (``impact_branch(problem)``).
     """
     n = batch.shape[0]
     size = int(block)
     if n <= size:
-        return _fused_block(problem, batch, penalty_scale)
+        return _fused_block(problem, batch, penalty_scale, impact_branch)
     blocks = -(-n // size)
     pad = blocks * size - n
     if pad:
         batch = jnp.concatenate([batch, jnp.broadcast_to(batch[:1], (pad,) + batch.shape[1:])])
-    out = jax.vmap(_fused_block, in_axes=(None, 0, None))(
-        problem, batch.reshape((blocks, size) + batch.shape[1:]), penalty_scale
+    out = jax.vmap(_fused_block, in_axes=(None, 0, None, None))(
+        problem, batch.reshape((blocks, size) + batch.shape[1:]), penalty_scale, impact_branch
     )
     objective, total, grad = (v.reshape((blocks * size,) + v.shape[2:])[:n] for v in out)
     return objective, total, grad
 
 
-def _fused_block(problem: GaitProblem, batch: jax.Array, penalty_scale: Any = 1.0):
+def _fused_block(
+    problem: GaitProblem, batch: jax.Array, penalty_scale: Any = 1.0, impact_branch: bool = True
+):
     """``_fused_value_and_grad`` of one block (or of a batch of at most one block).
 
     The objective is the cost with its penalties scaled by ``penalty_scale``
@@ -210,18 +233,21 @@ def _fused_block(problem: GaitProblem, batch: jax.Array, penalty_scale: Any = 1.
         value, slopes = jax.vmap(along, out_axes=(None, 0))(basis)
         return value, slopes.reshape(key_poses.shape)
 
-    impact_value, impact_grad = jax.lax.cond(
-        weights.impact != 0.0,
-        impact,
-        lambda y: (jnp.zeros((n,), dtype), jnp.zeros_like(y)),
-        key_poses,
-    )
+    if impact_branch:
+        impact_value, impact_grad = jax.lax.cond(
+            weights.impact != 0.0,
+            impact,
+            lambda y: (jnp.zeros((n,), dtype), jnp.zeros_like(y)),
+            key_poses,
+        )
+    else:
+        impact_value, impact_grad = jnp.zeros((n,), dtype), jnp.zeros_like(key_poses)
     grad = jnp.transpose(grad + impact_grad, (2, 0, 1)).astype(dtype)
     return sums[0] + impact_value, sums[1] + impact_value, grad
 
 
-def _population_value_and_grad(problem: GaitProblem, batch: jax.Array):
-    objective, _, grad = _fused_value_and_grad(problem, batch)
+def _population_value_and_grad(problem: GaitProblem, batch: jax.Array, impact_branch: bool = True):
+    objective, _, grad = _fused_value_and_grad(problem, batch, impact_branch=impact_branch)
     return objective, grad
 
 
@@ -229,7 +255,9 @@ def _population_cost(problem: GaitProblem, batch: jax.Array) -> jax.Array:
     return _population_cost_and_aux(problem, batch)[0]  # the fused pass
 
 
-_population_value_and_grad_jit = jax.jit(_population_value_and_grad)
+_population_value_and_grad_jit = jax.jit(
+    _population_value_and_grad, static_argnames=("impact_branch",)
+)
 
 
 def population_value_and_grad(problem: GaitProblem, batch: Any) -> tuple[jax.Array, jax.Array]:
@@ -247,7 +275,10 @@ def population_value_and_grad(problem: GaitProblem, batch: Any) -> tuple[jax.Arr
       docs/performance.md).
     """
     x = check_key_poses(batch, batched=True)
-    return _population_value_and_grad_jit(_on_device(problem) if _is_concrete(x) else problem, x)
+    branch = impact_branch(problem)
+    return _population_value_and_grad_jit(
+        _on_device(problem) if _is_concrete(x) else problem, x, impact_branch=branch
+    )
 
 
 def hessian_vector_product(problem: GaitProblem, key_poses: Any, vector: Any) -> jax.Array:

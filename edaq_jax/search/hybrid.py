@@ -23,7 +23,11 @@ import optax
 from edaq_jax._pytree import pytree_dataclass, static_field
 from edaq_jax.biped.problem import KEY_POSES_SHAPE, GaitProblem, gait_report
 from edaq_jax.search.fused import OptimizeResult, _ByIdentity, optimize
-from edaq_jax.search.gradient import _population_cost, _population_value_and_grad
+from edaq_jax.search.gradient import (
+    _population_cost,
+    _population_value_and_grad,
+    impact_branch,
+)
 from edaq_jax.search.refine import (
     DEFAULT_PARAMETERIZATION,
     DEFAULT_PENALTY_SCHEDULE,
@@ -101,9 +105,10 @@ def gradient_cost_ratio(
     if not refresh and cache_key in _RATIO_CACHE:
         return _RATIO_CACHE[cache_key]
     batch = _in_bounds_batch(problem, batch_size, dtype)
-    ratio = _flops(_population_value_and_grad, problem, batch) / _flops(
-        _population_cost, problem, batch
-    )
+    # The program population_value_and_grad runs for this problem (without
+    # the impact branch where its weight is 0).
+    vg = functools.partial(_population_value_and_grad, impact_branch=impact_branch(problem))
+    ratio = _flops(vg, problem, batch) / _flops(_population_cost, problem, batch)
     if not (math.isfinite(ratio) and ratio > 0):  # pragma: no cover - XLA always counts
         raise RuntimeError(f"gradient_cost_ratio: XLA's operation counts gave {ratio!r}")
     _RATIO_CACHE[cache_key] = float(ratio)

@@ -24,7 +24,7 @@ import optax
 from edaq_jax._pytree import pytree_dataclass
 from edaq_jax.biped import cost as cost_module
 from edaq_jax.biped.problem import KEY_POSES_SHAPE, GaitProblem, problem_cost
-from edaq_jax.search.gradient import _fused_value_and_grad
+from edaq_jax.search.gradient import _fused_value_and_grad, impact_branch
 
 __all__ = [
     "DEFAULT_LEARNING_RATE",
@@ -207,13 +207,14 @@ def _penalty_scales(schedule: Any, steps: int, dtype: Any) -> jax.Array:
     return jnp.asarray(s0 ** (1.0 - frac), dtype)  # geometric: s0 at step 0, 1 at the last
 
 
-@functools.partial(jax.jit, static_argnames=("optimizer_key",))
+@functools.partial(jax.jit, static_argnames=("optimizer_key", "with_impact"))
 def _refine_batch(
     problem: GaitProblem,
     starts: jax.Array,
     penalty_scales: jax.Array,
     sigmoid: jax.Array,
     optimizer_key: _OptimizerKey,
+    with_impact: bool = True,
 ) -> RefineResult:
     """``refine`` on a flat batch (B, 3, 6): one ``lax.scan`` of len(penalty_scales).
 
@@ -224,7 +225,7 @@ def _refine_batch(
 
     ``sigmoid`` is a traced bool that picks the parameterisation, so both
     share one compiled program (the elementwise maps cost nothing next to
-    the cost).
+    the cost).  ``with_impact`` (static): ``gradient.impact_branch(problem)``.
     """
     # The whole GradientTransformationExtraArgs protocol: line searches
     # (optax.lbfgs) get value, grad and value_fn; plain transformations ignore them.
@@ -252,7 +253,9 @@ def _refine_batch(
         # on a limit slightly inside), so the best is never worse than it.
         x = jnp.where(count == 0, starts, x_of_z)
         # The whole batch in one fused value-and-gradient pass.
-        objective, cost, grad_x = _fused_value_and_grad(problem, x, scale)
+        objective, cost, grad_x = _fused_value_and_grad(
+            problem, x, scale, impact_branch=with_impact
+        )
         (grad,) = pullback(grad_x)
         improved = jnp.isfinite(cost) & (cost < best_cost)
         best_x = jnp.where(improved[:, None, None], x, best_x)
@@ -372,5 +375,7 @@ def refine(
             f"optimizer = {optimizer!r}: must be an optax GradientTransformation "
             "(e.g. optax.adam(0.02), optax.lbfgs())"
         )
-    out = _refine_batch(problem, flat, scales, sigmoid, _OptimizerKey(optimizer))
+    out = _refine_batch(
+        problem, flat, scales, sigmoid, _OptimizerKey(optimizer), impact_branch(problem)
+    )
     return jax.tree_util.tree_map(lambda a: a.reshape(lead + a.shape[1:]), out)
