@@ -36,16 +36,34 @@ from edaq_jax.search.gradient import _fused_value_and_grad, impact_branch
 # a margin of 10.
 FD_STEP = 1e-6
 FD_RTOL = 1e-5
-# Of tests/test_problem_gradients.py's gaits, those where the cost's own
-# derivative (jax.grad of gait_report, forward or reverse mode) matches its
-# central differences: at the mid-range gait the ZMP, torque and ZC terms'
-# derivatives differ from their differences by 0.2-2 % (and the cost's by
-# 1e-3 of its largest entry), and at the knees-on-their-limit gait by 6 %,
-# with differences steady for steps 1e-4 to 1e-7 rad: a defect of the
-# cost's derivative that this fused pass reproduces exactly (found while
-# writing this test; issue 15's report).  Here the fused gradient matches to
-# about 1e-10 of its largest entry.
+# Of tests/test_problem_gradients.py's gaits, the two that lie on no kink.
+# The other two sit on kinks by construction, where the derivative is that
+# of one piece (docs/differentiable.md) and a central difference averages
+# the two pieces, so the two differ for every step (1e-4 to 1e-7 rad): at
+# the mid-range gait all key poses are equal, so in double support the
+# front foot lies on the stance foot (front heel x = -heel length and toe
+# x = toe length to 3e-17, the support interval's min and max tie) and the
+# swing sole is flat (heel z = toe z to 1e-16 at sample 12, a tie in GC1's
+# min); at the knees-on-their-limit gait the knee trajectories sit on their
+# upper limit (q - upper = 0 at samples, the GC2 hinge's kink).  Moved off
+# the kinks (the mid-range gait by 1e-3 rad at random, the knees 1e-3 rad
+# inside their limit), both match their central differences (checked here).
 CHECKED_POINTS = ("near-feasible", "beyond the joint limits")
+
+
+def _checked_points() -> dict[str, np.ndarray]:
+    points = _points()
+    checked = {k: points[k] for k in CHECKED_POINTS}
+    rng = np.random.default_rng(7)
+    checked["mid-range, moved off its kinks"] = points["mid-range"] + 1e-3 * rng.standard_normal(
+        (3, 6)
+    )
+    knees = points["random, knees on their limit"].copy()
+    knees[:, [1, 4]] -= 1e-3
+    checked["knees 1e-3 rad inside their limit"] = knees
+    return checked
+
+
 PENALTY_FIELDS = tuple(name.lower() for name in DENSE_CONSTRAINTS)
 
 
@@ -63,11 +81,11 @@ def _problems() -> dict[str, e.GaitProblem]:
 @pytest.mark.parametrize("name", list(_problems()))
 def test_fused_gradient_matches_central_differences(x64, name):
     problem = _problems()[name]
-    points = {k: v for k, v in _points().items() if k in CHECKED_POINTS}
-    # The checked points and the first again, in blocks of 2: the blocked
-    # layout (two blocks vmapped, the second padded) that populations larger
-    # than GRADIENT_BLOCK take, with no compile more than a batch of 2.
-    batch = np.stack([*points.values(), points[CHECKED_POINTS[0]]])  # (3, 3, 6)
+    points = _checked_points()
+    # The checked points in blocks of 2: the blocked layout (three blocks
+    # vmapped, the last padded) that populations larger than GRADIENT_BLOCK
+    # take, with no compile more than a batch of 2.
+    batch = np.stack(list(points.values()))  # (5, 3, 6)
     # The paper problem (impact weight 0) without the impact branch, as
     # population_value_and_grad and refine compile it; the weighted one with it.
     fused = jax.jit(
@@ -75,7 +93,7 @@ def test_fused_gradient_matches_central_differences(x64, name):
     )
     cost = jax.jit(lambda p, x: p.population_cost(x))
     steps = FD_STEP * np.eye(18).reshape(18, 1, 3, 6)
-    shifted = np.concatenate([batch[None] + steps, batch[None] - steps])  # (36, 3, 3, 6)
+    shifted = np.concatenate([batch[None] + steps, batch[None] - steps])  # (36, 5, 3, 6)
     for scale in (1.0, 1e-2):
         weights = {k: getattr(problem.weights, k) * scale for k in PENALTY_FIELDS}
         scaled = problem.replace(weights=dataclasses.replace(problem.weights, **weights))
@@ -84,7 +102,7 @@ def test_fused_gradient_matches_central_differences(x64, name):
         np.testing.assert_allclose(objective, scaled.population_cost(batch), rtol=1e-12)
         values = np.asarray(cost(scaled, jnp.asarray(shifted.reshape(-1, 3, 6)))).reshape(36, -1)
         fd = ((values[:18] - values[18:]) / (2 * FD_STEP)).T.reshape(-1, 3, 6)
-        for i, point in enumerate([*points, f"{CHECKED_POINTS[0]} (again)"]):
+        for i, point in enumerate(points):
             g = np.asarray(grad[i])
             assert np.abs(g).max() > 0, f"{name}, {point}: zero gradient"
             np.testing.assert_allclose(
