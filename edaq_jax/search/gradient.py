@@ -270,9 +270,9 @@ def population_value_and_grad(problem: GaitProblem, batch: Any) -> tuple[jax.Arr
 
     Returns:
       ``(costs, grads)``: (N,) and (N, 3, 6); ``grads[i]`` is the gradient
-      of ``problem.cost`` at ``batch[i]`` (forward mode, one jvp per key-pose
-      entry: it compiles several times faster than reverse mode here,
-      docs/performance.md).
+      of ``problem.cost`` at ``batch[i]`` (the fused reverse pass,
+      ``_fused_value_and_grad``; the impact branch is compiled only where the
+      problem's impact weight is not a concrete 0: ``impact_branch``).
     """
     x = check_key_poses(batch, batched=True)
     branch = impact_branch(problem)
