@@ -2,10 +2,10 @@
 on a floating-base MuJoCo biped and measures the walk.
 
 It reads DIR/result.json (the gait, the robot, the timing and the servo rate
-of a run), plays the gait open loop (with ``--pitch-feedback``, with
-torso-pitch feedback on the stance hip) for N steps with the legs
-alternating, and writes DIR/replay.json, DIR/replay.png and, where headless
-rendering works, DIR/replay.gif.  The simulation is
+of a run), plays the gait (through the replay's balance controller, or open
+loop with ``--open-loop``) for N steps with the legs alternating, and writes
+DIR/replay.json, DIR/replay.png and, where headless rendering works,
+DIR/replay.gif.  The simulation is
 ``edaq_jax.biped.simulate``, the files ``edaq_jax.io.replay_files``, the body
 ``edaq_jax.cli.replay_tool``; this module parses and calls.  docs/walking.md
 describes the model, the servo choices and the measurements.
@@ -21,7 +21,7 @@ from collections.abc import Sequence
 from edaq_jax import _moved_names
 from edaq_jax.biped.simulate import ReplayConfig
 from edaq_jax.cli.common import OneLineParser
-from edaq_jax.cli.replay_tool import replay_run, summary_line
+from edaq_jax.cli.replay_tool import add_balance_flags, balance_fields, replay_run, summary_line
 from edaq_jax.io.replay_files import load_run
 
 PROG = "edaq_jax.replay"
@@ -74,12 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--friction", type=float, default=None, help="ground friction (default: the model's)"
     )
-    p.add_argument(
-        "--pitch-feedback",
-        type=float,
-        default=0.0,
-        help="torso-pitch feedback gain on the stance hip (default 0: open loop)",
-    )
+    add_balance_flags(p)
     p.add_argument(
         "--robustness",
         action=argparse.BooleanOptionalAction,
@@ -108,9 +103,9 @@ def config_from_args(args: argparse.Namespace, run_dir: str) -> ReplayConfig:
         kp_nm_rad=args.kp,
         kv_nm_s_rad=args.kv,
         timestep_s=args.timestep,
-        pitch_feedback=args.pitch_feedback,
         torque_limit_nm=args.torque_limit,
         friction=args.friction,
+        **balance_fields(args),
     )
 
 

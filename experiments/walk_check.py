@@ -80,12 +80,13 @@ def run_walk_check(
     num_steps: int = 10,
     impulses_ns: Sequence[float] = sim.DEFAULT_PUSHES_NS,
     with_robustness: bool = True,
-    pitch_feedback: float = 0.0,
+    balance: Mapping[str, Any] | None = None,
+    first_seed: int = 0,
 ) -> dict[str, Any]:
     """Run and replay ``num_seeds`` seeds; the per-seed rows and the summary.
 
     Args:
-      num_seeds: seeds 0 .. num_seeds - 1.
+      num_seeds: seeds first_seed .. first_seed + num_seeds - 1.
       out_dir: one sub-folder per seed, and walk_check.json.
       run_overrides: run settings to change from the default preset, as
         ``run_plan.prepare_run`` takes them (e.g. ``{"preset": "paper",
@@ -94,28 +95,33 @@ def run_walk_check(
         at the run's servo rate).
       impulses_ns: the push ladder of the robustness replays.
       with_robustness: also the heavier torso, friction 0.4, from rest, pushes.
-      pitch_feedback: the replays' torso-pitch feedback gain
-        (``ReplayConfig.pitch_feedback``; 0, the default, plays open loop).
+      balance: the replays' balance-controller fields of ``ReplayConfig``
+        (``sim.OPEN_LOOP`` plays open loop); default: ReplayConfig's.
+      first_seed: the first seed (the balance controller's gains were tuned
+        on seeds 100-104, docs/walking.md, away from the evaluation's 0-29).
 
     Returns:
       JSON-ready dict: ``rows`` (one per seed) and ``summary``.
     """
     if isinstance(num_seeds, bool) or not isinstance(num_seeds, int) or num_seeds < 1:
         raise ValueError(f"num_seeds = {num_seeds!r}: must be an integer >= 1")
+    if isinstance(first_seed, bool) or not isinstance(first_seed, int) or first_seed < 0:
+        raise ValueError(f"first_seed = {first_seed!r}: must be an integer >= 0")
     run_overrides = dict(run_overrides or {})
     for key in ("seed", "out", "quiet"):
         if key in run_overrides:
             raise ValueError(f"run_overrides.{key}: set by walk_check itself; leave it out")
     run_config.load_run_config(run_overrides)  # the preset merged and checked: before any run
+    balance = balance_settings(sim.ReplayConfig(**dict(balance or {})))
     out_root = Path(out_dir)
     rows = []
-    for seed in range(num_seeds):
+    for seed in range(first_seed, first_seed + num_seeds):
         out = out_root / f"seed_{seed}"
         result, run_time_s = _run_seed(seed, out, run_overrides)
         config = sim.ReplayConfig(
             num_steps=num_steps,
             servo_hz=float(result["config"]["servo_hz"]),
-            pitch_feedback=float(pitch_feedback),
+            **balance,
         )
         t0 = time.perf_counter()
         rep = replay_tool.replay_run(
@@ -158,12 +164,46 @@ def run_walk_check(
         "summary": summarise(rows),
         "run_overrides": run_overrides,
         "num_steps": num_steps,
-        "pitch_feedback": float(pitch_feedback),
+        "first_seed": first_seed,
+        "balance": balance,
         "impulses_ns": list(impulses_ns),
     }
     out_root.mkdir(parents=True, exist_ok=True)
     export.write_json_atomic(out_root / "walk_check.json", export.to_strict_json(out))
     return export.to_strict_json(out)
+
+
+BALANCE_FIELDS = (
+    "pitch_feedback",
+    "pitch_rate_feedback",
+    "ankle_cop_margin_m",
+    "foot_placement_gain",
+    "foot_placement_deadband_m",
+    "foot_placement_max_m",
+)
+
+
+def balance_settings(config: sim.ReplayConfig) -> dict[str, Any]:
+    """The balance controller's fields of a replay config."""
+    return {k: getattr(config, k) for k in BALANCE_FIELDS}
+
+
+def balance_label(balance: Mapping[str, Any]) -> str:
+    """'open loop', or the controller's terms that are on, in words."""
+    terms = []
+    if balance.get("pitch_feedback") or balance.get("pitch_rate_feedback"):
+        terms.append(
+            f"torso pitch {balance.get('pitch_feedback', 0):g} + "
+            f"{balance.get('pitch_rate_feedback', 0):g} s"
+        )
+    if balance.get("ankle_cop_margin_m") is not None:
+        terms.append(f"ankle CoP bound {balance['ankle_cop_margin_m'] * 100:g} cm")
+    if balance.get("foot_placement_gain"):
+        terms.append(
+            f"foot placement {balance['foot_placement_gain']:g} beyond "
+            f"{balance.get('foot_placement_deadband_m', 0) * 100:g} cm"
+        )
+    return "balance controller: " + ", ".join(terms) if terms else "open loop"
 
 
 def _median(values: Sequence[Any]) -> float | None:
@@ -205,16 +245,15 @@ def markdown_table(check: Mapping[str, Any], command: str) -> str:
     """The summary as a Markdown table, with the command that produced it."""
     s = check["summary"]
     rows = [
-        ("seeds", str(s["num_seeds"])),
+        (
+            "seeds",
+            f"{s['num_seeds']} ({check.get('first_seed', 0)}.."
+            f"{check.get('first_seed', 0) + s['num_seeds'] - 1})",
+        ),
         ("feasible (result.json, 20 samples per step)", _fmt(s["feasible_share"], ".0%")),
         ("feasible on the dense grid", _fmt(s["feasible_dense_share"], ".0%")),
         (
-            f"walks {check['num_steps']} steps in MuJoCo"
-            + (
-                f" (torso-pitch feedback {check['pitch_feedback']:g})"
-                if check.get("pitch_feedback")
-                else " (open loop)"
-            ),
+            f"walks {check['num_steps']} steps in MuJoCo ({balance_label(check['balance'])})",
             _fmt(s["walked_share"], ".0%"),
         ),
         ("median distance (m)", _fmt(s["median_distance_m"], ".3f")),
@@ -237,13 +276,15 @@ def markdown_table(check: Mapping[str, Any], command: str) -> str:
     return "\n".join(lines)
 
 
-def update_docs(table: str, results_md: Path) -> None:
-    """Put ``table`` between the walk_check markers of results.md (appended if absent)."""
+def update_docs(table: str, results_md: Path, tag: str = "walk_check") -> None:
+    """Put ``table`` between the ``tag`` markers of results.md (appended if absent):
+    ``walk_check`` (the default replay) or ``walk_check_open_loop``."""
     text = results_md.read_text()
-    block = f"{DOCS_BEGIN}\n{table}\n{DOCS_END}"
-    if DOCS_BEGIN in text and DOCS_END in text:
-        head, rest = text.split(DOCS_BEGIN, 1)
-        _, tail = rest.split(DOCS_END, 1)
+    begin, end = f"<!-- {tag}:begin -->", f"<!-- {tag}:end -->"
+    block = f"{begin}\n{table}\n{end}"
+    if begin in text and end in text:
+        head, rest = text.split(begin, 1)
+        _, tail = rest.split(end, 1)
         text = head + block + tail
     else:
         text = text.rstrip("\n") + "\n\n## Walking in MuJoCo (experiments/walk_check.py)\n\n"
@@ -257,7 +298,10 @@ def build_parser() -> argparse.ArgumentParser:
         description=__doc__.splitlines()[0],
         epilog="Run options not given keep the default preset of python -m edaq_jax.run.",
     )
-    p.add_argument("--seeds", type=int, default=30, help="seeds 0 .. N-1 (default 30)")
+    p.add_argument("--seeds", type=int, default=30, help="N seeds: FIRST .. FIRST+N-1 (default 30)")
+    p.add_argument(
+        "--first-seed", type=int, default=0, metavar="FIRST", help="the first seed (default 0)"
+    )
     p.add_argument("--out", default="runs/walk_check", help="output folder (default %(default)s)")
     p.add_argument(
         "--preset",
@@ -277,13 +321,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FILE",
         help="a --model file of the runs (robot, gait and weights fields, docs/model.md)",
     )
-    p.add_argument(
-        "--pitch-feedback",
-        type=float,
-        default=0.0,
-        metavar="K",
-        help="torso-pitch feedback gain of every replay (default 0: open loop; docs/walking.md)",
-    )
+    replay_tool.add_balance_flags(p)  # the replay's controller flags, as edaq_jax.replay has them
     p.add_argument("--steps", type=int, default=10, help="replay steps (default 10)")
     p.add_argument(
         "--pushes",
@@ -331,8 +369,11 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--pushes = {args.pushes!r}: must be increasing numbers > 0 (N s)")
     if args.seeds < 1:
         parser.error(f"--seeds = {args.seeds}: must be an integer >= 1")
+    if args.first_seed < 0:
+        parser.error(f"--first-seed = {args.first_seed}: must be an integer >= 0")
     try:
-        sim.ReplayConfig(num_steps=args.steps, pitch_feedback=args.pitch_feedback)
+        balance = replay_tool.balance_fields(args)
+        sim.ReplayConfig(num_steps=args.steps, **balance)
         check = run_walk_check(
             args.seeds,
             args.out,
@@ -340,7 +381,8 @@ def main(argv: list[str] | None = None) -> int:
             args.steps,
             pushes,
             args.robustness,
-            pitch_feedback=args.pitch_feedback,
+            balance=balance,
+            first_seed=args.first_seed,
         )
     except ValueError as exc:
         parser.error(str(exc))
@@ -348,11 +390,15 @@ def main(argv: list[str] | None = None) -> int:
     table = markdown_table(check, command.strip())
     print(table)
     if args.update_docs:
-        update_docs(table, ROOT / "docs" / "results.md")
+        open_loop = balance_label(check["balance"]) == "open loop"
+        tag = "walk_check_open_loop" if open_loop else "walk_check"
+        update_docs(table, ROOT / "docs" / "results.md", tag)
         os.environ.setdefault("MUJOCO_GL", "egl")
-        model, gait, key_poses, _ = replay_files.load_run(Path(args.out) / "seed_0")
+        model, gait, key_poses, _ = replay_files.load_run(
+            Path(args.out) / f"seed_{args.first_seed}"
+        )
         strip = ROOT / "docs" / "figures" / "walk_strip.png"
-        strip_config = sim.ReplayConfig(pitch_feedback=args.pitch_feedback)
+        strip_config = sim.ReplayConfig(**balance)
         reason = replay_files.frame_strip(model, gait, key_poses, strip_config, strip)
         print(f"frame strip: {strip}" if reason is None else f"frame strip: {reason}")
     return 0

@@ -151,20 +151,36 @@ def test_standing_robot_carries_its_weight_at_its_centre_of_mass():
     for _ in range(1000):
         mujoco.mj_step(m, d)
     ids = sim._Ids(mujoco, m)
-    fz, moment, other = sim._ground_contacts(mujoco, m, d, ids, np.zeros(6))
+    fz, moment, other, fx = sim._ground_contacts(mujoco, m, d, ids, np.zeros(6))
     assert other is None
+    assert abs(fx) < _WEIGHT_RTOL * MODEL.total_mass_kg * MODEL.gravity_m_s2  # standing: no push
     weight = MODEL.total_mass_kg * MODEL.gravity_m_s2
     np.testing.assert_allclose(fz, weight, rtol=_WEIGHT_RTOL)
     com_x = d.subtree_com[1][0]  # body 1 is the base: its subtree is the robot
     np.testing.assert_allclose(moment / fz, com_x, rtol=0, atol=_COP_ATOL)
 
 
-def test_feasible_gait_walks_ten_steps():
-    out = sim.simulate(MODEL, GAIT, WALKS)
+# The replay's default (the balance controller, docs/walking.md) and open loop.
+_REPLAYS = {"default": {}, "open_loop": sim.OPEN_LOOP}
+# Every term of the controller on, harder than the default: it must still not
+# rescue the infeasible gait, and it must be deterministic.
+_EVERY_TERM = dict(
+    pitch_feedback=1.0,
+    pitch_rate_feedback=0.03,
+    ankle_cop_margin_m=0.005,
+    foot_placement_gain=1.0,
+    foot_placement_deadband_m=0.02,
+)
+
+
+@pytest.mark.parametrize("replay", sorted(_REPLAYS))
+def test_feasible_gait_walks_ten_steps(replay: str):
+    out = sim.simulate(MODEL, GAIT, WALKS, sim.ReplayConfig(**_REPLAYS[replay]))
     mt = out["metrics"]
     assert mt["walked"] and not mt["fell"], mt["fall_reason"]
     assert mt["steps_completed"] == 10
-    # It advances: at least half the planned 1.5 m (measured 1.35 m, docs/walking.md).
+    # It advances: at least half the planned 1.5 m (open loop 1.35 m,
+    # the balance controller 1.22 m; docs/walking.md).
     assert mt["distance_ratio"] > 0.5
     assert mt["peak_torque_nm"] <= MODEL.torque_limit_nm * (1 + 1e-9)
     assert 0.0 < mt["tracking_rms_deg"] < 5.0
@@ -173,20 +189,46 @@ def test_feasible_gait_walks_ten_steps():
     assert np.all(np.isfinite(s["torso_pitch_rad"]))
 
 
-def test_infeasible_gait_falls_within_three_steps():
-    mt = sim.simulate(MODEL, GAIT, FALLS, sim.ReplayConfig(num_steps=3))["metrics"]
+@pytest.mark.parametrize("replay", [*sorted(_REPLAYS), "every_term"])
+def test_infeasible_gait_falls_within_three_steps(replay: str):
+    """The controller steadies a feasible gait; it does not make garbage walk."""
+    fields = _EVERY_TERM if replay == "every_term" else _REPLAYS[replay]
+    mt = sim.simulate(MODEL, GAIT, FALLS, sim.ReplayConfig(num_steps=3, **fields))["metrics"]
     assert mt["fell"] and not mt["walked"]
     assert mt["steps_completed"] < 3
     assert mt["fall_reason"]
 
 
-def test_replay_is_deterministic():
-    cfg = sim.ReplayConfig(num_steps=2)
+@pytest.mark.parametrize("fields", [{}, _EVERY_TERM], ids=["default", "every_term"])
+def test_replay_is_deterministic(fields: dict):
+    cfg = sim.ReplayConfig(num_steps=2, **fields)
     a = sim.simulate(MODEL, GAIT, WALKS, cfg)
     b = sim.simulate(MODEL, GAIT, WALKS, cfg)
     assert a["metrics"] == b["metrics"]
     for name, values in a["series"].items():
         np.testing.assert_array_equal(values, b["series"][name], err_msg=name)
+
+
+def test_the_controller_acts_and_open_loop_is_the_plain_spline():
+    """Each term changes the walk (a term wired to nothing would not); with all
+    of them off the replay is the spline alone, whatever the other fields say."""
+    base = sim.ReplayConfig(num_steps=2, **sim.OPEN_LOOP)
+    ref = sim.simulate(MODEL, GAIT, WALKS, base)["series"]["torso_pitch_rad"]
+    for field, value in [
+        ("pitch_feedback", 0.5),
+        ("pitch_rate_feedback", 0.03),
+        ("ankle_cop_margin_m", 0.01),
+        ("foot_placement_gain", 1.0),
+    ]:
+        changes = {field: value}
+        if field == "foot_placement_gain":
+            changes["foot_placement_deadband_m"] = 0.0
+        cfg = dataclasses.replace(base, **changes)
+        pitch = sim.simulate(MODEL, GAIT, WALKS, cfg)["series"]["torso_pitch_rad"]
+        assert not np.array_equal(pitch, ref), field
+    other = dataclasses.replace(base, foot_placement_deadband_m=0.0, foot_placement_max_m=0.2)
+    same = sim.simulate(MODEL, GAIT, WALKS, other)["series"]["torso_pitch_rad"]
+    np.testing.assert_array_equal(same, ref)
 
 
 def test_a_hard_push_fells_it_and_robustness_fields():
@@ -212,11 +254,20 @@ def test_replay_config_rejects_bad_values():
         (dict(kv_nm_s_rad=-0.1), "kv_nm_s_rad"),
         (dict(min_hip_height_fraction=1.0), "min_hip_height_fraction"),
         (dict(push_phase=1.0), "push_phase"),
+        (dict(pitch_rate_feedback=-0.1), "pitch_rate_feedback"),
+        (dict(foot_placement_gain=float("nan")), "foot_placement_gain"),
+        (dict(foot_placement_deadband_m=-0.01), "foot_placement_deadband_m"),
+        (dict(foot_placement_max_m=0.0), "foot_placement_max_m"),
+        (dict(ankle_cop_margin_m=-0.01), "ankle_cop_margin_m"),
+        (dict(ankle_cop_margin_m=True), "ankle_cop_margin_m"),
     ]:
         with pytest.raises(ValueError, match=field):
             sim.ReplayConfig(**kwargs)
     with pytest.raises(ValueError, match="key_poses"):
         sim.simulate(MODEL, GAIT, np.zeros((3, 5)))
+    # A CoP margin as wide as the half sole leaves the CoP nowhere to go.
+    with pytest.raises(ValueError, match="ankle_cop_margin_m = 0.05: must be below"):
+        sim.simulate(MODEL, GAIT, WALKS, sim.ReplayConfig(num_steps=1, ankle_cop_margin_m=0.05))
 
 
 def _cli_error(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
@@ -237,12 +288,36 @@ def test_cli_writes_outputs_and_refuses_bad_input(
     report = json.loads((out / "replay.json").read_text())
     assert report["walked"] and report["config"]["num_steps"] == 2
     assert report["animation"] is None and "robustness" not in report
+    assert report["config"]["ankle_cop_margin_m"] == sim.ReplayConfig().ankle_cop_margin_m
     assert (out / "replay.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     before = (out / "replay.json").read_bytes()
     assert "--overwrite" in _cli_error([str(out), "--steps", "2"], capsys)
     assert "num_steps" in _cli_error([str(out), "--steps", "0", "--overwrite"], capsys)
     assert "kp_nm_rad" in _cli_error([str(out), "--kp", "-3", "--overwrite"], capsys)
+    # The balance controller's flags: the one error form, field as its config key.
+    prefix = "edaq_jax.replay: error: "
+    assert _cli_error([str(out), "--ankle-cop-margin", "x", "--overwrite"], capsys).startswith(
+        prefix + "ankle_cop_margin_m: 'x'; allowed: a number >= 0 (m) or off"
+    )
+    assert _cli_error([str(out), "--foot-placement-gain", "-1", "--overwrite"], capsys).startswith(
+        prefix + "foot_placement_gain: -1.0; allowed: a finite number >= 0"
+    )
+    assert _cli_error([str(out), "--ankle-cop-margin", "0.2", "--overwrite"], capsys).startswith(
+        prefix + "ankle_cop_margin_m: 0.2; allowed: below the sole's shorter half, 0.05 m"
+    )
+    assert _cli_error(
+        [str(out), "--pitch-rate-feedback", "fast", "--overwrite"], capsys
+    ).startswith(prefix + "pitch_rate_feedback: 'fast'; allowed: a number")
     assert (out / "replay.json").read_bytes() == before
+    # --open-loop: the controller off, whatever its other flags say.
+    argv = [str(out), "--steps", "1", "--no-robustness", "--no-render", "--overwrite"]
+    assert replay.main([*argv, "--open-loop", "--pitch-feedback", "2"]) == 0
+    config = json.loads((out / "replay.json").read_text())["config"]
+    assert {k: config[k] for k in sim.OPEN_LOOP} == sim.OPEN_LOOP
+    assert replay.main([*argv, "--ankle-cop-margin", "off", "--pitch-rate-feedback", "0.02"]) == 0
+    config = json.loads((out / "replay.json").read_text())["config"]
+    assert config["ankle_cop_margin_m"] is None and config["pitch_rate_feedback"] == 0.02
+    capsys.readouterr()
     assert "result.json" in _cli_error([str(tmp_path / "nothing")], capsys)
     bad = tmp_path / "bad"
     bad.mkdir()
@@ -310,7 +385,14 @@ def test_walk_check_at_small_size(tmp_path: Path, capsys: pytest.CaptureFixture[
     with pytest.raises(ValueError, match="generations"):
         wc.run_walk_check(1, tmp_path / "wc", {**small, "generations": 3}, num_steps=2)
     table = wc.markdown_table(check, "python experiments/walk_check.py --seeds 2")
-    assert "| walks 2 steps in MuJoCo (open loop) |" in table and "--seeds 2" in table
+    label = wc.balance_label(check["balance"])
+    assert f"| walks 2 steps in MuJoCo ({label}) |" in table and "--seeds 2" in table
+    assert check["balance"] == wc.balance_settings(sim.ReplayConfig())  # the replay's default
+    assert wc.balance_label(wc.balance_settings(sim.ReplayConfig(**sim.OPEN_LOOP))) == "open loop"
+    assert wc.balance_label(wc.balance_settings(sim.ReplayConfig(**_EVERY_TERM))) == (
+        "balance controller: torso pitch 1 + 0.03 s, ankle CoP bound 0.5 cm, "
+        "foot placement 1 beyond 2 cm"
+    )
     docs = tmp_path / "results.md"
     docs.write_text("# Results\n\ntext\n")
     wc.update_docs(table, docs)
@@ -318,6 +400,10 @@ def test_walk_check_at_small_size(tmp_path: Path, capsys: pytest.CaptureFixture[
     text = docs.read_text()
     assert text.count(wc.DOCS_BEGIN) == 1 and "--seeds 3" in text and "--seeds 2`" not in text
     assert text.startswith("# Results\n\ntext\n")
+    # The open-loop table has its own markers: the default's block stays.
+    wc.update_docs(table.replace("--seeds 2", "--open-loop"), docs, "walk_check_open_loop")
+    text = docs.read_text()
+    assert text.count("<!-- walk_check_open_loop:begin -->") == 1 and "--seeds 3" in text
 
 
 def test_walk_check_cli(
@@ -333,6 +419,8 @@ def test_walk_check_cli(
         ["--seeds", "0"],
         ["--steps", "0"],
         ["--generations", "0"],
+        ["--first-seed", "-1"],
+        ["--ankle-cop-margin", "wide"],
     ):
         with pytest.raises(SystemExit) as info:
             wc.main([*argv, "--out", str(tmp_path / "x")])
@@ -352,7 +440,7 @@ def test_walk_check_cli(
     argv += ["--generations", "2", "--steps", "1", "--no-robustness", "--update-docs"]
     assert wc.main([*argv, "--out", str(tmp_path / "y")]) == 0
     printed = capsys.readouterr().out
-    assert "| seeds | 1 |" in printed
+    assert "| seeds | 1 (0..0) |" in printed
     assert wc.DOCS_BEGIN in (root / "docs" / "results.md").read_text()
     stored = json.loads((tmp_path / "y" / "seed_0" / "result.json").read_text())
     assert stored["config"]["strategy"] == "umda" and stored["config"]["population_size"] == 8

@@ -2,9 +2,11 @@
 
 ``simulate`` builds ``mjcf.walking_mjcf`` of the robot (free in the plane,
 contacts against a ground plane, position servos clamped at the model's
-torque limit) and plays the gait open loop (or with torso-pitch feedback)
-for N steps with the legs alternating, from the gait's first pose and joint
-velocities; ``largest_push`` and ``robustness`` replay it perturbed.  No
+torque limit) and plays the gait through the balance controller of
+``biped.balance`` (by default torso-pitch feedback and the sole-bounded
+ankle; ``OPEN_LOOP`` plays it open loop) for N steps with the legs
+alternating, from the gait's first pose and joint velocities;
+``largest_push`` and ``robustness`` replay it perturbed.  No
 files: ``edaq_jax.io.replay_files`` writes the plots and the command is
 ``python -m edaq_jax.replay``.  MuJoCo is imported on the first simulation.
 docs/walking.md describes the model, the servo choices and the measurements.
@@ -25,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from edaq_jax._json import to_strict_json
+from edaq_jax.biped.balance import Balance
 from edaq_jax.biped.gait import LEG_SWAP, GaitSpec
 from edaq_jax.biped.mjcf import (
     BASE_JOINT_NAMES,
@@ -37,11 +40,19 @@ from edaq_jax.biped.mjcf import (
 from edaq_jax.biped.model import NUM_JOINTS, BipedModel
 from edaq_jax.biped.planned import _THETA_FROM_Q, planned_zmp_x, spline_derivatives
 
-__all__ = ["DEFAULT_PUSHES_NS", "ReplayConfig", "largest_push", "robustness", "simulate"]
+__all__ = [
+    "DEFAULT_PUSHES_NS",
+    "OPEN_LOOP",
+    "ReplayConfig",
+    "largest_push",
+    "robustness",
+    "simulate",
+]
 
 _NB = len(BASE_JOINT_NAMES)
 _SIGN = np.asarray(MUJOCO_JOINT_SIGN)
 _SWAP = np.asarray(LEG_SWAP)
+_ROBOT = 1  # MuJoCo body id of foot A, the chain's root: its subtree is the robot
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,8 +66,18 @@ class ReplayConfig:
       timestep_s: physics step (a whole number of them per servo period).
       armature_kg_m2: rotor inertia per joint (0: the planning model has none).
       pitch_feedback: gain (rad of stance hip per rad of torso pitch error)
-        of the optional torso-pitch feedback on the stance hip; 0 (default)
-        plays the gait open loop.
+        of the torso-pitch feedback on the stance hip (default 0.5).
+      pitch_rate_feedback: its rate term (rad of stance hip per rad/s of
+        torso pitch rate error, i.e. s).
+      ankle_cop_margin_m: a number m (default 0.01): in single support the
+        stance ankle servo's torque is bounded so the centre of pressure
+        stays m inside the sole (the ankle strategy); None: the plain servo.
+      foot_placement_gain: the swing foot lands this times the capture-point
+        error beyond foot_placement_deadband_m (m) ahead of its planned
+        foothold, clamped to +-foot_placement_max_m.
+        Gains 0 and ankle_cop_margin_m None (``OPEN_LOOP``) play the gait
+        open loop; ``biped.balance`` and docs/walking.md, "The balance
+        controller".
       max_torso_pitch_rad: fallen once |torso pitch| exceeds it.
       min_hip_height_fraction: fallen once the hip is lower than this
         fraction of the leg length l2 + l3 + l4.
@@ -79,8 +100,14 @@ class ReplayConfig:
     kv_nm_s_rad: float = 0.1
     timestep_s: float = 0.0005
     armature_kg_m2: float = 0.0
-    # The torso-pitch feedback, and when the robot counts as fallen.
-    pitch_feedback: float = 0.0
+    # The balance controller (biped.balance), and when the robot counts as fallen.
+    # Default: the controller tuned on seeds 100-104 (docs/walking.md); OPEN_LOOP: off.
+    pitch_feedback: float = 0.5
+    pitch_rate_feedback: float = 0.0
+    ankle_cop_margin_m: float | None = 0.01
+    foot_placement_gain: float = 0.0
+    foot_placement_deadband_m: float = 0.05
+    foot_placement_max_m: float = 0.05
     max_torso_pitch_rad: float = 0.8
     min_hip_height_fraction: float = 0.5
     # The robustness variants: start, friction, servo clamp, torso mass, push.
@@ -101,10 +128,20 @@ class ReplayConfig:
         for field in ("servo_hz", "kp_nm_rad", "timestep_s", "torso_mass_scale"):
             _positive(name, field, getattr(self, field))
         _positive(name, "push_duration_s", self.push_duration_s)
-        for field in ("kv_nm_s_rad", "armature_kg_m2", "pitch_feedback"):
+        _positive(name, "foot_placement_max_m", self.foot_placement_max_m)
+        nonnegative = ("kv_nm_s_rad", "armature_kg_m2", "pitch_feedback", "pitch_rate_feedback")
+        for field in (*nonnegative, "foot_placement_gain", "foot_placement_deadband_m"):
             v = getattr(self, field)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
+            ok = isinstance(v, (int, float, np.floating)) and not isinstance(v, bool)
+            if not (ok and math.isfinite(v) and v >= 0.0):
                 raise ValueError(f"{name}.{field} = {v!r}: must be a finite number >= 0")
+        if self.ankle_cop_margin_m is not None:
+            v = self.ankle_cop_margin_m
+            ok = isinstance(v, (int, float, np.floating)) and not isinstance(v, bool)
+            if not (ok and math.isfinite(v) and v >= 0.0):
+                raise ValueError(
+                    f"{name}.ankle_cop_margin_m = {v!r}: must be None or a finite number >= 0"
+                )
         _positive(name, "max_torso_pitch_rad", self.max_torso_pitch_rad)
         f = self.min_hip_height_fraction
         if not (isinstance(f, (int, float)) and 0.0 <= f < 1.0):
@@ -134,6 +171,15 @@ class ReplayConfig:
         return int(round(1.0 / (self.servo_hz * self.timestep_s)))
 
 
+# The balance controller's fields set to off: ReplayConfig(**OPEN_LOOP) plays the spline alone.
+OPEN_LOOP = {
+    "pitch_feedback": 0.0,
+    "pitch_rate_feedback": 0.0,
+    "ankle_cop_margin_m": None,
+    "foot_placement_gain": 0.0,
+}
+
+
 def _positive(cls: str, field: str, value: Any) -> None:
     ok = isinstance(value, (int, float, np.floating)) and not isinstance(value, bool)
     if not (ok and math.isfinite(value) and value > 0.0):
@@ -158,8 +204,9 @@ class _Ids:
 
 def _ground_contacts(mujoco: Any, m: Any, d: Any, ids: _Ids, buf: np.ndarray):
     """(sum of normal forces N, their moment sum(Fn x) N m, name of a non-foot geom
-    touching the ground or None) of the ground contacts now."""
-    fz_sum, moment, other = 0.0, 0.0, None
+    touching the ground or None, sum of the horizontal forces N) of the ground
+    contacts now."""
+    fz_sum, moment, other, fx_sum = 0.0, 0.0, None, 0.0
     for c in range(d.ncon):
         con = d.contact[c]
         g1, g2 = int(con.geom1), int(con.geom2)
@@ -172,7 +219,8 @@ def _ground_contacts(mujoco: Any, m: Any, d: Any, ids: _Ids, buf: np.ndarray):
         mujoco.mj_contactForce(m, d, c, buf)
         fz_sum += buf[0]  # the contact frame's first axis is the normal
         moment += buf[0] * float(con.pos[0])
-    return fz_sum, moment, other
+        fx_sum += float(con.frame[0] * buf[0] + con.frame[3] * buf[1] + con.frame[6] * buf[2])
+    return fz_sum, moment, other, fx_sum
 
 
 def _build(model: BipedModel, config: ReplayConfig) -> tuple[Any, Any, Any]:
@@ -195,6 +243,23 @@ def _build(model: BipedModel, config: ReplayConfig) -> tuple[Any, Any, Any]:
     )
     m = mujoco.MjModel.from_xml_string(xml)
     return mujoco, m, mujoco.MjData(m)
+
+
+def _planned_com(mujoco: Any, m: Any, q_plan: np.ndarray, dq_plan: np.ndarray) -> np.ndarray:
+    """(ticks, 3): the plan's centre of mass x from the stance sole point, its x
+    velocity and its height, on the walking model with the stance foot flat
+    at the origin (the plan's fixed foot)."""
+    d = mujoco.MjData(m)
+    out = np.zeros((len(q_plan), 3))
+    for k in range(len(q_plan)):
+        d.qpos[:] = 0.0
+        d.qvel[:] = 0.0
+        d.qpos[_NB:] = _SIGN * q_plan[k]
+        d.qvel[_NB:] = _SIGN * dq_plan[k]
+        mujoco.mj_forward(m, d)
+        mujoco.mj_subtreeVel(m, d)
+        out[k] = d.subtree_com[_ROBOT][0], d.subtree_linvel[_ROBOT][0], d.subtree_com[_ROBOT][2]
+    return out
 
 
 def _to_legs(q_stance: np.ndarray, step: int) -> np.ndarray:
@@ -245,6 +310,9 @@ def simulate(
         model, *spline_derivatives(key_poses, gait, t_ticks + dt_tick / 2, model)
     )
     theta_plan = q_plan @ _THETA_FROM_Q.T
+    pitch_rate_plan = (dq_plan @ _THETA_FROM_Q.T)[:, 2]
+    com_plan = _planned_com(mujoco, m, q_plan, dq_plan)
+    balance = Balance.for_replay(model, gait, config, float(np.mean(com_plan[:, 2])))
     l2, l3, l4 = (
         float(model.ankle_height_m),
         float(model.shank_length_m),
@@ -291,6 +359,7 @@ def simulate(
     sole_x0 = None
     frame_every = max(1, int(round(1.0 / (frame_hz * dt_tick))))
     contact_force = np.zeros(6)
+    fz_last = fx_last = 0.0  # the last tick's ground force (none before the first)
     other_contact = None
 
     for k in range(n):
@@ -332,10 +401,28 @@ def simulate(
 
         # Servo targets for this tick (zero-order hold over the servo period).
         target = q_plan[k].copy()
-        if config.pitch_feedback > 0.0:
-            target[2] -= config.pitch_feedback * (torso_pitch - theta_plan[k, 2])
+        if balance is not None:
+            mujoco.mj_subtreeVel(m, d)
+            dq_meas = _to_legs(_SIGN * np.asarray(d.qvel[_NB:]), step)
+            target = balance.targets(
+                q_plan[k],
+                step,
+                phase,
+                xi_err_m=balance.capture_error(
+                    float(d.subtree_com[_ROBOT][0]) - sole_x - com_plan[k, 0],
+                    float(d.subtree_linvel[_ROBOT][0]) - com_plan[k, 1],
+                ),
+                pitch_err_rad=torso_pitch - theta_plan[k, 2],
+                # The torso's pitch rate: the base's plus the chain's up to it.
+                pitch_rate_err_rad_s=float(d.qvel[2] + np.sum(d.qvel[_NB : _NB + 3]))
+                - pitch_rate_plan[k],
+                ankle_q_rad=float(q_meas[0]),
+                ankle_dq_rad_s=float(dq_meas[0]),
+                fz_n=fz_last,
+                fx_n=fx_last,
+            )
         d.ctrl[:] = _SIGN * _to_legs(target, step)
-        fz_sum, moment = 0.0, 0.0
+        fz_sum, moment, fx_tick = 0.0, 0.0, 0.0
         for _ in range(per_tick):
             t_now = float(d.time)
             if push_force != 0.0 and push_t0 <= t_now < push_t1:
@@ -348,13 +435,15 @@ def simulate(
             peak_torque = max(peak_torque, peak)
             saturated_steps += int(peak >= limit * (1.0 - 1e-9))
             physics_steps += 1
-            fz, mom, other = _ground_contacts(mujoco, m, d, ids, contact_force)
+            fz, mom, other, fx = _ground_contacts(mujoco, m, d, ids, contact_force)
+            fx_tick += fx
             fz_sum += fz
             moment += mom
             other_contact = other_contact or other
         # The tick's CoP: force-weighted over its physics steps (a force plate
         # read at the servo rate), from the stance sole point at the tick start.
-        series["normal_force_n"][k] = fz_sum / per_tick
+        series["normal_force_n"][k] = fz_last = fz_sum / per_tick
+        fx_last = fx_tick / per_tick  # the horizontal ground force, for the next tick
         if fz_sum > 1e-6:
             series["cop_x_m"][k] = moment / fz_sum - sole_x
 

@@ -8,6 +8,7 @@ the commands print.  The command is ``python -m edaq_jax.replay DIR``.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import os
 from collections.abc import Sequence
@@ -15,7 +16,13 @@ from pathlib import Path
 from typing import Any
 
 from edaq_jax.biped.planned import gait_diagnostics
-from edaq_jax.biped.simulate import DEFAULT_PUSHES_NS, ReplayConfig, robustness, simulate
+from edaq_jax.biped.simulate import (
+    DEFAULT_PUSHES_NS,
+    OPEN_LOOP,
+    ReplayConfig,
+    robustness,
+    simulate,
+)
 from edaq_jax.io import export
 from edaq_jax.io.replay_files import (
     ANIMATION_FILE,
@@ -26,7 +33,87 @@ from edaq_jax.io.replay_files import (
     render_gif,
 )
 
-__all__ = ["replay_run", "summary_line"]
+__all__ = ["add_balance_flags", "balance_fields", "replay_run", "summary_line"]
+
+
+def add_balance_flags(p: argparse.ArgumentParser) -> None:
+    """The balance controller's flags (``biped.balance``; docs/walking.md, "The
+    balance controller"), defaults from ``ReplayConfig``; ``balance_fields``
+    reads them back.  Shared by python -m edaq_jax.replay and experiments/walk_check.py."""
+    d = ReplayConfig()
+    p.add_argument(
+        "--pitch-feedback",
+        type=float,
+        default=d.pitch_feedback,
+        help=f"torso-pitch feedback gain on the stance hip, rad/rad (default {d.pitch_feedback:g})",
+    )
+    p.add_argument(
+        "--pitch-rate-feedback",
+        type=float,
+        default=d.pitch_rate_feedback,
+        help=f"its rate term, s (default {d.pitch_rate_feedback:g})",
+    )
+    p.add_argument(
+        "--ankle-cop-margin",
+        default=_cop_text(d.ankle_cop_margin_m),
+        metavar="M|off",
+        help="bound the stance ankle's torque so the centre of pressure stays M m inside "
+        f"the sole; off: the plain servo (default {_cop_text(d.ankle_cop_margin_m)})",
+    )
+    p.add_argument(
+        "--foot-placement-gain",
+        type=float,
+        default=d.foot_placement_gain,
+        help="swing foot lands this x the capture-point error beyond the deadband ahead "
+        f"(default {d.foot_placement_gain:g})",
+    )
+    p.add_argument(
+        "--foot-placement-deadband",
+        type=float,
+        default=d.foot_placement_deadband_m,
+        help=f"m (default {d.foot_placement_deadband_m:g})",
+    )
+    p.add_argument(
+        "--foot-placement-max",
+        type=float,
+        default=d.foot_placement_max_m,
+        help=f"clamp of the landing offset, m (default {d.foot_placement_max_m:g})",
+    )
+    p.add_argument(
+        "--open-loop",
+        action="store_true",
+        help="no balance controller: the four settings above off (the gait's spline alone)",
+    )
+
+
+def _cop_text(margin: float | None) -> str:
+    return "off" if margin is None else f"{margin:g}"
+
+
+def _cop_margin(text: str) -> float | None:
+    """--ankle-cop-margin: a number (m) or off."""
+    if text.strip().lower() == "off":
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise ValueError(
+            f"ReplayConfig.ankle_cop_margin_m = {text!r}: must be a number >= 0 (m) or off"
+        ) from None
+
+
+def balance_fields(args: argparse.Namespace) -> dict:
+    """The balance controller's ReplayConfig fields from the flags (all off with --open-loop)."""
+    if args.open_loop:
+        return dict(OPEN_LOOP)
+    return {
+        "pitch_feedback": args.pitch_feedback,
+        "pitch_rate_feedback": args.pitch_rate_feedback,
+        "ankle_cop_margin_m": _cop_margin(args.ankle_cop_margin),
+        "foot_placement_gain": args.foot_placement_gain,
+        "foot_placement_deadband_m": args.foot_placement_deadband,
+        "foot_placement_max_m": args.foot_placement_max,
+    }
 
 
 def replay_run(
