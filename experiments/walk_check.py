@@ -192,9 +192,10 @@ def balance_label(balance: Mapping[str, Any]) -> str:
     """'open loop', or the controller's terms that are on, in words."""
     terms = []
     if balance.get("pitch_feedback") or balance.get("pitch_rate_feedback"):
+        rate = balance.get("pitch_rate_feedback")
         terms.append(
-            f"torso pitch {balance.get('pitch_feedback', 0):g} + "
-            f"{balance.get('pitch_rate_feedback', 0):g} s"
+            f"torso pitch {balance.get('pitch_feedback', 0):g}"
+            + (f" + rate {rate:g} s" if rate else "")
         )
     if balance.get("ankle_cop_margin_m") is not None:
         terms.append(f"ankle CoP bound {balance['ankle_cop_margin_m'] * 100:g} cm")

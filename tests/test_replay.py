@@ -390,7 +390,7 @@ def test_walk_check_at_small_size(tmp_path: Path, capsys: pytest.CaptureFixture[
     assert check["balance"] == wc.balance_settings(sim.ReplayConfig())  # the replay's default
     assert wc.balance_label(wc.balance_settings(sim.ReplayConfig(**sim.OPEN_LOOP))) == "open loop"
     assert wc.balance_label(wc.balance_settings(sim.ReplayConfig(**_EVERY_TERM))) == (
-        "balance controller: torso pitch 1 + 0.03 s, ankle CoP bound 0.5 cm, "
+        "balance controller: torso pitch 1 + rate 0.03 s, ankle CoP bound 0.5 cm, "
         "foot placement 1 beyond 2 cm"
     )
     docs = tmp_path / "results.md"
