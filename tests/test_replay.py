@@ -336,6 +336,12 @@ def test_run_replay_flag(
     printed = capsys.readouterr().out
     report = json.loads((out / "replay.json").read_text())
     assert report["config"]["num_steps"] == 10
+    # The run's replay is the replay's default: the balance controller.
+    default = sim.ReplayConfig()
+    assert {k: report["config"][k] for k in sim.OPEN_LOOP} == {
+        k: getattr(default, k) for k in sim.OPEN_LOOP
+    }
+    assert default.ankle_cop_margin_m is not None and default.pitch_feedback > 0
     # run --replay leaves the robustness replays to python -m edaq_jax.replay DIR.
     assert "robustness" not in report
     assert f"replay: {replay_tool.summary_line(report)}" in printed
