@@ -180,6 +180,11 @@ BALANCE_FIELDS = (
     "foot_placement_gain",
     "foot_placement_deadband_m",
     "foot_placement_max_m",
+    "ankle_toe_margin_m",
+    "retime_gain",
+    "retime_deadband_m",
+    "retime_max_rate",
+    "touchdown_reset",
 )
 
 
@@ -204,6 +209,15 @@ def balance_label(balance: Mapping[str, Any]) -> str:
             f"foot placement {balance['foot_placement_gain']:g} beyond "
             f"{balance.get('foot_placement_deadband_m', 0) * 100:g} cm"
         )
+    if balance.get("ankle_toe_margin_m") is not None:
+        terms.append(f"toe-side margin {balance['ankle_toe_margin_m'] * 100:g} cm")
+    if balance.get("retime_gain"):
+        terms.append(
+            f"gait clock {balance['retime_gain']:g}/m beyond "
+            f"{balance.get('retime_deadband_m', 0) * 100:g} cm"
+        )
+    if balance.get("touchdown_reset"):
+        terms.append("touchdown reset")
     return "balance controller: " + ", ".join(terms) if terms else "open loop"
 
 

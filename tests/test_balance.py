@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from edaq_jax.biped.balance import ANKLE_FADE_IN, Balance, smoothstep
+from edaq_jax.biped.balance import ANKLE_FADE_IN, Balance, GaitClock, smoothstep
 from edaq_jax.biped.gait import GaitSpec
 from edaq_jax.biped.model import BipedModel
 
@@ -130,3 +130,57 @@ def test_ankle_bound_keeps_the_cop_inside_the_sole():
     assert torque(Q_PLAN[0] - 0.2, 0.0, 0.999999) == pytest.approx(kp * 0.2, rel=1e-6)
     target = _call(b, 0, 0.5, ankle_q_rad=Q_PLAN[0] - 0.2, fz_n=0.0)[0]
     assert target == 0.0
+
+
+def _clock(**changes):
+    kwargs = dict(
+        gain_per_m=10.0,
+        deadband_m=0.02,
+        max_rate=1.5,
+        reset=False,
+        period_s=GAIT.period_s,
+        strike_phase=STRIKE,
+    )
+    kwargs.update(changes)
+    return GaitClock(**kwargs)
+
+
+def test_gait_clock_rate_follows_the_capture_error_beyond_the_deadband_clamped():
+    c = _clock()
+    assert c.rate(0.019, 0.3) == 1.0 and c.rate(-0.019, 0.3) == 1.0  # inside the deadband
+    assert c.rate(0.05, 0.3) == pytest.approx(1.0 + 10.0 * 0.03)  # ahead: the swing runs early
+    assert c.rate(-0.04, 0.3) == pytest.approx(1.0 - 10.0 * 0.02)  # behind: the step slows
+    assert c.rate(1.0, 0.3) == 1.5 and c.rate(-1.0, 0.3) == pytest.approx(1 / 1.5)
+    assert c.rate(1.0, STRIKE) == 1.0  # double support keeps the clock
+    dt = 0.01
+    c.advance(dt, 0.05, swing_fz_n=50.0)  # no reset asked: touchdown ignored
+    assert c.tau == pytest.approx(dt * 1.3)
+    assert c.step_phase() == (0, pytest.approx(dt * 1.3 / GAIT.period_s))
+
+
+def test_touchdown_resets_the_phase_to_strike_only_late_in_single_support():
+    period = GAIT.period_s
+    c = _clock(gain_per_m=0.0, reset=True)
+    c.tau = 0.3 * STRIKE * period  # early in the swing: a scuff is not a landing
+    c.advance(0.01, 0.0, swing_fz_n=5.0)
+    assert c.tau == pytest.approx((0.3 * STRIKE) * period + 0.01)
+    c.tau = 0.6 * STRIKE * period
+    c.advance(0.01, 0.0, swing_fz_n=0.0)  # in the air: the clock runs on
+    assert c.tau == pytest.approx(0.6 * STRIKE * period + 0.01)
+    c.advance(0.01, 0.0, swing_fz_n=5.0)
+    assert c.step_phase() == (0, pytest.approx(STRIKE))
+    c.tau = (3 + 0.7 * STRIKE) * period
+    c.advance(0.01, 0.0, swing_fz_n=5.0)
+    assert c.step_phase() == (3, pytest.approx(STRIKE))
+
+
+def test_toe_margin_moves_only_the_toe_side_bound():
+    margin, fz = 0.01, 20.0
+    b = _balance(foot_placement_gain=0.0, ankle_cop_margin_m=margin, ankle_toe_margin_m=-0.02)
+    kp = 30.0
+
+    def torque(q):
+        return kp * (Q_PLAN[0] + _call(b, 0, 0.5, ankle_q_rad=q, fz_n=fz, fx_n=0.0)[0] - q)
+
+    assert torque(Q_PLAN[0] - 0.2) == pytest.approx((MODEL.heel_length_m - margin) * fz)
+    assert torque(Q_PLAN[0] + 0.2) == pytest.approx(-(MODEL.toe_length_m + 0.02) * fz)

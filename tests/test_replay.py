@@ -231,6 +231,54 @@ def test_the_controller_acts_and_open_loop_is_the_plain_spline():
     np.testing.assert_array_equal(same, ref)
 
 
+# The re-timing options (docs/walking.md, "Re-timing the step"), each on its own
+# over the default controller, harder than the tuned candidates.
+_RETIMING = {
+    "retime_gain": dict(retime_gain=10.0, retime_deadband_m=0.0),
+    "touchdown_reset": dict(touchdown_reset=True),
+    "ankle_toe_margin_m": dict(ankle_toe_margin_m=-0.03),
+}
+
+
+def test_each_retiming_option_changes_a_pushed_walk():
+    """A forward push in step 1: each option alters the walk (an option wired
+    to nothing would not); off, the replay is the default controller's."""
+    base = sim.ReplayConfig(num_steps=3, push_step=1, push_impulse_ns=0.6)
+    ref = sim.simulate(MODEL, GAIT, WALKS, base)
+    for name, fields in _RETIMING.items():
+        out = sim.simulate(MODEL, GAIT, WALKS, dataclasses.replace(base, **fields))
+        a, b = out["series"]["torso_pitch_rad"], ref["series"]["torso_pitch_rad"]
+        assert a.shape != b.shape or not np.array_equal(a, b, equal_nan=True), name
+        assert set(out["series"]) == set(ref["series"])
+        assert all(len(v) == len(out["series"]["t_s"]) for v in out["series"].values())
+    off = dataclasses.replace(base, retime_deadband_m=0.0, retime_max_rate=2.0)
+    same = sim.simulate(MODEL, GAIT, WALKS, off)["series"]["torso_pitch_rad"]
+    np.testing.assert_array_equal(same, ref["series"]["torso_pitch_rad"])
+
+
+@pytest.mark.parametrize("name", sorted(_RETIMING))
+def test_retiming_does_not_rescue_the_infeasible_gait_and_is_deterministic(name: str):
+    cfg = sim.ReplayConfig(num_steps=3, **_RETIMING[name])
+    mt = sim.simulate(MODEL, GAIT, FALLS, cfg)["metrics"]
+    assert mt["fell"] and not mt["walked"] and mt["steps_completed"] < 3
+    cfg = dataclasses.replace(cfg, num_steps=2)
+    a = sim.simulate(MODEL, GAIT, WALKS, cfg)
+    b = sim.simulate(MODEL, GAIT, WALKS, cfg)
+    assert a["metrics"] == b["metrics"]
+    for key, values in a["series"].items():
+        np.testing.assert_array_equal(values, b["series"][key], err_msg=key)
+
+
+def test_a_slow_gait_clock_walks_all_its_steps():
+    """A clock held back walks the planned steps in more time, not fewer steps."""
+    cfg = sim.ReplayConfig(num_steps=2, retime_gain=20.0, retime_deadband_m=0.0)
+    out = sim.simulate(MODEL, GAIT, WALKS, cfg)
+    assert out["metrics"]["walked"] and out["metrics"]["steps_completed"] == 2
+    # The clock lagged the wall clock (the servos trail the plan): 2.14 s, not 2.0.
+    assert len(out["series"]["t_s"]) > 200
+    assert np.all(np.isfinite(out["series"]["torso_pitch_planned_rad"]))
+
+
 def test_a_hard_push_fells_it_and_robustness_fields():
     cfg = sim.ReplayConfig(num_steps=3, push_step=1)
     # 3 N s on 2.2 kg: a 1.4 m/s kick, far beyond what the 1.5 s left can absorb.
@@ -260,6 +308,11 @@ def test_replay_config_rejects_bad_values():
         (dict(foot_placement_max_m=0.0), "foot_placement_max_m"),
         (dict(ankle_cop_margin_m=-0.01), "ankle_cop_margin_m"),
         (dict(ankle_cop_margin_m=True), "ankle_cop_margin_m"),
+        (dict(ankle_toe_margin_m=float("inf")), "ankle_toe_margin_m"),
+        (dict(retime_gain=-1.0), "retime_gain"),
+        (dict(retime_deadband_m=float("nan")), "retime_deadband_m"),
+        (dict(retime_max_rate=0.5), "retime_max_rate"),
+        (dict(touchdown_reset=1), "touchdown_reset"),
     ]:
         with pytest.raises(ValueError, match=field):
             sim.ReplayConfig(**kwargs)
@@ -268,6 +321,8 @@ def test_replay_config_rejects_bad_values():
     # A CoP margin as wide as the half sole leaves the CoP nowhere to go.
     with pytest.raises(ValueError, match="ankle_cop_margin_m = 0.05: must be below"):
         sim.simulate(MODEL, GAIT, WALKS, sim.ReplayConfig(num_steps=1, ankle_cop_margin_m=0.05))
+    with pytest.raises(ValueError, match="ankle_toe_margin_m = 0.05: must be below"):
+        sim.simulate(MODEL, GAIT, WALKS, sim.ReplayConfig(num_steps=1, ankle_toe_margin_m=0.05))
 
 
 def _cli_error(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
@@ -296,6 +351,12 @@ def test_cli_writes_outputs_and_refuses_bad_input(
     assert "kp_nm_rad" in _cli_error([str(out), "--kp", "-3", "--overwrite"], capsys)
     # The balance controller's flags: the one error form, field as its config key.
     prefix = "edaq_jax.replay: error: "
+    assert _cli_error([str(out), "--ankle-toe-margin", "x", "--overwrite"], capsys).startswith(
+        prefix + "ankle_toe_margin_m: 'x'; allowed: a number (m) or same"
+    )
+    assert "retime_max_rate" in _cli_error(
+        [str(out), "--retime-max-rate", "0.5", "--overwrite"], capsys
+    )
     assert _cli_error([str(out), "--ankle-cop-margin", "x", "--overwrite"], capsys).startswith(
         prefix + "ankle_cop_margin_m: 'x'; allowed: a number >= 0 (m) or off"
     )

@@ -38,6 +38,22 @@ from the legged-robot literature and each off by default
   to its ankle and hip and is blended out over that step's single support,
   so the targets stay continuous across the leg swap.
 
+Two step re-timing options and an asymmetric ankle bound (issue 13's
+0.8 N s push; docs/walking.md, "Re-timing the step"), off by default:
+
+- **Asymmetric ankle bound**: ``ankle_toe_margin_m`` replaces the margin on
+  the toe side only (negative: the bound lets the CoP past the toe, i.e.
+  the foot may tip forward, as the plain servo does).
+- **Gait clock** (``GaitClock``; phase dynamics in the spirit of Nakanishi
+  et al. 2004 and Morimoto et al. 2008): the spline is played at a gait
+  time tau instead of the wall clock, dtau/dt = 1 + ``retime_gain`` x
+  (capture-point error beyond ``retime_deadband_m``), clamped to
+  [1 / ``retime_max_rate``, ``retime_max_rate``], in single support only:
+  after a forward push the swing runs ahead and the foot lands early, after
+  a backward one the step slows.  ``touchdown_reset``: the swing foot
+  touching the ground in the second half of single support jumps tau to
+  heel strike (phase resetting).
+
 Pure Python/NumPy: ``simulate`` measures, this computes the targets.
 """
 
@@ -52,7 +68,7 @@ if TYPE_CHECKING:  # type names only: this module imports no JAX and no MuJoCo
     from edaq_jax.biped.gait import GaitSpec
     from edaq_jax.biped.model import BipedModel
 
-__all__ = ["ANKLE_FADE_IN", "Balance", "lip_omega", "smoothstep"]
+__all__ = ["ANKLE_FADE_IN", "Balance", "GaitClock", "lip_omega", "smoothstep"]
 
 # Joint indices (JOINT_NAMES order).
 _ST_ANKLE, _ST_HIP, _SW_HIP, _SW_ANKLE = 0, 2, 3, 5
@@ -98,9 +114,11 @@ class Balance:
         kp_nm_rad: float,
         kv_nm_s_rad: float,
         strike_phase: float,
+        ankle_toe_margin_m: float | None = None,
     ) -> None:
         self.kp_pitch, self.kd_pitch = pitch_feedback, pitch_rate_feedback
         self.cop_margin = ankle_cop_margin_m
+        self.toe_margin = ankle_cop_margin_m if ankle_toe_margin_m is None else ankle_toe_margin_m
         self.kfp, self.fp_dead, self.fp_max = (
             foot_placement_gain,
             foot_placement_deadband_m,
@@ -133,6 +151,12 @@ class Balance:
                 f"ReplayConfig.ankle_cop_margin_m = {config.ankle_cop_margin_m!r}: must be "
                 f"below the sole's shorter half, {min(la, lb):g} m"
             )
+        toe = config.ankle_toe_margin_m
+        if toe is not None and toe >= lb:
+            raise ValueError(
+                f"ReplayConfig.ankle_toe_margin_m = {toe!r}: must be below the sole's "
+                f"toe half, {lb:g} m"
+            )
         return cls(
             pitch_feedback=config.pitch_feedback,
             pitch_rate_feedback=config.pitch_rate_feedback,
@@ -148,6 +172,7 @@ class Balance:
             kp_nm_rad=config.kp_nm_rad,
             kv_nm_s_rad=config.kv_nm_s_rad,
             strike_phase=gait.strike_sample / gait.num_samples,
+            ankle_toe_margin_m=config.ankle_toe_margin_m,
         )
 
     def capture_error(self, dx_m: float, dv_m_s: float) -> float:
@@ -205,7 +230,65 @@ class Balance:
             return target
         tau = self.kp * (target - q) - self.kv * dq
         m = self.cop_margin
-        lo = -(self.toe - m) * fz_n - self.l2 * fx_n
+        lo = -(self.toe - self.toe_margin) * fz_n - self.l2 * fx_n
         hi = (self.heel - m) * fz_n - self.l2 * fx_n
         tau_bounded = min(max(tau, lo), hi)
         return target + w * (tau_bounded - tau) / self.kp
+
+
+class GaitClock:
+    """The gait time tau at which the spline is played (s); tau = t when off.
+
+    ``advance`` once a servo tick: dtau = dt x rate, rate = 1 + gain x (the
+    capture-point error beyond the deadband), clamped to [1 / max_rate,
+    max_rate], in single support (phase < strike) only; ``touchdown`` jumps
+    tau to this step's heel strike when the swing foot lands in the second
+    half of single support (``reset`` on).
+    """
+
+    def __init__(
+        self,
+        *,
+        gain_per_m: float,
+        deadband_m: float,
+        max_rate: float,
+        reset: bool,
+        period_s: float,
+        strike_phase: float,
+    ) -> None:
+        self.gain, self.dead, self.max_rate, self.reset = gain_per_m, deadband_m, max_rate, reset
+        self.period, self.strike = period_s, strike_phase
+        self.tau = 0.0
+
+    @classmethod
+    def for_replay(cls, gait: GaitSpec, config: Any) -> GaitClock | None:
+        """The clock of a replay, or None when re-timing is off (tau = t)."""
+        if not (config.retime_gain > 0.0 or config.touchdown_reset):
+            return None
+        return cls(
+            gain_per_m=config.retime_gain,
+            deadband_m=config.retime_deadband_m,
+            max_rate=config.retime_max_rate,
+            reset=config.touchdown_reset,
+            period_s=float(gait.period_s),
+            strike_phase=gait.strike_sample / gait.num_samples,
+        )
+
+    def step_phase(self) -> tuple[int, float]:
+        """(step, phase in [0, 1)) of tau."""
+        tau_p = self.tau / self.period
+        s = int(math.floor(tau_p + 1e-9))
+        return s, max(tau_p - s, 0.0)
+
+    def rate(self, xi_err_m: float, phase: float) -> float:
+        if phase >= self.strike or self.gain == 0.0:
+            return 1.0
+        e = math.copysign(max(abs(xi_err_m) - self.dead, 0.0), xi_err_m)
+        return min(max(1.0 + self.gain * e, 1.0 / self.max_rate), self.max_rate)
+
+    def advance(self, dt_s: float, xi_err_m: float, swing_fz_n: float) -> None:
+        step, phase = self.step_phase()
+        if self.reset and 0.5 * self.strike <= phase < self.strike and swing_fz_n > 0.0:
+            self.tau = (step + self.strike) * self.period
+            return
+        self.tau += dt_s * self.rate(xi_err_m, phase)

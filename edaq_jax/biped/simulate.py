@@ -11,6 +11,10 @@ files: ``edaq_jax.io.replay_files`` writes the plots and the command is
 ``python -m edaq_jax.replay``.  MuJoCo is imported on the first simulation.
 docs/walking.md describes the model, the servo choices and the measurements.
 
+Over 500 lines, and kept whole: one concept, the replay loop, with the
+config that parametrises it and the measurements it takes inside the loop
+(the balance controller's and gait clock's arithmetic is in ``biped.balance``).
+
 Leg labelling: MuJoCo's chain runs foot A -> leg A -> torso -> leg B -> foot
 B.  The gait's joint vector q is labelled stance/swing; in step k (k = 0, 1,
 ...) leg A is the stance leg for even k, so the servo targets of legs A, B
@@ -27,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from edaq_jax._json import to_strict_json
-from edaq_jax.biped.balance import Balance
+from edaq_jax.biped.balance import Balance, GaitClock, lip_omega
 from edaq_jax.biped.gait import LEG_SWAP, GaitSpec
 from edaq_jax.biped.mjcf import (
     BASE_JOINT_NAMES,
@@ -78,6 +82,14 @@ class ReplayConfig:
         Gains 0 and ankle_cop_margin_m None (``OPEN_LOOP``) play the gait
         open loop; ``biped.balance`` and docs/walking.md, "The balance
         controller".
+      ankle_toe_margin_m: the ankle bound's margin on the toe side only
+        (None: ankle_cop_margin_m; negative: the CoP may pass the toe).
+      retime_gain: 1/m; > 0 plays the spline at a gait time whose rate is
+        1 + retime_gain x (capture-point error beyond retime_deadband_m),
+        clamped to [1/retime_max_rate, retime_max_rate], in single support.
+      touchdown_reset: the swing foot touching down in the second half of
+        single support jumps the gait time to heel strike (``GaitClock``;
+        docs/walking.md, "Re-timing the step").
       max_torso_pitch_rad: fallen once |torso pitch| exceeds it.
       min_hip_height_fraction: fallen once the hip is lower than this
         fraction of the leg length l2 + l3 + l4.
@@ -108,6 +120,11 @@ class ReplayConfig:
     foot_placement_gain: float = 0.0
     foot_placement_deadband_m: float = 0.05
     foot_placement_max_m: float = 0.05
+    ankle_toe_margin_m: float | None = None
+    retime_gain: float = 0.0
+    retime_deadband_m: float = 0.05
+    retime_max_rate: float = 1.5
+    touchdown_reset: bool = False
     max_torso_pitch_rad: float = 0.8
     min_hip_height_fraction: float = 0.5
     # The robustness variants: start, friction, servo clamp, torso mass, push.
@@ -141,6 +158,24 @@ class ReplayConfig:
             if not (ok and math.isfinite(v) and v >= 0.0):
                 raise ValueError(
                     f"{name}.ankle_cop_margin_m = {v!r}: must be None or a finite number >= 0"
+                )
+        for field in ("retime_gain", "retime_deadband_m"):
+            v = getattr(self, field)
+            ok = isinstance(v, (int, float, np.floating)) and not isinstance(v, bool)
+            if not (ok and math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"{name}.{field} = {v!r}: must be a finite number >= 0")
+        r = self.retime_max_rate
+        ok = isinstance(r, (int, float, np.floating)) and not isinstance(r, bool)
+        if not (ok and math.isfinite(r) and 1.0 <= r <= 4.0):
+            raise ValueError(f"{name}.retime_max_rate = {r!r}: must be a number in [1, 4]")
+        if not isinstance(self.touchdown_reset, bool):
+            raise ValueError(f"{name}.touchdown_reset = {self.touchdown_reset!r}: must be a bool")
+        v = self.ankle_toe_margin_m
+        if v is not None:
+            ok = isinstance(v, (int, float, np.floating)) and not isinstance(v, bool)
+            if not (ok and math.isfinite(v)):
+                raise ValueError(
+                    f"{name}.ankle_toe_margin_m = {v!r}: must be None or a finite number (m)"
                 )
         _positive(name, "max_torso_pitch_rad", self.max_torso_pitch_rad)
         f = self.min_hip_height_fraction
@@ -177,6 +212,8 @@ OPEN_LOOP = {
     "pitch_rate_feedback": 0.0,
     "ankle_cop_margin_m": None,
     "foot_placement_gain": 0.0,
+    "retime_gain": 0.0,
+    "touchdown_reset": False,
 }
 
 
@@ -202,11 +239,11 @@ class _Ids:
         self.soles = tuple(obj(mujoco.mjtObj.mjOBJ_SITE, s) for s in SOLE_SITE_NAMES)
 
 
-def _ground_contacts(mujoco: Any, m: Any, d: Any, ids: _Ids, buf: np.ndarray):
+def _ground_contacts(mujoco: Any, m: Any, d: Any, ids: _Ids, buf: np.ndarray, swing_geom: int = -1):
     """(sum of normal forces N, their moment sum(Fn x) N m, name of a non-foot geom
-    touching the ground or None, sum of the horizontal forces N) of the ground
-    contacts now."""
-    fz_sum, moment, other, fx_sum = 0.0, 0.0, None, 0.0
+    touching the ground or None, sum of the horizontal forces N, the normal
+    force on ``swing_geom`` N) of the ground contacts now."""
+    fz_sum, moment, other, fx_sum, fz_swing = 0.0, 0.0, None, 0.0, 0.0
     for c in range(d.ncon):
         con = d.contact[c]
         g1, g2 = int(con.geom1), int(con.geom2)
@@ -218,9 +255,10 @@ def _ground_contacts(mujoco: Any, m: Any, d: Any, ids: _Ids, buf: np.ndarray):
             continue
         mujoco.mj_contactForce(m, d, c, buf)
         fz_sum += buf[0]  # the contact frame's first axis is the normal
+        fz_swing += buf[0] if g == swing_geom else 0.0
         moment += buf[0] * float(con.pos[0])
         fx_sum += float(con.frame[0] * buf[0] + con.frame[3] * buf[1] + con.frame[6] * buf[2])
-    return fz_sum, moment, other, fx_sum
+    return fz_sum, moment, other, fx_sum, fz_swing
 
 
 def _build(model: BipedModel, config: ReplayConfig) -> tuple[Any, Any, Any]:
@@ -260,6 +298,17 @@ def _planned_com(mujoco: Any, m: Any, q_plan: np.ndarray, dq_plan: np.ndarray) -
         mujoco.mj_subtreeVel(m, d)
         out[k] = d.subtree_com[_ROBOT][0], d.subtree_linvel[_ROBOT][0], d.subtree_com[_ROBOT][2]
     return out
+
+
+def _plan_at(plan: np.ndarray, plan_step: np.ndarray, index: float) -> np.ndarray:
+    """The plan's row at a fractional tick index (linear within a step; the
+    leg swap between steps is a jump, so held there)."""
+    i0 = min(int(math.floor(index)), len(plan) - 1)
+    i1 = min(i0 + 1, len(plan) - 1)
+    f = index - i0
+    if f <= 0.0 or plan_step[i1] != plan_step[i0]:
+        return plan[i0].copy()
+    return plan[i0] * (1.0 - f) + plan[i1] * f
 
 
 def _to_legs(q_stance: np.ndarray, step: int) -> np.ndarray:
@@ -313,12 +362,21 @@ def simulate(
     pitch_rate_plan = (dq_plan @ _THETA_FROM_Q.T)[:, 2]
     com_plan = _planned_com(mujoco, m, q_plan, dq_plan)
     balance = Balance.for_replay(model, gait, config, float(np.mean(com_plan[:, 2])))
+    clock = GaitClock.for_replay(gait, config)
+    omega = lip_omega(float(model.gravity_m_s2), float(np.mean(com_plan[:, 2])))
     l2, l3, l4 = (
         float(model.ankle_height_m),
         float(model.shank_length_m),
         float(model.thigh_length_m),
     )
     hip_plan = l2 + l3 * np.cos(theta_plan[:, 0]) + l4 * np.cos(theta_plan[:, 1])
+    # The plan per nominal tick: q (6), torso pitch and rate, CoM x and v, hip height, ZMP.
+    plan = np.column_stack([q_plan, theta_plan[:, 2], pitch_rate_plan, com_plan[:, :2]])
+    plan = np.column_stack([plan, hip_plan, zmp_plan])
+    plan_step = np.floor(t_ticks / period + 1e-9)
+    if clock is not None:  # the gait time may run slow: room for the longer walk
+        n_max = int(math.ceil(num_ticks * config.retime_max_rate)) + 1
+        t_ticks = np.arange(n_max) * dt_tick
     leg_length = l2 + l3 + l4
     limit = float(
         model.torque_limit_nm if config.torque_limit_nm is None else config.torque_limit_nm
@@ -338,15 +396,17 @@ def simulate(
     push_t0 = (config.push_step + config.push_phase) * period
     push_t1 = push_t0 + config.push_duration_s
 
-    n = num_ticks
+    n = len(t_ticks)
+    played = plan[:n].copy() if clock is None else np.full((n, plan.shape[1]), np.nan)
+    phases = np.mod((t_ticks + dt_tick / 2) / period, 1.0)
     series = {
         "t_s": t_ticks,
         "torso_pitch_rad": np.full(n, np.nan),
-        "torso_pitch_planned_rad": theta_plan[:, 2],
+        "torso_pitch_planned_rad": played[:, 6],
         "hip_height_m": np.full(n, np.nan),
-        "hip_height_planned_m": hip_plan,
+        "hip_height_planned_m": played[:, 10],
         "cop_x_m": np.full(n, np.nan),
-        "zmp_x_m": zmp_plan,
+        "zmp_x_m": played[:, 11],
         "normal_force_n": np.full(n, np.nan),
     }
     tracking = np.full((n, NUM_JOINTS), np.nan)
@@ -361,11 +421,22 @@ def simulate(
     contact_force = np.zeros(6)
     fz_last = fx_last = 0.0  # the last tick's ground force (none before the first)
     other_contact = None
+    ticks_run = 0
 
     for k in range(n):
         t = t_ticks[k]
-        step = min(int(math.floor(t / period + 1e-9)), config.num_steps - 1)
-        phase = t / period - step
+        if clock is None:
+            step = min(int(math.floor(t / period + 1e-9)), config.num_steps - 1)
+            phase = t / period - step
+            row = plan[k]
+        else:
+            step, phase = clock.step_phase()
+            if step >= config.num_steps:
+                break
+            played[k] = row = _plan_at(plan, plan_step, clock.tau / dt_tick)
+            phases[k] = phase
+        ticks_run = k + 1
+        q_plan_k = row[:NUM_JOINTS]
         stance = step % 2  # 0: foot A, 1: foot B
         qpos = d.qpos
         u = np.asarray(qpos[_NB:])
@@ -382,7 +453,7 @@ def simulate(
         slip[step] = max(slip[step], abs(sole_x - sole_x0))
         if phase < strike_phase:
             rock[step] = max(rock[step], abs(foot_pitch))
-        tracking[k] = q_meas - q_plan[k]
+        tracking[k] = q_meas - q_plan_k
         series["torso_pitch_rad"][k] = torso_pitch
         series["hip_height_m"][k] = hip_z
 
@@ -400,29 +471,30 @@ def simulate(
             frame_callback(mujoco, m, d)
 
         # Servo targets for this tick (zero-order hold over the servo period).
-        target = q_plan[k].copy()
-        if balance is not None:
+        target = q_plan_k.copy()
+        xi_err = 0.0
+        if balance is not None or clock is not None:
             mujoco.mj_subtreeVel(m, d)
+            xi_err = (float(d.subtree_com[_ROBOT][0]) - sole_x - row[8]) + (
+                float(d.subtree_linvel[_ROBOT][0]) - row[9]
+            ) / omega
+        if balance is not None:
             dq_meas = _to_legs(_SIGN * np.asarray(d.qvel[_NB:]), step)
             target = balance.targets(
-                q_plan[k],
+                q_plan_k,
                 step,
                 phase,
-                xi_err_m=balance.capture_error(
-                    float(d.subtree_com[_ROBOT][0]) - sole_x - com_plan[k, 0],
-                    float(d.subtree_linvel[_ROBOT][0]) - com_plan[k, 1],
-                ),
-                pitch_err_rad=torso_pitch - theta_plan[k, 2],
+                xi_err_m=xi_err,
+                pitch_err_rad=torso_pitch - row[6],
                 # The torso's pitch rate: the base's plus the chain's up to it.
-                pitch_rate_err_rad_s=float(d.qvel[2] + np.sum(d.qvel[_NB : _NB + 3]))
-                - pitch_rate_plan[k],
+                pitch_rate_err_rad_s=float(d.qvel[2] + np.sum(d.qvel[_NB : _NB + 3])) - row[7],
                 ankle_q_rad=float(q_meas[0]),
                 ankle_dq_rad_s=float(dq_meas[0]),
                 fz_n=fz_last,
                 fx_n=fx_last,
             )
         d.ctrl[:] = _SIGN * _to_legs(target, step)
-        fz_sum, moment, fx_tick = 0.0, 0.0, 0.0
+        fz_sum, moment, fx_tick, fz_swing = 0.0, 0.0, 0.0, 0.0
         for _ in range(per_tick):
             t_now = float(d.time)
             if push_force != 0.0 and push_t0 <= t_now < push_t1:
@@ -435,8 +507,11 @@ def simulate(
             peak_torque = max(peak_torque, peak)
             saturated_steps += int(peak >= limit * (1.0 - 1e-9))
             physics_steps += 1
-            fz, mom, other, fx = _ground_contacts(mujoco, m, d, ids, contact_force)
+            fz, mom, other, fx, fzs = _ground_contacts(
+                mujoco, m, d, ids, contact_force, ids.feet[1 - stance]
+            )
             fx_tick += fx
+            fz_swing += fzs
             fz_sum += fz
             moment += mom
             other_contact = other_contact or other
@@ -446,20 +521,25 @@ def simulate(
         fx_last = fx_tick / per_tick  # the horizontal ground force, for the next tick
         if fz_sum > 1e-6:
             series["cop_x_m"][k] = moment / fz_sum - sole_x
+        if clock is not None:
+            clock.advance(dt_tick, xi_err, fz_swing / per_tick)
 
-    end_time = fall_time if fell else float(num_ticks * dt_tick)
+    end_time = fall_time if fell else float(ticks_run * dt_tick)
     if not fell:
         mujoco.mj_forward(m, d)
     hip_x_end = float(d.xpos[ids.torso][0])
-    done = np.isfinite(tracking[:, 0])
     steps_done = int(math.floor(end_time / period + 1e-9))
+    if clock is not None:  # the walk's length in the gait's steps; the ticks run
+        steps_done = clock.step_phase()[0]
+        series = {name: v[:ticks_run] for name, v in series.items()}
+        tracking, phases, t_ticks = tracking[:ticks_run], phases[:ticks_run], t_ticks[:ticks_run]
+    done = np.isfinite(tracking[:, 0])
     planned_distance = config.num_steps * step_length
     distance = hip_x_end - hip_x0
     cop_err = series["cop_x_m"] - series["zmp_x_m"]
     cop_ok = np.isfinite(cop_err)
     pitch_err = series["torso_pitch_rad"] - series["torso_pitch_planned_rad"]
-    mid_phase = np.mod((t_ticks + dt_tick / 2) / period, 1.0)
-    single = cop_ok & (mid_phase < strike_phase)
+    single = cop_ok & (phases < strike_phase)
     metrics = {
         "fell": bool(fell),
         "fall_reason": fall_reason,

@@ -80,9 +80,42 @@ def add_balance_flags(p: argparse.ArgumentParser) -> None:
         help=f"clamp of the landing offset, m (default {d.foot_placement_max_m:g})",
     )
     p.add_argument(
+        "--ankle-toe-margin",
+        default="same",
+        metavar="M|same",
+        help="the ankle bound's margin on the toe side only, m (negative: the CoP may pass "
+        "the toe); same: --ankle-cop-margin (default same)",
+    )
+    p.add_argument(
+        "--retime-gain",
+        type=float,
+        default=d.retime_gain,
+        help="gait clock rate 1 + this x the capture-point error beyond the deadband, 1/m "
+        f"(default {d.retime_gain:g}: the spline against the wall clock)",
+    )
+    p.add_argument(
+        "--retime-deadband",
+        type=float,
+        default=d.retime_deadband_m,
+        help=f"m (default {d.retime_deadband_m:g})",
+    )
+    p.add_argument(
+        "--retime-max-rate",
+        type=float,
+        default=d.retime_max_rate,
+        help=f"the clock rate's clamp, [1/R, R] (default {d.retime_max_rate:g})",
+    )
+    p.add_argument(
+        "--touchdown-reset",
+        action=argparse.BooleanOptionalAction,
+        default=d.touchdown_reset,
+        help="an early swing touchdown jumps the gait clock to heel strike (default off)",
+    )
+    p.add_argument(
         "--open-loop",
         action="store_true",
-        help="no balance controller: the four settings above off (the gait's spline alone)",
+        help="no balance controller and no re-timing: the gains above 0, the bound and "
+        "the reset off (the gait's spline alone)",
     )
 
 
@@ -113,7 +146,24 @@ def balance_fields(args: argparse.Namespace) -> dict:
         "foot_placement_gain": args.foot_placement_gain,
         "foot_placement_deadband_m": args.foot_placement_deadband,
         "foot_placement_max_m": args.foot_placement_max,
+        "ankle_toe_margin_m": _toe_margin(args.ankle_toe_margin),
+        "retime_gain": args.retime_gain,
+        "retime_deadband_m": args.retime_deadband,
+        "retime_max_rate": args.retime_max_rate,
+        "touchdown_reset": args.touchdown_reset,
     }
+
+
+def _toe_margin(text: str) -> float | None:
+    """--ankle-toe-margin: a number (m) or same."""
+    if text.strip().lower() == "same":
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise ValueError(
+            f"ReplayConfig.ankle_toe_margin_m = {text!r}: must be a number (m) or same"
+        ) from None
 
 
 def replay_run(
