@@ -184,3 +184,13 @@ def test_toe_margin_moves_only_the_toe_side_bound():
 
     assert torque(Q_PLAN[0] - 0.2) == pytest.approx((MODEL.heel_length_m - margin) * fz)
     assert torque(Q_PLAN[0] + 0.2) == pytest.approx(-(MODEL.toe_length_m + 0.02) * fz)
+
+
+def test_a_scuff_below_the_touchdown_force_is_not_a_landing():
+    period = GAIT.period_s
+    c = _clock(gain_per_m=0.0, reset=True, touchdown_force_n=5.0)
+    c.tau = 0.8 * STRIKE * period
+    c.advance(0.01, 0.0, swing_fz_n=4.9)
+    assert c.tau == pytest.approx(0.8 * STRIKE * period + 0.01)
+    c.advance(0.01, 0.0, swing_fz_n=5.1)
+    assert c.step_phase() == (0, pytest.approx(STRIKE))

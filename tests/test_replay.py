@@ -151,7 +151,7 @@ def test_standing_robot_carries_its_weight_at_its_centre_of_mass():
     for _ in range(1000):
         mujoco.mj_step(m, d)
     ids = sim._Ids(mujoco, m)
-    fz, moment, other, fx = sim._ground_contacts(mujoco, m, d, ids, np.zeros(6))
+    fz, moment, other, fx, _ = sim._ground_contacts(mujoco, m, d, ids, np.zeros(6))
     assert other is None
     assert abs(fx) < _WEIGHT_RTOL * MODEL.total_mass_kg * MODEL.gravity_m_s2  # standing: no push
     weight = MODEL.total_mass_kg * MODEL.gravity_m_s2

@@ -51,8 +51,9 @@ Two step re-timing options and an asymmetric ankle bound (issue 13's
   [1 / ``retime_max_rate``, ``retime_max_rate``], in single support only:
   after a forward push the swing runs ahead and the foot lands early, after
   a backward one the step slows.  ``touchdown_reset``: the swing foot
-  touching the ground in the second half of single support jumps tau to
-  heel strike (phase resetting).
+  landing (normal force above TOUCHDOWN_WEIGHT_FRACTION of the robot's
+  weight: a scuff is not a landing) in the second half of single support
+  jumps tau to heel strike (phase resetting).
 
 Pure Python/NumPy: ``simulate`` measures, this computes the targets.
 """
@@ -68,13 +69,22 @@ if TYPE_CHECKING:  # type names only: this module imports no JAX and no MuJoCo
     from edaq_jax.biped.gait import GaitSpec
     from edaq_jax.biped.model import BipedModel
 
-__all__ = ["ANKLE_FADE_IN", "Balance", "GaitClock", "lip_omega", "smoothstep"]
+__all__ = [
+    "ANKLE_FADE_IN",
+    "TOUCHDOWN_WEIGHT_FRACTION",
+    "Balance",
+    "GaitClock",
+    "lip_omega",
+    "smoothstep",
+]
 
 # Joint indices (JOINT_NAMES order).
 _ST_ANKLE, _ST_HIP, _SW_HIP, _SW_ANKLE = 0, 2, 3, 5
 # Fraction of the period over which the ankle bound fades in at a step's
 # start: the new stance foot has just landed and carries little yet.
 ANKLE_FADE_IN = 0.1
+# The swing foot has landed (touchdown reset) once it carries this share of the weight.
+TOUCHDOWN_WEIGHT_FRACTION = 0.25
 
 
 def smoothstep(u: float) -> float:
@@ -255,13 +265,15 @@ class GaitClock:
         reset: bool,
         period_s: float,
         strike_phase: float,
+        touchdown_force_n: float = 0.0,
     ) -> None:
+        self.touchdown_n = touchdown_force_n
         self.gain, self.dead, self.max_rate, self.reset = gain_per_m, deadband_m, max_rate, reset
         self.period, self.strike = period_s, strike_phase
         self.tau = 0.0
 
     @classmethod
-    def for_replay(cls, gait: GaitSpec, config: Any) -> GaitClock | None:
+    def for_replay(cls, model: BipedModel, gait: GaitSpec, config: Any) -> GaitClock | None:
         """The clock of a replay, or None when re-timing is off (tau = t)."""
         if not (config.retime_gain > 0.0 or config.touchdown_reset):
             return None
@@ -272,6 +284,9 @@ class GaitClock:
             reset=config.touchdown_reset,
             period_s=float(gait.period_s),
             strike_phase=gait.strike_sample / gait.num_samples,
+            touchdown_force_n=TOUCHDOWN_WEIGHT_FRACTION
+            * float(model.total_mass_kg)
+            * float(model.gravity_m_s2),
         )
 
     def step_phase(self) -> tuple[int, float]:
@@ -288,7 +303,8 @@ class GaitClock:
 
     def advance(self, dt_s: float, xi_err_m: float, swing_fz_n: float) -> None:
         step, phase = self.step_phase()
-        if self.reset and 0.5 * self.strike <= phase < self.strike and swing_fz_n > 0.0:
+        late = 0.5 * self.strike <= phase < self.strike
+        if self.reset and late and swing_fz_n > self.touchdown_n:
             self.tau = (step + self.strike) * self.period
             return
         self.tau += dt_s * self.rate(xi_err_m, phase)

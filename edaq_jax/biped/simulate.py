@@ -11,7 +11,7 @@ files: ``edaq_jax.io.replay_files`` writes the plots and the command is
 ``python -m edaq_jax.replay``.  MuJoCo is imported on the first simulation.
 docs/walking.md describes the model, the servo choices and the measurements.
 
-Over 500 lines, and kept whole: one concept, the replay loop, with the
+This module is over 500 lines, kept whole: one concept, the replay loop, with the
 config that parametrises it and the measurements it takes inside the loop
 (the balance controller's and gait clock's arithmetic is in ``biped.balance``).
 
@@ -362,7 +362,7 @@ def simulate(
     pitch_rate_plan = (dq_plan @ _THETA_FROM_Q.T)[:, 2]
     com_plan = _planned_com(mujoco, m, q_plan, dq_plan)
     balance = Balance.for_replay(model, gait, config, float(np.mean(com_plan[:, 2])))
-    clock = GaitClock.for_replay(gait, config)
+    clock = GaitClock.for_replay(model, gait, config)
     omega = lip_omega(float(model.gravity_m_s2), float(np.mean(com_plan[:, 2])))
     l2, l3, l4 = (
         float(model.ankle_height_m),
