@@ -460,6 +460,10 @@ def test_walk_check_at_small_size(tmp_path: Path, capsys: pytest.CaptureFixture[
         "balance controller: torso pitch 1 + rate 0.03 s, ankle CoP bound 0.5 cm, "
         "foot placement 1 beyond 2 cm"
     )
+    retimed = sim.ReplayConfig(retime_gain=10.0, ankle_toe_margin_m=-0.05, touchdown_reset=True)
+    assert wc.balance_label(wc.balance_settings(retimed)).endswith(
+        "toe-side margin -5 cm, gait clock 10/m beyond 5 cm, touchdown reset"
+    )
     docs = tmp_path / "results.md"
     docs.write_text("# Results\n\ntext\n")
     wc.update_docs(table, docs)
