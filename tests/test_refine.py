@@ -296,3 +296,19 @@ def test_refine_optimizer_table_at_tiny_size():
     assert lbfgs["value_and_grads_per_start"] > REFINE_STEPS  # the zoom line search's trials
     for r in rows:
         assert r["num_lowered"] >= 1 and r["median_cost"] <= r["max_cost"]
+
+
+def test_gradient_cost_ratio_methods():
+    """The optimised programs' count and the measured ratio: positive, cached, and
+    the compiled count above the lowered one (XLA's fusion recomputes shared values)."""
+    p = _problem()
+    lowered = hybrid_module.gradient_cost_ratio(p, batch_size=4)
+    compiled = hybrid_module.gradient_cost_ratio(p, batch_size=4, method="compiled")
+    assert math.isfinite(compiled) and compiled > lowered
+    assert hybrid_module.gradient_cost_ratio(p, batch_size=4, method="compiled") == compiled
+    measured = hybrid_module.gradient_cost_ratio(p, batch_size=4, method="measured", repeats=3)
+    assert math.isfinite(measured) and measured > 0.0
+    with pytest.raises(ValueError, match="method = 'wall'"):
+        hybrid_module.gradient_cost_ratio(p, method="wall")
+    with pytest.raises(ValueError, match="repeats"):
+        hybrid_module.gradient_cost_ratio(p, method="measured", repeats=0)

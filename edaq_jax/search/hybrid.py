@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -40,6 +41,7 @@ from edaq_jax.strategies.edaq import EDAQ
 
 __all__ = [
     "RATIO_BATCH",
+    "RATIO_METHODS",
     "Budget",
     "HybridResult",
     "count_budget",
@@ -58,7 +60,33 @@ RATIO_BATCH = 16
 
 def _flops(fn: Callable, *args: Any) -> float:
     """XLA's operation count of ``fn(*args)``, from the lowered (unoptimised) program."""
-    analysis = jax.jit(fn).lower(*args).cost_analysis()
+    return _count(jax.jit(fn).lower(*args).cost_analysis())
+
+
+def _compiled_flops(fn: Callable, *args: Any) -> float:
+    """XLA's operation count of ``fn(*args)``, from the compiled (optimised) program.
+
+    Counts what XLA's fusion recomputes (a value copied into several loops
+    is counted in each), so it is nearer the wall-time ratio than the
+    lowered count; it depends on the jax/XLA build and backend.
+    """
+    return _count(jax.jit(fn).lower(*args).compile().cost_analysis())
+
+
+def _median_seconds_alternating(fns: tuple[Callable, Callable], args: tuple, repeats: int):
+    """Median wall times of two compiled functions called alternately (after a warm-up)."""
+    for fn in fns:
+        jax.block_until_ready(fn(*args))
+    times: tuple[list[float], list[float]] = ([], [])
+    for _ in range(repeats):
+        for fn, out in zip(fns, times, strict=True):
+            t = time.perf_counter()
+            jax.block_until_ready(fn(*args))
+            out.append(time.perf_counter() - t)
+    return float(np.median(times[0])), float(np.median(times[1]))
+
+
+def _count(analysis: Any) -> float:
     if isinstance(analysis, list):  # older jax: one dict per computation
         analysis = analysis[0]
     return float(analysis.get("flops", 0.0)) + float(analysis.get("transcendentals", 0.0))
@@ -71,8 +99,16 @@ def _in_bounds_batch(problem: GaitProblem, batch_size: int, dtype: Any) -> jax.A
     return lower + (upper - lower) * u
 
 
+RATIO_METHODS = ("flops", "compiled", "measured")
+
+
 def gradient_cost_ratio(
-    problem: GaitProblem, batch_size: int = RATIO_BATCH, *, refresh: bool = False
+    problem: GaitProblem,
+    batch_size: int = RATIO_BATCH,
+    *,
+    method: str = "flops",
+    repeats: int = 20,
+    refresh: bool = False,
 ) -> float:
     """One value-and-gradient in cost-evaluation equivalents, counted deterministically.
 
@@ -90,12 +126,34 @@ def gradient_cost_ratio(
     programs: a dense cost or a weighted impact counts differently);
     ``refresh=True`` counts again.
 
+    Args:
+      problem: the problem whose programs are counted.
+      batch_size: gaits per call.
+      method: ``"flops"`` (default, what ``hybrid`` counts with): the
+        lowered programs' operation counts, as above; ``"compiled"``: the
+        optimised programs' counts, which include what XLA's fusion
+        recomputes (deterministic for one jax/XLA build and backend, and
+        nearer the wall-time ratio); ``"measured"``: the ratio of the median
+        wall times of the two compiled programs called alternately
+        ``repeats`` times after a warm-up (depends on the machine and its
+        load: not for budgets compared across runs).
+      repeats: calls of each program for ``"measured"``.
+      refresh: count (or measure) again instead of returning the cached value.
+
     Returns:
       the ratio (> 0).
     """
     batch_size = _check_steps(batch_size, "batch_size")
+    if method not in RATIO_METHODS:
+        raise ValueError(
+            f"gradient_cost_ratio.method = {method!r}: must be one of {', '.join(RATIO_METHODS)}"
+        )
+    if method == "measured":
+        repeats = _check_steps(repeats, "repeats")
     dtype = jnp.result_type(float)
     cache_key = (
+        method,
+        repeats if method == "measured" else None,
         jax.default_backend(),
         str(dtype),
         batch_size,
@@ -108,9 +166,17 @@ def gradient_cost_ratio(
     # The program population_value_and_grad runs for this problem (without
     # the impact branch where its weight is 0).
     vg = functools.partial(_population_value_and_grad, impact_branch=impact_branch(problem))
-    ratio = _flops(vg, problem, batch) / _flops(_population_cost, problem, batch)
+    if method == "measured":
+        on_device = jax.tree.map(jnp.asarray, problem)
+        t_vg, t_cost = _median_seconds_alternating(
+            (jax.jit(vg), jax.jit(_population_cost)), (on_device, batch), repeats
+        )
+        ratio = t_vg / t_cost
+    else:
+        count = _flops if method == "flops" else _compiled_flops
+        ratio = count(vg, problem, batch) / count(_population_cost, problem, batch)
     if not (math.isfinite(ratio) and ratio > 0):  # pragma: no cover - XLA always counts
-        raise RuntimeError(f"gradient_cost_ratio: XLA's operation counts gave {ratio!r}")
+        raise RuntimeError(f"gradient_cost_ratio: {method} gave {ratio!r}")
     _RATIO_CACHE[cache_key] = float(ratio)
     return float(ratio)
 
