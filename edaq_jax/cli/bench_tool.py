@@ -109,22 +109,17 @@ def bench_floor(problem, population: int, repeats: int) -> dict:
     import jax.numpy as jnp
 
     from edaq_jax.biped.problem import gait_report
+    from edaq_jax.search import hybrid
 
     v = jnp.linspace(-3.0, 3.0, 1 << 22, dtype=jnp.float32)
     sincos = jax.jit(lambda v: jnp.sin(v) + jnp.cos(v))
     x = _gaits(problem, population, jnp.float32)
     sincos(v).block_until_ready()
     jax.block_until_ready(problem.population_cost(x))
-    t_sincos, t_cost = [], []
-    start = time.perf_counter()
-    while len(t_cost) < repeats or (time.perf_counter() - start < 1.0 and len(t_cost) < 50):
-        t = time.perf_counter()
-        sincos(v).block_until_ready()
-        t_sincos.append(time.perf_counter() - t)
-        t = time.perf_counter()
-        jax.block_until_ready(problem.population_cost(x))
-        t_cost.append(time.perf_counter() - t)
-    per_s = 2 * v.size / float(np.median(t_sincos))
+    t_sincos, t_cost = hybrid.interleaved_medians(
+        (lambda: sincos(v), lambda: problem.population_cost(x)), repeats, min_time_s=1.0
+    )
+    per_s = 2 * v.size / t_sincos
     one = jnp.asarray((problem.lower + problem.upper) / 2, jnp.float32)
     lowered = jax.jit(lambda k: gait_report(problem, k).cost).lower(one)
     analysis = lowered.cost_analysis()
@@ -137,7 +132,7 @@ def bench_floor(problem, population: int, repeats: int) -> dict:
         "transcendentals_per_gait": count,
         "floor_evals_per_s": floor,
         "floor_population": int(population),
-        "floor_fraction": population / float(np.median(t_cost)) / floor,
+        "floor_fraction": population / t_cost / floor,
     }
 
 
@@ -170,18 +165,13 @@ def bench_gradient(problem, populations, repeats: int) -> dict:
         t = time.perf_counter()
         jax.block_until_ready(fn(on_device, x))
         first = time.perf_counter() - t
-        t_cost, t_grad = [], []
-        start = time.perf_counter()
-        while len(t_cost) < repeats or (time.perf_counter() - start < 0.5 and len(t_cost) < 50):
-            t = time.perf_counter()
-            jax.block_until_ready(problem.population_cost(x))
-            t_cost.append(time.perf_counter() - t)
-            t = time.perf_counter()
-            jax.block_until_ready(fn(on_device, x))
-            t_grad.append(time.perf_counter() - t)
-        grad_s = float(np.median(t_grad))
+        cost_s, grad_s = hybrid.interleaved_medians(
+            (functools.partial(problem.population_cost, x), functools.partial(fn, on_device, x)),
+            repeats,
+            min_time_s=0.5,
+        )
         out["grad_compile_s"][str(n)] = max(first - grad_s, 0.0)
-        out["grad_ratio"][str(n)] = grad_s / float(np.median(t_cost))
+        out["grad_ratio"][str(n)] = grad_s / cost_s
         out["grad_evals_per_s"][str(n)] = n / grad_s
     out["grad_ratio_flops"] = hybrid.gradient_cost_ratio(problem)
     return out

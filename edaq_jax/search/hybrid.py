@@ -48,6 +48,7 @@ __all__ = [
     "final_population",
     "gradient_cost_ratio",
     "hybrid",
+    "interleaved_medians",
 ]
 
 # Budget -------------------------------------------------------------------
@@ -73,17 +74,26 @@ def _compiled_flops(fn: Callable, *args: Any) -> float:
     return _count(jax.jit(fn).lower(*args).compile().cost_analysis())
 
 
-def _median_seconds_alternating(fns: tuple[Callable, Callable], args: tuple, repeats: int):
-    """Median wall times of two compiled functions called alternately (after a warm-up)."""
-    for fn in fns:
-        jax.block_until_ready(fn(*args))
-    times: tuple[list[float], list[float]] = ([], [])
-    for _ in range(repeats):
+def interleaved_medians(
+    fns: tuple[Callable[[], Any], ...], repeats: int, min_time_s: float = 0.0, max_rounds: int = 50
+) -> tuple[float, ...]:
+    """Median wall times (s) of no-argument calls made alternately, one of each per round.
+
+    At least ``repeats`` rounds, more until ``min_time_s`` has passed (at
+    most ``max_rounds``); each call's result is waited for.  Alternating the
+    calls exposes them to the same load, so their ratio is fair on a busy
+    machine.  The caller warms them up (compiles) first.
+    """
+    times: list[list[float]] = [[] for _ in fns]
+    start = time.perf_counter()
+    while len(times[0]) < repeats or (
+        time.perf_counter() - start < min_time_s and len(times[0]) < max_rounds
+    ):
         for fn, out in zip(fns, times, strict=True):
             t = time.perf_counter()
-            jax.block_until_ready(fn(*args))
+            jax.block_until_ready(fn())
             out.append(time.perf_counter() - t)
-    return float(np.median(times[0])), float(np.median(times[1]))
+    return tuple(float(np.median(t)) for t in times)
 
 
 def _count(analysis: Any) -> float:
@@ -168,9 +178,12 @@ def gradient_cost_ratio(
     vg = functools.partial(_population_value_and_grad, impact_branch=impact_branch(problem))
     if method == "measured":
         on_device = jax.tree.map(jnp.asarray, problem)
-        t_vg, t_cost = _median_seconds_alternating(
-            (jax.jit(vg), jax.jit(_population_cost)), (on_device, batch), repeats
+        calls = tuple(
+            functools.partial(jax.jit(f), on_device, batch) for f in (vg, _population_cost)
         )
+        for call in calls:  # compile and warm up
+            jax.block_until_ready(call())
+        t_vg, t_cost = interleaved_medians(calls, repeats)
         ratio = t_vg / t_cost
     else:
         count = _flops if method == "flops" else _compiled_flops
