@@ -1,11 +1,14 @@
 # edaq_jax developer targets.  Works on a machine with only python3.11 (or
 # python3) and pip: the first target that needs it creates .venv and installs
 # the project into it; it is reinstalled only when pyproject.toml changes.
+# `make run` installs only what a run needs (the project's dependencies);
+# test, lint and bench add the test and experiments extras.
 
 PYTHON ?= $(shell command -v python3.11 >/dev/null 2>&1 && echo python3.11 || echo python3)
 VENV := .venv
 VPY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+RUN_STAMP := $(VENV)/.installed-run
 
 # Paths ruff checks (those present: git keeps no empty folders in a clean clone).
 LINT_PATHS := $(wildcard edaq_jax tests experiments)
@@ -20,10 +23,16 @@ venv: $(STAMP)
 $(STAMP): pyproject.toml
 	test -x $(VPY) || $(PYTHON) -m venv $(VENV)
 	$(VPY) -m pip install -e '.[test,experiments]'
-	touch $(STAMP)
+	touch $(STAMP) $(RUN_STAMP)
+
+# The project alone (no extras): a third less to install than the full set.
+$(RUN_STAMP): pyproject.toml
+	test -x $(VPY) || $(PYTHON) -m venv $(VENV)
+	$(VPY) -m pip install -e .
+	touch $(RUN_STAMP)
 
 # The walking preset, then the gait played 10 steps in MuJoCo.
-run: venv
+run: $(RUN_STAMP)
 	$(VPY) -m edaq_jax.run --replay $(RUN_ARGS)
 
 lint: venv

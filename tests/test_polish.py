@@ -120,6 +120,49 @@ def test_polish_makes_a_dense_infeasible_gait_dense_feasible() -> None:
     assert np.all(result.key_poses >= problem.lower) and np.all(result.key_poses <= problem.upper)
 
 
+def test_polish_with_its_pass_compiled_in_the_background_is_the_same() -> None:
+    """``compiled=CompileInBackground(...)`` (what a run passes) changes nothing in the result;
+    a handle made for another beta is refused rather than silently used."""
+    problem = GaitProblem.paper()
+    start = _fixture_gait("walks")
+    handle = polish.CompileInBackground(problem, jnp.float32)
+    ahead = polish.polish(problem, start, max_iterations=3, compiled=handle)
+    plain = polish.polish(problem, start, max_iterations=3)
+    np.testing.assert_array_equal(ahead.key_poses, plain.key_poses)
+    assert (ahead.objective, ahead.min_margin, ahead.evaluations) == (
+        plain.objective,
+        plain.min_margin,
+        plain.evaluations,
+    )
+    assert ahead.evaluations > 1  # SLSQP ran, through the compiled pass
+    with pytest.raises(ValueError, match=re.escape("compiled was made for beta = 200.0, not 50.0")):
+        polish.polish(problem, start, beta=50.0, compiled=handle)
+
+
+def test_background_compile_keeps_the_callers_float64_setting_and_raises_its_error(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """``jax.enable_x64`` is per thread: the compile thread must see the caller's setting
+    (else a float64 run would get a float32 program); an error in it reaches ``result()``."""
+    seen = []
+
+    def fake_compile(problem, dtype, beta):
+        seen.append((bool(jax.config.jax_enable_x64), jnp.dtype(dtype), beta))
+        if beta == 1.0:
+            raise RuntimeError("compile failed")
+        return "program"
+
+    monkeypatch.setattr(polish, "compile_pass", fake_compile)
+    problem = GaitProblem.paper()
+    with jax.enable_x64(True):
+        assert polish.CompileInBackground(problem, jnp.float64, beta=3.0).result() == "program"
+    with jax.enable_x64(False):
+        assert polish.CompileInBackground(problem, jnp.float32, beta=3.0).result() == "program"
+    assert seen == [(True, jnp.dtype("float64"), 3.0), (False, jnp.dtype("float32"), 3.0)]
+    with pytest.raises(RuntimeError, match="compile failed"):
+        polish.CompileInBackground(problem, jnp.float32, beta=1.0).result()
+
+
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [

@@ -33,6 +33,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import threading
 import time
 from typing import Any
 
@@ -147,6 +148,9 @@ def _pass(problem: GaitProblem, x: jax.Array, beta: float):
     def fun(y):
         kp = y.reshape(KEY_POSES_SHAPE)
         # One pass of the physics for both: the cost and the constraints.
+        # (Leaving the impact solve out where its weight is 0 shortens the
+        # compile by about 5 %, but XLA then fuses differently: the polished
+        # gait moves by float32 rounding and the replay's walk with it.)
         t = cost_module.gait_terms(problem.model, problem.gait, kp, dense=True)
         return _objective(problem, t), _window_margins(problem, t, kp, beta)
 
@@ -159,10 +163,55 @@ def _pass(problem: GaitProblem, x: jax.Array, beta: float):
     return f, df, g, dg.T
 
 
-def _cached_pass(problem: GaitProblem, dtype: Any, beta: float):
+def compile_pass(problem: GaitProblem, dtype: Any, beta: float = DEFAULT_BETA) -> Any:
+    """``polish``'s compiled pass for gaits of ``dtype``: what ``polish(compiled=...)`` takes.
+
+    Compiling it is most of a polish's time on a cold compile cache (about
+    35 s of the walking preset's 46 s here); ``CompileInBackground`` runs it
+    beside the search.
+    """
+    x = jax.ShapeDtypeStruct((math.prod(KEY_POSES_SHAPE),), jnp.dtype(dtype))
+    return _pass.lower(problem, x, float(beta)).compile()
+
+
+class CompileInBackground:
+    """``compile_pass`` in a daemon thread, started at once; ``result()`` waits for it.
+
+    XLA compiles without holding Python's GIL, so on a machine with a core
+    to spare the polish's compile overlaps the search's compiles and runs
+    (``search.runs.run_experiment`` starts it first).  A daemon thread, so
+    that an interrupted run exits without waiting for it; an error in the
+    compile is raised by ``result()``.  The caller's float64 setting (which
+    ``jax.enable_x64`` may have set for its thread only) is the thread's.
+    """
+
+    def __init__(self, problem: GaitProblem, dtype: Any, beta: float = DEFAULT_BETA):
+        self.beta = float(beta)
+        self._out: dict[str, Any] = {}
+        x64 = bool(jax.config.jax_enable_x64)
+
+        def work() -> None:
+            try:
+                with jax.enable_x64(x64):
+                    self._out["compiled"] = compile_pass(problem, dtype, self.beta)
+            except BaseException as error:  # re-raised in the caller's thread
+                self._out["error"] = error
+
+        self._thread = threading.Thread(target=work, name="polish-compile", daemon=True)
+        self._thread.start()
+
+    def result(self) -> Any:
+        self._thread.join()
+        if "error" in self._out:
+            raise self._out["error"]
+        return self._out["compiled"]
+
+
+def _cached_pass(problem: GaitProblem, dtype: Any, beta: float, compiled: Any = None):
     """``_pass`` at float64 points for SciPy, keeping the last result: SLSQP asks
     for the value, the gradient, the constraints and their Jacobian at the same
-    point in separate calls, and each would otherwise run the whole pass."""
+    point in separate calls, and each would otherwise run the whole pass.
+    ``compiled``: ``compile_pass(problem, dtype, beta)``'s program (None: jit)."""
     cache: dict[bytes, tuple] = {}
     calls = {"n": 0}
 
@@ -171,7 +220,11 @@ def _cached_pass(problem: GaitProblem, dtype: Any, beta: float):
         if key not in cache:
             cache.clear()
             calls["n"] += 1
-            out = _pass(problem, jnp.asarray(x, dtype=dtype), float(beta))
+            y = jnp.asarray(x, dtype=dtype)
+            if compiled is None:
+                out = _pass(problem, y, float(beta))
+            else:
+                out = compiled(problem, y)
             cache[key] = tuple(np.asarray(v, dtype=np.float64) for v in out)
         return cache[key]
 
@@ -186,6 +239,7 @@ def polish(
     beta: float = DEFAULT_BETA,
     max_iterations: int = 100,
     tolerance: float | None = None,
+    compiled: Any = None,
 ) -> PolishResult:
     """Minimise eq. (10) on the dense grid subject to the dense check's constraints.
 
@@ -200,6 +254,9 @@ def polish(
       max_iterations: SLSQP's limit.
       tolerance: SLSQP's ftol on the objective (None: 1e-6 in float32, where
         rounding stops it below that, 1e-10 in float64).
+      compiled: the pass compiled ahead, ``compile_pass(problem, dtype, beta)``
+        for this problem, the start's dtype and ``beta`` (or a
+        ``CompileInBackground`` of them); None compiles it here (jit).
 
     Returns:
       A ``PolishResult``; its ``dense_feasible`` is the dense check of the
@@ -231,7 +288,13 @@ def polish(
     x0 = np.asarray(start, dtype=np.float64).reshape(-1)
     lower, upper = problem.lower.reshape(-1), problem.upper.reshape(-1)
     x0 = np.clip(x0, lower, upper)
-    evaluate, calls = _cached_pass(problem, dtype, beta)
+    if isinstance(compiled, CompileInBackground):
+        if compiled.beta != float(beta):
+            raise ValueError(
+                f"polish: compiled was made for beta = {compiled.beta!r}, not {beta!r}"
+            )
+        compiled = compiled.result()
+    evaluate, calls = _cached_pass(problem, dtype, beta, compiled)
     f0, _, g0, _ = evaluate(x0)
     t0 = time.perf_counter()
     res = minimize(
@@ -323,4 +386,13 @@ def feasible_depth(
     return float(g.min()), z.reshape(KEY_POSES_SHAPE), str(res.message)
 
 
-__all__ = ["PolishResult", "feasible_depth", "objective", "polish", "row_names", "window_margins"]
+__all__ = [
+    "CompileInBackground",
+    "PolishResult",
+    "compile_pass",
+    "feasible_depth",
+    "objective",
+    "polish",
+    "row_names",
+    "window_margins",
+]

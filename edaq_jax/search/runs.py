@@ -184,6 +184,13 @@ def run_experiment(
     jax.block_until_ready(carries)
     init_time_s = time.perf_counter() - t0
     check_stop()
+    polish_compile = None
+    if config.polish_iterations > 0:
+        # The polish's compile (most of its time on a cold cache) beside the search's.
+        from edaq_jax.search.polish import CompileInBackground
+
+        dtype = np.asarray(carries[config.strategy].state.best_key_poses).dtype
+        polish_compile = CompileInBackground(problem, dtype)
     first_length = min(config.checkpoint_every, total)
     runners = {n: _Runner(s, carries[n], first_length) for n, s in setups.items()}
     histories = {n: _empty_history(r.metric_shapes, total) for n, r in runners.items()}
@@ -285,7 +292,8 @@ def run_experiment(
         phases["gradient/cost ratio (compile and measure)"] = outcomes[main].refine["ratio_time_s"]
     if config.polish_iterations > 0:
         main = config.strategy
-        outcomes[main] = polish_phase(outcomes[main], problem, config)
+        outcomes[main] = polish_phase(outcomes[main], problem, config, polish_compile)
+        # The compile ran beside the search: this is what was left of it, and the solve.
         phases["polish (compile and solve)"] = outcomes[main].polish["time_s"]
     return ExperimentResult(
         config,
