@@ -121,12 +121,12 @@ def test_polish_makes_a_dense_infeasible_gait_dense_feasible() -> None:
 
 
 def test_polish_with_its_pass_compiled_in_the_background_is_the_same() -> None:
-    """``compiled=CompileInBackground(...)`` (what a run passes) changes nothing in the result;
-    a handle made for another beta is refused rather than silently used."""
+    """``compiling=CompileInBackground(...)`` (what a run passes) changes nothing in the result;
+    a compile started for another beta is refused rather than silently waited for."""
     problem = GaitProblem.paper()
     start = _fixture_gait("walks")
     handle = polish.CompileInBackground(problem, jnp.float32)
-    ahead = polish.polish(problem, start, max_iterations=3, compiled=handle)
+    ahead = polish.polish(problem, start, max_iterations=3, compiling=handle)
     plain = polish.polish(problem, start, max_iterations=3)
     np.testing.assert_array_equal(ahead.key_poses, plain.key_poses)
     assert (ahead.objective, ahead.min_margin, ahead.evaluations) == (
@@ -134,9 +134,10 @@ def test_polish_with_its_pass_compiled_in_the_background_is_the_same() -> None:
         plain.min_margin,
         plain.evaluations,
     )
-    assert ahead.evaluations > 1  # SLSQP ran, through the compiled pass
-    with pytest.raises(ValueError, match=re.escape("compiled was made for beta = 200.0, not 50.0")):
-        polish.polish(problem, start, beta=50.0, compiled=handle)
+    assert ahead.evaluations > 1  # SLSQP ran
+    refused = "compiling was started for beta = 200.0, not 50.0"
+    with pytest.raises(ValueError, match=re.escape(refused)):
+        polish.polish(problem, start, beta=50.0, compiling=handle)
 
 
 def test_background_compile_keeps_the_callers_float64_setting_and_raises_its_error(
@@ -150,14 +151,13 @@ def test_background_compile_keeps_the_callers_float64_setting_and_raises_its_err
         seen.append((bool(jax.config.jax_enable_x64), jnp.dtype(dtype), beta))
         if beta == 1.0:
             raise RuntimeError("compile failed")
-        return "program"
 
     monkeypatch.setattr(polish, "compile_pass", fake_compile)
     problem = GaitProblem.paper()
     with jax.enable_x64(True):
-        assert polish.CompileInBackground(problem, jnp.float64, beta=3.0).result() == "program"
+        polish.CompileInBackground(problem, jnp.float64, beta=3.0).result()
     with jax.enable_x64(False):
-        assert polish.CompileInBackground(problem, jnp.float32, beta=3.0).result() == "program"
+        polish.CompileInBackground(problem, jnp.float32, beta=3.0).result()
     assert seen == [(True, jnp.dtype("float64"), 3.0), (False, jnp.dtype("float32"), 3.0)]
     with pytest.raises(RuntimeError, match="compile failed"):
         polish.CompileInBackground(problem, jnp.float32, beta=1.0).result()

@@ -163,15 +163,17 @@ def _pass(problem: GaitProblem, x: jax.Array, beta: float):
     return f, df, g, dg.T
 
 
-def compile_pass(problem: GaitProblem, dtype: Any, beta: float = DEFAULT_BETA) -> Any:
-    """``polish``'s compiled pass for gaits of ``dtype``: what ``polish(compiled=...)`` takes.
+def compile_pass(problem: GaitProblem, dtype: Any, beta: float = DEFAULT_BETA) -> None:
+    """Compile ``polish``'s pass for this problem, gaits of ``dtype`` and ``beta`` (jit's cache).
 
     Compiling it is most of a polish's time on a cold compile cache (about
-    35 s of the walking preset's 46 s here); ``CompileInBackground`` runs it
-    beside the search.
+    35 s of the walking preset's 46 s here); ``CompileInBackground`` runs
+    this beside the search.  One call of the jitted pass at a zero gait: a
+    later ``polish`` of the same problem finds it in jit's in-memory cache
+    (and another process in the persistent cache).
     """
-    x = jax.ShapeDtypeStruct((math.prod(KEY_POSES_SHAPE),), jnp.dtype(dtype))
-    return _pass.lower(problem, x, float(beta)).compile()
+    x = jnp.zeros((math.prod(KEY_POSES_SHAPE),), jnp.dtype(dtype))
+    jax.block_until_ready(_pass(problem, x, float(beta)))
 
 
 class CompileInBackground:
@@ -179,39 +181,39 @@ class CompileInBackground:
 
     XLA compiles without holding Python's GIL, so on a machine with a core
     to spare the polish's compile overlaps the search's compiles and runs
-    (``search.runs.run_experiment`` starts it first).  A daemon thread, so
-    that an interrupted run exits without waiting for it; an error in the
-    compile is raised by ``result()``.  The caller's float64 setting (which
-    ``jax.enable_x64`` may have set for its thread only) is the thread's.
+    (``search.runs.run_experiment`` starts it first, ``polish(...,
+    compiling=...)`` waits for it).  A daemon thread, so that an interrupted
+    run exits without waiting for it; an error in the compile is raised by
+    ``result()``.  The caller's float64 setting (which ``jax.enable_x64``
+    may have set for its thread only) is the thread's.
     """
 
     def __init__(self, problem: GaitProblem, dtype: Any, beta: float = DEFAULT_BETA):
         self.beta = float(beta)
-        self._out: dict[str, Any] = {}
+        self._error: list[BaseException] = []
         x64 = bool(jax.config.jax_enable_x64)
 
         def work() -> None:
             try:
                 with jax.enable_x64(x64):
-                    self._out["compiled"] = compile_pass(problem, dtype, self.beta)
+                    compile_pass(problem, dtype, self.beta)
             except BaseException as error:  # re-raised in the caller's thread
-                self._out["error"] = error
+                self._error.append(error)
 
         self._thread = threading.Thread(target=work, name="polish-compile", daemon=True)
         self._thread.start()
 
-    def result(self) -> Any:
+    def result(self) -> None:
+        """Wait for the compile; raise its error if it failed."""
         self._thread.join()
-        if "error" in self._out:
-            raise self._out["error"]
-        return self._out["compiled"]
+        if self._error:
+            raise self._error[0]
 
 
-def _cached_pass(problem: GaitProblem, dtype: Any, beta: float, compiled: Any = None):
+def _cached_pass(problem: GaitProblem, dtype: Any, beta: float):
     """``_pass`` at float64 points for SciPy, keeping the last result: SLSQP asks
     for the value, the gradient, the constraints and their Jacobian at the same
-    point in separate calls, and each would otherwise run the whole pass.
-    ``compiled``: ``compile_pass(problem, dtype, beta)``'s program (None: jit)."""
+    point in separate calls, and each would otherwise run the whole pass."""
     cache: dict[bytes, tuple] = {}
     calls = {"n": 0}
 
@@ -220,11 +222,7 @@ def _cached_pass(problem: GaitProblem, dtype: Any, beta: float, compiled: Any = 
         if key not in cache:
             cache.clear()
             calls["n"] += 1
-            y = jnp.asarray(x, dtype=dtype)
-            if compiled is None:
-                out = _pass(problem, y, float(beta))
-            else:
-                out = compiled(problem, y)
+            out = _pass(problem, jnp.asarray(x, dtype=dtype), float(beta))
             cache[key] = tuple(np.asarray(v, dtype=np.float64) for v in out)
         return cache[key]
 
@@ -239,7 +237,7 @@ def polish(
     beta: float = DEFAULT_BETA,
     max_iterations: int = 100,
     tolerance: float | None = None,
-    compiled: Any = None,
+    compiling: CompileInBackground | None = None,
 ) -> PolishResult:
     """Minimise eq. (10) on the dense grid subject to the dense check's constraints.
 
@@ -254,9 +252,9 @@ def polish(
       max_iterations: SLSQP's limit.
       tolerance: SLSQP's ftol on the objective (None: 1e-6 in float32, where
         rounding stops it below that, 1e-10 in float64).
-      compiled: the pass compiled ahead, ``compile_pass(problem, dtype, beta)``
-        for this problem, the start's dtype and ``beta`` (or a
-        ``CompileInBackground`` of them); None compiles it here (jit).
+      compiling: a ``CompileInBackground`` of this problem, the start's dtype
+        and ``beta``, started earlier; the polish waits for it (None: the
+        pass compiles here, on its first call).
 
     Returns:
       A ``PolishResult``; its ``dense_feasible`` is the dense check of the
@@ -288,13 +286,13 @@ def polish(
     x0 = np.asarray(start, dtype=np.float64).reshape(-1)
     lower, upper = problem.lower.reshape(-1), problem.upper.reshape(-1)
     x0 = np.clip(x0, lower, upper)
-    if isinstance(compiled, CompileInBackground):
-        if compiled.beta != float(beta):
+    if compiling is not None:
+        if compiling.beta != float(beta):
             raise ValueError(
-                f"polish: compiled was made for beta = {compiled.beta!r}, not {beta!r}"
+                f"polish: compiling was started for beta = {compiling.beta!r}, not {beta!r}"
             )
-        compiled = compiled.result()
-    evaluate, calls = _cached_pass(problem, dtype, beta, compiled)
+        compiling.result()
+    evaluate, calls = _cached_pass(problem, dtype, beta)
     f0, _, g0, _ = evaluate(x0)
     t0 = time.perf_counter()
     res = minimize(

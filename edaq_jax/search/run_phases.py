@@ -96,21 +96,21 @@ def refine_phase(
 
 
 def polish_phase(
-    run: RunOutcome, problem: GaitProblem, config: RunConfig, compiled: Any = None
+    run: RunOutcome, problem: GaitProblem, config: RunConfig, compiling: Any = None
 ) -> RunOutcome:
     """The constrained polish (edaq_jax.search.polish) of the best gait so far.
 
     Its gait replaces the best when it passes the dense check and the best
     does not, or passes it at a lower cost; the cost is then the penalty
     cost of the problem like every best_cost (no penalty is left), so it may
-    be above the infeasible gait's it replaces.  ``compiled``: the polish's
-    pass compiled ahead (``polish.CompileInBackground``), or None.
+    be above the infeasible gait's it replaces.  ``compiling``: the polish's
+    pass compiling since the run began (``polish.CompileInBackground``), or None.
     """
     from edaq_jax.search import polish
 
     t0 = time.perf_counter()
     res = polish.polish(
-        problem, run.best_key_poses, max_iterations=config.polish_iterations, compiled=compiled
+        problem, run.best_key_poses, max_iterations=config.polish_iterations, compiling=compiling
     )
     elapsed = time.perf_counter() - t0
     start_dense = bool(run.report.dense_feasible)
