@@ -40,7 +40,7 @@ lint: venv
 
 test: venv
 	$(VENV)/bin/ruff check $(LINT_PATHS)
-	$(VPY) -m pytest -q -n 2 --dist loadfile $(PYTEST_ARGS)
+	$(VPY) -m pytest -q -n 2 --dist loadgroup $(PYTEST_ARGS)
 
 bench: venv
 	$(VPY) -m edaq_jax.bench --quick

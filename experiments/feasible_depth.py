@@ -15,6 +15,8 @@ the table::
 (docs/model.md, "The closed-chain trajectory") from its runs' gaits.
 
 With ``--out DIR`` the rows also go to DIR/feasible_depth.json.
+``--max-iterations N`` caps both SLSQP solves (the depth solve's default
+200, the polish's 100; the test suite's small size).
 Importable: ``depth_table(problem, starts, limits)``.
 """
 
@@ -41,15 +43,22 @@ from edaq_jax.search import polish  # noqa: E402
 
 
 def depth_table(
-    problem: GaitProblem, starts: Sequence[np.ndarray], limits: Sequence[float]
+    problem: GaitProblem,
+    starts: Sequence[np.ndarray],
+    limits: Sequence[float],
+    max_iterations: int | None = None,
 ) -> list[dict[str, Any]]:
-    """One row per (limit, start): depth, polished cost, its dense check, torso range."""
+    """One row per (limit, start): depth, polished cost, its dense check, torso range.
+
+    ``max_iterations`` caps both SLSQP solves (None: their defaults, 200 for
+    the depth and 100 for the polish)."""
+    cap = {} if max_iterations is None else {"max_iterations": int(max_iterations)}
     rows = []
     for limit in limits:
         p = problem.replace(gait=dataclasses.replace(problem.gait, torso_pitch_limit_rad=limit))
         for i, start in enumerate(starts):
-            depth, deepest, message = polish.feasible_depth(p, start)
-            res = polish.polish(p, deepest)
+            depth, deepest, message = polish.feasible_depth(p, start, **cap)
+            res = polish.polish(p, deepest, **cap)
             report = p.evaluate(jnp.asarray(res.key_poses, dtype=jnp.float32))
             torso = np.asarray(report.theta)[:, 2]
             rows.append(
@@ -87,6 +96,14 @@ def build_parser() -> argparse.ArgumentParser:
         default="3.2,0.5,0.35,0.2",
         help="torso pitch limits in rad, comma-separated (default %(default)s; 3.2: free)",
     )
+    p.add_argument(
+        "--max-iterations",
+        type=int,
+        default=None,
+        metavar="N",
+        help="cap both SLSQP solves at N iterations (default: 200 for the depth, 100 for "
+        "the polish)",
+    )
     return p
 
 
@@ -99,6 +116,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--limits = {args.limits!r}: must be comma-separated numbers (rad)")
     if not limits or any(not x > 0 for x in limits):
         parser.error(f"--limits = {args.limits!r}: must be numbers > 0 (rad)")
+    if args.max_iterations is not None and args.max_iterations < 1:
+        parser.error(f"--max-iterations = {args.max_iterations}: must be an integer >= 1")
     starts = []
     for path in args.start:
         try:
@@ -107,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--start = {path!r}: not a run's result.json ({exc})")
     problem = GaitProblem.paper()
     problem = problem.replace(gait=dataclasses.replace(problem.gait, trajectory=args.trajectory))
-    rows = depth_table(problem, starts, limits)
+    rows = depth_table(problem, starts, limits, args.max_iterations)
     print(
         "| torso limit (rad) | start | depth (scale units) | polished cost "
         "| dense feasible | torso range (rad) |"

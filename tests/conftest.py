@@ -6,6 +6,12 @@ strict dtype promotion are opt-in per test through the ``x64`` and
 
 Hypothesis runs under the "ci" profile (25 examples, no deadline) unless
 ``EDAQ_FULL`` is set, in which case the "full" profile (200 examples) is used.
+
+``make test`` distributes with ``--dist loadgroup``: every test without an
+``xdist_group`` mark is put in its file's group here, so each file still runs
+whole on one worker (its module-scoped fixtures are built once), as under
+``--dist loadfile``; tests/test_docs_commands.py marks each documented
+command a group of its own, so those subprocess cases spread over both workers.
 """
 
 from __future__ import annotations
@@ -33,6 +39,13 @@ def pytest_unconfigure(config: pytest.Config) -> None:
     folder = getattr(config, "edaq_cache_folder", None)
     if folder is not None:
         shutil.rmtree(folder, ignore_errors=True)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Group each test without an ``xdist_group`` mark by its file (see the docstring)."""
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::", 1)[0]))
 
 
 def _full_size() -> bool:

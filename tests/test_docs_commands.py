@@ -67,8 +67,9 @@ SMALL = {
         *("--seeds", "1", "--generations", "2", "--population-size", "80"),
         *("--refine-steps", "2", "--polish-iterations", "3", "--steps", "1", "--no-robustness"),
     ],
-    # A tiny run is made in DIR first, as for the replay; one torso limit.
-    "experiments/feasible_depth.py": ["--limits", "0.35"],
+    # A tiny run is made in DIR first, as for the replay; one torso limit and
+    # 3 SLSQP iterations (each iteration is a dense-grid pass with its Jacobian).
+    "experiments/feasible_depth.py": ["--limits", "0.35", "--max-iterations", "3"],
     "experiments/edaq_readings.py": [
         *("--seeds", "2", "--budgets", "paper", "--problems", "separable-sphere"),
         *("--strategies", "literal"),
@@ -266,9 +267,12 @@ def _cases() -> list:
             seen[key].append(item.source)
             continue
         seen[key] = [item.source]
-        params.append(
-            pytest.param(item, id=f"{item.source} {item.text[:60]}", marks=pytest.mark.slow)
-        )
+        case_id = f"{item.source} {item.text[:60]}"
+        # Each case is a work unit of its own under `make test`'s --dist loadgroup
+        # (tests/conftest.py groups every other test by its file), so the cases
+        # spread over both workers instead of bounding the suite on one.
+        marks = [pytest.mark.slow, pytest.mark.xdist_group(f"docs-case {case_id}")]
+        params.append(pytest.param(item, id=case_id, marks=marks))
     return params
 
 
@@ -293,20 +297,56 @@ def test_every_doc_command_has_a_rule():
     assert sum(i.kind == "config" for i in items) >= 2
 
 
-@pytest.fixture(scope="module")
+def _session_cache(tmp_path_factory) -> str:
+    """The session's compilation cache (tests/conftest.py sets EDAQ_JAX_COMPILE_CACHE;
+    both xdist workers inherit it, so their in-process CLIs and every subprocess
+    here share one folder), or a folder of this worker's own where it is off."""
+    from edaq_jax.io import compile_cache
+
+    setting = os.environ.get(compile_cache.ENV, "").strip()
+    if setting and setting.lower() not in compile_cache.OFF_VALUES:
+        Path(setting).mkdir(parents=True, exist_ok=True)
+        return setting
+    return str(tmp_path_factory.mktemp("xla_cache"))
+
+
+@pytest.fixture(scope="session")
 def scratch(tmp_path_factory) -> dict:
-    """A scratch copy of docs/ and experiments/ and a shared compilation cache."""
+    """A scratch copy of docs/ and experiments/ (one per worker: tmp_path_factory's
+    base folder is per worker) and the session's compilation cache.
+
+    Session-scoped: under --dist loadgroup a worker runs these cases between
+    other files' tests, and a module-scoped copy would be rebuilt each time."""
     root = tmp_path_factory.mktemp("docs_commands")
     for name in ("docs", "experiments"):
         shutil.copytree(REPO / name, root / name, ignore=shutil.ignore_patterns("__pycache__"))
-    cache = tmp_path_factory.mktemp("xla_cache")
     env = dict(os.environ)
     env.pop("XLA_FLAGS", None)
     env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-    env["JAX_COMPILATION_CACHE_DIR"] = str(cache)
+    # Scripts in experiments/ read JAX's own variable; the CLIs take it first too.
+    env["JAX_COMPILATION_CACHE_DIR"] = _session_cache(tmp_path_factory)
     env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
     env["MPLBACKEND"] = "Agg"
-    return {"root": root, "env": env, "count": [0]}
+    return {"root": root, "env": env, "count": [0], "tiny_run": None}
+
+
+def _tiny_run(scratch: dict) -> Path:
+    """A tiny run folder (paper preset, 2 generations), made once per worker;
+    each case that reads a run folder gets a copy of it."""
+    if scratch["tiny_run"] is None:
+        root = scratch["root"]
+        run = [sys.executable, "-m", "edaq_jax.run", "--preset", "paper", "--out", "tiny_run"]
+        made = subprocess.run(
+            [*run, *("--generations", "2", "--quiet")],
+            cwd=root,
+            env=scratch["env"],
+            capture_output=True,
+            text=True,
+            timeout=1800,
+        )
+        assert made.returncode == 0, made.stderr[-3000:]
+        scratch["tiny_run"] = root / "tiny_run"
+    return scratch["tiny_run"]
 
 
 def _argv(program: str, args: list[str]) -> list[str]:
@@ -363,17 +403,8 @@ def test_doc_command_runs(item: DocItem, scratch):
         # Tools that lint or read the checkout run in it; the rest in the scratch copy.
         cwd = REPO if program == "ruff" else root
         if program in ("edaq_jax.replay", "experiments/feasible_depth.py"):
-            # It reads a run folder: make a tiny one.
-            run = [sys.executable, "-m", "edaq_jax.run", "--preset", "paper", "--out", work]
-            made = subprocess.run(
-                [*run, *("--generations", "2", "--quiet")],
-                cwd=cwd,
-                env=env,
-                capture_output=True,
-                text=True,
-                timeout=1800,
-            )
-            assert made.returncode == 0, made.stderr[-3000:]
+            # It reads a run folder: a copy of a tiny one.
+            shutil.copytree(_tiny_run(scratch), root / work)
     before = {p: p.read_bytes() for p in (REPO / "docs").rglob("*") if p.is_file()}
     proc = subprocess.run(
         _argv(program, _small(program, args)),
