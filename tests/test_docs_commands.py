@@ -98,6 +98,8 @@ FENCE = re.compile(r"^```(\w*)[^\n]*\n(.*?)^```", re.S | re.M)
 # Inline code may wrap onto the next line (not across a blank line).
 INLINE = re.compile(r"(?<!`)`((?:[^`\n]|\n(?!\s*\n))+)`(?!`)")
 PLACEHOLDER = "DIR"  # docs write --out DIR for "a folder of your choice"
+# The subprocesses' XLA flags (test_doc_command_runs' scratch fixture).
+XLA_FLAGS = "--xla_backend_optimization_level=0"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -321,7 +323,11 @@ def scratch(tmp_path_factory) -> dict:
     for name in ("docs", "experiments"):
         shutil.copytree(REPO / name, root / name, ignore=shutil.ignore_patterns("__pycache__"))
     env = dict(os.environ)
-    env.pop("XLA_FLAGS", None)
+    # The commands run at small size, so they are mostly compilation: XLA's
+    # CPU backend at optimisation level 0 compiles them faster (the generated
+    # code runs the same operations, unoptimised; docs/performance.md has the
+    # timings). Any XLA_FLAGS of the suite's own environment are dropped.
+    env["XLA_FLAGS"] = XLA_FLAGS
     env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     # Scripts in experiments/ read JAX's own variable; the CLIs take it first too.
     env["JAX_COMPILATION_CACHE_DIR"] = _session_cache(tmp_path_factory)
