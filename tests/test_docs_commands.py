@@ -299,6 +299,16 @@ def test_every_doc_command_has_a_rule():
     assert sum(i.kind == "config" for i in items) >= 2
 
 
+def test_each_command_case_is_a_work_unit_of_its_own(request):
+    """Under --dist loadgroup the cases spread over the workers (one group each),
+    and a test without a group of its own keeps its file's (tests/conftest.py)."""
+    params = _cases()
+    runnable = [p for p in params if not any(m.name == "skip" for m in p.marks)]
+    groups = [m.args[0] for p in runnable for m in p.marks if m.name == "xdist_group"]
+    assert len(groups) == len(set(groups)) == len(runnable) > 10
+    assert request.node.get_closest_marker("xdist_group").args == ("tests/test_docs_commands.py",)
+
+
 def _session_cache(tmp_path_factory) -> str:
     """The session's compilation cache (tests/conftest.py sets EDAQ_JAX_COMPILE_CACHE;
     both xdist workers inherit it, so their in-process CLIs and every subprocess
