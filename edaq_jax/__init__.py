@@ -14,6 +14,7 @@ import importlib
 import importlib.abc
 import importlib.machinery
 import importlib.util
+import os
 import sys
 import types
 import warnings
@@ -194,6 +195,34 @@ class _MovedFinder(importlib.abc.MetaPathFinder):
 
 if not any(isinstance(f, _MovedFinder) for f in sys.meta_path):
     sys.meta_path.append(_MovedFinder())
+
+
+#: XLA:CPU's multi-output fusion, asked for in ``XLA_FLAGS`` (below).
+_XLA_CPU_MULTI_OUTPUT_FUSION = "--xla_backend_extra_options=xla_cpu_use_multi_output_fusion"
+
+
+def _xla_cpu_flags(environ: Any = os.environ) -> None:
+    """Ask XLA:CPU for multi-output fusion, before JAX starts its CPU backend.
+
+    Without it, XLA's CPU fusion copies each shared intermediate of the
+    fused gradient's reverse pass into every loop that reads it, or stores
+    it (about 85 loops); with it, the whole per-sample reverse pass is one
+    loop that computes each value once: the gradient's program compiles in
+    about half the time and runs about twice as fast at population 4,096,
+    while the population cost's single loop runs as before
+    (docs/performance.md, "Multi-output fusion").  XLA reads ``XLA_FLAGS``
+    when JAX first starts a backend, so this takes effect only where
+    ``edaq_jax`` is imported before any JAX computation ran.  Left alone
+    where ``XLA_FLAGS`` already sets ``xla_backend_extra_options`` (XLA
+    keeps one value for it) or where ``EDAQ_JAX_XLA_FLAGS=0``.
+    """
+    flags = environ.get("XLA_FLAGS", "")
+    if environ.get("EDAQ_JAX_XLA_FLAGS", "1") == "0" or "xla_backend_extra_options" in flags:
+        return
+    environ["XLA_FLAGS"] = f"{flags} {_XLA_CPU_MULTI_OUTPUT_FUSION}".strip()
+
+
+_xla_cpu_flags()
 
 
 def __getattr__(name: str) -> Any:

@@ -12,6 +12,7 @@ MuJoCo), and the row-form building blocks with their matrix forms.
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import jax
 import jax.numpy as jnp
@@ -244,6 +245,8 @@ def test_stored_sincos_values_derivative_and_one_evaluation():
 
     # Three loops read sin and cos: XLA copies plain ones into each (6 per
     # element), the stored pair is computed once (sin, cos, two divides).
+    # With XLA:CPU's multi-output fusion (which ``import edaq_jax`` asks
+    # for: tests/test_xla_flags.py) the three are one loop, plain ones too.
     def three(sincos):
         def f(x):
             a, b = sincos(x)
@@ -253,7 +256,11 @@ def test_stored_sincos_values_derivative_and_one_evaluation():
 
     plain = _transcendentals_per_element(three(plain_sincos), t)
     once = _transcendentals_per_element(three(stored_sincos), t)
-    assert once <= 4.0 < plain, (once, plain)
+    assert once <= 4.0, (once, plain)
+    if "xla_cpu_use_multi_output_fusion" in os.environ.get("XLA_FLAGS", ""):
+        assert plain <= 4.0, (once, plain)
+    else:
+        assert 4.0 < plain, (once, plain)
 
 
 @pytest.mark.parametrize("ns,kps", [(20, (0, 15, 17)), (24, (0, 14, 19)), (7, (0, 3, 5))])
