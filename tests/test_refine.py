@@ -11,6 +11,7 @@ from __future__ import annotations
 import functools
 import importlib.util
 import math
+import os
 import pathlib
 
 import jax
@@ -300,11 +301,17 @@ def test_refine_optimizer_table_at_tiny_size():
 
 def test_gradient_cost_ratio_methods():
     """The optimised programs' count and the measured ratio: positive, cached, and
-    the compiled count above the lowered one (XLA's fusion recomputes shared values)."""
+    the compiled count above the lowered one where XLA's fusion recomputes shared
+    values; with XLA:CPU's multi-output fusion (``import edaq_jax`` asks for it:
+    tests/test_xla_flags.py) it computes each once, and the counts are close."""
     p = _problem()
     lowered = hybrid_module.gradient_cost_ratio(p, batch_size=4)
     compiled = hybrid_module.gradient_cost_ratio(p, batch_size=4, method="compiled")
-    assert math.isfinite(compiled) and compiled > lowered
+    assert math.isfinite(compiled) and compiled > 0.0
+    if "xla_cpu_use_multi_output_fusion" in os.environ.get("XLA_FLAGS", ""):
+        assert 0.8 * lowered < compiled < 1.2 * lowered, (compiled, lowered)
+    else:
+        assert compiled > lowered, (compiled, lowered)
     assert hybrid_module.gradient_cost_ratio(p, batch_size=4, method="compiled") == compiled
     measured = hybrid_module.gradient_cost_ratio(p, batch_size=4, method="measured", repeats=3)
     assert math.isfinite(measured) and measured > 0.0
