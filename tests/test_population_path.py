@@ -245,8 +245,8 @@ def test_stored_sincos_values_derivative_and_one_evaluation():
 
     # Three loops read sin and cos: XLA copies plain ones into each (6 per
     # element), the stored pair is computed once (sin, cos, two divides).
-    # With XLA:CPU's multi-output fusion (which ``import edaq_jax`` asks
-    # for: tests/test_xla_flags.py) the three are one loop, plain ones too.
+    # With XLA:CPU's multi-output fusion (``EDAQ_JAX_XLA_FLAGS=1``:
+    # tests/test_xla_flags.py) the three are one loop, plain ones too.
     def three(sincos):
         def f(x):
             a, b = sincos(x)
