@@ -316,22 +316,53 @@ def test_refine_rejects_bad_steps(bad):
 
 
 def test_forward_value_and_grad_equals_reverse_mode():
+    """forward_value_and_grad against reverse mode, and on the cost itself (float32).
+
+    The transform is generic (one jax.jvp per element of the first argument,
+    vmapped), so what can go wrong in it (the value computed once, aux,
+    extra arguments, the order and reshape of the basis, the dtype) shows on
+    any function of a (3, 6) argument whose every entry enters the value
+    differently: checked against jax.value_and_grad on one.  Reverse mode of
+    the cost itself compiles for about a minute (docs/performance.md) and
+    adds nothing to that check (the cost's derivatives are checked against
+    finite differences above).  On the cost: the value, the aux and the
+    derivative along a random direction agree with jax.jvp's.
+    """
     from edaq_jax.search.gradient import forward_value_and_grad
 
     problem = e.GaitProblem.paper()
     rng = np.random.default_rng(12)
     x = jnp.asarray(rng.uniform(problem.lower, problem.upper, (3, 6)), jnp.float32)
+    mix = jnp.asarray(rng.normal(size=(18, 18)), jnp.float32)
+    ramp = jnp.arange(1.0, 19.0, dtype=jnp.float32).reshape(3, 6)
+
+    def coupled(y, scale):
+        z = jnp.sin(mix @ y.ravel())  # every entry enters every z
+        return jnp.sum(z * jnp.cos(y.ravel())) + scale * jnp.sum(ramp * y**3), jnp.sum(z**2)
+
+    (value, aux), grad = jax.jit(forward_value_and_grad(coupled, has_aux=True))(x, 0.5)
+    (value_r, aux_r), grad_r = jax.jit(jax.value_and_grad(coupled, has_aux=True))(x, 0.5)
+    # float32, sums in another order: a few ulp of the largest entry.
+    np.testing.assert_allclose(value, value_r, rtol=1e-6)
+    np.testing.assert_allclose(aux, aux_r, rtol=1e-6)
+    np.testing.assert_allclose(grad, grad_r, rtol=0, atol=1e-5 * float(jnp.abs(grad_r).max()))
+    assert grad.shape == x.shape and grad.dtype == x.dtype
 
     def split(y, scale):
         r = gait_report(problem, y)
         return r.zmp_term + scale * r.torque_term, r.cost
 
     (value, aux), grad = jax.jit(forward_value_and_grad(split, has_aux=True))(x, 0.5)
-    (value_r, aux_r), grad_r = jax.jit(jax.value_and_grad(split, has_aux=True))(x, 0.5)
-    # float32, sums in another order: a few ulp of the largest entry.
-    np.testing.assert_allclose(value, value_r, rtol=1e-6)
-    np.testing.assert_allclose(aux, aux_r, rtol=1e-6)
-    np.testing.assert_allclose(grad, grad_r, rtol=0, atol=1e-5 * float(jnp.abs(grad_r).max()))
+    d = jnp.asarray(rng.normal(size=(3, 6)), jnp.float32)
+    value_j, slope_j, aux_j = jax.jit(
+        lambda y, t: jax.jvp(lambda z: split(z, 0.5), (y,), (t,), has_aux=True)
+    )(x, d)
+    np.testing.assert_allclose(value, value_j, rtol=1e-6)
+    np.testing.assert_allclose(aux, aux_j, rtol=1e-6)
+    # The 18-term dot product in float32: a few ulp of |grad| |d|.
+    slope = float(jnp.vdot(grad, d))
+    scale = float(jnp.linalg.norm(grad) * jnp.linalg.norm(d))
+    assert abs(slope - float(slope_j)) <= 1e-5 * scale, (slope, float(slope_j), scale)
     assert grad.shape == x.shape and grad.dtype == x.dtype
     v, g = forward_value_and_grad(lambda y: jnp.sum(y**3))(x)
     np.testing.assert_allclose(g, 3 * x**2, rtol=1e-6)
