@@ -182,12 +182,16 @@ def test_feasible_depth_is_positive_with_the_default_torso_limit_and_negative_at
     (0.35 rad), and empty near these starts at 0.2 rad (docs/walking.md)."""
     problem = GaitProblem.paper()
     start = _fixture_gait("walks")
-    depth, deepest, _ = polish.feasible_depth(problem, start)
+    # 30 SLSQP iterations: from this start both depths settle within 15 (0.00969
+    # and -0.0568, equal to 1e-6 to the default 200 iterations', which end at
+    # the iteration limit after about 1,700 evaluations of the dense pass).
+    iterations = 30
+    depth, deepest, _ = polish.feasible_depth(problem, start, max_iterations=iterations)
     assert 0.0 < depth < 0.1
     margins = np.asarray(polish.window_margins(problem, jnp.asarray(deepest, dtype=jnp.float32)))
     assert margins.min() == pytest.approx(depth, abs=1e-5)
     tight = problem.replace(gait=dataclasses.replace(problem.gait, torso_pitch_limit_rad=0.2))
-    assert polish.feasible_depth(tight, start)[0] < 0.0
+    assert polish.feasible_depth(tight, start, max_iterations=iterations)[0] < 0.0
 
 
 def test_run_outcome_takes_the_polished_gait_only_when_it_is_dense_feasible(
