@@ -198,9 +198,15 @@ def test_dense_cost_model_file_and_summary(
     model.write_text("[gait]\ndense_cost = true\n")
     out = tmp_path / "out"
     argv = ["--model", str(model), "--generations", "2", "--checkpoint-every", "2"]
+    # The walking preset's phases (EDA_Q, refinement, polish) all run on the
+    # dense cost, at smoke size: the preset's 1024 gaits, 100 refinement steps
+    # and 200 polish iterations would check nothing more here.
+    argv += ["--population-size", "64", "--num-elites", "8"]
+    argv += ["--refine-steps", "2", "--polish-iterations", "3"]
     assert run.main([*argv, "--out", str(out)]) == 0
     table = capsys.readouterr().out
     r = json.loads((out / "result.json").read_text())
+    assert r["refine"]["steps"] == 2 and r["polish"]["max_iterations"] == 3
     assert r["gait"]["dense_cost"] is True and r["dense_check"]["check_points_per_step"] == 200
     problem = run_config.build_problem(run_config.RunConfig(robot=r["config"]["robot"]))
     assert problem.gait.dense_cost and problem.gait.check_points_per_step == 200
