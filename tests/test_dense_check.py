@@ -214,14 +214,16 @@ def test_dense_check_script_at_small_size(tmp_path):
     sys.path.insert(0, str(Path(__file__).parent.parent / "experiments"))
     import dense_check
 
-    t = dense_check.run_throughput(population_size=16, repeats=1)
-    assert t["check_points_per_step"] == 200
-    assert t["paper_gaits_per_s"] > 0 and t["dense_gaits_per_s"] > 0
+    # main runs the throughput measurement itself (population 16, both costs):
+    # checked from its JSON instead of a second run_throughput call.
     assert dense_check.main(
         ["--population-size", "16", "--num-elites", "4", "--generations", "2",
          "--refine-steps", "2", "--throughput-population", "16", "--out", str(tmp_path)]
     ) == 0  # fmt: skip
     result = json.loads((tmp_path / "dense_check.json").read_text())
+    t = result["throughput"]
+    assert t["population_size"] == 16 and t["check_points_per_step"] == 200
+    assert t["paper_gaits_per_s"] > 0 and t["dense_gaits_per_s"] > 0
     s = result["search"]
     for name in ("paper", "dense"):
         assert set(s[name]["dense_check"]["constraints"]) == set(DENSE_CONSTRAINTS)
