@@ -9,8 +9,10 @@ nonzero derivative at one of them (so no field passes by being zero on both
 sides). The list of non-differentiable fields is docs/differentiable.md's.
 
 Compiles: one reverse-mode gradient of the cost with respect to the problem
-and the gait (float64), and one cost vmapped over a batch of perturbed
-problems, which evaluates every finite difference of one gait in one call.
+and the gait together (float64; the field check reads the first, the
+Hessian-vector check the second, so the two tests share one compile), and
+one cost vmapped over a batch of perturbed problems, which evaluates every
+finite difference of one gait in one call.
 """
 
 from __future__ import annotations
@@ -94,7 +96,8 @@ def _compiled():
         report = gait_report(problem, x)
         return report.cost, _kink_signature(problem, report)
 
-    grad = jax.jit(jax.grad(lambda q, x: q.cost(x)))
+    # With respect to the problem and the key poses in one program.
+    grad = jax.jit(jax.grad(lambda q, x: q.cost(x), argnums=(0, 1)))
     batch_probe = jax.jit(jax.vmap(probe, in_axes=(0, None)))
     return grad, batch_probe
 
@@ -121,7 +124,7 @@ def test_grad_with_respect_to_every_problem_field_matches_central_differences(x6
     checked = {n: 0 for n in names}
     for point, x in _points().items():
         x = jnp.asarray(x)
-        g = grad(problem, x)
+        g, _ = grad(problem, x)
         assert type(g) is e.GaitProblem
         ad = np.array([float(v) for v in jax.tree_util.tree_leaves(g)])
         assert np.all(np.isfinite(ad)), point
@@ -160,7 +163,11 @@ def test_hessian_vector_product_matches_differences_of_the_gradient(x64):
     from edaq_jax.search.gradient import hessian_vector_product
 
     problem = _problem()
-    grad_x = jax.jit(jax.grad(lambda q, x: q.cost(x), argnums=1))
+    grad, _ = _compiled()  # the field test's program: its second output is d cost / d x
+
+    def grad_x(q, y):
+        return grad(q, jnp.asarray(y))[1]
+
     rng = np.random.default_rng(16)
     x = _points()["near-feasible"]
     forward, _ = _compiled_kinks()
