@@ -184,6 +184,7 @@ BALANCE_FIELDS = (
     "retime_gain",
     "retime_deadband_m",
     "retime_max_rate",
+    "retime_forward_only",
     "touchdown_reset",
 )
 
@@ -215,6 +216,7 @@ def balance_label(balance: Mapping[str, Any]) -> str:
         terms.append(
             f"gait clock {balance['retime_gain']:g}/m beyond "
             f"{balance.get('retime_deadband_m', 0) * 100:g} cm"
+            + (" (forward only)" if balance.get("retime_forward_only") else "")
         )
     if balance.get("touchdown_reset"):
         terms.append("touchdown reset")

@@ -251,7 +251,9 @@ def test_each_retiming_option_changes_a_pushed_walk():
         assert a.shape != b.shape or not np.array_equal(a, b, equal_nan=True), name
         assert set(out["series"]) == set(ref["series"])
         assert all(len(v) == len(out["series"]["t_s"]) for v in out["series"].values())
-    off = dataclasses.replace(base, retime_deadband_m=0.0, retime_max_rate=2.0)
+    off = dataclasses.replace(
+        base, retime_deadband_m=0.0, retime_max_rate=2.0, retime_forward_only=True
+    )
     same = sim.simulate(MODEL, GAIT, WALKS, off)["series"]["torso_pitch_rad"]
     np.testing.assert_array_equal(same, ref["series"]["torso_pitch_rad"])
 
@@ -277,6 +279,12 @@ def test_a_slow_gait_clock_walks_all_its_steps():
     # The clock lagged the wall clock (the servos trail the plan): 2.14 s, not 2.0.
     assert len(out["series"]["t_s"]) > 200
     assert np.all(np.isfinite(out["series"]["torso_pitch_planned_rad"]))
+    # Forward only, the same clock never runs slower than the plan: at most the
+    # nominal 200 ticks, and a different walk from the two-sided clock's.
+    fwd = sim.simulate(MODEL, GAIT, WALKS, dataclasses.replace(cfg, retime_forward_only=True))
+    assert fwd["metrics"]["steps_completed"] == 2
+    assert len(fwd["series"]["t_s"]) <= 200
+    assert len(fwd["series"]["t_s"]) != len(out["series"]["t_s"])
 
 
 def test_a_hard_push_fells_it_and_robustness_fields():
@@ -313,6 +321,7 @@ def test_replay_config_rejects_bad_values():
         (dict(retime_deadband_m=float("nan")), "retime_deadband_m"),
         (dict(retime_max_rate=0.5), "retime_max_rate"),
         (dict(touchdown_reset=1), "touchdown_reset"),
+        (dict(retime_forward_only="yes"), "retime_forward_only"),
     ]:
         with pytest.raises(ValueError, match=field):
             sim.ReplayConfig(**kwargs)
@@ -463,6 +472,10 @@ def test_walk_check_at_small_size(tmp_path: Path, capsys: pytest.CaptureFixture[
     retimed = sim.ReplayConfig(retime_gain=10.0, ankle_toe_margin_m=-0.05, touchdown_reset=True)
     assert wc.balance_label(wc.balance_settings(retimed)).endswith(
         "toe-side margin -5 cm, gait clock 10/m beyond 5 cm, touchdown reset"
+    )
+    forward = dataclasses.replace(retimed, retime_deadband_m=0.08, retime_forward_only=True)
+    assert "gait clock 10/m beyond 8 cm (forward only), " in wc.balance_label(
+        wc.balance_settings(forward)
     )
     docs = tmp_path / "results.md"
     docs.write_text("# Results\n\ntext\n")

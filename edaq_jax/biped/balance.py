@@ -50,7 +50,8 @@ Two step re-timing options and an asymmetric ankle bound (issue 13's
   (capture-point error beyond ``retime_deadband_m``), clamped to
   [1 / ``retime_max_rate``, ``retime_max_rate``], in single support only:
   after a forward push the swing runs ahead and the foot lands early, after
-  a backward one the step slows.  ``touchdown_reset``: the swing foot
+  a backward one the step slows (``retime_forward_only``: the clamp is
+  [1, ``retime_max_rate``], so the step never slows).  ``touchdown_reset``: the swing foot
   landing (normal force above TOUCHDOWN_WEIGHT_FRACTION of the robot's
   weight: a scuff is not a landing) in the second half of single support
   jumps tau to heel strike (phase resetting).
@@ -251,7 +252,8 @@ class GaitClock:
 
     ``advance`` once a servo tick: dtau = dt x rate, rate = 1 + gain x (the
     capture-point error beyond the deadband), clamped to [1 / max_rate,
-    max_rate], in single support (phase < strike) only; ``touchdown`` jumps
+    max_rate] ([1, max_rate] with ``forward_only``: a step is sped up after a
+    forward push, never slowed), in single support (phase < strike) only; ``touchdown`` jumps
     tau to this step's heel strike when the swing foot lands in the second
     half of single support (``reset`` on).
     """
@@ -266,8 +268,10 @@ class GaitClock:
         period_s: float,
         strike_phase: float,
         touchdown_force_n: float = 0.0,
+        forward_only: bool = False,
     ) -> None:
         self.touchdown_n = touchdown_force_n
+        self.min_rate = 1.0 if forward_only else 1.0 / max_rate
         self.gain, self.dead, self.max_rate, self.reset = gain_per_m, deadband_m, max_rate, reset
         self.period, self.strike = period_s, strike_phase
         self.tau = 0.0
@@ -287,6 +291,7 @@ class GaitClock:
             touchdown_force_n=TOUCHDOWN_WEIGHT_FRACTION
             * float(model.total_mass_kg)
             * float(model.gravity_m_s2),
+            forward_only=config.retime_forward_only,
         )
 
     def step_phase(self) -> tuple[int, float]:
@@ -299,7 +304,7 @@ class GaitClock:
         if phase >= self.strike or self.gain == 0.0:
             return 1.0
         e = math.copysign(max(abs(xi_err_m) - self.dead, 0.0), xi_err_m)
-        return min(max(1.0 + self.gain * e, 1.0 / self.max_rate), self.max_rate)
+        return min(max(1.0 + self.gain * e, self.min_rate), self.max_rate)
 
     def advance(self, dt_s: float, xi_err_m: float, swing_fz_n: float) -> None:
         step, phase = self.step_phase()

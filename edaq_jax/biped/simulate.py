@@ -87,6 +87,8 @@ class ReplayConfig:
       retime_gain: 1/m; > 0 plays the spline at a gait time whose rate is
         1 + retime_gain x (capture-point error beyond retime_deadband_m),
         clamped to [1/retime_max_rate, retime_max_rate], in single support.
+      retime_forward_only: the clamp is [1, retime_max_rate] (the clock only
+        runs ahead, after a forward push; never slower than the plan).
       touchdown_reset: the swing foot touching down in the second half of
         single support jumps the gait time to heel strike (``GaitClock``;
         docs/walking.md, "Re-timing the step").
@@ -124,6 +126,7 @@ class ReplayConfig:
     retime_gain: float = 0.0
     retime_deadband_m: float = 0.05
     retime_max_rate: float = 1.5
+    retime_forward_only: bool = False
     touchdown_reset: bool = False
     max_torso_pitch_rad: float = 0.8
     min_hip_height_fraction: float = 0.5
@@ -168,8 +171,9 @@ class ReplayConfig:
         ok = isinstance(r, (int, float, np.floating)) and not isinstance(r, bool)
         if not (ok and math.isfinite(r) and 1.0 <= r <= 4.0):
             raise ValueError(f"{name}.retime_max_rate = {r!r}: must be a number in [1, 4]")
-        if not isinstance(self.touchdown_reset, bool):
-            raise ValueError(f"{name}.touchdown_reset = {self.touchdown_reset!r}: must be a bool")
+        for field in ("touchdown_reset", "retime_forward_only"):
+            if not isinstance(getattr(self, field), bool):
+                raise ValueError(f"{name}.{field} = {getattr(self, field)!r}: must be a bool")
         v = self.ankle_toe_margin_m
         if v is not None:
             ok = isinstance(v, (int, float, np.floating)) and not isinstance(v, bool)

@@ -106,6 +106,13 @@ def add_balance_flags(p: argparse.ArgumentParser) -> None:
         help=f"the clock rate's clamp, [1/R, R] (default {d.retime_max_rate:g})",
     )
     p.add_argument(
+        "--retime-forward-only",
+        action=argparse.BooleanOptionalAction,
+        default=d.retime_forward_only,
+        help="clamp the gait clock's rate to [1, R]: it speeds a step up, never slows it "
+        "(default off)",
+    )
+    p.add_argument(
         "--touchdown-reset",
         action=argparse.BooleanOptionalAction,
         default=d.touchdown_reset,
@@ -150,6 +157,7 @@ def balance_fields(args: argparse.Namespace) -> dict:
         "retime_gain": args.retime_gain,
         "retime_deadband_m": args.retime_deadband,
         "retime_max_rate": args.retime_max_rate,
+        "retime_forward_only": args.retime_forward_only,
         "touchdown_reset": args.touchdown_reset,
     }
 
