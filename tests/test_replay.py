@@ -271,6 +271,23 @@ def test_retiming_does_not_rescue_the_infeasible_gait_and_is_deterministic(name:
         np.testing.assert_array_equal(values, b["series"][key], err_msg=key)
 
 
+def test_an_idle_gait_clock_plays_the_spline_as_the_wall_clock():
+    """A clock that never fires (a 10 m deadband) plays the plan the wall clock
+    plays: the gait time summed tick by tick lands a rounding error before a
+    step's first tick, and the last step's row there (labelled for the other
+    stance leg) swapped the legs' targets for a tick (tuning seed 100's walk
+    then differed from the wall clock's by 0.24 rad of torso pitch)."""
+    base = sim.ReplayConfig(num_steps=4)
+    ref = sim.simulate(MODEL, GAIT, WALKS, base)["series"]
+    idle = dataclasses.replace(base, retime_gain=1.0, retime_deadband_m=10.0)
+    out = sim.simulate(MODEL, GAIT, WALKS, idle)["series"]
+    assert len(out["t_s"]) == len(ref["t_s"])
+    np.testing.assert_allclose(
+        out["torso_pitch_planned_rad"], ref["torso_pitch_planned_rad"], rtol=0, atol=1e-12
+    )
+    np.testing.assert_allclose(out["torso_pitch_rad"], ref["torso_pitch_rad"], rtol=0, atol=1e-6)
+
+
 def test_a_slow_gait_clock_walks_all_its_steps():
     """A clock held back walks the planned steps in more time, not fewer steps."""
     cfg = sim.ReplayConfig(num_steps=2, retime_gain=20.0, retime_deadband_m=0.0)

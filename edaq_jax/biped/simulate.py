@@ -304,10 +304,17 @@ def _planned_com(mujoco: Any, m: Any, q_plan: np.ndarray, dq_plan: np.ndarray) -
     return out
 
 
-def _plan_at(plan: np.ndarray, plan_step: np.ndarray, index: float) -> np.ndarray:
+def _plan_at(plan: np.ndarray, plan_step: np.ndarray, index: float, step: int) -> np.ndarray:
     """The plan's row at a fractional tick index (linear within a step; the
-    leg swap between steps is a jump, so held there)."""
-    i0 = min(int(math.floor(index)), len(plan) - 1)
+    leg swap between steps is a jump, so held there), taken from the clock's
+    ``step``: the gait time summed tick by tick lands a rounding error either
+    side of a step's first tick, and a row of the other step, labelled for
+    the other stance leg, would swap the legs' targets for a tick."""
+    i0 = min(int(math.floor(index + 1e-6)), len(plan) - 1)
+    while i0 > 0 and plan_step[i0] > step:
+        i0 -= 1
+    while i0 < len(plan) - 1 and plan_step[i0] < step:
+        i0 += 1
     i1 = min(i0 + 1, len(plan) - 1)
     f = index - i0
     if f <= 0.0 or plan_step[i1] != plan_step[i0]:
@@ -437,7 +444,7 @@ def simulate(
             step, phase = clock.step_phase()
             if step >= config.num_steps:
                 break
-            played[k] = row = _plan_at(plan, plan_step, clock.tau / dt_tick)
+            played[k] = row = _plan_at(plan, plan_step, clock.tau / dt_tick, step)
             phases[k] = phase
         ticks_run = k + 1
         q_plan_k = row[:NUM_JOINTS]
