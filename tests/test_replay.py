@@ -243,7 +243,9 @@ _RETIMING = {
 def test_each_retiming_option_changes_a_pushed_walk():
     """A forward push in step 1: each option alters the walk (an option wired
     to nothing would not); off, the replay is the default controller's."""
-    base = sim.ReplayConfig(num_steps=3, push_step=1, push_impulse_ns=0.6)
+    base = sim.ReplayConfig(
+        num_steps=3, push_step=1, push_impulse_ns=0.6, retime_gain=0.0, ankle_toe_margin_m=None
+    )
     ref = sim.simulate(MODEL, GAIT, WALKS, base)
     for name, fields in _RETIMING.items():
         out = sim.simulate(MODEL, GAIT, WALKS, dataclasses.replace(base, **fields))
@@ -277,7 +279,7 @@ def test_an_idle_gait_clock_plays_the_spline_as_the_wall_clock():
     step's first tick, and the last step's row there (labelled for the other
     stance leg) swapped the legs' targets for a tick (tuning seed 100's walk
     then differed from the wall clock's by 0.24 rad of torso pitch)."""
-    base = sim.ReplayConfig(num_steps=4)
+    base = sim.ReplayConfig(num_steps=4, retime_gain=0.0)
     ref = sim.simulate(MODEL, GAIT, WALKS, base)["series"]
     idle = dataclasses.replace(base, retime_gain=1.0, retime_deadband_m=10.0)
     out = sim.simulate(MODEL, GAIT, WALKS, idle)["series"]

@@ -115,15 +115,16 @@ class ReplayConfig:
     timestep_s: float = 0.0005
     armature_kg_m2: float = 0.0
     # The balance controller (biped.balance), and when the robot counts as fallen.
-    # Default: the controller tuned on seeds 100-104 (docs/walking.md); OPEN_LOOP: off.
+    # Default: the controller tuned on seeds 100-104 (docs/walking.md; the gait clock and
+    # the toe-side margin since the second re-timing try); OPEN_LOOP: off.
     pitch_feedback: float = 0.5
     pitch_rate_feedback: float = 0.0
     ankle_cop_margin_m: float | None = 0.01
     foot_placement_gain: float = 0.0
     foot_placement_deadband_m: float = 0.05
     foot_placement_max_m: float = 0.05
-    ankle_toe_margin_m: float | None = None
-    retime_gain: float = 0.0
+    ankle_toe_margin_m: float | None = -0.05
+    retime_gain: float = 10.0
     retime_deadband_m: float = 0.05
     retime_max_rate: float = 1.5
     retime_forward_only: bool = False

@@ -81,10 +81,12 @@ def add_balance_flags(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--ankle-toe-margin",
-        default="same",
+        default="same" if d.ankle_toe_margin_m is None else f"{d.ankle_toe_margin_m:g}",
         metavar="M|same",
         help="the ankle bound's margin on the toe side only, m (negative: the CoP may pass "
-        "the toe); same: --ankle-cop-margin (default same)",
+        "the toe); same: --ankle-cop-margin (default "
+        + ("same" if d.ankle_toe_margin_m is None else f"{d.ankle_toe_margin_m:g}")
+        + ")",
     )
     p.add_argument(
         "--retime-gain",
