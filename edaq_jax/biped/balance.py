@@ -39,7 +39,9 @@ from the legged-robot literature and each off by default
   so the targets stay continuous across the leg swap.
 
 Two step re-timing options and an asymmetric ankle bound (issue 13's
-0.8 N s push; docs/walking.md, "Re-timing the step"), off by default:
+0.8 N s push; docs/walking.md, "Re-timing the step"; the replay's default
+since the second re-timing try: the gait clock at 10 /m and the toe margin
+-5 cm, the touchdown reset off):
 
 - **Asymmetric ankle bound**: ``ankle_toe_margin_m`` replaces the margin on
   the toe side only (negative: the bound lets the CoP past the toe, i.e.

@@ -3,8 +3,9 @@
 ``simulate`` builds ``mjcf.walking_mjcf`` of the robot (free in the plane,
 contacts against a ground plane, position servos clamped at the model's
 torque limit) and plays the gait through the balance controller of
-``biped.balance`` (by default torso-pitch feedback and the sole-bounded
-ankle; ``OPEN_LOOP`` plays it open loop) for N steps with the legs
+``biped.balance`` (by default torso-pitch feedback, the sole-bounded
+ankle with its toe side released and the gait clock; ``OPEN_LOOP`` plays
+it open loop) for N steps with the legs
 alternating, from the gait's first pose and joint velocities;
 ``largest_push`` and ``robustness`` replay it perturbed.  No
 files: ``edaq_jax.io.replay_files`` writes the plots and the command is
