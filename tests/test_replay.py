@@ -185,7 +185,11 @@ def test_feasible_gait_walks_ten_steps(replay: str):
     assert mt["peak_torque_nm"] <= MODEL.torque_limit_nm * (1 + 1e-9)
     assert 0.0 < mt["tracking_rms_deg"] < 5.0
     s = out["series"]
-    assert s["t_s"].shape == s["cop_x_m"].shape == (1000,)
+    # 1000 ticks on the wall clock; the default's gait clock takes as many as
+    # its 10 steps of gait time took (rate clamped to [1/1.5, 1.5]).
+    n = len(s["t_s"])
+    assert s["cop_x_m"].shape == (n,) and 1000 / 1.5 <= n <= 1000 * 1.5 + 1
+    assert n == 1000 or _REPLAYS[replay].get("retime_gain", sim.ReplayConfig().retime_gain) > 0
     assert np.all(np.isfinite(s["torso_pitch_rad"]))
 
 
@@ -486,7 +490,7 @@ def test_walk_check_at_small_size(tmp_path: Path, capsys: pytest.CaptureFixture[
     assert wc.balance_label(wc.balance_settings(sim.ReplayConfig(**sim.OPEN_LOOP))) == "open loop"
     assert wc.balance_label(wc.balance_settings(sim.ReplayConfig(**_EVERY_TERM))) == (
         "balance controller: torso pitch 1 + rate 0.03 s, ankle CoP bound 0.5 cm, "
-        "foot placement 1 beyond 2 cm"
+        "foot placement 1 beyond 2 cm, toe-side margin -5 cm, gait clock 10/m beyond 5 cm"
     )
     retimed = sim.ReplayConfig(retime_gain=10.0, ankle_toe_margin_m=-0.05, touchdown_reset=True)
     assert wc.balance_label(wc.balance_settings(retimed)).endswith(

@@ -217,6 +217,7 @@ OPEN_LOOP = {
     "pitch_feedback": 0.0,
     "pitch_rate_feedback": 0.0,
     "ankle_cop_margin_m": None,
+    "ankle_toe_margin_m": None,
     "foot_placement_gain": 0.0,
     "retime_gain": 0.0,
     "touchdown_reset": False,
