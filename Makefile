@@ -25,7 +25,7 @@ $(STAMP): pyproject.toml
 	$(VPY) -m pip install -e '.[test,experiments]'
 	touch $(STAMP) $(RUN_STAMP)
 
-# The project alone (no extras): a third less to install than the full set.
+# The project alone (no extras): about 30 % less to install than the full set.
 $(RUN_STAMP): pyproject.toml
 	test -x $(VPY) || $(PYTHON) -m venv $(VENV)
 	$(VPY) -m pip install -e .

@@ -7,7 +7,8 @@ process importing edaq_jax with the opt-in gets it from XLA, on a toy whose
 expensive shared value XLA stores in a loop of its own without the flag
 (two loops) and computes inside the one reduction loop with it.
 
-Compiles: one toy program (20 x 64), here and in one subprocess.
+Compiles: one toy program (20 x 64), here and in one subprocess (this file
+run as a script).
 """
 
 from __future__ import annotations
@@ -15,7 +16,6 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import textwrap
 
 import jax
 import jax.numpy as jnp
@@ -59,6 +59,11 @@ def _toy(x):
     )
 
 
+def _toy_program() -> str:
+    """The optimised HLO of ``_toy`` (this file run as a script prints it)."""
+    return jax.jit(_toy).lower(jnp.ones((20, 64), jnp.float32)).compile().as_text()
+
+
 def _loops(text: str) -> int:
     entry = text[text.index("\nENTRY") :]
     return entry.count(" fusion(")
@@ -67,29 +72,23 @@ def _loops(text: str) -> int:
 def test_the_opt_in_gives_one_loop_where_the_default_gives_two():
     if jax.default_backend() != "cpu":
         pytest.skip("multi-output fusion is an XLA:CPU option")
-    here = _loops(jax.jit(_toy).lower(jnp.ones((20, 64), jnp.float32)).compile().as_text())
     if FLAG not in os.environ.get("XLA_FLAGS", ""):
-        assert here == 2  # the divide in a loop of its own
-    script = textwrap.dedent(
-        """
-        import edaq_jax, jax, jax.numpy as jnp
-        from jax import lax
-
-        def toy(x):  # _toy above
-            a = jnp.sin(x) / (x + 1.0)
-            ops = (a * a, a - x, a * 3.0)
-            add = lambda p, q: tuple(u + v for u, v in zip(p, q))
-            return lax.reduce(ops, (0.0,) * 3, add, (0,))
-
-        print(jax.jit(toy).lower(jnp.ones((20, 64), jnp.float32)).compile().as_text())
-        """
-    )
+        assert _loops(_toy_program()) == 2  # the divide in a loop of its own
+    # This file as a script, with the opt-in: edaq_jax is imported before XLA starts.
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     env["EDAQ_JAX_XLA_FLAGS"] = "1"
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
     out = subprocess.run(
-        [sys.executable, "-c", script], env=env, cwd=root, capture_output=True, text=True
+        [sys.executable, os.path.abspath(__file__)],
+        env=env,
+        cwd=root,
+        capture_output=True,
+        text=True,
     )
     assert out.returncode == 0, out.stderr
     assert _loops(out.stdout) == 1
+
+
+if __name__ == "__main__":
+    print(_toy_program())

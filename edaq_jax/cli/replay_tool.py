@@ -79,14 +79,13 @@ def add_balance_flags(p: argparse.ArgumentParser) -> None:
         default=d.foot_placement_max_m,
         help=f"clamp of the landing offset, m (default {d.foot_placement_max_m:g})",
     )
+    toe = "same" if d.ankle_toe_margin_m is None else f"{d.ankle_toe_margin_m:g}"
     p.add_argument(
         "--ankle-toe-margin",
-        default="same" if d.ankle_toe_margin_m is None else f"{d.ankle_toe_margin_m:g}",
+        default=toe,
         metavar="M|same",
         help="the ankle bound's margin on the toe side only, m (negative: the CoP may pass "
-        "the toe); same: --ankle-cop-margin (default "
-        + ("same" if d.ankle_toe_margin_m is None else f"{d.ankle_toe_margin_m:g}")
-        + ")",
+        f"the toe); same: --ankle-cop-margin (default {toe})",
     )
     p.add_argument(
         "--retime-gain",

@@ -166,8 +166,8 @@ def _pass(problem: GaitProblem, x: jax.Array, beta: float):
 def compile_pass(problem: GaitProblem, dtype: Any, beta: float = DEFAULT_BETA) -> None:
     """Compile ``polish``'s pass for this problem, gaits of ``dtype`` and ``beta`` (jit's cache).
 
-    Compiling it is most of a polish's time on a cold compile cache (about
-    35 s of the walking preset's 46 s here); ``CompileInBackground`` runs
+    Compiling it is most of a polish's time on a cold compile cache (most
+    of the walking preset's 46 s polish phase here); ``CompileInBackground`` runs
     this beside the search.  One call of the jitted pass at a zero gait: a
     later ``polish`` of the same problem finds it in jit's in-memory cache
     (and another process in the persistent cache).
