@@ -202,7 +202,7 @@ _XLA_CPU_MULTI_OUTPUT_FUSION = "--xla_backend_extra_options=xla_cpu_use_multi_ou
 
 
 def _xla_cpu_flags(environ: Any = os.environ) -> None:
-    """Ask XLA:CPU for multi-output fusion (unless ``EDAQ_JAX_XLA_FLAGS=0``), before JAX starts.
+    """Ask XLA:CPU for multi-output fusion where ``EDAQ_JAX_XLA_FLAGS=1``, before JAX starts.
 
     Without it, XLA's CPU fusion copies each shared intermediate of the
     fused gradient's reverse pass into every loop that reads it, or stores
@@ -212,17 +212,18 @@ def _xla_cpu_flags(environ: Any = os.environ) -> None:
     while the population cost's single loop runs as before
     (docs/performance.md, "Multi-output fusion").
 
-    On by default: it changes every XLA:CPU program of the process (the
-    user's too) at float32 rounding, and the documented results were
-    measured with it (the walking re-run of docs/performance.md).
-    ``EDAQ_JAX_XLA_FLAGS=0`` leaves XLA's own default fusion.  XLA reads
-    ``XLA_FLAGS`` when JAX first starts a backend, so this takes effect only
-    where ``edaq_jax`` is imported before any JAX computation ran.  Left
-    alone where ``XLA_FLAGS`` already sets ``xla_backend_extra_options``
-    (XLA keeps one value for it).
+    Opt-in: it changes every XLA:CPU program of the process (the user's
+    too) at float32 rounding, the documented results were measured
+    without it, and XLA (jax 0.10.2) aborts the process compiling some
+    programs with it: ``refine`` with ``optax.lbfgs()`` fails a check in
+    its indexing analysis (docs/performance.md).  XLA reads ``XLA_FLAGS``
+    when JAX first starts a backend, so this takes effect only where
+    ``edaq_jax`` is imported before any JAX computation ran.  Left alone
+    where ``XLA_FLAGS`` already sets ``xla_backend_extra_options`` (XLA
+    keeps one value for it).
     """
     flags = environ.get("XLA_FLAGS", "")
-    if environ.get("EDAQ_JAX_XLA_FLAGS", "1") == "0" or "xla_backend_extra_options" in flags:
+    if environ.get("EDAQ_JAX_XLA_FLAGS", "0") != "1" or "xla_backend_extra_options" in flags:
         return
     environ["XLA_FLAGS"] = f"{flags} {_XLA_CPU_MULTI_OUTPUT_FUSION}".strip()
 

@@ -245,7 +245,7 @@ def test_stored_sincos_values_derivative_and_one_evaluation():
 
     # Three loops read sin and cos: XLA copies plain ones into each (6 per
     # element), the stored pair is computed once (sin, cos, two divides).
-    # With XLA:CPU's multi-output fusion (the default; off with ``EDAQ_JAX_XLA_FLAGS=0``:
+    # With XLA:CPU's multi-output fusion (``EDAQ_JAX_XLA_FLAGS=1``:
     # tests/test_xla_flags.py) the three are one loop, plain ones too.
     def three(sincos):
         def f(x):

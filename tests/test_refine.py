@@ -302,7 +302,7 @@ def test_refine_optimizer_table_at_tiny_size():
 def test_gradient_cost_ratio_methods():
     """The optimised programs' count and the measured ratio: positive, cached, and
     the compiled count above the lowered one where XLA's fusion recomputes shared
-    values; with XLA:CPU's multi-output fusion (the default; off with ``EDAQ_JAX_XLA_FLAGS=0``:
+    values; with XLA:CPU's multi-output fusion (``EDAQ_JAX_XLA_FLAGS=1``:
     tests/test_xla_flags.py) it computes each once, and the counts are close."""
     p = _problem()
     lowered = hybrid_module.gradient_cost_ratio(p, batch_size=4)

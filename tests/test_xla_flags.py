@@ -1,14 +1,13 @@
-"""Multi-output fusion for XLA:CPU: on at ``import edaq_jax`` unless ``EDAQ_JAX_XLA_FLAGS=0``.
+"""XLA:CPU's multi-output fusion, which ``import edaq_jax`` asks for where ``EDAQ_JAX_XLA_FLAGS=1``.
 
 With it the fused gradient's reverse pass is one loop instead of about 85
 (docs/performance.md, "Multi-output fusion").  Checked here: how the flag
-is added to an environment (added, left alone, turned off), and that a
-process importing edaq_jax gets it from XLA by default and not with
-``EDAQ_JAX_XLA_FLAGS=0``, on a toy whose expensive shared value XLA stores
-in a loop of its own without the flag (two loops) and computes inside the
-one reduction loop with it.
+is added to an environment (added, left alone, not asked for), and that a
+process importing edaq_jax with the opt-in gets it from XLA, on a toy whose
+expensive shared value XLA stores in a loop of its own without the flag
+(two loops) and computes inside the one reduction loop with it.
 
-Compiles: one toy program (20 x 64) in each of two subprocesses (this file
+Compiles: one toy program (20 x 64), here and in one subprocess (this file
 run as a script).
 """
 
@@ -31,9 +30,8 @@ FLAG = "--xla_backend_extra_options=xla_cpu_use_multi_output_fusion"
 @pytest.mark.parametrize(
     ("environ", "expected"),
     [
-        ({}, FLAG),  # the default
+        ({}, None),  # opt-in
         ({"EDAQ_JAX_XLA_FLAGS": "0"}, None),
-        ({"EDAQ_JAX_XLA_FLAGS": "0", "XLA_FLAGS": "--xla_cpu_foo"}, "--xla_cpu_foo"),
         ({"EDAQ_JAX_XLA_FLAGS": "1"}, FLAG),
         (
             {"EDAQ_JAX_XLA_FLAGS": "1", "XLA_FLAGS": "--xla_force_host_platform_device_count=4"},
@@ -71,11 +69,14 @@ def _loops(text: str) -> int:
     return entry.count(" fusion(")
 
 
-def _script_loops(setting: str | None) -> int:
-    """Loops of the toy in this file run as a script, ``EDAQ_JAX_XLA_FLAGS`` set or not."""
-    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "EDAQ_JAX_XLA_FLAGS")}
-    if setting is not None:
-        env["EDAQ_JAX_XLA_FLAGS"] = setting
+def test_the_opt_in_gives_one_loop_where_the_default_gives_two():
+    if jax.default_backend() != "cpu":
+        pytest.skip("multi-output fusion is an XLA:CPU option")
+    if FLAG not in os.environ.get("XLA_FLAGS", ""):
+        assert _loops(_toy_program()) == 2  # the divide in a loop of its own
+    # This file as a script, with the opt-in: edaq_jax is imported before XLA starts.
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["EDAQ_JAX_XLA_FLAGS"] = "1"
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
     out = subprocess.run(
@@ -86,18 +87,7 @@ def _script_loops(setting: str | None) -> int:
         text=True,
     )
     assert out.returncode == 0, out.stderr
-    return _loops(out.stdout)
-
-
-def test_the_default_gives_one_loop_where_turning_it_off_gives_two():
-    if jax.default_backend() != "cpu":
-        pytest.skip("multi-output fusion is an XLA:CPU option")
-    # edaq_jax is imported before XLA starts in the script, and in this
-    # process (the suite runs with the default unless told otherwise).
-    if os.environ.get("EDAQ_JAX_XLA_FLAGS") != "0":
-        assert _loops(_toy_program()) == 1
-    assert _script_loops(None) == 1
-    assert _script_loops("0") == 2  # the divide in a loop of its own
+    assert _loops(out.stdout) == 1
 
 
 if __name__ == "__main__":
