@@ -24,7 +24,6 @@ defaults, which the tests call.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import tempfile
@@ -39,6 +38,7 @@ import numpy as np
 from edaq_jax.biped.cost import dense_summary
 from edaq_jax.biped.problem import GaitProblem
 from edaq_jax.cli.bench_tool import _gaits, _median_time, machine
+from edaq_jax.cli.common import OneLineParser
 from edaq_jax.io import run_config
 from edaq_jax.io.export import write_text_atomic
 from edaq_jax.search import runs
@@ -156,7 +156,7 @@ def markdown(throughput: dict[str, Any], search: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = OneLineParser(prog="experiments/dense_check.py", description=__doc__.splitlines()[0])
     p.add_argument("--population-size", type=int, default=1024)
     p.add_argument("--num-elites", type=int, default=64)
     p.add_argument("--generations", type=int, default=200)

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import edaq_jax as e
+from edaq_jax.cli.common import OneLineParser
 from edaq_jax.io.export import save_figure, write_npz_atomic, write_text_atomic
 from edaq_jax.search.fused import init_run
 from edaq_jax.strategies.base import select_elites
@@ -211,7 +212,7 @@ def _names(allowed):
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="edaq_diagnosis.py", description="Diagnose EDA_Q's table updates on the gait problem."
     )
     parser.add_argument(

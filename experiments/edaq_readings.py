@@ -31,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from compare_strategies import _environment, _g, write_block  # noqa: E402
 
 import edaq_jax as e  # noqa: E402
+from edaq_jax.cli.common import OneLineParser  # noqa: E402
 from edaq_jax.io.export import write_text_atomic  # noqa: E402
 from edaq_jax.search.fused import init_run, step  # noqa: E402
 from edaq_jax.strategies.synthetic import SYNTHETIC_PROBLEMS, SyntheticProblem, grid_optimum  # noqa: E402
@@ -268,7 +269,7 @@ def _list(kind: str, allowed: Sequence[str]):
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="edaq_readings.py",
         description="Run the pre-registered comparison of EDA_Q readings (docs/results.md).",
     )

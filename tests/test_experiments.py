@@ -174,6 +174,28 @@ def test_script_help_runs_nothing(script, tmp_path):
     assert _docs_snapshot() == before
 
 
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_script_bad_flag_is_one_line_and_exit_2(script, tmp_path):
+    """An unknown flag: exit status 2, one error line on stderr, no traceback, nothing written."""
+    import subprocess
+
+    before = _docs_snapshot()
+    proc = subprocess.run(
+        [sys.executable, str(TESTS.parent / "experiments" / script), "--no-such-flag"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+    )
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert proc.returncode == 2, proc.stderr
+    # (A script with a required flag names that one first: argparse's order.)
+    assert len(lines) == 1 and ": error: " in lines[0], proc.stderr
+    assert "Traceback" not in proc.stderr and proc.stdout == ""
+    assert list(tmp_path.iterdir()) == []
+    assert _docs_snapshot() == before
+
+
 def test_sensitivity_cli_small_out_records_its_command(tmp_path, capsys):
     """At small size with --out: the block and figure go to --out, the docs stay as they are,
     and the block names the command that made it (not the full-size one)."""
