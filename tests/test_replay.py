@@ -179,8 +179,8 @@ def test_feasible_gait_walks_ten_steps(replay: str):
     mt = out["metrics"]
     assert mt["walked"] and not mt["fell"], mt["fall_reason"]
     assert mt["steps_completed"] == 10
-    # It advances: at least half the planned 1.5 m (open loop 1.35 m,
-    # the balance controller 1.22 m; docs/walking.md).
+    # It advances: at least half the planned 1.5 m (docs/walking.md has
+    # the distances of the default's 30-seed evaluation).
     assert mt["distance_ratio"] > 0.5
     assert mt["peak_torque_nm"] <= MODEL.torque_limit_nm * (1 + 1e-9)
     assert 0.0 < mt["tracking_rms_deg"] < 5.0
