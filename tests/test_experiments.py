@@ -155,45 +155,40 @@ def _docs_snapshot() -> dict[str, bytes]:
     return {str(p): p.read_bytes() for p in sorted(docs.rglob("*")) if p.is_file()}
 
 
-@pytest.mark.parametrize("script", SCRIPTS)
-def test_script_help_runs_nothing(script, tmp_path):
-    """``--help`` prints the usage and exits 0 before any work (no file, no doc touched)."""
+def _run_script(script: str, flag: str, cwd: Path):
+    """``experiments/<script> <flag>`` in a subprocess from ``cwd``; checks it wrote nothing."""
     import subprocess
 
     before = _docs_snapshot()
     proc = subprocess.run(
-        [sys.executable, str(TESTS.parent / "experiments" / script), "--help"],
+        [sys.executable, str(TESTS.parent / "experiments" / script), flag],
         capture_output=True,
         text=True,
         timeout=120,
-        cwd=tmp_path,
+        cwd=cwd,
     )
+    assert list(cwd.iterdir()) == []
+    assert _docs_snapshot() == before
+    return proc
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_script_help_runs_nothing(script, tmp_path):
+    """``--help`` prints the usage and exits 0 before any work (no file, no doc touched)."""
+    proc = _run_script(script, "--help", tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.startswith("usage:") and "--out" in proc.stdout
-    assert list(tmp_path.iterdir()) == []
-    assert _docs_snapshot() == before
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_script_bad_flag_is_one_line_and_exit_2(script, tmp_path):
     """An unknown flag: exit status 2, one error line on stderr, no traceback, nothing written."""
-    import subprocess
-
-    before = _docs_snapshot()
-    proc = subprocess.run(
-        [sys.executable, str(TESTS.parent / "experiments" / script), "--no-such-flag"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        cwd=tmp_path,
-    )
+    proc = _run_script(script, "--no-such-flag", tmp_path)
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
     assert proc.returncode == 2, proc.stderr
     # (A script with a required flag names that one first: argparse's order.)
     assert len(lines) == 1 and ": error: " in lines[0], proc.stderr
     assert "Traceback" not in proc.stderr and proc.stdout == ""
-    assert list(tmp_path.iterdir()) == []
-    assert _docs_snapshot() == before
 
 
 def test_sensitivity_cli_small_out_records_its_command(tmp_path, capsys):
