@@ -200,6 +200,14 @@ def _compiled_kinks():
     return jax.jit(jax.vmap(probe, in_axes=(None, 0))), None
 
 
+# An energy loss of at least 1 mJ is a real impact (the three gaits with one
+# lose 11 to 104 mJ); below 1e-12 J it is float64 rounding of a landing at
+# rest (the paper robot's energies are of order 1 J, so 1e-12 is about 1e4
+# float64 ulps).
+_REAL_IMPACT_J = 1e-3
+_NO_IMPACT_J = 1e-12
+
+
 def test_hessian_vector_product_leaves_out_a_zero_weighted_impact(x64, monkeypatch):
     """At impact weight 0 the HVP differentiates the cost without the impact term.
 
@@ -229,8 +237,15 @@ def test_hessian_vector_product_leaves_out_a_zero_weighted_impact(x64, monkeypat
     value = jax.jit(_cost_without_impact)
     for point, x in _points().items():
         x = jnp.asarray(x)
-        report = gait_report(problem, x)
-        assert float(report.impact_energy_loss_j) > 0.0, point  # a real impact, weighted 0
+        loss = float(gait_report(problem, x).impact_energy_loss_j)
+        if point == "mid-range":
+            # The symmetric mid-range gait lands its swing foot at rest: the
+            # loss is 0 physically and a rounding error in float64 (0.0 or
+            # about 3e-34 J, sign and size depending on the CPU's kernels).
+            assert abs(loss) < _NO_IMPACT_J, (point, loss)
+        else:
+            # A real impact (0.011 to 0.10 J at these gaits), weighted 0.
+            assert loss > _REAL_IMPACT_J, (point, loss)
         assert np.asarray(value(problem, x)) == np.asarray(problem.cost(x)), point
     rng = np.random.default_rng(17)
     x = jnp.asarray(_points()["random, knees on their limit"])
