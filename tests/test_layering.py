@@ -4,7 +4,8 @@ Every ``import`` of an ``edaq_jax`` module anywhere in a module's source
 counts: at the top, inside functions and under ``TYPE_CHECKING`` alike, since
 a deferred import is still a dependency.  The layers, bottom to top:
 
-- base: ``edaq_jax._pytree``, ``edaq_jax._version``, ``edaq_jax._json``;
+- base: ``edaq_jax._pytree``, ``edaq_jax._version``, ``edaq_jax._json``,
+  ``edaq_jax._checks``;
 - ``edaq_jax.biped`` (the physics) and ``edaq_jax.strategies`` (the search
   distributions), side by side and blind to each other;
 - ``edaq_jax.io`` (what lands on disk);
@@ -35,7 +36,7 @@ ALLOWED = {
     "search": {BASE, "biped", "strategies", "io", "search"},
     TOOLS: {BASE, "biped", "strategies", "io", "search", TOOLS},
 }
-_BASE_MODULES = {"_pytree", "_version", "_json"}
+_BASE_MODULES = {"_pytree", "_version", "_json", "_checks"}
 
 
 def layer_of(module: str) -> str:

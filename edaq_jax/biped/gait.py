@@ -32,6 +32,7 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
+from edaq_jax._checks import FieldTypeError, check_count
 from edaq_jax._pytree import pytree_dataclass, static_field
 from edaq_jax.biped import closed_chain
 from edaq_jax.biped.model import (
@@ -91,17 +92,18 @@ class GaitSpec(FieldTable):
 
     def __post_init__(self) -> None:
         name = type(self).__name__
-        ns = self.num_samples
-        if isinstance(ns, bool) or not isinstance(ns, (int, np.integer)) or ns < 4:
-            raise ValueError(f"{name}.num_samples = {ns!r}: must be an integer >= 4")
-        ks = tuple(self.key_pose_samples)
-        if len(ks) != NUM_KEY_POSES or not all(
-            isinstance(k, (int, np.integer)) and not isinstance(k, bool) for k in ks
-        ):
-            raise ValueError(
-                f"{name}.key_pose_samples = {self.key_pose_samples!r}: must be "
-                f"{NUM_KEY_POSES} integer sample indices"
-            )
+        ns = check_count(f"{name}.num_samples", self.num_samples, 4)
+        what = f"{NUM_KEY_POSES} integer sample indices"
+        try:
+            ks = tuple(self.key_pose_samples)
+        except TypeError:  # None, a number: not a sequence
+            raise FieldTypeError(
+                f"{name}.key_pose_samples = {self.key_pose_samples!r}: must be a sequence of {what}"
+            ) from None
+        if not all(isinstance(k, (int, np.integer)) and not isinstance(k, bool) for k in ks):
+            raise FieldTypeError(f"{name}.key_pose_samples = {ks!r}: must be {what}")
+        if len(ks) != NUM_KEY_POSES:
+            raise ValueError(f"{name}.key_pose_samples = {ks!r}: must be {what}")
         increasing = all(a < b for a, b in zip(ks[:-1], ks[1:], strict=True))
         if ks[0] != 0 or not increasing or ks[-1] >= ns:
             raise ValueError(
@@ -109,15 +111,11 @@ class GaitSpec(FieldTable):
                 f"at key pose 1), increase strictly and stay below num_samples = {ns}"
             )
         object.__setattr__(self, "key_pose_samples", tuple(int(k) for k in ks))
-        cs = self.checks_per_sample
-        if isinstance(cs, bool) or not isinstance(cs, (int, np.integer)) or cs < 1:
-            raise ValueError(
-                f"{name}.checks_per_sample = {cs!r}: must be an integer >= 1 (dense check "
-                "points per sample interval; 1 checks at the samples only)"
-            )
-        object.__setattr__(self, "checks_per_sample", int(cs))
+        # dense check points per sample interval; 1 checks at the samples only
+        cs = check_count(f"{name}.checks_per_sample", self.checks_per_sample, 1)
+        object.__setattr__(self, "checks_per_sample", cs)
         if not isinstance(self.dense_cost, (bool, np.bool_)):
-            raise ValueError(f"{name}.dense_cost = {self.dense_cost!r}: must be true or false")
+            raise FieldTypeError(f"{name}.dense_cost = {self.dense_cost!r}: must be true or false")
         object.__setattr__(self, "dense_cost", bool(self.dense_cost))
         if not isinstance(self.trajectory, str) or self.trajectory not in closed_chain.TRAJECTORIES:
             raise ValueError(

@@ -16,6 +16,7 @@ from typing import Any, Self
 
 import numpy as np
 
+from edaq_jax._checks import FieldTypeError
 from edaq_jax._pytree import pytree_dataclass
 
 JOINT_NAMES = (
@@ -80,11 +81,12 @@ def _leaf_type_error(value: Any) -> str | None:
 
 
 def _check_leaf_types(cls_name: str, values: dict[str, Any]) -> None:
-    """``ValueError`` naming the first field whose value is not a real number."""
+    """``FieldTypeError`` (a TypeError and a ValueError) naming the first field
+    whose value is not a real number."""
     for field, value in values.items():
         why = _leaf_type_error(value)
         if why is not None:
-            raise ValueError(f"{cls_name}.{field} = {value!r}: must be a real number ({why})")
+            raise FieldTypeError(f"{cls_name}.{field} = {value!r}: must be a real number ({why})")
 
 
 def _check_finite(cls_name: str, name: str, value: Any) -> float:
@@ -112,6 +114,14 @@ class FieldTable:
 @pytree_dataclass
 class BipedModel(FieldTable):
     """Robot parameters (SI units). Leaves are floats, so sweeps can vmap them.
+
+    Every field must be a real, finite number (``FieldTypeError`` for a
+    string, None, a bool or a complex; ``ValueError`` for NaN or inf); the
+    lengths, masses, gravity and limits of ``_POSITIVE`` must be > 0, with
+    no upper bound: the planar chain's equations hold at any scale, and a
+    robot that cannot make the step (``thigh_length_m = 10``) shows as
+    violated constraints, not as wrong numbers (docs/model.md, "Modelling
+    choices"). The joint limits must lie in [-pi/2, pi/2 + 1] rad.
 
     Paper reference: section VI and Fig. 2.
     """
@@ -229,6 +239,6 @@ def _from_dict(cls: type, base: Any, fields: dict[str, Any]) -> Any:
         if f.name in changes and not f.metadata.get("static", False):
             v = changes[f.name]
             if isinstance(v, bool) or not isinstance(v, (int, float)):
-                raise ValueError(f"{cls.__name__}.{f.name} = {v!r}: must be a number")
+                raise FieldTypeError(f"{cls.__name__}.{f.name} = {v!r}: must be a number")
             changes[f.name] = float(v)
     return dataclasses.replace(base, **changes)

@@ -18,6 +18,7 @@ import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 
+from edaq_jax._checks import FieldTypeError, describe
 from edaq_jax._pytree import pytree_dataclass, static_field
 from edaq_jax.biped import cost as cost_module
 from edaq_jax.biped.cost import CostWeights, GaitReport, evaluate_gait
@@ -57,6 +58,20 @@ def check_key_poses(key_poses: Any, *, batched: bool, finite: bool = True) -> ja
         raise ValueError(
             f"{field}: shape {shape} given; expected {want} (key poses x joints, radians)"
         )
+    return check_angles(key_poses, field, finite=finite)
+
+
+def check_angles(key_poses: Any, field: str, *, finite: bool = True) -> jax.Array:
+    """``check_key_poses`` without the shape check: dtype and range of any shape.
+
+    For callers that take their own shapes (``refine``: (..., 3, 6));
+    ``field`` names the argument in the messages, whose indices are those
+    of ``key_poses``.
+
+    Raises:
+      FieldTypeError: complex, boolean or non-numeric values.
+      ValueError: a concrete angle that is not finite or beyond one turn.
+    """
     dtype = getattr(key_poses, "dtype", None)
     if dtype is None:
         try:
@@ -66,7 +81,7 @@ def check_key_poses(key_poses: Any, *, batched: bool, finite: bool = True) -> ja
     kind = np.dtype(dtype).kind if dtype != jnp.bfloat16 else "f"
     if kind not in "iuf":
         what = {"c": "complex", "b": "boolean"}.get(kind, f"non-numeric ({dtype})")
-        raise ValueError(
+        raise FieldTypeError(
             f"{field}: {what} values given; expected real joint angles in radians "
             "(float or integer)"
         )
@@ -108,6 +123,13 @@ class GaitProblem:
     bounds: tuple = static_field(default=None)
 
     def __post_init__(self) -> None:
+        for field, cls in (("model", BipedModel), ("gait", GaitSpec), ("weights", CostWeights)):
+            value = getattr(self, field)
+            if not isinstance(value, cls):
+                raise FieldTypeError(
+                    f"GaitProblem.{field} = {describe(value)}: must be a {cls.__name__} "
+                    f"(e.g. {cls.__name__}.paper())"
+                )
         if self.bounds is None:
             if not all(
                 _is_concrete(v) and np.ndim(v) == 0
@@ -146,8 +168,16 @@ class GaitProblem:
         gait: GaitSpec | None = None,
         weights: CostWeights | None = None,
     ) -> GaitProblem:
+        """The problem of ``model``, ``gait`` and ``weights``, each defaulting to the paper's.
+
+        Raises:
+          FieldTypeError: a part that is not a ``BipedModel``, ``GaitSpec`` or
+            ``CostWeights`` (checked by the constructor).
+        """
         return cls(
-            model or BipedModel.paper(), gait or GaitSpec.paper(), weights or CostWeights.paper()
+            BipedModel.paper() if model is None else model,
+            GaitSpec.paper() if gait is None else gait,
+            CostWeights.paper() if weights is None else weights,
         )
 
     def replace(self, **changes: Any) -> GaitProblem:

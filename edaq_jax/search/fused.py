@@ -22,14 +22,18 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
+from edaq_jax._checks import FieldTypeError, check_count, describe
 from edaq_jax._pytree import pytree_dataclass
+from edaq_jax.search.run_table import check_params
 from edaq_jax.strategies.base import Strategy, problem_bounds
 
 __all__ = [
     "OptimizeResult",
     "RunCarry",
+    "check_problem",
+    "check_run",
+    "check_strategy",
     "concatenate_histories",
     "finish",
     "init_run",
@@ -103,10 +107,39 @@ def _check_shapes(strategy: Strategy, problem: Any) -> None:
         )
 
 
-def _check_num(num: Any) -> int:
-    if isinstance(num, bool) or not isinstance(num, (int, np.integer)) or num < 0:
-        raise ValueError(f"num_generations = {num!r}: must be an integer >= 0")
-    return int(num)
+_STRATEGY_METHODS = ("default_params", "init", "ask", "tell")
+_PROBLEM_METHODS = ("lower", "upper", "population_cost_and_aux", "evaluate")
+
+
+def check_strategy(strategy: Any) -> Strategy:
+    """``strategy``, or ``FieldTypeError`` if it lacks the protocol's methods."""
+    if isinstance(strategy, type) or not all(hasattr(strategy, m) for m in _STRATEGY_METHODS):
+        raise FieldTypeError(
+            f"strategy = {describe(strategy)}: must be a strategy object with "
+            f"{', '.join(_STRATEGY_METHODS)} (e.g. EDAQ.from_problem(problem))"
+        )
+    return strategy
+
+
+def check_problem(problem: Any) -> Any:
+    """``problem``, or ``FieldTypeError`` if it lacks what a run calls."""
+    if isinstance(problem, type) or not all(hasattr(problem, m) for m in _PROBLEM_METHODS):
+        raise FieldTypeError(
+            f"problem = {describe(problem)}: must be a problem with "
+            f"{', '.join(_PROBLEM_METHODS)} (a GaitProblem, e.g. GaitProblem.paper())"
+        )
+    return problem
+
+
+def check_run(strategy: Any, problem: Any, params: Any) -> Any:
+    """The checks of a run's arguments, before anything is traced: the
+    strategy, the problem, their shapes and the params (``check_params``,
+    the check ``optimize_sweep`` applies). Returns the params (the
+    strategy's defaults for None)."""
+    check_strategy(strategy)
+    check_problem(problem)
+    _check_shapes(strategy, problem)
+    return check_params(strategy, params)
 
 
 def init_run(strategy: Strategy, problem: Any, key: jax.Array, params: Any = None) -> RunCarry:
@@ -115,10 +148,10 @@ def init_run(strategy: Strategy, problem: Any, key: jax.Array, params: Any = Non
     Args:
       key: PRNG key of the whole run.
       params: strategy params; ``None`` means ``strategy.default_params()``.
+        Concrete values are checked (``check_run``); traced ones (a sweep's
+        lanes) are not.
     """
-    _check_shapes(strategy, problem)
-    if params is None:
-        params = strategy.default_params()
+    params = check_run(strategy, problem, params)
     init_key, run_key = jax.random.split(key)
     return RunCarry(state=strategy.init(init_key, params), key=run_key)
 
@@ -160,7 +193,7 @@ def run_generations(
     Returns:
       the carry after the chunk and the history chunk, a dict of (num,) arrays.
     """
-    num = _check_num(num)
+    num = check_count("num_generations", num, 0)
     if params is None:
         params = strategy.default_params()
     return _run_generations_jit(strategy, _ByIdentity(problem), carry, params, num)
@@ -210,11 +243,19 @@ def optimize(
         ``evaluate``.
       key: PRNG key; the same key gives the same result.
       params: strategy params; ``None`` means the strategy's defaults.
-      num_generations: G (paper: 100).
+        Checked as ``optimize_sweep`` checks them (``check_params``: the
+        strategy's params type, every value real, finite and in
+        ``HYPERPARAMETER_RANGES``) where concrete; traced values pass.
+      num_generations: G >= 1 (paper: 100).
+
+    Raises:
+      FieldTypeError: a strategy or problem without the methods a run calls,
+        params of another strategy, a value of the wrong type.
+      ValueError: num_generations < 1, a hyperparameter out of range, a
+        strategy whose shape differs from the problem's bounds.
     """
-    num_generations = _check_num(num_generations)
-    if params is None:
-        params = strategy.default_params()
+    num_generations = check_count("num_generations", num_generations)
+    params = check_run(strategy, problem, params)
     carry = init_run(strategy, problem, key, params)
     carry, history = run_generations(strategy, problem, carry, params, num_generations)
     return finish(problem, carry, history)

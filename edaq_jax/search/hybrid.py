@@ -21,9 +21,10 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from edaq_jax._checks import FieldTypeError, check_count, describe
 from edaq_jax._pytree import pytree_dataclass, static_field
 from edaq_jax.biped.problem import KEY_POSES_SHAPE, GaitProblem, gait_report
-from edaq_jax.search.fused import OptimizeResult, _ByIdentity, optimize
+from edaq_jax.search.fused import OptimizeResult, _ByIdentity, check_run, optimize
 from edaq_jax.search.gradient import (
     _population_cost,
     _population_value_and_grad,
@@ -33,7 +34,6 @@ from edaq_jax.search.refine import (
     DEFAULT_PARAMETERIZATION,
     DEFAULT_PENALTY_SCHEDULE,
     RefineResult,
-    _check_steps,
     refine,
 )
 from edaq_jax.strategies.base import level_grid, levels_to_angles
@@ -153,13 +153,13 @@ def gradient_cost_ratio(
     Returns:
       the ratio (> 0).
     """
-    batch_size = _check_steps(batch_size, "batch_size")
+    batch_size = check_count("batch_size", batch_size)
     if method not in RATIO_METHODS:
         raise ValueError(
             f"gradient_cost_ratio.method = {method!r}: must be one of {', '.join(RATIO_METHODS)}"
         )
     if method == "measured":
-        repeats = _check_steps(repeats, "repeats")
+        repeats = check_count("repeats", repeats)
     dtype = jnp.result_type(float)
     cache_key = (
         method,
@@ -250,8 +250,11 @@ def count_budget(
         ("refine_steps", refine_steps),
         ("num_refined", num_refined),
     ):
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
-            raise ValueError(f"{name} = {v!r}: must be an integer >= 0")
+        check_count(name, v, 0)
+    if isinstance(ratio, (bool, np.bool_)) or not isinstance(
+        ratio, (int, float, np.integer, np.floating)
+    ):
+        raise FieldTypeError(f"ratio = {describe(ratio)}: must be a finite number > 0")
     if not (math.isfinite(ratio) and ratio > 0):
         raise ValueError(f"ratio = {ratio!r}: must be a finite number > 0")
     eda = int(num_generations) * int(population_size)
@@ -378,10 +381,15 @@ def hybrid(
       ``HybridResult``, whose ``budget`` counts per run in evaluation
       equivalents.
     """
+    if not isinstance(problem, GaitProblem):
+        raise FieldTypeError(
+            f"problem = {describe(problem)}: must be a GaitProblem (e.g. GaitProblem.paper())"
+        )
     if strategy is None:
         strategy = EDAQ.from_problem(problem)
-    if refine_steps != 0:
-        refine_steps = _check_steps(refine_steps, "refine_steps")
+    num_generations = check_count("num_generations", num_generations)
+    params = check_run(strategy, problem, params)
+    refine_steps = check_count("refine_steps", refine_steps, 0)
     derive = hasattr(strategy, "num_levels")
     if num_refine is None:
         num_refine = getattr(strategy, "num_elites", 0) if derive else 0

@@ -21,9 +21,10 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from edaq_jax._checks import FieldTypeError, check_count, describe
 from edaq_jax._pytree import pytree_dataclass
 from edaq_jax.biped import cost as cost_module
-from edaq_jax.biped.problem import KEY_POSES_SHAPE, GaitProblem, problem_cost
+from edaq_jax.biped.problem import KEY_POSES_SHAPE, GaitProblem, check_angles, problem_cost
 from edaq_jax.search.gradient import _fused_value_and_grad, impact_branch
 
 __all__ = [
@@ -170,12 +171,6 @@ def _check_parameterization(name: str) -> str:
             f"parameterization = {name!r}: must be one of {', '.join(map(repr, PARAMETERIZATIONS))}"
         )
     return name
-
-
-def _check_steps(steps: Any, field: str = "steps") -> int:
-    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
-        raise ValueError(f"{field} = {steps!r}: must be an integer >= 1")
-    return int(steps)
 
 
 def _penalty_scales(schedule: Any, steps: int, dtype: Any) -> jax.Array:
@@ -360,7 +355,10 @@ def refine(
 
     Args:
       problem: the gait problem; its ``lower``/``upper`` are the joint limits.
-      key_poses: (3, 6) or (..., 3, 6) starting key poses, rad; a start
+      key_poses: (3, 6) or (..., 3, 6) starting key poses, rad: real and
+        finite, within one turn (2 pi, ``biped.problem.MAX_ABS_ANGLE_RAD``);
+        integer, float16 and bfloat16 starts are cast up to the default
+        float dtype. A start
         outside the limits is first clipped into them. All starts run in one
         compiled, vmapped ``lax.scan``; it compiles once per optimizer
         structure, number of starts, steps and dtype: two optimizers built
@@ -387,8 +385,18 @@ def refine(
     Returns:
       ``RefineResult``: the best gait seen (never worse than the start), its
       cost and the histories, with the leading axes of ``key_poses``.
+
+    Raises:
+      FieldTypeError: a problem that is not a ``GaitProblem``; complex,
+        boolean or text key poses; a steps count that is not an integer.
+      ValueError: a bad shape, a NaN, infinite or beyond-a-turn angle, steps
+        < 1, an unknown parameterization or a bad penalty schedule.
     """
-    steps = _check_steps(steps)
+    if not isinstance(problem, GaitProblem):
+        raise FieldTypeError(
+            f"problem = {describe(problem)}: must be a GaitProblem (e.g. GaitProblem.paper())"
+        )
+    steps = check_count("steps", steps)
     parameterization = _check_parameterization(parameterization)
     shape = tuple(np.shape(key_poses))
     if len(shape) < 2 or shape[-2:] != KEY_POSES_SHAPE:
@@ -396,9 +404,9 @@ def refine(
             f"key_poses: shape {shape} given; expected (3, 6) or (..., 3, 6) "
             "(key poses x joints, radians)"
         )
-    x = jnp.asarray(key_poses)
-    if not jnp.issubdtype(x.dtype, jnp.floating):
-        x = x.astype(jnp.result_type(float))
+    # Integers, float16 and bfloat16 are cast up to the default float dtype;
+    # complex, boolean, NaN and infinite starts are refused here, not in optax.
+    x = check_angles(key_poses, "key_poses")
     lead = shape[:-2]
     flat = x.reshape((-1,) + KEY_POSES_SHAPE)
     if optimizer is None:

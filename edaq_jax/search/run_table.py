@@ -15,9 +15,11 @@ import math
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
+from edaq_jax._checks import FieldTypeError, describe, is_traced
 from edaq_jax.strategies import EDAQ, UMDA, GaussianEDA, RandomSearch
 
 __all__ = [
@@ -25,6 +27,7 @@ __all__ = [
     "STRATEGY_NAMES",
     "RunTable",
     "check_hyperparameter",
+    "check_params",
     "hyperparameter_names",
     "make_run_table",
     "make_strategy",
@@ -106,9 +109,17 @@ def _range_text(name: str) -> str:
 
 
 def check_hyperparameter(name: str, value: Any) -> float:
-    """``value`` as a float, or ``ValueError`` naming the field, value and range."""
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise ValueError(f"{name} = {value!r}: must be a number")
+    """``value`` as a float, or an error naming the field, the value and the range.
+
+    Raises:
+      FieldTypeError: not a real number (None, a string, a bool, a complex).
+      ValueError: NaN, infinite or outside ``HYPERPARAMETER_RANGES[name]``.
+    """
+    if isinstance(value, (bool, np.bool_)) or not isinstance(
+        value, (int, float, np.integer, np.floating)
+    ):
+        what = f" in {_range_text(name)}" if name in HYPERPARAMETER_RANGES else " (finite)"
+        raise FieldTypeError(f"{name} = {describe(value)}: must be a number{what}")
     x = float(value)
     if name in HYPERPARAMETER_RANGES:
         lo, hi, lo_closed, hi_closed = HYPERPARAMETER_RANGES[name]
@@ -119,6 +130,58 @@ def check_hyperparameter(name: str, value: Any) -> float:
     elif not math.isfinite(x):
         raise ValueError(f"{name} = {x!r}: must be finite")
     return x
+
+
+def check_params(strategy: Any, params: Any) -> Any:
+    """The strategy's params, checked as ``optimize_sweep`` checks its grid.
+
+    ``None`` gives ``strategy.default_params()``. Otherwise ``params`` must be
+    of the type of the strategy's defaults (``EDAQParams`` for ``EDAQ``), and
+    every concrete leaf real, of the default's shape, finite and within
+    ``HYPERPARAMETER_RANGES`` (``check_hyperparameter``). Leaves being traced
+    (the sweep vmaps over params) have no value to check and pass.
+
+    Raises:
+      FieldTypeError: params of another strategy or not params at all; a
+        leaf that is not a real number.
+      ValueError: a leaf of the wrong shape, or out of range.
+    """
+    default = strategy.default_params()
+    if params is None:
+        return default
+    if type(params) is not type(default):
+        raise FieldTypeError(
+            f"params = {describe(params)}: must be {type(default).__name__}, the params of "
+            f"{type(strategy).__name__} (its default_params(), changed with dataclasses.replace)"
+        )
+    for field in dataclasses.fields(default):
+        value = getattr(params, field.name)
+        if is_traced(value):
+            continue
+        shape = np.shape(getattr(default, field.name))
+        if isinstance(value, (np.ndarray, jax.Array)):
+            real = jnp.issubdtype(value.dtype, jnp.floating) or jnp.issubdtype(
+                value.dtype, jnp.integer
+            )
+            if not real:
+                raise FieldTypeError(
+                    f"{field.name} = {describe(value)}: must be a real number, not {value.dtype}"
+                )
+            if value.shape != shape:
+                raise ValueError(
+                    f"{field.name} has shape {value.shape}: must be {shape}, the shape of "
+                    f"{type(strategy).__name__}'s default (one run; optimize_sweep runs many)"
+                )
+            values = np.asarray(value).astype(np.float64).reshape(-1).tolist()
+        elif shape == ():
+            values = [value]
+        else:
+            raise FieldTypeError(
+                f"{field.name} = {describe(value)}: must be an array of shape {shape}"
+            )
+        for v in values:
+            check_hyperparameter(field.name, v)
+    return params
 
 
 def _shortest(value: Any) -> float:
@@ -222,6 +285,17 @@ def _check_seeds(seeds: Any) -> np.ndarray:
         raise ValueError(
             f"seeds[{int(np.argmax(bad))}] = {int(array[bad][0])}: must be in [0, 2**32)"
         )
+    # A repeated seed repeats a run bit for bit (the same key) and counts it
+    # twice in the medians over seeds: refused, not dropped, so the table
+    # has the length the caller asked for.
+    _, first, counts = np.unique(array, return_index=True, return_counts=True)
+    if (counts > 1).any():
+        i = int(np.flatnonzero(counts > 1)[0])
+        again = int(np.flatnonzero(array == array[first[i]])[1])
+        raise ValueError(
+            f"seeds[{again}] = {int(array[again])}: must be distinct (it repeats "
+            f"seeds[{int(first[i])}]; a repeated seed repeats the same run)"
+        )
     return array.astype(np.uint32)
 
 
@@ -280,7 +354,8 @@ def make_run_table(
     """Every configuration of the grid, each with every seed (seeds vary fastest).
 
     Args:
-      seeds: a count n (seeds 0 .. n - 1) or a sequence of integers in [0, 2**32).
+      seeds: a count n (seeds 0 .. n - 1) or a sequence of distinct integers
+        in [0, 2**32).
       params_grid: ``{field: values}`` (the Cartesian product of the value
         lists), or a sequence of ``{field: value}`` configurations (for paired
         values such as (w_f, w_g)), or None (one configuration: ``params``).
@@ -288,7 +363,8 @@ def make_run_table(
         ``strategy.default_params()``.
 
     Raises:
-      ValueError: empty seeds or grid, an unknown field, a value out of range.
+      ValueError: empty seeds or grid, a repeated seed, an unknown field, a
+        value out of range.
     """
     if params is None:
         params = strategy.default_params()

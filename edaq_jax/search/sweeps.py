@@ -45,7 +45,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from edaq_jax.search.fused import _ByIdentity, init_run, run_generations
+from edaq_jax._checks import check_count, check_size
+from edaq_jax.search.fused import _ByIdentity, check_run, init_run, run_generations
 from edaq_jax.search.run_table import (
     HYPERPARAMETER_RANGES,
     STRATEGY_NAMES,
@@ -342,12 +343,6 @@ def _check_devices(devices: Any) -> tuple:
     return devices
 
 
-def _check_positive(name: str, value: Any) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"{name} = {value!r}: must be an integer >= 1")
-    return int(value)
-
-
 def plan_sweep(
     strategy: Any,
     problem: Any,
@@ -367,19 +362,22 @@ def plan_sweep(
     Arguments as ``optimize_sweep``.
 
     Raises:
-      ValueError: bad seeds, grid, sizes or devices, or a sweep whose memory
-        estimate exceeds the limit (naming the largest chunk size that fits).
+      FieldTypeError: a strategy, problem, params or size of the wrong type.
+      ValueError: bad seeds, grid, params, sizes or devices, or a sweep whose
+        memory estimate exceeds the limit (naming the largest chunk size
+        that fits).
     """
-    num_generations = _check_positive("num_generations", num_generations)
+    num_generations = check_count("num_generations", num_generations)
+    params = check_run(strategy, problem, params)  # what optimize checks
     devices = _check_devices(devices)
     if batch_size is None:
         batch_size = 1 if devices[0].platform == "cpu" else 0  # 0: all lanes of the chunk
-    elif batch_size != 0:
-        batch_size = _check_positive("batch_size", batch_size)
+    else:
+        batch_size = check_count("batch_size", batch_size)
     if chunk_size is not None:
-        chunk_size = _check_positive("chunk_size", chunk_size)
-    if params is None:
-        params = strategy.default_params()
+        chunk_size = check_count("chunk_size", chunk_size)
+    if max_memory_bytes is not None:
+        max_memory_bytes = check_size("max_memory_bytes", max_memory_bytes, "bytes")
     # Check the grid and the size before building a table of it.
     _, points = _grid_points(
         params_grid, hyperparameter_names(strategy, params), type(strategy).__name__
@@ -481,7 +479,9 @@ def optimize_sweep(
       strategy: immutable strategy configuration (one group of shape
         settings), e.g. ``EDAQ.from_problem(problem)``.
       problem: the problem (``GaitProblem`` or the same interface).
-      seeds: a count n (seeds 0 .. n - 1) or a sequence of ints in [0, 2**32).
+      seeds: a count n (seeds 0 .. n - 1) or a sequence of distinct ints in
+        [0, 2**32) (a repeated seed is refused: it would repeat a run
+        exactly and count it twice in the medians).
       params_grid: ``{field: values}`` over float Params fields (Cartesian
         product, seeds varying fastest), a sequence of ``{field: value}``
         configurations, or None (``params`` only).
@@ -490,12 +490,13 @@ def optimize_sweep(
         estimate allows).
       devices: the devices to shard the run axis over (default all local ones).
       params: values of the fields the grid leaves alone (default the
-        strategy's defaults).
-      batch_size: lanes vmapped together per step on a device: 1 (the CPU
-        default) reproduces single runs bitwise; 0 (the default elsewhere)
-        vmaps all the chunk's lanes of a device at once.
-      max_memory_bytes: the limit of the memory check (default 3/4 of a
-        device's memory, half the host's RAM on CPU).
+        strategy's defaults), checked as the grid is (``check_params``).
+      batch_size: lanes vmapped together per step on a device, an integer
+        >= 1: 1 (the CPU default) reproduces single runs bitwise; a number
+        at least the lanes of a device vmaps them all at once, what None
+        does on GPUs and TPUs.
+      max_memory_bytes: the limit of the memory check, a finite number > 0
+        (default 3/4 of a device's memory, half the host's RAM on CPU).
       runs: a slice of the run table to compute (e.g. ``process_runs(n)`` on
         one host of many); the result keeps the table's run indices.
 
@@ -531,10 +532,10 @@ def process_runs(
     ``jax.process_index()`` and ``jax.process_count()``. Pass the slice as
     ``optimize_sweep(..., runs=...)``; ``merge_results`` joins the parts.
     """
-    num_runs = _check_positive("num_runs", num_runs)
+    num_runs = check_count("num_runs", num_runs)
     index = jax.process_index() if process_index is None else process_index
     count = jax.process_count() if process_count is None else process_count
-    count = _check_positive("process_count", count)
+    count = check_count("process_count", count)
     if isinstance(index, bool) or not isinstance(index, (int, np.integer)):
         raise ValueError(f"process_index = {index!r}: must be an integer")
     if not 0 <= index < count:

@@ -31,6 +31,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from edaq_jax._checks import FieldTypeError, describe
+
 # Added to |tau| and f before taking the inverse in the rewards (eq. 16, 17),
 # so a zero torque or a zero ZMP error gives a large finite value, not inf.
 INVERSE_EPSILON = 1e-12
@@ -80,7 +82,7 @@ def check_config(
 
     def _int(name: str, value: Any) -> int:
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-            raise ValueError(f"{cls_name}.{name} = {value!r}: must be an integer")
+            raise FieldTypeError(f"{cls_name}.{name} = {describe(value)}: must be an integer")
         return int(value)
 
     n = _int("population_size", population_size)
@@ -99,14 +101,30 @@ def check_config(
             raise ValueError(f"{cls_name}.num_levels = {nd}: must be >= 2")
 
 
+def _real_array(cls_name: str, name: str, value: Any) -> np.ndarray:
+    """``value`` as a float64 array, or ``FieldTypeError`` if it is not real numbers."""
+    try:
+        array = np.asarray(value)
+    except (TypeError, ValueError):  # ragged nested lists
+        array = np.asarray(None, dtype=object)
+    if array.dtype.kind not in "iuf":
+        raise FieldTypeError(
+            f"{cls_name}.{name} = {describe(value)}: must be a real (Nm, Nq) array of joint "
+            "limits in radians (float or integer)"
+        )
+    return array.astype(np.float64)
+
+
 def bounds_to_tuples(cls_name: str, lower: Any, upper: Any) -> tuple[tuple, tuple]:
     """Validate a joint-limit box and return it as hashable tuples of tuples.
 
     Args:
-      lower, upper: (Nm, Nq) joint limits in radians (key poses x joints).
+      lower, upper: (Nm, Nq) joint limits in radians (key poses x joints):
+        real numbers (float or integer; complex, boolean, text and None are
+        refused with a ``FieldTypeError``, not cast).
     """
-    lo = np.asarray(lower, dtype=np.float64)
-    hi = np.asarray(upper, dtype=np.float64)
+    lo = _real_array(cls_name, "lower", lower)
+    hi = _real_array(cls_name, "upper", upper)
     if lo.ndim != 2:
         raise ValueError(f"{cls_name}.lower has shape {lo.shape}: must be 2-D (key poses, joints)")
     if hi.shape != lo.shape:
@@ -201,8 +219,22 @@ class BoxStrategy:
 
 
 def problem_bounds(problem: Any) -> tuple[np.ndarray, np.ndarray]:
-    """``problem.lower`` and ``problem.upper`` as float64 numpy arrays."""
-    return np.asarray(problem.lower, dtype=np.float64), np.asarray(problem.upper, dtype=np.float64)
+    """``problem.lower`` and ``problem.upper`` as float64 numpy arrays.
+
+    Raises:
+      FieldTypeError: ``problem`` has no ``lower`` and ``upper`` (None, a
+        string, a model instead of a problem).
+    """
+    lower, upper = getattr(problem, "lower", None), getattr(problem, "upper", None)
+    if lower is None or upper is None or callable(lower) or callable(upper):  # str.lower
+        raise FieldTypeError(
+            f"problem = {describe(problem)}: must be a problem with lower and upper bounds "
+            "(a GaitProblem, e.g. GaitProblem.paper(), or a SyntheticProblem)"
+        )
+    return (
+        _real_array("problem", "lower", lower),
+        _real_array("problem", "upper", upper),
+    )
 
 
 def level_grid(lower: tuple, upper: tuple, num_levels: int) -> jax.Array:
