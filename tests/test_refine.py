@@ -64,6 +64,17 @@ def test_refine_shapes_with_leading_axes():
     assert np.all(np.asarray(out.cost) < np.asarray(out.initial_cost))
 
 
+def test_float16_starts_are_cast_up_as_the_problem_does():
+    """float16 starts failed inside optax; they are cast to float32 first (README),
+    so they run the float32 program of the other tests on the float32 values."""
+    starts = _starts().astype(np.float16)
+    out = refine_module.refine(_problem(), starts, steps=REFINE_STEPS)
+    assert out.key_poses.dtype == np.float32
+    same = refine_module.refine(_problem(), starts.astype(np.float32), steps=REFINE_STEPS)
+    np.testing.assert_array_equal(out.key_poses, same.key_poses)
+    np.testing.assert_array_equal(out.cost, same.cost)
+
+
 def test_refine_clips_starts_outside_the_limits():
     p = _problem()
     starts = _starts()
