@@ -170,12 +170,17 @@ def test_c2_at_the_phase_boundaries_and_leg_swap_periodic():
             assert np.abs(a[0] - b[0][::-1]).max() <= 1e-5 * s
 
 
-def test_soft_landing_no_impact():
-    """The front foot arrives with zero velocity: the impact map removes no energy."""
-    imp = cost_module.strike_impact(MODEL, CLOSED, jnp.asarray(GAITS[0], jnp.float32))
-    spline = cost_module.strike_impact(MODEL, GaitSpec.paper(), jnp.asarray(GAITS[0], jnp.float32))
+def test_soft_landing_no_impact(x64):
+    """The front foot arrives with zero velocity: the impact map removes no energy.
+
+    In float64: the loss is a difference of two kinetic energies of about
+    0.28 J, so float32 rounding alone (a few ulps, 1e-7 J) would be above
+    the bound; float64's is about 1e-16 J.
+    """
+    imp = cost_module.strike_impact(MODEL, CLOSED, jnp.asarray(GAITS[0], jnp.float64))
+    spline = cost_module.strike_impact(MODEL, GaitSpec.paper(), jnp.asarray(GAITS[0], jnp.float64))
     assert float(spline.energy_loss_j) > 1e-3
-    assert abs(float(imp.energy_loss_j)) <= 1e-6 * float(spline.energy_loss_j) + 1e-9
+    assert abs(float(imp.energy_loss_j)) <= 1e-9
 
 
 def test_fused_gradient_follows_the_closed_chain():
@@ -201,12 +206,14 @@ def test_fused_gradient_follows_the_closed_chain():
 BEFORE_POPULATION_COST = (float.fromhex("0x1.1169a2p-3"), float.fromhex("0x1.f1bd3ap+10"))
 BEFORE_EVALUATE_COST = float.fromhex("0x1.1169ap-3")
 BEFORE_DENSE_SOLE = float.fromhex("0x1.3acc0ep-7")
+_FLOAT32_COST_RTOL = 1e-6
+_FLOAT32_POSITION_ATOL_M = 1e-7
 
 
 def test_spline_option_reproduces_the_cost_before_it():
     """trajectory = "spline" (the paper preset's) gives the numbers the project
-    gave before the option: bit for bit on CPU; elsewhere float32 rounding of a
-    differently fused program (1e-6)."""
+    gave before the option, to float32 rounding (bit for bit on the CPU that
+    recorded them; other CPUs and devices round the fused programs differently)."""
     gaits = json.loads(Path(FIXTURES, "replay_gaits.json").read_text())
     x = np.stack([np.asarray(gaits[k]["key_poses_rad"]) for k in ("walks", "falls")])
     problem = GaitProblem.paper()
@@ -219,8 +226,13 @@ def test_spline_option_reproduces_the_cost_before_it():
         float(report.dense_max_violation["SOLE"]),
     )
     want = (*BEFORE_POPULATION_COST, BEFORE_EVALUATE_COST, BEFORE_DENSE_SOLE)
-    rtol = 0.0 if jax.default_backend() == "cpu" else 1e-6
-    np.testing.assert_allclose(got, want, rtol=rtol, atol=0)
+    # The constants were recorded on one CPU; another CPU's kernels (FMA,
+    # vector width) round the float32 programs differently.  The costs sit
+    # 1.2e-7 to 4.2e-7 (relative) from their float64 values: 1e-6 is about 8
+    # float32 ulps.  SOLE is a 9.6 mm foot position along a 0.3 m chain,
+    # 1.9e-6 relative from float64: 1e-7 m is float32 rounding of that chain.
+    np.testing.assert_allclose(got[:3], want[:3], rtol=_FLOAT32_COST_RTOL, atol=0)
+    np.testing.assert_allclose(got[3], want[3], rtol=0, atol=_FLOAT32_POSITION_ATOL_M)
 
 
 def test_smoothstep_ends():

@@ -331,7 +331,10 @@ def test_float16_gaits_are_cast_up_not_computed_in():
     assert float(PROBLEM.cost(half)) == want and np.isfinite(want)
     costs = PROBLEM.population_cost(np.stack([half, half]))
     assert costs.dtype == jnp.zeros(()).dtype
-    np.testing.assert_array_equal(np.asarray(costs), want)
+    assert costs[0] == costs[1]  # one program, the same input
+    # The population pass and the one-gait cost are two fused programs: equal
+    # to float32 rounding (1e-6, a few ulps), not bit for bit on every CPU.
+    np.testing.assert_allclose(np.asarray(costs), want, rtol=1e-6)
 
 
 @pytest.mark.parametrize("bad", [1e30, -7.0, 2 * math.pi + 1e-3])

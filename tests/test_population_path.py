@@ -214,7 +214,10 @@ def test_fusible_is_an_exact_identity(x64, dtype):
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_stored_is_an_exact_identity(x64, dtype):
     info = np.finfo(dtype)
-    special = [0.0, -0.0, 1.0, -3.5, info.tiny, info.tiny / 4, info.max, -info.max, np.inf, -np.inf]
+    # No subnormal: XLA:CPU may flush a divide's subnormal result to zero,
+    # depending on the thread it runs on (the identity is only promised for
+    # normal numbers, zeros of either sign, infinities and NaN).
+    special = [0.0, -0.0, 1.0, -3.5, info.tiny, info.max, -info.max, np.inf, -np.inf]
     rng = np.random.default_rng(1)
     values = np.concatenate([np.array(special + [np.nan], dtype), rng.standard_normal(1000) * 1e3])
     values = values.astype(dtype)

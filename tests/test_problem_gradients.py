@@ -211,7 +211,7 @@ _NO_IMPACT_J = 1e-12
 def test_hessian_vector_product_leaves_out_a_zero_weighted_impact(x64, monkeypatch):
     """At impact weight 0 the HVP differentiates the cost without the impact term.
 
-    Its value function equals the cost bitwise there, and the HVP equals the
+    Its value function equals the cost there (to float64 rounding), and the HVP equals the
     one through the impact branch (the previous test's program, run on the
     same problem with its weight set to 0) to float64 rounding: the impact
     adds 0 times its second derivatives.  Tolerance 1e-12 of the largest
@@ -246,7 +246,10 @@ def test_hessian_vector_product_leaves_out_a_zero_weighted_impact(x64, monkeypat
         else:
             # A real impact (0.011 to 0.10 J at these gaits), weighted 0.
             assert loss > _REAL_IMPACT_J, (point, loss)
-        assert np.asarray(value(problem, x)) == np.asarray(problem.cost(x)), point
+        # Two compiled programs over the same per-sample terms (the impact
+        # adds exactly 0 to one of them): equal to float64 rounding, since XLA
+        # may fuse the two differently on another CPU.
+        np.testing.assert_allclose(value(problem, x), problem.cost(x), rtol=1e-14, err_msg=point)
     rng = np.random.default_rng(17)
     x = jnp.asarray(_points()["random, knees on their limit"])
     for _ in range(2):
