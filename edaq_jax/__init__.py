@@ -46,6 +46,7 @@ _LAZY = {
     "optimize": "search.fused",
     "GaitProblem": "biped.problem",
     "EDAQ": "strategies",
+    "EDAQChain": "strategies",
     "UMDA": "strategies",
     "EDAQReading": "strategies",
     "GaussianEDA": "strategies",
@@ -87,7 +88,14 @@ if TYPE_CHECKING:  # what static tools see: the eager imports
         plan_sweep,
         process_runs,
     )
-    from edaq_jax.strategies import EDAQ, UMDA, EDAQReading, GaussianEDA, RandomSearch
+    from edaq_jax.strategies import (
+        EDAQ,
+        UMDA,
+        EDAQChain,
+        EDAQReading,
+        GaussianEDA,
+        RandomSearch,
+    )
 
 
 # Modules that moved when the package was split into layers (docs/architecture.md):
@@ -253,6 +261,7 @@ __all__ = [
     "CONSTRAINTS",
     "DENSE_CONSTRAINTS",
     "EDAQ",
+    "EDAQChain",
     "EDAQReading",
     "UMDA",
     "BipedModel",

@@ -1,5 +1,5 @@
-"""One suite every strategy passes (EDAQ, UMDA, RandomSearch, GaussianEDA), on ToyProblem,
-plus checks of EDA_Q's equations against a loop-by-loop NumPy reference."""
+"""One suite every strategy passes (EDAQ, UMDA, RandomSearch, GaussianEDA, EDAQChain), on
+ToyProblem, plus checks of EDA_Q's equations against a loop-by-loop NumPy reference."""
 
 from __future__ import annotations
 
@@ -28,6 +28,7 @@ from edaq_jax.strategies import (
     EDAQ,
     METRIC_NAMES,
     UMDA,
+    EDAQChain,
     EDAQState,
     GaussianEDA,
     RandomSearch,
@@ -46,7 +47,7 @@ _REFERENCE_TOLERANCE = 1e-6
 PROBLEM = ToyProblem()
 EVALUATE = jax.jit(PROBLEM.population_cost_and_aux)
 N, NB, ND = 16, 4, 20
-STRATEGY_NAMES = ("edaq", "umda", "random_search", "gaussian")
+STRATEGY_NAMES = ("edaq", "umda", "random_search", "gaussian", "edaq_chain")
 
 
 def make_strategy(name: str, problem=PROBLEM):
@@ -58,6 +59,8 @@ def make_strategy(name: str, problem=PROBLEM):
         return RandomSearch.from_problem(problem, population_size=N)
     if name == "gaussian":
         return GaussianEDA.from_problem(problem, population_size=N, num_elites=NB)
+    if name == "edaq_chain":
+        return EDAQChain.from_problem(problem, population_size=N)
     raise KeyError(name)
 
 
@@ -106,6 +109,11 @@ def assert_valid_state(name: str, state, population=None) -> None:
         assert np.all(np.isfinite(state.mean)) and np.all(np.isfinite(state.std))
         assert np.all(state.std > 0)
         assert np.all((state.mean >= lower) & (state.mean <= upper))
+    if name == "edaq_chain":
+        for leaf in (state.mean, state.sigma, state.chol, state.regression):
+            assert np.all(np.isfinite(leaf))
+        assert float(state.sigma) > 0
+        assert np.all(np.diagonal(state.chol, axis1=-2, axis2=-1) > 0)
     assert not np.isnan(state.best_cost)
     best = np.asarray(state.best_key_poses)
     assert np.all(np.isfinite(best)) and np.all((best >= lower) & (best <= upper))

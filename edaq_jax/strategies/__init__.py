@@ -1,4 +1,4 @@
-"""Search strategies: EDA_Q (the paper's method) and its baselines.
+"""Search strategies: EDA_Q (the paper's method, discrete and continuous) and its baselines.
 
 All share the evosax-style functional shape ``init / ask / tell`` on
 immutable configuration (see ``base.Strategy``).
@@ -14,6 +14,7 @@ from edaq_jax.strategies.edaq import (
     edaq_rewards,
     propagate_marginals,
 )
+from edaq_jax.strategies.edaq_chain import EDAQChain, EDAQChainParams, EDAQChainState
 from edaq_jax.strategies.gaussian import GaussianEDA, GaussianEDAParams, GaussianEDAState
 from edaq_jax.strategies.random_search import (
     RandomSearch,
@@ -24,6 +25,9 @@ from edaq_jax.strategies.umda import UMDA, UMDAParams, UMDAState
 
 __all__ = [
     "EDAQ",
+    "EDAQChain",
+    "EDAQChainParams",
+    "EDAQChainState",
     "EDAQParams",
     "EDAQState",
     "GaussianEDA",
