@@ -22,10 +22,17 @@ here, never asserted in tests.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 
 from edaq_jax import _moved_names
-from edaq_jax.cli.bench_tool import markdown_table, run_bench, write_outputs
+from edaq_jax.cli.bench_tool import (
+    MAX_REPEATS,
+    check_sizes,
+    markdown_table,
+    run_bench,
+    write_outputs,
+)
 
 
 def _sizes(text: str) -> tuple[int, ...]:
@@ -61,15 +68,25 @@ def build_parser() -> argparse.ArgumentParser:
         prog=PROG,
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="exit status: 0 done; 2 bad input or --out in use by another run (one line "
-        "on stderr, checked before any measurement); 1 a file could not be written (one "
-        "line naming the path and the cause); 130 interrupted (SIGINT): nothing written.",
+        epilog="sizes are checked before any measurement: --repeats at most "
+        f"{MAX_REPEATS} (the median of more is no more precise); --populations and "
+        "--sweep-sizes by the memory their rows need, estimated from shapes (the gait "
+        "report per gait, the sweep's runs and lanes), against 3/4 of the device's memory "
+        "(half the RAM on a CPU).\n\n"
+        "exit status: 0 done; 2 bad input, a size too large or --out in use by another run "
+        "(one line on stderr, checked before any measurement); 1 a file could not be "
+        "written (one line naming the path and the cause); 130 interrupted (SIGINT), 143 "
+        "terminated (SIGTERM): stopped between two timed calls, nothing written (a "
+        "signal while the outputs are written lets them finish: 0).",
     )
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     parser.add_argument("--quick", action="store_true", help="small sizes, under a minute")
     parser.add_argument("--out", default="bench_out", help="output directory")
     parser.add_argument(
-        "--repeats", type=_repeats, default=None, help="timed repeats per measurement"
+        "--repeats",
+        type=_repeats,
+        default=None,
+        help=f"timed repeats per measurement, 1 to {MAX_REPEATS}",
     )
     parser.add_argument(
         "--populations",
@@ -89,39 +106,60 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from edaq_jax.cli.common import os_error_line, os_error_of
+    from edaq_jax.cli.common import stop_signals
+
+    # SIGINT/SIGTERM taken first, acted on between timed calls (never inside JAX).
+    with stop_signals():
+        return _main(argv)
+
+
+def _main(argv: list[str] | None) -> int:
+    from edaq_jax.cli.common import cannot_write, check_stop, os_error_of, stopped_status
     from edaq_jax.io.config import ConfigError
     from edaq_jax.io.rundir import check_out_path, check_unlocked, lock_out_dir
 
     parser = build_parser()
     args = parser.parse_args(argv)
+    out = None
     try:
-        # Before any measurement (they take minutes): a folder that can be written
-        # and that no other run holds.
-        out = check_out_path(args.out, "out")
-        check_unlocked(out, "out")
-    except ValueError as exc:
-        parser.error(str(exc))
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        with lock_out_dir(out):
-            result = run_bench(
-                quick=args.quick,
-                repeats=args.repeats,
-                populations=args.populations,
-                sweep_sizes=args.sweep_sizes,
-            )
-            write_outputs(result, str(out))
+        try:
+            # Before any measurement (they take minutes): a folder that can be written
+            # and that no other run holds, and sizes that fit (cli/bench_tool.check_sizes).
+            out = check_out_path(args.out, "out")
+            check_unlocked(out, "out")
+            check_sizes(args.quick, args.repeats, args.populations, args.sweep_sizes)
+        except ValueError as exc:
+            parser.error(str(exc))
+        check_stop()
+        made = not out.exists()
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            with lock_out_dir(out):
+                result = run_bench(
+                    quick=args.quick,
+                    repeats=args.repeats,
+                    populations=args.populations,
+                    sweep_sizes=args.sweep_sizes,
+                )
+                check_stop()  # the last safe point: from here the outputs are written whole
+                write_outputs(result, str(out))
+        except BaseException:
+            if made:  # a folder this call made and left empty goes again
+                with contextlib.suppress(OSError):
+                    out.rmdir()
+            raise
     except ConfigError as exc:
         parser.error(str(exc))
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted; nothing written to {out}", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        what, status = stopped_status(exc)
+        where = f" to {out}" if out is not None else ""
+        print(f"{PROG}: {what}; nothing written{where}", file=sys.stderr)
+        return status
     except Exception as exc:
         err = os_error_of(exc)
         if err is None:
             raise
-        print(f"{PROG}: error: {os_error_line(err, None)}", file=sys.stderr)
+        print(f"{PROG}: error: {cannot_write(err, out)}", file=sys.stderr)
         return 1
     print(markdown_table(result))
     return 0
@@ -131,4 +169,6 @@ def main(argv: list[str] | None = None) -> int:
 __getattr__ = _moved_names(__name__, "edaq_jax.cli.bench_tool")
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from edaq_jax.cli.common import run_command
+
+    run_command(main, PROG)

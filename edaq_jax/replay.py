@@ -21,7 +21,13 @@ from collections.abc import Sequence
 from edaq_jax import _moved_names
 from edaq_jax.biped.simulate import ReplayConfig
 from edaq_jax.cli.common import OneLineParser
-from edaq_jax.cli.replay_tool import add_balance_flags, balance_fields, replay_run, summary_line
+from edaq_jax.cli.replay_tool import (
+    MAX_PHYSICS_STEPS,
+    add_balance_flags,
+    balance_fields,
+    replay_run,
+    summary_line,
+)
 from edaq_jax.io.replay_files import load_run
 
 PROG = "edaq_jax.replay"
@@ -38,7 +44,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("dir", metavar="DIR", help="a run's output folder (holds result.json)")
     p.add_argument(
-        "--steps", type=int, default=d.num_steps, help=f"steps to walk (default {d.num_steps})"
+        "--steps",
+        type=int,
+        default=d.num_steps,
+        help=f"steps to walk (default {d.num_steps}); a walk of more than "
+        f"{MAX_PHYSICS_STEPS:.0e} physics steps (steps x period / --timestep) or whose "
+        "series exceed half the RAM is refused before it starts",
     )
     p.add_argument(
         "--kp",
@@ -125,6 +136,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
     except ValueError as exc:
         parser.error(str(exc))
+    except Exception as exc:  # a file that cannot be written: one line, exit 1
+        from edaq_jax.cli.common import cannot_write, os_error_of
+
+        err = os_error_of(exc)
+        if err is None:
+            raise
+        print(f"{PROG}: error: {cannot_write(err, args.dir)}", file=sys.stderr)
+        return 1
     print(f"replay: {summary_line(report)}")
     print(f"outputs in {args.dir}")
     return 0

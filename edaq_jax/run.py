@@ -165,7 +165,9 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         metavar="N",
         help="after the run, N gradient steps on the best gait and the final elites "
-        "(the EDA_Q -> gradient hybrid; default 0, the paper)",
+        "(the EDA_Q -> gradient hybrid; default 0, the paper; at most "
+        f"{run_config.MAX_REFINE_STEPS}: each step is a value-and-gradient call and a row of "
+        "result.json's history)",
     )
     r.add_argument(
         "--polish-iterations",
@@ -173,7 +175,8 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="N",
         help="after the refinement, up to N SLSQP iterations on the best gait: eq. (10) on "
         "the dense grid subject to the dense check's constraints (edaq_jax.search.polish; the "
-        "walking preset's 200; default 0, the paper)",
+        "walking preset's 200; default 0, the paper; at most "
+        f"{run_config.MAX_POLISH_ITERATIONS}: it converges in tens)",
     )
     r.add_argument(
         "--replay",
@@ -287,4 +290,4 @@ def _main(argv: Sequence[str] | None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    _cli.run_command(main, PROG)  # signals after the outputs, XLA teardown: see there

@@ -14,7 +14,7 @@ import argparse
 from collections.abc import Sequence
 
 from edaq_jax.cli import sweep_tool
-from edaq_jax.cli.common import OneLineParser
+from edaq_jax.cli.common import OneLineParser, run_command
 from edaq_jax.cli.sweep_outputs import format_summary, summary, write_outputs
 from edaq_jax.cli.sweep_processes import HEARTBEAT_TIMEOUT_S, INIT_TIMEOUT_S
 from edaq_jax.cli.sweep_spec import (
@@ -158,4 +158,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run_command(main, PROG)

@@ -24,7 +24,9 @@ import numpy as np
 __all__ = [
     "POPULATIONS_FULL",
     "POPULATIONS_QUICK",
+    "MAX_REPEATS",
     "SWEEP_BATCH",
+    "check_sizes",
     "machine",
     "markdown_table",
     "plot_throughput",
@@ -38,6 +40,17 @@ POPULATIONS_QUICK = (16, 256, 4096)
 # batch_size): about 2x faster than one lane at a time on this CPU and
 # no faster beyond (docs/performance.md).
 SWEEP_BATCH = 100
+# --repeats above this is refused: a row's time is its median over the repeats,
+# whose error shrinks as 1/sqrt(repeats) (at 100 it is within ~10% of the run
+# to run noise docs/performance.md reports), while the bench's time grows with
+# them: the full bench's 7 repeats take about 20 minutes on a CPU.
+MAX_REPEATS = 100
+
+
+def _median_loop_check() -> None:
+    from edaq_jax.cli.common import check_stop
+
+    check_stop()  # a safe point: between two timed calls, never inside JAX
 
 
 def _median_time(fn: Callable[[], Any], repeats: int, min_time_s: float = 0.0) -> float:
@@ -45,6 +58,7 @@ def _median_time(fn: Callable[[], Any], repeats: int, min_time_s: float = 0.0) -
     times = []
     start = time.perf_counter()
     while len(times) < repeats or (time.perf_counter() - start < min_time_s and len(times) < 50):
+        _median_loop_check()
         t = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t)
@@ -399,6 +413,7 @@ def _run_bench(quick, repeats, populations, sweep_sizes, grad_populations) -> di
     problem = e.GaitProblem.paper()
     pops = populations or (POPULATIONS_QUICK if quick else POPULATIONS_FULL)
     result: dict[str, Any] = {"quick": quick, "repeats": repeats, "machine": machine()}
+    _median_loop_check()
     result["evals_per_s"] = bench_throughput(problem, pops, repeats)
     rates = result["evals_per_s"]["float32"]
     best = max(rates, key=rates.get)  # the population of the best float32 rate
@@ -414,7 +429,62 @@ def _run_bench(quick, repeats, populations, sweep_sizes, grad_populations) -> di
     result["sweep_runs_per_s"] = largest["runs_per_s"]
     result["sweep_ask_tell_share"] = largest["ask_tell_share"]
     result.update(bench_edaq_vs_cmaes(problem, repeats))
+    _median_loop_check()
     return result
+
+
+def check_sizes(
+    quick: bool,
+    repeats: int | None,
+    populations: tuple[int, ...] | None,
+    sweep_sizes: tuple[int, ...] | None,
+) -> None:
+    """Refuse (``ConfigError``) sizes the bench could not measure; builds nothing.
+
+    --repeats: at most ``MAX_REPEATS``.  --populations and --sweep-sizes: the
+    memory their largest row needs, estimated from shapes as the run and the
+    sweep estimate theirs (``jax.eval_shape``: the gait report of one gait,
+    twice per gait for the population cost and four times for its gradient,
+    in float64; a sweep row's runs and lanes as ``optimize_sweep`` counts
+    them), against 3/4 of the device's memory (half the RAM on a CPU).
+    """
+    from edaq_jax.io.config import ConfigError
+
+    if repeats is not None and repeats > MAX_REPEATS:
+        raise ConfigError(
+            "repeats",
+            repeats,
+            f"an integer in [1, {MAX_REPEATS}] (the median of more is no more precise)",
+        )
+    import jax
+    import jax.numpy as jnp
+
+    import edaq_jax as e
+    from edaq_jax.search import sweeps
+
+    problem = e.GaitProblem.paper()
+    limit = sweeps.default_memory_limit(jax.devices()[0])
+    where = "half the RAM" if jax.devices()[0].platform == "cpu" else "3/4 of the device's memory"
+    pops = populations or (POPULATIONS_QUICK if quick else POPULATIONS_FULL)
+    with _x64(True):
+        gait = jax.ShapeDtypeStruct((3, 6), jnp.float64)
+        per_gait = sweeps._tree_bytes(jax.eval_shape(problem.evaluate, gait)) + 18 * 8
+    # The gradient rows run at the first three populations, needing more.
+    rows = [("populations", n, (4 if n in pops[:3] else 2) * n * per_gait) for n in pops]
+    if sweep_sizes:
+        estimate = sweeps.estimate_memory(e.EDAQ.from_problem(problem), problem, 100)
+        rows += [
+            ("sweep_sizes", n, estimate.device_bytes(n, math.gcd(n, SWEEP_BATCH)))
+            for n in sweep_sizes
+        ]
+    for field, n, need in rows:
+        if need > limit:
+            raise ConfigError(
+                field,
+                n,
+                f"a size whose row fits in {where} ({sweeps._gib(limit)} here)",
+                reason=f"its row needs about {sweeps._gib(need)}",
+            )
 
 
 def markdown_table(result: dict) -> str:
@@ -490,9 +560,16 @@ def plot_throughput(result: dict, path: str) -> str:
 
 def write_outputs(result: dict, out: str) -> None:
     """bench.json, bench.md and throughput.png, each written atomically."""
+    from edaq_jax.cli.common import naming
     from edaq_jax.io.export import write_json_atomic, write_text_atomic
 
     os.makedirs(out, exist_ok=True)
-    write_json_atomic(os.path.join(out, "bench.json"), result)
-    write_text_atomic(os.path.join(out, "bench.md"), markdown_table(result))
-    plot_throughput(result, os.path.join(out, "throughput.png"))
+    path = os.path.join(out, "bench.json")
+    with naming(path):
+        write_json_atomic(path, result)
+    path = os.path.join(out, "bench.md")
+    with naming(path):
+        write_text_atomic(path, markdown_table(result))
+    path = os.path.join(out, "throughput.png")
+    with naming(path):
+        plot_throughput(result, path)

@@ -17,8 +17,9 @@ import errno
 import logging
 import os
 import re
+import signal
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -117,13 +118,97 @@ __all__ = [
     "library_messages",
     "error_text",
     "cannot_write",
+    "naming",
     "check_stop",
     "clear_stop",
     "os_error_line",
     "os_error_of",
     "request_stop",
+    "run_command",
     "stop_deferred",
+    "stop_signals",
+    "Terminated",
 ]
+
+
+# Signals -------------------------------------------------------------------------
+#
+# edaq_jax.run has its own copy of these (it came first); the sweep and the bench
+# use these.
+
+_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, handled as SIGINT is (exit status 128 + 15)."""
+
+
+def _record_signal(signum: int, frame: object) -> None:
+    del frame
+    # Raised at the command's next safe point (check_stop), never inside JAX.
+    request_stop(Terminated() if signum == signal.SIGTERM else KeyboardInterrupt())
+
+
+def stopped_status(exc: KeyboardInterrupt) -> tuple[str, int]:
+    """("interrupted", 130) for SIGINT, ("terminated", 143) for SIGTERM."""
+    return ("terminated", 143) if isinstance(exc, Terminated) else ("interrupted", 130)
+
+
+@contextlib.contextmanager
+def stop_signals() -> Iterator[None]:
+    """SIGINT and SIGTERM recorded for the next safe point while the block runs
+    (``request_stop``; a second signal raises at once), the previous handlers
+    restored after it and a signal still pending dropped.  Outside the main
+    thread signals are left alone."""
+    try:
+        previous = {s: signal.signal(s, _record_signal) for s in _SIGNALS}
+    except ValueError:  # not the main thread
+        yield
+        return
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        clear_stop()
+
+
+def run_command(main: Callable[[], int | None], prog: str) -> NoReturn:
+    """The ``__main__`` of a tool: run ``main`` and leave with its exit status.
+
+    SIGINT and SIGTERM are recorded from here on (so none arriving before
+    ``main`` installs its own handlers, or after it restored them, raises a
+    KeyboardInterrupt traceback), ignored once ``main`` has returned (its
+    outputs are complete: the status stays main's), and the process ends with
+    ``os._exit`` after flushing stdout and stderr: the interpreter's teardown,
+    where XLA's threads may still run and a signal would kill the process
+    silently (status -2) or crash it, is skipped.
+    """
+    for s in _SIGNALS:
+        signal.signal(s, _record_signal)
+    try:
+        status = main()
+    except SystemExit as exc:  # argparse's exit 2 and --help's 0; the line is printed
+        status = exc.code
+    except KeyboardInterrupt as exc:  # an impatient second signal outside main's handling
+        what, status = stopped_status(exc)
+        print(f"{prog}: {what}", file=sys.stderr)
+    except BaseException:  # a defect: its traceback, then the same exit
+        import traceback
+
+        traceback.print_exc()
+        status = 1
+    for s in _SIGNALS:
+        signal.signal(s, signal.SIG_IGN)
+    if status is None:
+        status = 0
+    elif not isinstance(status, int):
+        print(status, file=sys.stderr)
+        status = 1
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(status)
 
 
 # Errors of the file system ------------------------------------------------------
@@ -142,6 +227,18 @@ def os_error_of(exc: BaseException) -> OSError | None:
         seen.add(id(exc))
         exc = exc.__cause__ or exc.__context__
     return None
+
+
+@contextlib.contextmanager
+def naming(path: str | os.PathLike) -> Iterator[None]:
+    """An ``OSError`` of the block that names no file (a failed ``write`` on a full
+    disk names none) re-raised naming ``path``, so its one line says which file."""
+    try:
+        yield
+    except OSError as exc:
+        if exc.filename is not None or exc.errno is None:
+            raise
+        raise type(exc)(exc.errno, exc.strerror or str(exc), os.fspath(path)) from exc
 
 
 def cannot_write(err: OSError, where: str | os.PathLike | None) -> str:

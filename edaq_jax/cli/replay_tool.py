@@ -33,7 +33,63 @@ from edaq_jax.io.replay_files import (
     render_gif,
 )
 
-__all__ = ["add_balance_flags", "balance_fields", "replay_run", "summary_line"]
+__all__ = [
+    "MAX_PHYSICS_STEPS",
+    "add_balance_flags",
+    "balance_fields",
+    "check_replay_size",
+    "replay_run",
+    "summary_line",
+]
+
+# The replay's bounds, checked before it simulates (check_replay_size).  Time:
+# MuJoCo takes at least ~10 us a physics step of this 9-link biped on a CPU (the
+# servo and balance controller add Python work per servo tick), so 10^8 steps
+# are at least ~17 minutes for one walk, and the robustness checks walk it
+# about 20 times more; the default walk is 2 x 10^4 (10 steps of 1 s at 0.5 ms).
+MAX_PHYSICS_STEPS = 10**8
+# Memory: the walk's per-tick series (joint angles, torques, CoP, the gait
+# clock), measured at ~0.5 KiB per servo tick; counted at twice that, for
+# retime_max_rate times the planned ticks (room for a slowed gait clock).
+BYTES_PER_TICK = 1024
+
+
+def check_replay_size(config: ReplayConfig, period_s: float) -> None:
+    """Refuse (``ConfigError``) a replay too long to finish or to fit in memory.
+
+    The physics steps of one walk (``num_steps`` x ``period_s`` / ``timestep_s``)
+    must be at most ``MAX_PHYSICS_STEPS``; its per-tick series at most half
+    the RAM.  Computes nothing.
+    """
+    import math
+
+    from edaq_jax.io.config import ConfigError
+
+    ticks = config.num_steps * period_s * config.servo_hz
+    physics = ticks * config.physics_steps_per_tick
+    if physics > MAX_PHYSICS_STEPS:
+        field, value = "steps", config.num_steps
+        if config.physics_steps_per_tick > 1000:  # the timestep is what is off
+            field, value = "timestep", config.timestep_s
+        raise ConfigError(
+            field,
+            value,
+            f"a walk of at most {MAX_PHYSICS_STEPS:.0e} physics steps (steps x period "
+            f"{period_s:g} s / timestep; at >= 10 us a step, about 17 minutes)",
+            reason=f"{physics:.3g} physics steps",
+        )
+    try:
+        ram = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        ram = 8 * 2**30
+    need = math.ceil(ticks * config.retime_max_rate) * BYTES_PER_TICK
+    if need > ram // 2:
+        raise ConfigError(
+            "steps",
+            config.num_steps,
+            f"a walk whose series fit in half the RAM ({ram / 2**31:.3g} GiB)",
+            reason=f"about {need / 2**30:.3g} GiB",
+        )
 
 
 def add_balance_flags(p: argparse.ArgumentParser) -> None:
@@ -199,6 +255,7 @@ def replay_run(
     if config is None:
         servo_hz = float(result.get("config", {}).get("servo_hz", ReplayConfig.servo_hz))
         config = ReplayConfig(servo_hz=servo_hz)
+    check_replay_size(config, float(gait.period_s))
     sim = simulate(model, gait, key_poses, config)
     report: dict[str, Any] = {
         "gait_feasible": result.get("feasible"),
@@ -211,17 +268,22 @@ def replay_run(
         ladder = DEFAULT_PUSHES_NS if impulses_ns is None else impulses_ns
         report["robustness"] = robustness(model, gait, key_poses, config, ladder)
     title = summary_line(report)
-    from edaq_jax.io.rundir import record_written  # for the run's --overwrite
+    from edaq_jax.cli.common import naming
+    from edaq_jax.io.rundir import MANIFEST_FILE, record_written  # for the run's --overwrite
 
-    record_written(out, PLOT_FILE, REPLAY_FILE, *([ANIMATION_FILE] if render else []))
-    plot_replay(sim, model, out / PLOT_FILE, title)
+    with naming(out / MANIFEST_FILE):
+        record_written(out, PLOT_FILE, REPLAY_FILE, *([ANIMATION_FILE] if render else []))
+    with naming(out / PLOT_FILE):
+        plot_replay(sim, model, out / PLOT_FILE, title)
     report["plot"] = PLOT_FILE
     report["animation"] = None
     if render:
-        reason = render_gif(model, gait, key_poses, config, out / ANIMATION_FILE)
+        with naming(out / ANIMATION_FILE):
+            reason = render_gif(model, gait, key_poses, config, out / ANIMATION_FILE)
         report["animation"] = ANIMATION_FILE if reason is None else reason
     report = export.to_strict_json(report)
-    export.write_json_atomic(out / REPLAY_FILE, report)
+    with naming(out / REPLAY_FILE):
+        export.write_json_atomic(out / REPLAY_FILE, report)
     return report
 
 

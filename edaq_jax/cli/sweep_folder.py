@@ -13,8 +13,11 @@ import contextlib
 import datetime
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
+
+import numpy as np
 
 from edaq_jax.cli.sweep_spec import PLAN_FILE
 from edaq_jax.io.atomic import write_text_atomic
@@ -36,7 +39,9 @@ __all__ = [
     "check_out",
     "chunk_path",
     "clear_recorded",
-    "intact_chunk",
+    "chunk_mismatch",
+    "chunk_provenance",
+    "sealed_chunk",
     "record",
     "write_atomic",
 ]
@@ -148,19 +153,66 @@ def chunk_path(out: Path, group: int, chunk: int) -> Path:
     return out / CHECKPOINT_DIR / f"group{group:03d}-chunk{chunk:05d}.npz"
 
 
-def intact_chunk(path: Path) -> bool:
-    """True if the chunk file exists and reads back intact; a damaged one is moved aside."""
+def chunk_provenance(group: Any, group_index: int, chunk: int, **more: int) -> dict[str, Any]:
+    """What a chunk file records about where it belongs: the sweep's plan
+    (``SweepSpec.digest``), its group and chunk (and, in parts/, its process)."""
+    return {"plan_sha256": group.plan_sha256, "group": group_index, "chunk": chunk, **more}
+
+
+def chunk_mismatch(part: Any, plan: Any, chunk: int, provenance: Mapping[str, Any]) -> str | None:
+    """Why ``part`` (a loaded chunk file) is not chunk ``chunk`` of ``plan`` in the
+    sweep ``provenance`` names, or None if it is.
+
+    The record catches a file of another sweep (or of this folder before its
+    plan.json was edited) and a sibling's file put in its place; the runs
+    (seeds, hyperparameters, run indices, sizes) are compared too.
+    """
+    recorded = part.provenance
+    if recorded.get("plan_sha256") != provenance["plan_sha256"]:
+        return f"it was computed for another sweep than this {PLAN_FILE}"
+    for key, want in provenance.items():
+        if recorded.get(key) != want:
+            return f"it records {key} {recorded.get(key)!r}, not {want!r}"
+    want = plan.table.take(plan.chunk_slice(chunk))
+    same = (
+        len(part) == len(want)
+        and part.num_generations == plan.num_generations
+        and part.population_size == int(plan.strategy.population_size)
+        and np.array_equal(part.table.run_index, want.run_index)
+        and np.array_equal(part.table.seeds, want.seeds)
+        and part.table.fields == want.fields
+        and all(np.array_equal(part.table.values[k], want.values[k]) for k in want.fields)
+        and all(len(getattr(part, k)) == len(want) for k in part._ARRAYS)
+    )
+    return None if same else "it holds other runs than the chunk's"
+
+
+def _move_aside(path: Path, why: str) -> None:
+    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%SZ")
+    dest = path.parent.parent / DAMAGED_DIR / f"{path.name}.damaged-{stamp}"
+    dest.parent.mkdir(exist_ok=True)
+    os.replace(path, dest)
+    print(f"warning: {why}; moved to {dest}; running its chunk again", file=sys.stderr)
+
+
+def sealed_chunk(path: Path, plan: Any, chunk: int, provenance: Mapping[str, Any]) -> Any:
+    """The chunk file's result if it is intact and this sweep's chunk, else None.
+
+    A file that is damaged (truncated, failing its checksums) or belongs
+    elsewhere (``chunk_mismatch``) is moved to checkpoints-damaged/ with a
+    warning (never deleted), so its chunk runs again.
+    """
     from edaq_jax.search import sweeps
 
     if not path.exists():
-        return False
+        return None
     try:
-        sweeps.SweepResult.load(path)
+        part = sweeps.SweepResult.load(path)
     except sweeps.DamagedFileError as exc:
-        stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%SZ")
-        dest = path.parent.parent / DAMAGED_DIR / f"{path.name}.damaged-{stamp}"
-        dest.parent.mkdir(exist_ok=True)
-        os.replace(path, dest)
-        print(f"warning: {exc}; moved to {dest}; running its chunk again", file=sys.stderr)
-        return False
-    return True
+        _move_aside(path, str(exc))
+        return None
+    why = chunk_mismatch(part, plan, chunk, provenance)
+    if why is not None:
+        _move_aside(path, f"{path}: {why}")
+        return None
+    return part

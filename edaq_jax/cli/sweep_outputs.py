@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from edaq_jax.cli.common import naming, os_error_of
 from edaq_jax.cli.sweep_folder import (
     CONVERGENCE_FILE,
     CSV_FILE,
@@ -312,7 +313,9 @@ def write_outputs(
 
     A figure that cannot be drawn is reported through ``warn(message)``
     (default: a line on stderr) and skipped: the tables hold every number,
-    so a plotting failure never loses a finished sweep.
+    so a plotting failure never loses a finished sweep.  A figure that cannot
+    be *written* (full disk, no permission: an ``OSError``) raises, as every
+    other file does, so a sweep never ends with status 0 and a missing file.
     """
     record(out, *(out / f for f in OUTPUT_FILES if f != PLAN_FILE))
     if warn is None:
@@ -345,9 +348,13 @@ def write_outputs(
             ]
         )
     history["best_key_poses"] = np.concatenate([np.asarray(r.best_key_poses) for r in results])
-    write_npz_atomic(out / HISTORY_FILE, history)
+    with naming(out / HISTORY_FILE):  # a full disk's write names no file
+        write_npz_atomic(out / HISTORY_FILE, history)
     written["history"] = out / HISTORY_FILE
-    write_atomic(out / SUMMARY_FILE, json.dumps(summary(spec, groups, results), indent=2) + "\n")
+    with naming(out / SUMMARY_FILE):
+        write_atomic(
+            out / SUMMARY_FILE, json.dumps(summary(spec, groups, results), indent=2) + "\n"
+        )
     written["summary"] = out / SUMMARY_FILE
     lines = []
 
@@ -358,7 +365,8 @@ def write_outputs(
     writer = csv.writer(_Sink(), lineterminator="\n")
     writer.writerow(header)
     writer.writerows(rows)
-    write_atomic(out / CSV_FILE, "".join(lines))
+    with naming(out / CSV_FILE):
+        write_atomic(out / CSV_FILE, "".join(lines))
     written["csv"] = out / CSV_FILE
     figures = (
         ("convergence", CONVERGENCE_FILE, draw_convergence),
@@ -366,8 +374,11 @@ def write_outputs(
     )
     for key, name, draw in figures:
         try:
-            drawn = draw(out / name, spec, groups, results)
-        except Exception as exc:  # noqa: BLE001 - a figure is never fatal; the tables are written
+            with naming(out / name):
+                drawn = draw(out / name, spec, groups, results)
+        except Exception as exc:  # noqa: BLE001 - a drawing failure is not fatal; the tables are written
+            if os_error_of(exc) is not None:
+                raise
             warn(f"{name} not drawn ({type(exc).__name__}: {' '.join(str(exc).split())})")
             continue
         if drawn is not False:

@@ -17,13 +17,14 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from edaq_jax.cli.common import check_stop
 from edaq_jax.cli.sweep_folder import (
     LAYOUT_FILE,
     PARTS_DIR,
     PLAN_FILE,
     check_out,
+    chunk_mismatch,
+    chunk_provenance,
     clear_recorded,
     record,
     report_cleared,
@@ -168,25 +169,17 @@ def process_share(groups: Sequence[Group], process: int, count: int) -> list[tup
     return share
 
 
-def _load_part(path: Path, plan: Any, chunk: int) -> Any:
-    """The chunk file's result if it is readable and holds exactly the chunk's runs; else None."""
+def _load_part(path: Path, group: Group, gi: int, plan: Any, chunk: int, process: int) -> Any:
+    """The chunk file's result if it is readable and this sweep's chunk (its record:
+    plan, group, chunk, process; its runs: exactly the chunk's); else None."""
     from edaq_jax.search import sweeps
 
     try:
         part = sweeps.SweepResult.load(path)
     except Exception:  # absent, truncated, not an npz, missing arrays: all incomplete
         return None
-    want = plan.table.take(plan.chunk_slice(chunk))
-    same = (
-        len(part) == len(want)
-        and part.num_generations == plan.num_generations
-        and np.array_equal(part.table.run_index, want.run_index)
-        and np.array_equal(part.table.seeds, want.seeds)
-        and part.table.fields == want.fields
-        and all(np.array_equal(part.table.values[k], want.values[k]) for k in want.fields)
-        and all(len(getattr(part, k)) == len(want) for k in part._ARRAYS)
-    )
-    return part if same else None
+    provenance = chunk_provenance(group, gi, chunk, process=process)
+    return None if chunk_mismatch(part, plan, chunk, provenance) else part
 
 
 def run_part(
@@ -200,7 +193,7 @@ def run_part(
         (gi, plan, ci)
         for gi, plan in share
         for ci in range(plan.num_chunks)
-        if _load_part(_part_path(out, process, gi, ci), plan, ci) is None
+        if _load_part(_part_path(out, process, gi, ci), groups[gi], gi, plan, ci, process) is None
     ]
     total = sum(plan.num_chunks for _, plan in share)
     _part_path(out, process, 0, 0).parent.mkdir(parents=True, exist_ok=True)
@@ -215,7 +208,10 @@ def run_part(
     )
     with bar:
         for gi, plan, ci in todo:
-            plan.run_chunk(ci).save(_part_path(out, process, gi, ci))
+            check_stop()  # a safe point: between chunks
+            part = plan.run_chunk(ci)
+            part.provenance = chunk_provenance(groups[gi], gi, ci, process=process)
+            part.save(_part_path(out, process, gi, ci))
             bar.update(1)
     return len(todo)
 
@@ -236,7 +232,8 @@ def merge_parts(out: Path, groups: Sequence[Group], count: int) -> list[Any]:
         chunks = sum(plan.num_chunks for _, plan in share)
         for gi, plan in share:
             for ci in range(plan.num_chunks):
-                part = _load_part(_part_path(out, process, gi, ci), plan, ci)
+                path = _part_path(out, process, gi, ci)
+                part = _load_part(path, groups[gi], gi, plan, ci, process)
                 if part is None:
                     missing.setdefault(process, [0, chunks])[0] += 1
                 else:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import itertools
 import json
 import math
@@ -50,7 +51,10 @@ __all__ = [
 
 PLAN_FILE = "plan.json"
 
-PLAN_FORMAT = 1
+# 2: plan.json carries the sha256 of its own content (``SweepSpec.digest``), and
+# each chunk file records it (issue 31): an edited plan is refused on --resume.
+PLAN_FORMAT = 2
+PLAN_SEAL_KEY = "sha256"
 _PLAN_ALLOWED = "the plan.json a sweep of this version writes (start a new sweep)"
 
 # Keys every plan.json holds (besides "format").
@@ -219,6 +223,19 @@ class SweepSpec:
     heatmap: tuple[str, ...] | None
 
     def to_json(self) -> dict[str, Any]:
+        """What plan.json holds: the content and, last, its sha256 (``digest``)."""
+        return {**self._content(), PLAN_SEAL_KEY: self.digest}
+
+    @property
+    def digest(self) -> str:
+        """sha256 of the plan's content (its compact JSON, in key order).
+
+        plan.json stores it and every chunk file records it, so a chunk is
+        only ever merged into the sweep it was computed for.
+        """
+        return _content_digest(self._content())
+
+    def _content(self) -> dict[str, Any]:
         return {
             "format": PLAN_FORMAT,
             "strategies": list(self.strategies),
@@ -233,17 +250,21 @@ class SweepSpec:
         }
 
     @classmethod
-    def from_json(cls, data: Mapping[str, Any]) -> SweepSpec:
+    def from_json(cls, data: Mapping[str, Any], source: str = PLAN_FILE) -> SweepSpec:
+        """The spec a plan.json holds, checked as a new sweep's and against its seal.
+
+        ``source`` names the file in the errors (its path on --resume).
+        """
         if not isinstance(data, Mapping):
             raise SweepInputError(
-                PLAN_FILE, NO_VALUE, "a table of keys", reason=f"a {type(data).__name__}"
+                source, NO_VALUE, "a table of keys", reason=f"a {type(data).__name__}"
             )
         if data.get("format") != PLAN_FORMAT:
-            raise SweepInputError(f"{PLAN_FILE}.format", data.get("format"), str(PLAN_FORMAT))
+            raise SweepInputError(f"{source}.format", data.get("format"), str(PLAN_FORMAT))
         missing = [k for k in PLAN_KEYS if k not in data]
         if missing:
             raise SweepInputError(
-                PLAN_FILE, NO_VALUE, _PLAN_ALLOWED, reason=f"missing {', '.join(missing)}"
+                source, NO_VALUE, _PLAN_ALLOWED, reason=f"missing {', '.join(missing)}"
             )
         try:
             spec = cls(
@@ -259,7 +280,7 @@ class SweepSpec:
             )
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise SweepInputError(
-                PLAN_FILE,
+                source,
                 NO_VALUE,
                 _PLAN_ALLOWED,
                 reason=f"unreadable: {type(exc).__name__}: {exc}",
@@ -280,9 +301,28 @@ class SweepSpec:
             resolve_spec(values)
         except ConfigError as exc:
             raise SweepInputError(
-                f"{PLAN_FILE}.{exc.field}", exc.value, exc.allowed, exc.reason
+                f"{source}.{exc.field}", exc.value, exc.allowed, exc.reason
             ) from None
+        # Last, the seal: a hand edit that still parses (num_elites 4 -> 5, seeds
+        # 6 -> 7) must not resume as another sweep over chunks computed for this one.
+        recorded = data.get(PLAN_SEAL_KEY)
+        content = {k: v for k, v in data.items() if k != PLAN_SEAL_KEY}
+        if recorded != _content_digest(content) or recorded != spec.digest:
+            raise SweepInputError(
+                source,
+                NO_VALUE,
+                "the plan.json the sweep wrote (restore it, or start a new sweep)",
+                reason="its content differs from the sha256 it was written with: edited or damaged"
+                if isinstance(recorded, str)
+                else f"no {PLAN_SEAL_KEY} record",
+            )
         return spec
+
+
+def _content_digest(content: Mapping[str, Any]) -> str:
+    """sha256 of ``content`` as compact JSON (keys in their order: grid order matters)."""
+    text = json.dumps(content, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
 def load_config_file(path: str | os.PathLike) -> dict[str, Any]:
@@ -373,13 +413,15 @@ class Group:
 
     Attributes:
       strategy_name; sizes: the sizes the strategy has (others absent);
-      plan: its ``SweepPlan``; offset: its first row in the sweep.
+      plan: its ``SweepPlan``; offset: its first row in the sweep;
+      plan_sha256: the sweep's ``SweepSpec.digest``, which its chunk files record.
     """
 
     strategy_name: str
     sizes: dict[str, int]
     plan: Any
     offset: int
+    plan_sha256: str = ""
 
 
 @functools.lru_cache(maxsize=1)
@@ -452,7 +494,7 @@ def build_groups(spec: SweepSpec) -> list[Group]:
                 name,
                 "a sweep within the memory limit (fewer seeds or values, or --chunk-size)",
             ) from None
-        groups.append(Group(name, sizes, plan, offset))
+        groups.append(Group(name, sizes, plan, offset, spec.digest))
         offset += plan.num_runs
     return groups
 
@@ -509,7 +551,7 @@ def resolve_request(
                 f"the folder of a sweep, holding its {PLAN_FILE}",
                 reason=f"no readable {PLAN_FILE}: {exc}",
             ) from None
-        spec = SweepSpec.from_json(stored)
+        spec = SweepSpec.from_json(stored, str(out / PLAN_FILE))
         quiet = bool(values.get("quiet", False))
     else:
         merged = dict(load_config_file(config_file)) if config_file is not None else {}

@@ -15,19 +15,26 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 # The imports read like cli/sweep_processes.py's: both drive a sweep folder end to end.
-from edaq_jax.cli.common import cannot_write, os_error_of
+from edaq_jax.cli.common import (
+    cannot_write,
+    check_stop,
+    clear_stop,
+    os_error_of,
+    stop_deferred,
+    stop_signals,
+    stopped_status,
+)
 from edaq_jax.cli.sweep_folder import (
     CHECKPOINT_DIR,
     PLAN_FILE,
     check_out,
     chunk_path,
+    chunk_provenance,
     clear_recorded,
-    intact_chunk,
     record,
     report_cleared,
+    sealed_chunk,
     write_atomic,
 )
 from edaq_jax.cli.sweep_outputs import format_summary, sizes_text, summary, write_outputs
@@ -51,20 +58,29 @@ def run_sweep(spec: SweepSpec, groups: Sequence[Group], out: Path, quiet: bool =
     """Run every chunk not yet checkpointed in ``out``; return each group's result.
 
     A chunk's results are written to checkpoints/ atomically (temporary file,
-    fsync, rename) as soon as it finishes; a finished chunk is never rerun.
-    A damaged chunk file (truncated, failing its checksums) is moved to
-    checkpoints-damaged/ with a warning and its chunk is run again.
+    fsync, rename) as soon as it finishes, recording the sweep's plan
+    (``SweepSpec.digest``), its group and chunk; a finished chunk is never
+    rerun. A chunk file that is damaged (truncated, failing its checksums) or
+    not this sweep's chunk (another sweep's, a sibling's) is moved to
+    checkpoints-damaged/ with a warning and its chunk is run again, so a
+    merge never mixes chunks of different settings.
     """
     from tqdm import tqdm
 
     from edaq_jax.search import sweeps
 
     (out / CHECKPOINT_DIR).mkdir(parents=True, exist_ok=True)
+    parts: dict[tuple[int, int], Any] = {}
+    for gi, g in enumerate(groups):
+        for ci in range(g.plan.num_chunks):
+            part = sealed_chunk(chunk_path(out, gi, ci), g.plan, ci, chunk_provenance(g, gi, ci))
+            if part is not None:
+                parts[gi, ci] = part
     todo = [
         (gi, ci)
         for gi, g in enumerate(groups)
         for ci in range(g.plan.num_chunks)
-        if not intact_chunk(chunk_path(out, gi, ci))
+        if (gi, ci) not in parts
     ]
     total = sum(g.plan.num_chunks for g in groups)
     bar = tqdm(
@@ -78,26 +94,20 @@ def run_sweep(spec: SweepSpec, groups: Sequence[Group], out: Path, quiet: bool =
     )
     with bar:
         for gi, ci in todo:
+            check_stop()  # a safe point: between chunks
             g = groups[gi]
             bar.set_postfix_str(f"{g.strategy_name} {sizes_text(g.sizes)}")
             record(out, chunk_path(out, gi, ci))
-            g.plan.run_chunk(ci).save(chunk_path(out, gi, ci))
+            part = g.plan.run_chunk(ci)
+            part.provenance = chunk_provenance(g, gi, ci)
+            part.save(chunk_path(out, gi, ci))
+            parts[gi, ci] = part
             bar.update(1)
-    results = []
-    for gi, g in enumerate(groups):
-        parts = [
-            sweeps.SweepResult.load(chunk_path(out, gi, ci)) for ci in range(g.plan.num_chunks)
-        ]
-        result = sweeps.merge_results(parts)
-        if not np.array_equal(result.table.seeds, g.plan.table.seeds):
-            raise SweepInputError(
-                "resume",
-                str(out),
-                f"a folder whose {CHECKPOINT_DIR}/ are its own {PLAN_FILE}'s (start a new sweep)",
-                reason=f"{CHECKPOINT_DIR}: group {gi} does not match {PLAN_FILE}",
-            )
-        results.append(result)
-    return results
+    check_stop()
+    return [
+        sweeps.merge_results([parts[gi, ci] for ci in range(g.plan.num_chunks)])
+        for gi, g in enumerate(groups)
+    ]
 
 
 def prepare(
@@ -115,24 +125,51 @@ def prepare(
 
 
 def main(parser: argparse.ArgumentParser, argv: Sequence[str] | None = None) -> int:
-    """``python -m edaq_jax.sweep`` with ``parser`` (``edaq_jax.sweep.build_parser``)."""
-    values = vars(parser.parse_args(argv))
-    config_file = values.pop("config", None)
-    resume = values.pop("resume", None)
-    overwrite = values.pop("overwrite", False)
-    from edaq_jax.io import compile_cache
+    """``python -m edaq_jax.sweep`` with ``parser`` (``edaq_jax.sweep.build_parser``).
 
-    compile_cache.configure(enabled=not values.pop("no_compile_cache", False))
+    SIGINT and SIGTERM are taken first and acted on at safe points (after the
+    imports and the planning, between chunks, after each chunk's computation,
+    before the outputs): exit 130 (143) with one line, finished chunks kept.
+    A signal while the outputs are written lets them finish: exit 0.
+    """
+    with stop_signals():
+        return _main(parser, argv)
+
+
+def _main(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> int:
+    out: Path | None = None
     try:
-        processes = process_options(values)
-    except ValueError as exc:
-        parser.error(str(exc))
-    if processes is not None or (resume is not None and is_split(Path(resume))):
-        return main_processes(parser, values, config_file, resume, overwrite, processes)
-    try:
-        spec, groups, out, quiet = prepare(values, config_file, resume, overwrite)
-    except ValueError as exc:
-        parser.error(str(exc))
+        values = vars(parser.parse_args(argv))
+        config_file = values.pop("config", None)
+        resume = values.pop("resume", None)
+        overwrite = values.pop("overwrite", False)
+        from edaq_jax.io import compile_cache
+
+        compile_cache.configure(enabled=not values.pop("no_compile_cache", False))
+        try:
+            processes = process_options(values)
+        except ValueError as exc:
+            parser.error(str(exc))
+        if processes is not None or (resume is not None and is_split(Path(resume))):
+            return main_processes(parser, values, config_file, resume, overwrite, processes)
+        try:
+            spec, groups, out, quiet = prepare(values, config_file, resume, overwrite)
+        except ValueError as exc:
+            parser.error(str(exc))
+        check_stop()  # after the JAX import and the planning: nothing made yet
+        return _locked(parser, spec, groups, out, quiet, resume, overwrite)
+    except KeyboardInterrupt as exc:
+        what, status = stopped_status(exc)
+        if out is not None and (out / PLAN_FILE).exists():
+            hint = f"continue with: python -m {PROG} --resume {out}"
+        else:
+            hint = "nothing written"
+        print(f"{PROG}: {what}; {hint}", file=sys.stderr)
+        return status
+
+
+def _locked(parser, spec, groups, out: Path, quiet: bool, resume, overwrite: bool) -> int:
+    """Lock ``out``, then run and write; a failed write is one line, exit 1."""
     try:
         out.mkdir(parents=True, exist_ok=True)
         with lock_out_dir(out):  # a second sweep on this --out refuses at once
@@ -163,15 +200,11 @@ def _execute(parser, spec, groups, out: Path, quiet: bool, resume, overwrite: bo
         write_atomic(out / PLAN_FILE, json.dumps(spec.to_json(), indent=2) + "\n")
     try:
         results = run_sweep(spec, groups, out, quiet)
-    except KeyboardInterrupt:
-        print(
-            f"{PROG}: interrupted; continue with: python -m {PROG} --resume {out}",
-            file=sys.stderr,
-        )
-        return 130
     except SweepInputError as exc:
         parser.error(str(exc))
-    write_outputs(out, spec, groups, results)
+    with stop_deferred():  # the outputs are written whole; a signal now is dropped below
+        write_outputs(out, spec, groups, results)
+        clear_stop()
     if not quiet:
         print(format_summary(summary(spec, groups, results), list(spec.grid)))
         print(f"outputs in {out}")

@@ -63,6 +63,16 @@ COMPARE_STRATEGY = "umda"
 ROBOT_TABLES = ("model", "gait", "weights")
 
 MAX_SEED = 2**32 - 1  # jax.random.key keeps 32 bits of the seed in float32 mode
+# --refine-steps: each step is a value-and-gradient call on the refined gaits
+# (about 5x a cost evaluation, docs/performance.md; ~1 ms at the paper's size
+# on a CPU), and result.json keeps every step's cost and gradient norm per
+# gait: 10^5 steps (1000x the walking preset's 100) are minutes to hours and a
+# result.json of tens of MB; 10^12 used to fail in NumPy after the search.
+MAX_REFINE_STEPS = 100_000
+# --polish-iterations: SLSQP on 18 variables and the dense constraints, one
+# compiled pass and a QP each; it stops at convergence in tens of iterations
+# (the walking preset allows 200), so 10^4 is 50x that margin, about an hour.
+MAX_POLISH_ITERATIONS = 10_000
 
 
 @dataclasses.dataclass(frozen=True)
@@ -254,11 +264,19 @@ def _validate(c: RunConfig) -> None:
         raise ConfigError("generations", c.generations, "an integer >= 1")
     if c.regrid_every < 0:
         raise ConfigError("regrid_every", c.regrid_every, "an integer >= 0 (0: fixed grid)")
-    if c.refine_steps < 0:
-        raise ConfigError("refine_steps", c.refine_steps, "an integer >= 0 (0: no refinement)")
-    if c.polish_iterations < 0:
+    if not 0 <= c.refine_steps <= MAX_REFINE_STEPS:
         raise ConfigError(
-            "polish_iterations", c.polish_iterations, "an integer >= 0 (0: no polish)"
+            "refine_steps",
+            c.refine_steps,
+            f"an integer in [0, {MAX_REFINE_STEPS}] (0: no refinement; more would take "
+            "hours and fill result.json with its per-step history)",
+        )
+    if not 0 <= c.polish_iterations <= MAX_POLISH_ITERATIONS:
+        raise ConfigError(
+            "polish_iterations",
+            c.polish_iterations,
+            f"an integer in [0, {MAX_POLISH_ITERATIONS}] (0: no polish; SLSQP converges in "
+            "tens of iterations here)",
         )
     if c.checkpoint_every < 1:
         raise ConfigError("checkpoint_every", c.checkpoint_every, "an integer >= 1")

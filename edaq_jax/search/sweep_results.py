@@ -45,6 +45,9 @@ class SweepResult:
       history: metric -> (R, G), each run's per-generation ``tell`` metrics
         (``best_cost`` is the best so far).
       num_generations, population_size: G and N (evaluations = N * G per run).
+      provenance: what a caller recorded about where the result belongs (the
+        sweep tool: its plan's sha256, group and chunk), saved with it and
+        read back by ``load``; empty for a slice or a merge.
     """
 
     table: RunTable
@@ -56,6 +59,7 @@ class SweepResult:
     history: dict[str, np.ndarray]
     num_generations: int
     population_size: int
+    provenance: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.table)
@@ -71,6 +75,7 @@ class SweepResult:
         """The runs ``index`` (slice or integer array) of this result."""
         return dataclasses.replace(
             self,
+            provenance={},
             table=self.table.take(index),
             history={k: v[index] for k, v in self.history.items()},
             **{k: getattr(self, k)[index] for k in self._ARRAYS},
@@ -95,6 +100,7 @@ class SweepResult:
             "swept": list(self.table.swept),
             "num_generations": self.num_generations,
             "population_size": self.population_size,
+            "provenance": dict(self.provenance),
         }
         arrays["meta"] = np.asarray(json.dumps(meta))
         arrays[_INTEGRITY_KEY] = np.asarray(_arrays_digest(arrays))
@@ -141,6 +147,7 @@ class SweepResult:
             history={k.split("/", 1)[1]: data[k] for k in files if k.startswith("history/")},
             num_generations=int(meta["num_generations"]),
             population_size=int(meta["population_size"]),
+            provenance=dict(meta.get("provenance", {})),
             **{k: data[k] for k in cls._ARRAYS},
         )
 
