@@ -529,11 +529,13 @@ def test_refine_steps_hybrid(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     lines = {c[0]: c[1:] for c in cells if len(c) == 3}
     assert lines["refinement"] == ["30 steps x 5 starts", "-"]
     assert lines["best cost, after refinement"][1] == "-"
+    assert lines["search's best: dense-feasible"] == ["no", "no"]  # 4 generations
     assert "evaluation equivalents, total" in lines and "evaluations, generations" in lines
     result = json.loads((out / "result.json").read_text())
     info = result["refine"]
     assert info["steps"] == 30 and info["num_starts"] == 1 + 4  # best + Nb elites
     assert info["refined_best_cost"] <= info["eda_best_cost"]
+    assert info["search_dense_feasible"] is False
     assert result["best_cost"] == pytest.approx(
         min(info["refined_best_cost"], info["eda_best_cost"])
     )

@@ -230,6 +230,10 @@ def test_run_outcome_takes_the_polished_gait_only_when_it_is_dense_feasible(
     assert run.main([*argv, "--out", str(out)]) == 0
     summary = capsys.readouterr().out
     assert re.search(r"polish \(SLSQP, dense constraints\)\s+\d iterations, not accepted", summary)
+    # A 4-generation paper search never finds a dense-feasible gait: the
+    # summary says so, for the search's own best and before the polish.
+    assert re.search(r"search's best: dense-feasible\s+no\n", summary)
+    assert re.search(r"dense-feasible before the polish\s+no\n", summary)
     result = json.loads((out / "result.json").read_text())
     info = result["polish"]
     assert info["max_iterations"] == 3 and info["iterations"] <= 3

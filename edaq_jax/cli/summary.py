@@ -52,7 +52,16 @@ def format_summary(result: ExperimentResult) -> str:
                 for r in runs
             ],
         )
+    if refined or any(r.polish is not None for r in runs):
+        gait_row(
+            "search's best: dense-feasible",
+            ["yes" if _search_dense_feasible(r) else "no" for r in runs],
+        )
     if any(r.polish is not None for r in runs):
+        gait_row(
+            "dense-feasible before the polish",
+            ["-" if r.polish is None else _yes(r.polish["dense_feasible_start"]) for r in runs],
+        )
         row(
             "polish (SLSQP, dense constraints)",
             [
@@ -148,3 +157,18 @@ def format_summary(result: ExperimentResult) -> str:
 def _cache_text() -> str:
     folder = jax.config.jax_compilation_cache_dir
     return folder if folder and jax.config.jax_enable_compilation_cache else "off"
+
+
+def _yes(flag: Any) -> str:
+    return "yes" if flag else "no"
+
+
+def _search_dense_feasible(run: Any) -> bool:
+    """Whether the search's own best gait (before refinement and polish) passed
+    the dense check: recorded by the refinement, else the polish's start, else
+    the run's gait itself."""
+    if run.refine is not None and "search_dense_feasible" in run.refine:
+        return bool(run.refine["search_dense_feasible"])
+    if run.refine is None and run.polish is not None:
+        return bool(run.polish["dense_feasible_start"])
+    return bool(run.report.dense_feasible)

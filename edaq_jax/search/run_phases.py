@@ -69,6 +69,9 @@ def refine_phase(
         "steps": config.refine_steps,
         "num_starts": num_starts,
         "eda_best_cost": run.best_cost,
+        # Whether the search's own best gait passed the dense check, before
+        # any refinement or polish (the summary says so).
+        "search_dense_feasible": bool(run.report.dense_feasible),
         "refined_best_cost": float(costs[i]),
         "gradient_cost_ratio": ratio,
         "ranking_evaluations": ranking,
