@@ -32,6 +32,7 @@ from edaq_jax.cli.sweep_folder import (
 )
 from edaq_jax.cli.sweep_outputs import format_summary, summary, write_outputs
 from edaq_jax.cli.sweep_spec import (
+    PLAN_SEAL_KEY,
     Group,
     SweepInputError,
     SweepSpec,
@@ -288,7 +289,14 @@ def _request_mismatch(requests: Sequence[Mapping[str, Any]]) -> str | None:
     first = requests[0]
     differ = {}
     for i, r in enumerate(requests[1:], start=1):
-        fields = [k for k in first["sweep"] if r["sweep"].get(k) != first["sweep"][k]]
+        # The plan's own seal differs whenever a field does: name the fields.
+        fields = [
+            k
+            for k in first["sweep"]
+            if k != PLAN_SEAL_KEY and r["sweep"].get(k) != first["sweep"][k]
+        ]
+        if not fields and r["sweep"] != first["sweep"]:
+            fields = [PLAN_SEAL_KEY]
         fields += [k for k in ("out", "num_processes", "resume") if r[k] != first[k]]
         if fields:
             differ[i] = fields
