@@ -11,6 +11,14 @@ EDA_Q reward inputs (``local_cost`` (N, 3, 6) and ``global_cost`` (N, 3)),
 each a term of the objective, as the gait's torques and ZMP errors are.
 
 The protocol that uses them is in docs/results.md ("EDA_Q readings").
+
+``COUPLED_PROBLEMS`` are two continuous problems of the comparison against
+CMA-ES (docs/results.md, issue 28), whose coupling no per-variable chain
+carries: ``chain-rosenbrock``, each pose a Rosenbrock step from the one
+before (y = 4 x - 2, optimum y = 1, x = 0.75, inside the box), and
+``chain-ellipsoid``, the change between consecutive poses under a fixed
+rotation of the six variables and a conditioning of 1e4 (optimum at the
+targets).
 """
 
 from __future__ import annotations
@@ -45,21 +53,40 @@ def _link(name: str, prev: jax.Array) -> jax.Array:
     return 0.5 + 0.4 * jnp.sin(4.0 * math.pi * prev)
 
 
+# A fixed rotation of a pose's variables for chain-ellipsoid (QR of a seeded
+# Gaussian matrix) and its per-direction curvatures, 1 to 1e4.
+_ROTATION = np.linalg.qr(np.random.default_rng(2028).standard_normal((SHAPE[1], SHAPE[1])))[0]
+_CURVATURE = np.logspace(0.0, 4.0, SHAPE[1])
+
+
+def _coupled_local_costs(name: str, x: jax.Array) -> jax.Array:
+    """(..., 3, 6) terms of a coupled problem, >= 0, summing to the objective."""
+    if name == "chain-rosenbrock":
+        y = 4.0 * x - 2.0
+        first = (1.0 - y[..., :1, :]) ** 2
+        rest = 100.0 * (y[..., 1:, :] - y[..., :-1, :] ** 2) ** 2
+        return jnp.concatenate([first, rest], axis=-2)
+    d = x - jnp.asarray(_targets(), dtype=x.dtype)
+    step = jnp.concatenate([d[..., :1, :], d[..., 1:, :] - d[..., :-1, :]], axis=-2)
+    rotated = jnp.einsum("kj,...ij->...ik", jnp.asarray(_ROTATION, dtype=x.dtype), step)
+    return jnp.asarray(_CURVATURE, dtype=x.dtype) * rotated**2
+
+
 @dataclasses.dataclass(frozen=True)
 class SyntheticProblem:
     """One synthetic objective (minimised), see the module docstring.
 
     Attributes:
-      name: one of ``SYNTHETIC_PROBLEMS``.
+      name: one of ``SYNTHETIC_PROBLEMS`` or ``COUPLED_PROBLEMS``.
     """
 
     name: str
 
     def __post_init__(self) -> None:
-        if self.name not in SYNTHETIC_PROBLEMS:
+        if self.name not in SYNTHETIC_PROBLEMS + COUPLED_PROBLEMS:
             raise ValueError(
                 f"SyntheticProblem.name = {self.name!r}: must be one of "
-                f"{', '.join(SYNTHETIC_PROBLEMS)}"
+                f"{', '.join(SYNTHETIC_PROBLEMS + COUPLED_PROBLEMS)}"
             )
 
     @property
@@ -76,6 +103,8 @@ class SyntheticProblem:
 
     def local_costs(self, x: jax.Array) -> jax.Array:
         """(..., 3, 6) per-variable terms, >= 0; the objective is their sum."""
+        if self.name in COUPLED_PROBLEMS:
+            return _coupled_local_costs(self.name, x)
         c = jnp.asarray(_targets(), dtype=x.dtype)
         if self.name == "separable-sphere":
             return (x - c) ** 2
@@ -111,14 +140,20 @@ SYNTHETIC_PROBLEMS = (
     "chain-mirror",
     "chain-deceptive",
 )
+COUPLED_PROBLEMS = ("chain-rosenbrock", "chain-ellipsoid")
 
 
 def grid_optimum(name: str, num_levels: int = 20) -> float:
     """The lowest cost on the level grid (exact: dynamic programming per variable).
 
     Every problem is a sum over variables j of a chain along i, so the grid
-    minimum is a shortest path per j over num_levels states.
+    minimum is a shortest path per j over num_levels states (so
+    ``SYNTHETIC_PROBLEMS`` only: the coupled problems mix the variables).
     """
+    if name not in SYNTHETIC_PROBLEMS:
+        raise ValueError(
+            f"grid_optimum: name = {name!r}: must be one of {', '.join(SYNTHETIC_PROBLEMS)}"
+        )
     problem = SyntheticProblem(name)
     levels = np.linspace(0.0, 1.0, num_levels)
     total = 0.0
