@@ -883,3 +883,160 @@ def test_sigint_at_fixed_moments_of_a_cli_run(tmp_path: Path) -> None:
         if checkpoints.latest_checkpoint(out) is None:
             assert not out.exists(), sorted(out.rglob("*"))
             assert err.splitlines()[-1].endswith("nothing to resume yet")
+
+
+# Symbolic links planted in an output folder (issue 31 items 1, 2) ------------------------
+
+
+def _files(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in root.rglob("*") if p.is_file()}
+
+
+def test_a_symlinked_lock_is_refused_by_every_tool_and_its_target_kept(
+    reference: tuple[Path, dict], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """run, run --resume, sweep and bench --out: exit 2, one line naming the link."""
+    from edaq_jax import bench, sweep
+
+    victim = tmp_path / "v"
+    victim.write_text("keep\n")
+    fresh = tmp_path / "o"
+    fresh.mkdir()
+    resumed = _interrupted(reference, tmp_path / "run")
+    for out in (fresh, resumed):
+        (out / rundir.LOCK_FILE).symlink_to(victim)
+    cases = [
+        (run.main, [*ARGS, "--out", str(fresh)], "edaq_jax.run", fresh),
+        (run.main, ["--resume", str(resumed)], "edaq_jax.run", resumed),
+        (sweep.main, [*SWEEP_ARGS, "--out", str(fresh)], "edaq_jax.sweep", fresh),
+        (bench.main, ["--quick", "--out", str(fresh)], "edaq_jax.bench", fresh),
+    ]
+    listing = _files(resumed)
+    for main, argv, prog, out in cases:
+        line = _cli_line(capsys, main, argv, prog)
+        assert f"{out / rundir.LOCK_FILE} is a symbolic link to {victim}" in line, line
+        assert victim.read_text() == "keep\n"
+    assert sorted(p.name for p in fresh.iterdir()) == [rundir.LOCK_FILE]
+    assert _files(resumed) == listing
+    # The lock itself: a symbolic or a hard link is never written through.
+    with pytest.raises(ConfigError, match="is a symbolic link"):
+        with rundir.lock_out_dir(fresh):
+            pass
+    (fresh / rundir.LOCK_FILE).unlink()
+    os.link(victim, fresh / rundir.LOCK_FILE)
+    with pytest.raises(ConfigError, match="hard link"):
+        with rundir.lock_out_dir(fresh):
+            pass
+    assert victim.read_text() == "keep\n"
+
+
+def test_overwrite_through_a_symlinked_checkpoints_folder_is_refused(
+    reference: tuple[Path, dict], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The issue's reproduction: x/10 and x/20 stay, exit 2, one line."""
+    out = tmp_path / "r"
+    shutil.copytree(reference[0], out)
+    outside = tmp_path / "x"
+    for step in ("10", "20"):
+        (outside / step).mkdir(parents=True)
+        (outside / step / "k").write_text("keep\n")
+    shutil.rmtree(out / "checkpoints")
+    (out / "checkpoints").symlink_to(outside)
+    # The manifest naming those steps: --overwrite would have removed them.
+    manifest = json.loads((out / rundir.MANIFEST_FILE).read_text())
+    manifest["files"] += ["checkpoints/10", "checkpoints/20"]
+    (out / rundir.MANIFEST_FILE).write_text(json.dumps(manifest))
+    before, kept = _files(out), _files(outside)
+    line = _one_error_line(capsys, [*ARGS, "--out", str(out), "--overwrite"], 2)
+    assert f"{out / 'checkpoints'} is a symbolic link to {outside}" in line
+    assert _files(outside) == kept and _files(out) == before
+    with pytest.raises(ConfigError, match="is a symbolic link"):
+        rundir.remove_recorded(out, checkpoints=True)
+    assert _files(outside) == kept and _files(out) == before
+
+
+def test_a_manifest_entry_through_a_link_is_never_removed(tmp_path: Path) -> None:
+    out, outside = tmp_path / "out", tmp_path / "outside"
+    out.mkdir()
+    (outside / "sub").mkdir(parents=True)
+    (outside / "sub" / "k").write_text("keep\n")
+    (out / "mine.txt").write_text("written\n")
+    rundir.record_written(out, "mine.txt")
+    (out / "link").symlink_to(outside)
+    manifest = json.loads((out / rundir.MANIFEST_FILE).read_text())
+    manifest["files"].append("link/sub")
+    (out / rundir.MANIFEST_FILE).write_text(json.dumps(manifest))
+    for check in (
+        lambda: rundir.remove_recorded(out, checkpoints=True),
+        lambda: rundir.check_unlocked(out),
+        lambda: rundir.record_written(out, "link/sub/new"),
+    ):
+        with pytest.raises(ConfigError) as info:
+            check()
+        assert f"{out / 'link'} is a symbolic link to {outside}" in str(info.value)
+        assert (outside / "sub" / "k").read_text() == "keep\n"
+        assert (out / "mine.txt").exists()  # refused before anything is removed
+    (out / "link").unlink()
+    assert rundir.remove_recorded(out, checkpoints=True) == ["mine.txt"]  # link/sub: gone
+
+
+def test_a_symlinked_checkpoints_damaged_folder_is_refused(
+    reference: tuple[Path, dict], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = _interrupted(reference, tmp_path / "run")
+    _flip_byte(_step(out, 6))
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (out / checkpoints.DAMAGED_SUBDIR).symlink_to(elsewhere)
+    listing = _files(out)
+    line = _one_error_line(capsys, ["--resume", str(out)], 2)
+    assert f"{out / checkpoints.DAMAGED_SUBDIR} is a symbolic link to {elsewhere}" in line
+    assert list(elsewhere.iterdir()) == [] and _files(out) == listing
+    with pytest.raises(ConfigError, match="is a symbolic link"):  # the mover checks too
+        checkpoints._move_aside(out / "checkpoints", 6, "test")
+    assert list(elsewhere.iterdir()) == [] and _step(out, 6).is_dir()
+
+
+def test_atomic_writes_in_a_locked_folder_follow_no_link(tmp_path: Path) -> None:
+    from edaq_jax.io.atomic import write_text_atomic
+
+    out, outside = tmp_path / "out", tmp_path / "outside"
+    (out / "sub").mkdir(parents=True)
+    outside.mkdir()
+    (outside / "f").write_text("keep\n")
+    with rundir.lock_out_dir(out):
+        # Planted after the lock's own check: each write checks its own path.
+        (out / "sub" / "d").symlink_to(outside)
+        (out / "result.json").symlink_to(outside / "f")
+        for rel in ("sub/d/new.txt", "result.json"):
+            with pytest.raises(ConfigError, match="is a symbolic link"):
+                write_text_atomic(out / rel, "x")
+        write_text_atomic(out / "sub" / "ok.txt", "fine")
+    assert sorted(p.name for p in outside.iterdir()) == ["f"]
+    assert (outside / "f").read_text() == "keep\n" and (out / "sub" / "ok.txt").exists()
+    assert not list(out.rglob("*.tmp"))
+
+
+# Stale temporaries (item 14)
+
+
+def test_stale_temporary_files_of_a_killed_write_are_removed_with_the_next_lock(
+    tmp_path: Path,
+) -> None:
+    """kill -9 inside an atomic write leaves ``.<name>.<random>.tmp``: the next
+    holder of the lock removes those of the manifest and of recorded files only."""
+    out = tmp_path / "out"
+    (out / "checkpoints").mkdir(parents=True)
+    rundir.record_written(out, "result.json", "checkpoints/group000-chunk00000.npz")
+    stale = [
+        f".{rundir.MANIFEST_FILE}.k3j_x9a2.tmp",
+        ".result.json.abcd1234.tmp",
+        "checkpoints/.group000-chunk00000.npz.zz99yy88.tmp",
+    ]
+    mine = [".notes.txt.abcd1234.tmp", ".result.json.tmp", "result.json.abcd1234.tmp"]
+    for rel in stale + mine:
+        (out / rel).write_text("x")
+    with rundir.lock_out_dir(out):
+        pass
+    left = sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file())
+    assert left == sorted([rundir.MANIFEST_FILE, *mine])

@@ -5,16 +5,25 @@ flushes it to disk and renames it over the target (``os.replace``), so a
 reader sees the old file or the new one, never a part, and a crash never
 leaves a half-written file under the target's name.  The others are
 conveniences on top of it (text, strict JSON, ``.npz``, a Matplotlib figure).
+
+Inside a tool's output folder (``guarded_folder``: the folder a tool holds
+the lock of, ``edaq_jax.io.rundir.lock_out_dir``) no symbolic link is
+followed: each folder below it is opened with ``O_NOFOLLOW`` relative to the
+one above (``open_folder``), the file is created and renamed relative to
+that descriptor, and a link in the way is refused (``ConfigError`` naming
+it), so a link planted in the folder cannot send a write elsewhere.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import io
 import json
 import os
-import tempfile
-from collections.abc import Mapping
+import secrets
+import stat
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -22,8 +31,13 @@ import numpy as np
 # In the base layer (the physics' MuJoCo replay returns JSON-ready metrics too);
 # re-exported here beside the writer that uses it.
 from edaq_jax._json import to_strict_json
+from edaq_jax.io.config import ConfigError
 
 __all__ = [
+    "TEMP_SUFFIX",
+    "guarded_folder",
+    "link_error",
+    "open_folder",
     "save_figure",
     "to_strict_json",
     "write_bytes_atomic",
@@ -33,6 +47,80 @@ __all__ = [
 ]
 
 
+# A temporary file is ".<target name>.<8 random characters>.tmp" beside its target
+# (edaq_jax.io.rundir removes those a killed process left).
+TEMP_SUFFIX = ".tmp"
+
+# The folders whose insides are written without following links (innermost last).
+_GUARDED: list[str] = []
+
+_NOFOLLOW = getattr(os, "O_NOFOLLOW", 0)
+_DIRECTORY = getattr(os, "O_DIRECTORY", 0)
+
+
+@contextlib.contextmanager
+def guarded_folder(folder: str | os.PathLike) -> Iterator[None]:
+    """Within the block, every ``write_bytes_atomic`` into ``folder`` (or below it)
+    follows no symbolic link below ``folder``; ``folder`` itself may be one."""
+    _GUARDED.append(os.path.abspath(folder))
+    try:
+        yield
+    finally:
+        _GUARDED.remove(os.path.abspath(folder))
+
+
+def link_error(
+    folder: str | os.PathLike, link: str | os.PathLike, field: str = "out"
+) -> ConfigError:
+    """The one-line refusal of a symbolic link found inside a tool's output folder."""
+    try:
+        target = os.readlink(link)
+    except OSError:
+        target = "elsewhere"
+    return ConfigError(
+        field,
+        str(folder),
+        "a folder without symbolic links where the tools write (remove the link, or choose "
+        "another --out)",
+        reason=f"{link} is a symbolic link to {target}; it is not followed",
+    )
+
+
+def open_folder(root: str | os.PathLike, parts: Sequence[str]) -> int:
+    """A descriptor of ``root/parts[0]/parts[1]/...`` opened without following a link
+    below ``root`` (``root`` itself is opened as given); the caller closes it.
+
+    Raises ``ConfigError`` (``link_error``) naming the first component that is a
+    symbolic link, ``OSError`` for the rest (a missing folder: ``FileNotFoundError``).
+    """
+    fd = os.open(root, os.O_RDONLY | _DIRECTORY)
+    path = os.fspath(root)
+    try:
+        for part in parts:
+            path = os.path.join(path, part)
+            try:
+                child = os.open(part, os.O_RDONLY | _DIRECTORY | _NOFOLLOW, dir_fd=fd)
+            except OSError as exc:
+                if exc.errno in (errno.ELOOP, errno.ENOTDIR) and os.path.islink(path):
+                    raise link_error(root, path) from None
+                raise
+            os.close(fd)
+            fd = child
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
+
+
+def _guard_of(path: str) -> str | None:
+    """The innermost guarded folder holding ``path`` (compared as written, unresolved)."""
+    for root in reversed(_GUARDED):
+        rel = os.path.relpath(path, root)
+        if rel != os.curdir and not rel.startswith(os.pardir + os.sep) and rel != os.pardir:
+            return root
+    return None
+
+
 def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> str:
     """Write ``data`` to ``path`` atomically; returns the path as a string.
 
@@ -40,27 +128,58 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> str:
     are flushed to disk, then ``os.replace`` puts the file under its name: a
     reader sees the old file or the new one, never a part.  On any error the
     temporary file is removed.  A new file gets mode 0o644; an existing
-    file keeps its mode.
+    file keeps its mode.  Inside a ``guarded_folder`` a symbolic link on the
+    way (a folder or the file itself) is refused with ``ConfigError``.
     """
     path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
+    absolute = os.path.abspath(path)
+    root = _guard_of(absolute)
+    guarded = root is not None
+    if root is None:
+        root, parts = os.path.dirname(absolute), [os.path.basename(absolute)]
+    else:
+        parts = os.path.relpath(absolute, root).split(os.sep)
+    name = parts[-1]
+    fd = open_folder(root, parts[:-1])
     try:
-        mode = os.stat(path).st_mode & 0o777
-    except FileNotFoundError:
-        mode = 0o644
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{os.path.basename(path)}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, mode)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.remove(tmp)
-        raise
+        try:
+            st = os.stat(name, dir_fd=fd, follow_symlinks=False)
+        except FileNotFoundError:
+            mode = 0o644
+        else:
+            if guarded and stat.S_ISLNK(st.st_mode):
+                raise link_error(root, path)
+            mode = st.st_mode & 0o777
+        tmp = _create_temp(fd, name)
+        try:
+            tmp_fd = os.open(tmp, os.O_WRONLY | _NOFOLLOW, dir_fd=fd)
+            with os.fdopen(tmp_fd, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fchmod(f.fileno(), mode)
+                os.fsync(f.fileno())
+            os.replace(tmp, name, src_dir_fd=fd, dst_dir_fd=fd)
+        except BaseException:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp, dir_fd=fd)
+            raise
+    finally:
+        os.close(fd)
     return path
+
+
+def _create_temp(fd: int, name: str) -> str:
+    """Create (exclusively, mode 0o600) ``.<name>.<random>.tmp`` in folder ``fd``."""
+    for _ in range(100):
+        tmp = f".{name}.{secrets.token_hex(4)}{TEMP_SUFFIX}"
+        try:
+            os.close(
+                os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | _NOFOLLOW, 0o600, dir_fd=fd)
+            )
+        except FileExistsError:
+            continue
+        return tmp
+    raise FileExistsError(errno.EEXIST, "no free temporary name", name)
 
 
 def save_figure(fig: Any, path: str | os.PathLike, **savefig: Any) -> str:

@@ -26,11 +26,17 @@ from typing import Any
 import jax
 import numpy as np
 
-from edaq_jax.io.atomic import write_json_atomic, write_text_atomic
+from edaq_jax.io.atomic import link_error, write_json_atomic, write_text_atomic
 from edaq_jax.io.config import ConfigError
 from edaq_jax.io.run_config import RunConfig
 from edaq_jax.io.run_setup import RunSetup
-from edaq_jax.io.rundir import CHECKPOINT_SUBDIR, read_manifest, record_written
+from edaq_jax.io.rundir import (
+    CHECKPOINT_SUBDIR,
+    DAMAGED_SUBDIR,
+    find_link,
+    read_manifest,
+    record_written,
+)
 from edaq_jax.io.stop import stop_deferred
 
 __all__ = [
@@ -59,9 +65,6 @@ CHECKPOINT_FORMAT = 2
 
 # Written last into every checkpoint step: the sha256 of each of its files.
 INTEGRITY_FILE = "edaq_integrity.json"
-
-# Damaged checkpoint steps are moved here (never deleted), out of orbax's sight.
-DAMAGED_SUBDIR = "checkpoints-damaged"
 
 
 def latest_checkpoint(out_dir: str | os.PathLike) -> int | None:
@@ -252,6 +255,9 @@ def checkpoint_damage(step_dir: str | os.PathLike, step: int) -> str | None:
 def _move_aside(directory: Path, step: int, reason: str) -> Path:
     """Move a damaged step to ``<out>/checkpoints-damaged/<step>.damaged-<UTC time>``."""
     root = directory.parent / DAMAGED_SUBDIR
+    link = find_link(directory.parent, DAMAGED_SUBDIR)
+    if link is not None:  # never move a step out of the run's folder through a link
+        raise link_error(directory.parent, link, "resume")
     root.mkdir(exist_ok=True)
     stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%SZ")
     dest, i = root / f"{step}.damaged-{stamp}", 0
