@@ -1017,7 +1017,29 @@ def test_atomic_writes_in_a_locked_folder_follow_no_link(tmp_path: Path) -> None
     assert not list(out.rglob("*.tmp"))
 
 
-# Stale temporaries (item 14)
+# Paths from config files, stale temporaries (items 11, 14)
+
+
+def test_an_empty_out_in_a_config_file_is_refused_as_the_flag_is(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from edaq_jax import sweep
+
+    folder = tmp_path / "configs"
+    folder.mkdir()
+    config = folder / "run.toml"
+    config.write_text('preset = "paper"\ngenerations = 2\nout = ""\n')
+    from_file = _one_error_line(capsys, ["--config", str(config)], 2)
+    from_flag = _one_error_line(capsys, [*ARGS, "--out", ""], 2)
+    assert from_file.split(" (usage")[0] == from_flag.split(" (usage")[0]
+    assert "error: out: ''; allowed: a folder path" in from_file
+    sweep_config = folder / "sweep.toml"
+    sweep_config.write_text('out = ""\n')
+    line = _cli_line(
+        capsys, sweep.main, [*SWEEP_ARGS, "--config", str(sweep_config)], "edaq_jax.sweep"
+    )
+    assert "error: out: ''; allowed: a folder path" in line
+    assert sorted(p.name for p in folder.iterdir()) == ["run.toml", "sweep.toml"]
 
 
 def test_stale_temporary_files_of_a_killed_write_are_removed_with_the_next_lock(

@@ -175,7 +175,8 @@ def read_config_file(
       keys: the keys allowed at the top level (the tool's flag names with
         underscores); any other is refused, naming the allowed ones.
       path_keys: keys holding a path: a string, taken relative to the
-        file's folder (``~`` expanded).
+        file's folder (``~`` expanded); an empty one stays empty (not the
+        file's folder), so the tool refuses it as it refuses the flag.
       bool_keys: keys that must be true or false.
       tables: key -> the keys allowed inside that nested table (a sweep's
         ``[grid]``); the table is returned as a dict under its key.
@@ -207,6 +208,8 @@ def read_config_file(
         if key in data:
             if not isinstance(data[key], str):
                 raise ConfigError(f"{field}.{key}", data[key], "a path (a string)")
+            if not data[key].strip():
+                continue  # no path: left empty for the tool's own check, as from a flag
             p = Path(data[key]).expanduser()
             data[key] = str(p if p.is_absolute() else Path(path).parent / p)
     for key in bool_keys:

@@ -47,6 +47,7 @@ from edaq_jax.io.run_setup import build_runs, check_settings_used
 from edaq_jax.io.rundir import (
     CHECKPOINT_SUBDIR,
     MANIFEST_FILE,
+    check_out_path,
     check_unlocked,
     check_writable,
     default_out_dir,
@@ -121,16 +122,15 @@ def prepare_run(
                 f"omit it or give {was!r}",
                 reason=f"{out_dir} was run with {was!r}; --resume continues that run",
             )
-        if "out" in extras and Path(extras["out"]).resolve() != out_dir.resolve():
+        if "out" in extras and check_out_path(extras["out"]).resolve() != out_dir.resolve():
             raise ConfigError("out", extras["out"], f"omitted or the --resume folder ({out_dir})")
         check_numerics(meta.get("numerics"), numerics(build_runs(config)), out_dir, step_)
     else:
         config, extras, explicit = load_run_config(overrides, config_file)
-        if isinstance(extras.get("out"), str) and not extras["out"].strip():
-            # Path("") is the current directory: outputs would land among the user's files.
-            raise ConfigError("out", extras["out"], "a folder path (omit --out for runs/<time>)")
         check_settings_used(config, explicit)
-        out_dir = Path(extras["out"]) if extras.get("out") is not None else default_out_dir()
+        # One rule for --out and a config file's out (an empty one is refused by both).
+        given = extras.get("out")
+        out_dir = default_out_dir() if given is None else check_out_path(given)
     quiet = bool(extras.get("quiet", False))
     out_dir = out_dir.expanduser()
     if out_dir.exists() and not out_dir.is_dir():
