@@ -50,9 +50,12 @@ A checkpoint is written between chunks once --checkpoint-seconds have passed
 since the last, and after the last chunk; each carries an integrity record.
 --resume DIR continues an interrupted run from its newest intact checkpoint
 with the stored settings (a damaged newer one is moved to
-checkpoints-damaged/, never deleted); the result is bit-identical to an
-uninterrupted run. It refuses a checkpoint computed in another precision
-(JAX_ENABLE_X64), jax version or strategy options.
+checkpoints-damaged/, never deleted); with no intact one it runs again from
+generation 0 with the stored settings and says so; the result is bit-identical
+to an uninterrupted run. It refuses a checkpoint computed in another precision
+(JAX_ENABLE_X64), jax version or strategy options. A symbolic link planted in
+--out (the lock, the manifest, checkpoints/, a recorded file) is never
+followed: the run refuses it (exit 2).
 
 compiled programs are kept in JAX's persistent cache, by default in
 ~/.cache/edaq_jax/jax-compile-cache (EDAQ_JAX_COMPILE_CACHE=DIR picks

@@ -133,15 +133,39 @@ def test_damaged_newest_checkpoint_falls_back_bit_identically(
     assert checkpoints.checkpoint_damage(_step(out, 6), 6) is None
 
 
-def test_no_intact_checkpoint_is_refused_and_nothing_moves(
+def test_no_intact_checkpoint_reruns_from_generation_0_and_says_so(
+    reference: tuple[Path, dict], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Every step damaged, the settings intact (issue 31 item 6): the same computation."""
+    out = _interrupted(reference, tmp_path / "run")
+    _flip_byte(_step(out, 6))
+    _no_integrity_record(_step(out, 4))
+    capsys.readouterr()
+    assert run.main(["--resume", str(out), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    notes = [line for line in err.splitlines() if "generation 0" in line]
+    assert notes == [
+        f"warning: no intact checkpoint in {out / 'checkpoints'}; running again from "
+        "generation 0 with its settings (the same computation)"
+    ], err
+    moved = sorted(p.name.split(".")[0] for p in (out / checkpoints.DAMAGED_SUBDIR).iterdir())
+    assert moved == ["4", "4", "6", "6"]  # each step and its reason, kept
+    r = json.loads((out / "result.json").read_text())
+    for key in SAME:
+        assert r[key] == reference[1][key], key
+    assert r["resumed_from_generation"] == 0 and r["resume"]["step_used"] is None
+
+
+def test_no_intact_checkpoint_nor_settings_is_refused_and_nothing_moves(
     reference: tuple[Path, dict], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = _interrupted(reference, tmp_path / "run")
-    _flip_byte(_step(out, 6))
-    _truncate(_step(out, 4))
+    _garbage_metadata(_step(out, 6))
+    _no_integrity_record(_step(out, 4))
     listing = sorted(p.relative_to(out) for p in out.rglob("*"))
     line = _one_error_line(capsys, ["--resume", str(out)], 2)
     assert "no intact checkpoint" in line and "step 6: " in line and "step 4: " in line
+    assert "one whose settings are intact" in line
     assert sorted(p.relative_to(out) for p in out.rglob("*")) == listing
 
 
@@ -1017,7 +1041,59 @@ def test_atomic_writes_in_a_locked_folder_follow_no_link(tmp_path: Path) -> None
     assert not list(out.rglob("*.tmp"))
 
 
-# Paths from config files, stale temporaries (items 11, 14)
+# Clean stops, partial steps, paths from config files, stale temporaries (items 3, 4, 11, 14)
+
+
+def test_sigint_after_a_checkpoint_leaves_it_sealed_and_resume_uses_it(
+    reference: tuple[Path, dict],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """SIGINT while orbax still writes checkpoint 4 in the background: the stop seals
+    it, and --resume starts from it (nothing moved aside), bit-identically."""
+    import signal
+
+    save, saved = checkpoints.Checkpointer.save, []
+
+    def save_then_signal(self, generation, tree, meta):
+        save(self, generation, tree, meta)
+        saved.append(generation)
+        if generation == 4:
+            assert self.pending == 4  # the write is still in flight (asynchronous)
+            signal.raise_signal(signal.SIGINT)
+
+    monkeypatch.setattr(checkpoints.Checkpointer, "save", save_then_signal)
+    out = tmp_path / "run"
+    capsys.readouterr()
+    assert run.main([*ARGS, "--out", str(out)]) == 130
+    assert saved == [2, 4]
+    assert checkpoints.checkpoint_damage(_step(out, 4), 4) is None  # sealed, intact
+    monkeypatch.setattr(checkpoints.Checkpointer, "save", save)
+    capsys.readouterr()
+    assert run.main(["--resume", str(out), "--quiet"]) == 0
+    assert not (out / checkpoints.DAMAGED_SUBDIR).exists()
+    r = json.loads((out / "result.json").read_text())
+    assert r["resumed_from_generation"] == 4 and r["resume"]["damaged"] == []
+    for key in SAME:
+        assert r[key] == reference[1][key], key
+
+
+def test_a_newest_step_without_meta_falls_back_to_the_previous(
+    reference: tuple[Path, dict], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A partial step (no meta/) is moved aside, not written over (StepAlreadyExistsError)."""
+    out = _interrupted(reference, tmp_path / "run")
+    shutil.rmtree(_step(out, 6) / "meta")
+    capsys.readouterr()
+    assert run.main(["--resume", str(out), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "checkpoint 6 is damaged (meta/" in err and "Traceback" not in err
+    r = json.loads((out / "result.json").read_text())
+    assert r["resumed_from_generation"] == 4 and r["resume"]["damaged"][0]["step"] == 6
+    for key in SAME:
+        assert r[key] == reference[1][key], key
+    assert checkpoints.checkpoint_damage(_step(out, 6), 6) is None
 
 
 def test_an_empty_out_in_a_config_file_is_refused_as_the_flag_is(

@@ -17,6 +17,7 @@ import datetime
 import hashlib
 import importlib.metadata
 import json
+import logging
 import os
 import time
 from collections.abc import Mapping
@@ -39,6 +40,8 @@ from edaq_jax.io.rundir import (
 )
 from edaq_jax.io.stop import stop_deferred
 
+logger = logging.getLogger(__name__)
+
 __all__ = [
     "CHECKPOINTS_KEPT",
     "CHECKPOINT_FORMAT",
@@ -48,6 +51,8 @@ __all__ = [
     "check_numerics",
     "checkpoint_damage",
     "complete_steps",
+    "settings_of_damaged",
+    "step_folders",
     "latest_checkpoint",
     "newest_intact",
     "numerics",
@@ -78,12 +83,18 @@ def latest_checkpoint(out_dir: str | os.PathLike) -> int | None:
 
 
 def complete_steps(directory: Path) -> list[int]:
+    """The steps orbax finalised (a folder named by its generation, with meta/)."""
+    return [s for s in step_folders(directory) if (directory / str(s) / "meta").is_dir()]
+
+
+def step_folders(directory: Path) -> list[int]:
+    """Every step folder, complete or not (a partial one lacks meta/ or more);
+    orbax's temporaries carry a suffix and are not counted; links are not followed."""
     if not directory.is_dir():
         return []
     steps = []
     for child in directory.iterdir():
-        # Finalised steps are plain integers; orbax's temporaries carry a suffix.
-        if child.is_dir() and child.name.isdigit() and (child / "meta").is_dir():
+        if child.name.isdigit() and child.is_dir() and not child.is_symlink():
             steps.append(int(child.name))
     return sorted(steps)
 
@@ -103,7 +114,7 @@ def newest_intact(out_dir: Path) -> int | None:
     or None (also when the folder cannot be read)."""
     directory = out_dir / CHECKPOINT_SUBDIR
     try:
-        for step_ in reversed(complete_steps(directory)):
+        for step_ in reversed(step_folders(directory)):
             if checkpoint_damage(directory / str(step_), step_) is None:
                 return step_
     except OSError:
@@ -115,11 +126,16 @@ def stored_checkpoint(out_dir: Path) -> tuple[RunConfig, dict[str, Any], int]:
     """(config, metadata, step) of the newest intact checkpoint; ``ConfigError`` if none.
 
     Reads only: a damaged step is skipped here and moved aside by the resumed
-    run (``restore_newest``, from ``edaq_jax.search.runs``).
+    run (``restore_newest``, from ``edaq_jax.search.runs``). When no step is
+    intact, the metadata of the newest step whose integrity record still
+    vouches for it (``settings_of_damaged``) is returned, with ``meta["rerun"]``
+    set: the resumed run starts again from generation 0 with those settings.
     """
     directory = Path(out_dir) / CHECKPOINT_SUBDIR
-    steps = complete_steps(directory)
-    if not steps:
+    steps = step_folders(directory)
+    if not complete_steps(directory) and not any(
+        (directory / str(s) / INTEGRITY_FILE).is_file() for s in steps
+    ):
         raise ConfigError(
             "resume",
             str(out_dir),
@@ -138,13 +154,17 @@ def stored_checkpoint(out_dir: Path) -> tuple[RunConfig, dict[str, Any], int]:
                 break
         damaged.append(f"step {step_}: {damage}")
     else:
-        raise ConfigError(
-            "resume",
-            str(out_dir),
-            "a folder with an intact checkpoint (start the run again with --overwrite, "
-            "or give another --out)",
-            reason=f"no intact checkpoint; {'; '.join(damaged)}",
-        )
+        found = settings_of_damaged(directory)
+        if found is None:
+            raise ConfigError(
+                "resume",
+                str(out_dir),
+                "a folder with an intact checkpoint, or one whose settings are intact (start "
+                "the run again with --overwrite, or give another --out)",
+                reason=f"no intact checkpoint; {'; '.join(damaged)}",
+            )
+        step_, meta = found
+        meta = {**meta, "rerun": "; ".join(damaged)}
     if meta.get("format") != CHECKPOINT_FORMAT:
         raise ConfigError(
             "resume",
@@ -158,6 +178,26 @@ def stored_checkpoint(out_dir: Path) -> tuple[RunConfig, dict[str, Any], int]:
         raise ConfigError(
             "resume", str(out_dir), "a readable checkpoint config", reason=str(exc)
         ) from None
+
+
+def settings_of_damaged(directory: Path) -> tuple[int, dict[str, Any]] | None:
+    """(step, metadata) of the newest step whose metadata its integrity record still
+    vouches for (a damaged array leaves the run's settings readable), or None.
+
+    What a resume with no intact step reruns from generation 0: the same
+    settings give the same computation.
+    """
+    for step_ in reversed(step_folders(directory)):
+        step_dir = directory / str(step_)
+        if _damage(step_dir, step_, prefix="meta/") is not None:
+            continue
+        try:
+            meta = json.loads((step_dir / "meta" / "metadata").read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            continue
+        if isinstance(meta, dict):
+            return step_, meta
+    return None
 
 
 def _manager(directory: Path, *, create: bool = True, async_save: bool = False):
@@ -226,12 +266,19 @@ def checkpoint_damage(step_dir: str | os.PathLike, step: int) -> str | None:
     step) is readable, names this step, and every file it lists has the
     recorded size and sha256 (the arrays, the metadata and orbax's own files).
     """
-    step_dir = Path(step_dir)
+    return _damage(Path(step_dir), step, prefix="")
+
+
+def _damage(step_dir: Path, step: int, prefix: str) -> str | None:
+    """``checkpoint_damage`` of the recorded files whose names start with ``prefix``
+    (at least one must be recorded)."""
     try:
         record = json.loads((step_dir / INTEGRITY_FILE).read_text(encoding="utf-8"))
         files = record["files"]
         ok = record["step"] == step and isinstance(files, dict) and bool(files)
         expected = {str(k): (int(v[0]), str(v[1])) for k, v in files.items()} if ok else {}
+        expected = {k: v for k, v in expected.items() if k.startswith(prefix)}
+        ok = ok and bool(expected)
     except FileNotFoundError:
         return "no integrity record (not sealed: interrupted while saving, or an older version)"
     except (OSError, ValueError, KeyError, TypeError, IndexError):
@@ -269,24 +316,26 @@ def _move_aside(directory: Path, step: int, reason: str) -> Path:
     return dest
 
 
-def restore_newest(directory: Path, target: Any) -> tuple[int, dict[str, Any], list[dict]]:
+def restore_newest(
+    directory: Path, target: Any
+) -> tuple[int | None, dict[str, Any] | None, list[dict]]:
     """The newest intact step of ``directory``, restored into the shapes of ``target``.
 
-    Damaged steps (``checkpoint_damage``, or bytes orbax cannot read) newer
-    than it are moved aside (``DAMAGED_SUBDIR``), never deleted.
+    Damaged or partial steps (``checkpoint_damage``: a missing ``meta/``, no
+    integrity record, bytes that differ; or bytes orbax cannot read) newer
+    than it are moved aside (``DAMAGED_SUBDIR``), never deleted, so the
+    resumed run can write those steps again.
 
     Returns:
       (step, restored, damaged): ``restored["state"]`` the tree,
       ``restored["meta"]`` its metadata; damaged lists ``{"step", "reason",
-      "moved_to"}`` of every step moved aside.
-
-    Raises:
-      ConfigError: on ``resume`` when no step is intact.
+      "moved_to"}`` of every step moved aside. ``(None, None, damaged)`` when
+      no step is intact (every one moved aside): the run starts from 0.
     """
     import orbax.checkpoint as ocp
 
     damaged = []
-    for step_ in reversed(complete_steps(directory)):
+    for step_ in reversed(step_folders(directory)):
         reason = checkpoint_damage(directory / str(step_), step_)
         if reason is None:
             manager = _manager(directory, create=False)
@@ -306,14 +355,7 @@ def restore_newest(directory: Path, target: Any) -> tuple[int, dict[str, Any], l
             damaged.append({"step": step_, "reason": reason, "moved_to": str(moved)})
             continue
         return step_, restored, damaged
-    raise ConfigError(
-        "resume",
-        str(directory.parent),
-        "a folder with an intact checkpoint",
-        reason="no intact checkpoint; "
-        + ("; ".join(f"step {d['step']}: {d['reason']}" for d in damaged) or "none found")
-        + (f" (moved to {directory.parent / DAMAGED_SUBDIR})" if damaged else ""),
-    )
+    return None, None, damaged
 
 
 def package_version(package: str) -> str:
@@ -430,10 +472,23 @@ class Checkpointer:
 
     def _join(self) -> None:
         if self.pending is not None:
+            # Tried once: a step whose write or seal failed stays unsealed (damaged).
+            step_, self.pending = self.pending, None
             self.manager.wait_until_finished()
-            _seal(self.directory / str(self.pending), self.pending)
-            self.pending = None
+            _seal(self.directory / str(step_), step_)
 
     def close(self) -> None:
+        """Seal a step still being written (a run stopped by a signal between chunks
+        leaves its newest checkpoint complete and sealed), then close orbax.
+
+        A write or seal that fails here (the disk filled) leaves the step
+        unsealed, so a resume moves it aside; the exception the run is
+        stopping with is the one that propagates.
+        """
         with stop_deferred():
-            self.manager.close()
+            try:
+                self._join()
+            except Exception as exc:  # noqa: BLE001 - closing after another failure
+                logger.debug("a checkpoint was left unsealed: %r", exc)
+            finally:
+                self.manager.close()

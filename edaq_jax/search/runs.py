@@ -214,9 +214,16 @@ def run_experiment(
                     note["reason"],
                     note["moved_to"],
                 )
-            # A note, unless a damaged checkpoint made the resume start earlier.
-            note = logger.warning if resume_info["damaged"] else logger.info
-            note("resuming from checkpoint %d", generation)
+            if resume_info.get("rerun"):
+                logger.warning(
+                    "warning: no intact checkpoint in %s; running again from generation 0 "
+                    "with its settings (the same computation)",
+                    directory,
+                )
+            else:
+                # A note, unless a damaged checkpoint made the resume start earlier.
+                note = logger.warning if resume_info["damaged"] else logger.info
+                note("resuming from checkpoint %d", generation)
         checkpointer = Checkpointer(directory, config.checkpoint_seconds, async_checkpoints)
     lengths = chunk_lengths(generation, total, config.checkpoint_every)
     logger.info(
@@ -351,11 +358,17 @@ def _restore(directory, config, setups, carries, histories, first_best):
 
     Returns (generation, carries, histories, first_best, timings, info), info
     being ``{"generation": g, "step_used": g, "damaged": [{"step", "reason",
-    "moved_to"}, ...]}``.
+    "moved_to"}, ...]}``; with no intact step, the fresh state given, generation
+    0, ``step_used`` None and ``"rerun": True``.
     """
     target = _abstract(_checkpoint_tree(carries, histories, first_best))
     impl = str(jax.random.key_impl(next(iter(carries.values())).key))
     step_, restored, damaged = restore_newest(directory, target)
+    if restored is None:
+        # No intact step (each moved aside): the same settings from generation 0
+        # are the same computation.
+        info = {"generation": 0, "step_used": None, "damaged": damaged, "rerun": True}
+        return 0, carries, histories, first_best, {}, info
     meta = restored["meta"]
     stored = RunConfig.from_dict(meta["config"])
     if (
