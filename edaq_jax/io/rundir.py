@@ -146,10 +146,13 @@ def check_no_links(out_dir: str | os.PathLike, field: str = "out") -> None:
     for folder in (out, out / CHECKPOINT_SUBDIR, out / DAMAGED_SUBDIR):
         if folder is not out and (folder.is_symlink() or not folder.is_dir()):
             continue  # a link here is named by the scan of the top level
-        with os.scandir(folder) as entries:
-            for entry in sorted(entries, key=lambda e: e.name):
-                if entry.is_symlink():
-                    raise link_error(out, entry.path, field)
+        try:
+            with os.scandir(folder) as entries:
+                links = sorted(e.path for e in entries if e.is_symlink())
+        except OSError:
+            continue  # unreadable: the writability checks and the writes report it
+        if links:
+            raise link_error(out, links[0], field)
     for rel in read_manifest(out, field):
         link = find_link(out, rel)
         if link is not None:
