@@ -1138,3 +1138,19 @@ def test_stale_temporary_files_of_a_killed_write_are_removed_with_the_next_lock(
         pass
     left = sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file())
     assert left == sorted([rundir.MANIFEST_FILE, *mine])
+
+
+def test_a_folder_that_cannot_be_listed_is_left_to_the_writability_checks(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """No PermissionError traceback from the link scan (root reads any folder, so
+    the refusal to list is simulated)."""
+    (tmp_path / "link").symlink_to(tmp_path)
+    with pytest.raises(ConfigError, match="is a symbolic link"):
+        rundir.check_no_links(tmp_path)
+
+    def unreadable(path):
+        raise PermissionError(13, "Permission denied", str(path))
+
+    monkeypatch.setattr(rundir.os, "scandir", unreadable)
+    rundir.check_no_links(tmp_path)  # nothing listed, nothing refused
