@@ -472,3 +472,21 @@ def test_bench_full_disk_is_exit_1_naming_the_file(
         f"edaq_jax.bench: error: cannot write {out / 'bench.json'}: "
         "No space left on device (ENOSPC)"
     ), line
+
+
+def test_a_damaged_chunk_is_never_moved_through_a_link(tmp_path):
+    """A checkpoints-damaged/ link planted while a sweep runs (after its start-up
+    scan) is refused when a damaged chunk is moved, and the chunk stays."""
+    from edaq_jax.cli import sweep_folder
+    from edaq_jax.io.config import ConfigError
+
+    out = tmp_path / "sweep"
+    (out / "checkpoints").mkdir(parents=True)
+    chunk = out / "checkpoints" / "group0_chunk0.npz"
+    chunk.write_bytes(b"damaged")
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (out / sweep_folder.DAMAGED_DIR).symlink_to(elsewhere)
+    with pytest.raises(ConfigError, match="checkpoints-damaged"):
+        sweep_folder._move_aside(chunk, "damaged")
+    assert chunk.read_bytes() == b"damaged" and not any(elsewhere.iterdir())

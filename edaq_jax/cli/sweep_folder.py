@@ -26,6 +26,8 @@ from edaq_jax.io.rundir import (
     CHECKPOINT_SUBDIR,
     MANIFEST_FILE,
     check_out_path,
+    find_link,
+    link_error,
     read_manifest,
     record_written,
     remove_recorded,
@@ -189,7 +191,13 @@ def chunk_mismatch(part: Any, plan: Any, chunk: int, provenance: Mapping[str, An
 
 def _move_aside(path: Path, why: str) -> None:
     stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%SZ")
-    dest = path.parent.parent / DAMAGED_DIR / f"{path.name}.damaged-{stamp}"
+    out = path.parent.parent
+    dest = out / DAMAGED_DIR / f"{path.name}.damaged-{stamp}"
+    # A link planted while the sweep ran would carry the file out of the folder.
+    for relative in (path.relative_to(out), Path(DAMAGED_DIR)):
+        link = find_link(out, str(relative))
+        if link is not None:
+            raise link_error(out, link, "out")
     dest.parent.mkdir(exist_ok=True)
     os.replace(path, dest)
     print(f"warning: {why}; moved to {dest}; running its chunk again", file=sys.stderr)
