@@ -45,11 +45,13 @@ _LAZY = {
     "OptimizeResult": "search.fused",
     "optimize": "search.fused",
     "GaitProblem": "biped.problem",
+    "CMAES": "strategies",
     "EDAQ": "strategies",
     "UMDA": "strategies",
     "EDAQReading": "strategies",
     "GaussianEDA": "strategies",
     "RandomSearch": "strategies",
+    "SNES": "strategies",
     "SweepResult": "search.sweeps",
     "merge_results": "search.sweeps",
     "optimize_sweep": "search.sweeps",
@@ -87,7 +89,15 @@ if TYPE_CHECKING:  # what static tools see: the eager imports
         plan_sweep,
         process_runs,
     )
-    from edaq_jax.strategies import EDAQ, UMDA, EDAQReading, GaussianEDA, RandomSearch
+    from edaq_jax.strategies import (
+        CMAES,
+        EDAQ,
+        SNES,
+        UMDA,
+        EDAQReading,
+        GaussianEDA,
+        RandomSearch,
+    )
 
 
 # Modules that moved when the package was split into layers (docs/architecture.md):
@@ -252,6 +262,7 @@ def __dir__() -> list[str]:
 __all__ = [
     "CONSTRAINTS",
     "DENSE_CONSTRAINTS",
+    "CMAES",
     "EDAQ",
     "EDAQReading",
     "UMDA",
@@ -267,6 +278,7 @@ __all__ = [
     "JOINT_NAMES",
     "OptimizeResult",
     "RandomSearch",
+    "SNES",
     "SweepResult",
     "count_budget",
     "evaluate_gait",

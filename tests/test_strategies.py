@@ -1,5 +1,5 @@
-"""One suite every strategy passes (EDAQ, UMDA, RandomSearch, GaussianEDA), on ToyProblem,
-plus checks of EDA_Q's equations against a loop-by-loop NumPy reference."""
+"""One suite every strategy passes (EDAQ, UMDA, RandomSearch, GaussianEDA, CMAES, SNES), on
+ToyProblem, plus checks of EDA_Q's equations against a loop-by-loop NumPy reference."""
 
 from __future__ import annotations
 
@@ -25,8 +25,10 @@ from edaq_jax.search.fused import (
     step,
 )
 from edaq_jax.strategies import (
+    CMAES,
     EDAQ,
     METRIC_NAMES,
+    SNES,
     UMDA,
     EDAQState,
     GaussianEDA,
@@ -46,7 +48,7 @@ _REFERENCE_TOLERANCE = 1e-6
 PROBLEM = ToyProblem()
 EVALUATE = jax.jit(PROBLEM.population_cost_and_aux)
 N, NB, ND = 16, 4, 20
-STRATEGY_NAMES = ("edaq", "umda", "random_search", "gaussian")
+STRATEGY_NAMES = ("edaq", "umda", "random_search", "gaussian", "cmaes", "snes")
 
 
 def make_strategy(name: str, problem=PROBLEM):
@@ -58,6 +60,10 @@ def make_strategy(name: str, problem=PROBLEM):
         return RandomSearch.from_problem(problem, population_size=N)
     if name == "gaussian":
         return GaussianEDA.from_problem(problem, population_size=N, num_elites=NB)
+    if name == "cmaes":
+        return CMAES.from_problem(problem, population_size=N)
+    if name == "snes":
+        return SNES.from_problem(problem, population_size=N)
     raise KeyError(name)
 
 
@@ -106,6 +112,15 @@ def assert_valid_state(name: str, state, population=None) -> None:
         assert np.all(np.isfinite(state.mean)) and np.all(np.isfinite(state.std))
         assert np.all(state.std > 0)
         assert np.all((state.mean >= lower) & (state.mean <= upper))
+    if name in ("cmaes", "snes"):
+        # The model lives in the unit box; its mean may leave it, but stays finite.
+        assert np.all(np.isfinite(state.mean)) and np.all(np.isfinite(state.unit_population))
+        steps = np.asarray(state.sigma if name == "cmaes" else state.std)
+        assert np.all(np.isfinite(steps)) and np.all(steps > 0)
+    if name == "cmaes":
+        cov = np.asarray(state.cov)
+        assert np.all(np.isfinite(cov)) and np.array_equal(cov, cov.T)
+        assert np.all(np.asarray(state.eig_std) > 0)
     assert not np.isnan(state.best_cost)
     best = np.asarray(state.best_key_poses)
     assert np.all(np.isfinite(best)) and np.all((best >= lower) & (best <= upper))
@@ -241,8 +256,8 @@ def test_chunked_scan_equals_one_scan(name):
     np.testing.assert_array_equal(joined["best_cost"], whole.history["best_cost"])
 
 
-@pytest.mark.parametrize("name", ["edaq", "umda"])
-def test_discrete_edas_beat_random_search(name):
+@pytest.mark.parametrize("name", ["edaq", "umda", "cmaes", "snes"])
+def test_edas_and_peers_beat_random_search(name):
     """Median best cost over 5 seeds at equal budget, 16 x 60 evaluations.
 
     The 60 generations run as 10 chunks of G, reusing the compiled scan.
@@ -339,6 +354,8 @@ def test_sweep_lane_equals_single_run():
         (UMDA, {"population_size": 4, "num_elites": 4}, "num_elites = 4"),
         (RandomSearch, {"population_size": 0}, "population_size = 0"),
         (GaussianEDA, {"num_elites": -1}, "num_elites = -1"),
+        (CMAES, {"population_size": 1}, "population_size = 1"),
+        (SNES, {"population_size": True}, "population_size = True"),
     ],
 )
 def test_constructor_rejects_bad_sizes(cls, kwargs, field):

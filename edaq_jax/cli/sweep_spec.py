@@ -63,9 +63,18 @@ PLAN_KEYS += ("max_memory_gb", "heatmap")
 MAX_MEMORY_GB = 2.0**30
 
 # Every float Params field of the known strategies (EDAQParams, UMDAParams,
-# GaussianEDAParams); a flag --name-with-dashes each. Kept here, not derived
-# from the strategies, so ``--help`` needs no JAX import.
-HYPERPARAMETERS = ("alpha", "gamma", "w_f", "w_g", "epsilon", "init_std", "std_floor")
+# GaussianEDAParams, CMAESParams, SNESParams); a flag --name-with-dashes each.
+# Kept here, not derived from the strategies, so ``--help`` needs no JAX import.
+HYPERPARAMETERS = (
+    "alpha",
+    "gamma",
+    "w_f",
+    "w_g",
+    "epsilon",
+    "init_std",
+    "std_floor",
+    "boundary_weight",
+)
 
 SIZE_FIELDS = ("population_size", "num_elites", "num_levels")
 

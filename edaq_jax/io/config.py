@@ -39,12 +39,14 @@ NO_VALUE = object()  # a ConfigError that names no single value
 
 # The strategies every tool knows (``--strategy``, ``--strategies``) and the name
 # each prints; here, free of JAX, so that a tool's ``--help`` imports none.
-STRATEGIES = ("edaq", "umda", "random", "gaussian")
+STRATEGIES = ("edaq", "umda", "random", "gaussian", "cmaes", "snes")
 STRATEGY_NAMES = {
     "edaq": "EDA_Q",
     "umda": "UMDA",
     "random": "random search",
     "gaussian": "Gaussian EDA",
+    "cmaes": "CMA-ES",
+    "snes": "SNES",
 }
 
 

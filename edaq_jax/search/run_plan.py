@@ -228,7 +228,12 @@ def _state_bytes(name: str, n: int, nd: int, itemsize: int) -> int:
         return v * nd * itemsize + n * v * 4 + small
     if name == "gaussian":
         return small
-    return small - 2 * v * itemsize  # random search: best gait, cost, counter, key
+    base = small - 2 * v * itemsize  # random search: best gait, cost, counter, key
+    if name == "cmaes":  # mean, paths, eigenvalues; C and B; sigma; the unit samples
+        return base + (4 * v + 2 * v * v + 1 + n * v) * itemsize
+    if name == "snes":  # mean, steps; the unit samples
+        return base + (2 * v + n * v) * itemsize
+    return base
 
 
 @functools.lru_cache(maxsize=16)

@@ -18,7 +18,7 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
-from edaq_jax.strategies import EDAQ, UMDA, GaussianEDA, RandomSearch
+from edaq_jax.strategies import CMAES, EDAQ, SNES, UMDA, GaussianEDA, RandomSearch
 
 __all__ = [
     "HYPERPARAMETER_RANGES",
@@ -38,14 +38,15 @@ HYPERPARAMETER_RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "w_f": (0.0, math.inf, True, False),  # reward weights of eq. (15)
     "w_g": (0.0, math.inf, True, False),
     "epsilon": (0.0, 1.0, True, True),  # exploration floor
-    "init_std": (0.0, 1.0, False, True),  # Gaussian EDA, fractions of a joint's range
+    "init_std": (0.0, 1.0, False, True),  # Gaussian EDA, CMA-ES, SNES: fractions of a range
     "std_floor": (0.0, 1.0, True, True),
+    "boundary_weight": (0.0, math.inf, True, False),  # CMA-ES, SNES: the box penalty
 }
 
 # The order of hyperparameter columns in tables; others follow alphabetically.
 _FIELD_ORDER = tuple(HYPERPARAMETER_RANGES)
 
-STRATEGY_NAMES = ("edaq", "umda", "random", "gaussian")
+STRATEGY_NAMES = ("edaq", "umda", "random", "gaussian", "cmaes", "snes")
 
 _SEED_LIMIT = 2**32
 
@@ -59,8 +60,8 @@ def make_strategy(
 ) -> Any:
     """The strategy ``name`` (one of ``STRATEGY_NAMES``, or ``"edaq:<variant>"``).
 
-    Sizes a strategy does not have (random search: elites and levels; the
-    Gaussian EDA: levels) are ignored.
+    Sizes a strategy does not have (random search, CMA-ES and SNES: elites
+    and levels; the Gaussian EDA: levels) are ignored.
     """
     base, colon, variant = name.partition(":")
     if base == "edaq":
@@ -73,6 +74,10 @@ def make_strategy(
         return GaussianEDA.from_problem(problem, population_size, num_elites)
     if name == "random":
         return RandomSearch.from_problem(problem, population_size)
+    if name == "cmaes":
+        return CMAES.from_problem(problem, population_size)
+    if name == "snes":
+        return SNES.from_problem(problem, population_size)
     raise ValueError(f"strategy = {name!r}: must be one of {', '.join(STRATEGY_NAMES)}")
 
 

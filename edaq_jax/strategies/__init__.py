@@ -1,10 +1,12 @@
-"""Search strategies: EDA_Q (the paper's method) and its baselines.
+"""Search strategies: EDA_Q (the paper's method), its baselines and
+its peers (CMA-ES, SNES).
 
 All share the evosax-style functional shape ``init / ask / tell`` on
 immutable configuration (see ``base.Strategy``).
 """
 
 from edaq_jax.strategies.base import METRIC_NAMES, Strategy
+from edaq_jax.strategies.cmaes import CMAES, CMAESParams, CMAESState
 from edaq_jax.strategies.edaq import (
     EDAQ,
     READINGS,
@@ -20,9 +22,13 @@ from edaq_jax.strategies.random_search import (
     RandomSearchParams,
     RandomSearchState,
 )
+from edaq_jax.strategies.snes import SNES, SNESParams, SNESState
 from edaq_jax.strategies.umda import UMDA, UMDAParams, UMDAState
 
 __all__ = [
+    "CMAES",
+    "CMAESParams",
+    "CMAESState",
     "EDAQ",
     "EDAQParams",
     "EDAQState",
@@ -33,6 +39,9 @@ __all__ = [
     "RandomSearch",
     "RandomSearchParams",
     "RandomSearchState",
+    "SNES",
+    "SNESParams",
+    "SNESState",
     "Strategy",
     "UMDA",
     "UMDAParams",
