@@ -340,3 +340,24 @@ def test_sweep_lane_equals_single_run_on_the_gait():
         np.testing.assert_array_equal(result.best_key_poses[r], single.best_key_poses)
         for metric, values in single.history.items():
             np.testing.assert_array_equal(result.history[metric][r], values, err_msg=metric)
+
+
+def test_boundary_experiment_at_a_tiny_size():
+    """experiments/cmaes_boundary.py's rows and table (docs/edaq.md quotes the full size)."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent.parent / "experiments"))
+    import cmaes_boundary
+
+    rows = cmaes_boundary.run_boundary(populations=(8,), num_generations=3, num_seeds=2)
+    assert [(r["strategy"], r["boundary_weight"]) for r in rows] == [
+        ("cmaes", 0.0),
+        ("cmaes", 100.0),
+        ("snes", 0.0),
+        ("snes", 100.0),
+    ]
+    for r in rows:
+        assert r["finite"] and 0 < r["max_step"] and r["final_step"] <= r["max_step"]
+        assert 0.0 <= r["outside_share"] <= 1.0 and np.isfinite(r["best_cost"])
+    table = cmaes_boundary.markdown(rows, 3, 2)
+    assert table.count("\n| cmaes |") == 2 and table.count("\n| snes |") == 2

@@ -30,7 +30,6 @@ from edaq_jax.strategies.base import (
     BoxStrategy,
     finish_generation,
     float_dtype,
-    gaussian_entropy,
     no_best_yet,
     sanitize_fitness,
     select_elites,
@@ -331,13 +330,18 @@ class CMAES(BoxStrategy):
             eig_basis=keep(basis, state.eig_basis),
             eig_std=keep(eig_std, state.eig_std),
         )
-        std = (
-            model["sigma"]
-            * jnp.sqrt(jnp.maximum(jnp.diagonal(model["cov"]), jnp.finfo(dtype).tiny)).reshape(
-                self.shape
-            )
-            * (upper - lower)
+        # The per-variable Gaussians' entropy in radians, 0.5 log(2 pi e) +
+        # mean(log std), std = sigma sqrt(C_jj) (upper_j - lower_j), as logs. The
+        # mean is a dot product: a fused reduction rounded differently inside the
+        # run's scan than in a single step (1 ulp), a dot does not.
+        log_width = np.mean(np.log(np.asarray(self.upper) - np.asarray(self.lower)))
+        log_var = jnp.log(jnp.maximum(jnp.diagonal(model["cov"]), jnp.finfo(dtype).tiny))
+        mean_log_var = jnp.dot(
+            log_var, jnp.full((d,), 1.0 / d, dtype=dtype), precision=jax.lax.Precision.HIGHEST
         )
-        return finish_generation(
-            state, population, fitness, finite, aux, gaussian_entropy(std), **model
+        entropy = (
+            f(0.5 * math.log(2 * math.pi * math.e) + log_width)
+            + jnp.log(model["sigma"])
+            + 0.5 * mean_log_var
         )
+        return finish_generation(state, population, fitness, finite, aux, entropy, **model)
