@@ -246,7 +246,7 @@ def test_dense_cost_model_file_and_summary(
         (["--w-g", "-0.5"], "w_g"),
         (["--seed", "-1"], "seed"),
         (["--servo-hz", "0"], "servo_hz"),
-        (["--strategy", "cmaes"], "--strategy"),
+        (["--strategy", "bobyqa"], "--strategy"),
         (["--population-size", "sixteen"], "--population-size"),
         (["--no-such-flag"], "--no-such-flag"),
         (["--compare", "--strategy", "umda"], "compare"),
@@ -256,6 +256,8 @@ def test_dense_cost_model_file_and_summary(
         (["--strategy", "random", "--num-elites", "3"], "num_elites"),
         (["--strategy", "gaussian", "--num-levels", "10"], "num_levels"),
         (["--strategy", "random", "--alpha", "0.2"], "alpha"),
+        (["--strategy", "cmaes", "--alpha", "0.2"], "alpha"),
+        (["--strategy", "snes", "--num-elites", "3"], "num_elites"),
         (["--strategy", "umda", "--edaq-variant", "literal"], "edaq_variant"),
     ],
 )
@@ -292,7 +294,7 @@ def test_unused_setting_names_the_strategies_that_use_it(
         ('population_size = "16"\n', "population_size"),
         ("population_size = 16.0\n", "population_size"),
         ("alpha = 2.0\n", "alpha"),
-        ('strategy = "cmaes"\n', "strategy"),
+        ('strategy = "bobyqa"\n', "strategy"),
         ("compare = 1\n", "compare"),
     ],
 )

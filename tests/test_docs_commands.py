@@ -57,6 +57,7 @@ SMALL = {
         *("--num-seeds", "2", "--num-generations", "2", "--refine-steps", "2"),
     ],
     "experiments/cost_layouts.py": ["--population", "16", "--repeats", "1"],
+    "experiments/cmaes_boundary.py": ["--populations", "8", "--generations", "2", "--seeds", "2"],
     # Its smallest size: the paper budget (16 x 100), one seed, one reading.
     "experiments/edaq_diagnosis.py": [
         *("--budgets", "paper", "--seeds", "1", "--variants", "literal"),
