@@ -211,14 +211,19 @@ def _count(ask, tell, state, objective, key, num_generations):
 
 
 def _run_box(strategy, params, objective, num_generations, seed=0):
-    """(final state, largest step over the run) on a box objective, jitted."""
+    """(final state, largest step over the run) on a box objective, jitted.
+
+    aux["violation"] is the objective itself: under feasibility-first
+    selection every sample but the optimum is infeasible, and ranks by it.
+    """
 
     @jax.jit
     def go(key):
         def body(state, key):
             k_ask, k_tell = jax.random.split(key)
             x, state = strategy.ask(k_ask, state, params)
-            state, _ = strategy.tell(k_tell, x, objective(x), state, params)
+            f = objective(x)
+            state, _ = strategy.tell(k_tell, x, f, state, params, aux={"violation": f})
             step = state.sigma * jnp.max(state.eig_std) if hasattr(state, "sigma") else None
             step = jnp.max(state.std) if step is None else step
             return state, step
@@ -230,18 +235,24 @@ def _run_box(strategy, params, objective, num_generations, seed=0):
     return state, float(np.max(np.asarray(steps)))
 
 
-@pytest.mark.parametrize("cls", [CMAES, SNES])
-def test_boundary_penalty_keeps_the_step_bounded_at_a_corner(cls):
+@pytest.mark.parametrize(
+    ("cls", "handling"),
+    [(CMAES, "penalty"), (SNES, "penalty"), (CMAES, "feasibility_first")],
+)
+def test_boundary_penalty_keeps_the_step_bounded_at_a_corner(cls, handling):
     """A linear cost whose minimum is the box's corner, population 128.
 
     With the default penalty the step shrinks onto the corner (below 1 box
     width all along) and the mean ends within 0.05 of it. For CMA-ES,
     clipping alone (w = 0) ties every sample beyond the corner and the step
     grows past 10 box widths within 100 generations (the divergence the
-    penalty is for); SNES's steps do not grow so (docs/edaq.md).
+    penalty is for); SNES's steps do not grow so (docs/edaq.md). Under
+    feasibility-first selection, with every sample infeasible, the penalty
+    is added to the violation, so it still ranks the samples (without it
+    the ranking is clipping alone's).
     """
     lower, upper = _unit_box(6)
-    s = cls.from_bounds(lower, upper, 128)
+    s = cls.from_bounds(lower, upper, 128, constraint_handling=handling)
     objective = lambda x: jnp.sum(x.reshape(x.shape[0], -1), axis=-1)  # noqa: E731
     default = s.default_params()
     state, bounded = _run_box(s, default, objective, 100)

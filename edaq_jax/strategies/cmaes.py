@@ -158,20 +158,21 @@ def ranking(
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Every sample's index, best first, by the cost plus the boundary penalty.
 
-    Non-finite costs rank last; under feasibility-first selection the
-    feasible samples come first (``select_elites``).
+    Non-finite costs rank last. Under feasibility-first selection the
+    feasible samples come first (``select_elites``), and the penalty is added
+    to the violation as well: leaving the box is then a violated constraint,
+    so the penalty still ranks the samples while none is feasible.
 
     Returns:
       (order (N,) int, fitness (N,) as the default float dtype, finite (N,) bool).
     """
     fitness, finite = sanitize_fitness(fitness, strategy.population_size)
-    told = fitness + boundary_penalty(unit_population, weight.astype(fitness.dtype))
-    order, _ = select_elites(
-        told,
-        finite & jnp.isfinite(told),
-        strategy.population_size,
-        strategy.selection_violation(aux),
-    )
+    penalty = boundary_penalty(unit_population, weight.astype(fitness.dtype))
+    told = fitness + penalty
+    violation = strategy.selection_violation(aux)
+    if violation is not None:
+        violation = violation + penalty
+    order, _ = select_elites(told, finite & jnp.isfinite(told), strategy.population_size, violation)
     return order, fitness, finite
 
 
