@@ -41,6 +41,10 @@ from edaq_jax.strategies.base import (
 SIGMA_MIN = 1e-12
 SIGMA_MAX = 1e4
 
+# Full float32 in every product: accelerators would round to TF32 or bf16 by
+# default, coarser than the steps CMA-ES takes once it converges (CPU: no change).
+HIGHEST = jax.lax.Precision.HIGHEST
+
 
 @pytree_dataclass
 class CMAESParams:
@@ -241,7 +245,7 @@ class CMAES(BoxStrategy):
         """population (N, Nm, Nq) radians: u = m + sigma B D z, clipped to the box."""
         del params
         z = jax.random.normal(key, (self.population_size, self.num_dims), dtype=state.mean.dtype)
-        y = (z * state.eig_std) @ state.eig_basis.T  # eq. (38), (39): y ~ N(0, C)
+        y = jnp.matmul(z * state.eig_std, state.eig_basis.T, precision=HIGHEST)  # eq. (38), (39)
         u = state.mean + state.sigma * y  # eq. (40)
         return unit_to_box(self, u), dataclasses.replace(state, unit_population=u)
 
@@ -283,7 +287,8 @@ class CMAES(BoxStrategy):
         mean = state.mean + state.sigma * y_w  # eq. (42), c_m = 1
 
         def inv_sqrt_c(v: jax.Array) -> jax.Array:  # C^(-1/2) v, v (..., D)
-            return ((v @ state.eig_basis) / state.eig_std) @ state.eig_basis.T
+            scaled = jnp.matmul(v, state.eig_basis, precision=HIGHEST) / state.eig_std
+            return jnp.matmul(scaled, state.eig_basis.T, precision=HIGHEST)
 
         path_sigma = (1 - f(k.c_sigma)) * state.path_sigma + jnp.sqrt(
             f(k.c_sigma * (2 - k.c_sigma) * k.mu_eff)
@@ -303,7 +308,7 @@ class CMAES(BoxStrategy):
         # Active rank-mu: a negative weight is rescaled by D / ||C^(-1/2) y_i||^2 (eq. 46).
         norms = jnp.sum(inv_sqrt_c(y) ** 2, axis=-1)
         w_circ = jnp.where(weights >= 0, weights, weights * d / jnp.maximum(norms, 1e-8))
-        rank_mu = jnp.einsum("i,ij,ik->jk", w_circ, y, y)
+        rank_mu = jnp.einsum("i,ij,ik->jk", w_circ, y, y, precision=HIGHEST)
         delta_h = (1 - h_sigma) * f(k.c_c * (2 - k.c_c))
         decay = 1 + f(k.c_1) * delta_h - f(k.c_1) - f(k.c_mu * k.weights.sum())
         cov = (
@@ -337,9 +342,7 @@ class CMAES(BoxStrategy):
         # run's scan than in a single step (1 ulp), a dot does not.
         log_width = np.mean(np.log(np.asarray(self.upper) - np.asarray(self.lower)))
         log_var = jnp.log(jnp.maximum(jnp.diagonal(model["cov"]), jnp.finfo(dtype).tiny))
-        mean_log_var = jnp.dot(
-            log_var, jnp.full((d,), 1.0 / d, dtype=dtype), precision=jax.lax.Precision.HIGHEST
-        )
+        mean_log_var = jnp.dot(log_var, jnp.full((d,), 1.0 / d, dtype=dtype), precision=HIGHEST)
         entropy = (
             f(0.5 * math.log(2 * math.pi * math.e) + log_width)
             + jnp.log(model["sigma"])

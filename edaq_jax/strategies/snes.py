@@ -28,7 +28,7 @@ from edaq_jax.strategies.base import (
     gaussian_entropy,
     no_best_yet,
 )
-from edaq_jax.strategies.cmaes import SIGMA_MAX, SIGMA_MIN, ranking, unit_to_box
+from edaq_jax.strategies.cmaes import HIGHEST, SIGMA_MAX, SIGMA_MIN, ranking, unit_to_box
 
 
 @pytree_dataclass
@@ -145,8 +145,8 @@ class SNES(BoxStrategy):
         order, fitness, finite = ranking(self, fitness, u, jnp.asarray(params.boundary_weight), aux)
         utilities = jnp.asarray(snes_utilities(self.population_size), dtype=dtype)
         z = ((u - state.mean) / state.std)[order]  # s_k, best first
-        grad_mean = utilities @ z  # nabla_mu J = sum_k u_k s_k
-        grad_std = utilities @ (z**2 - 1)  # nabla_sigma J = sum_k u_k (s_k^2 - 1)
+        grad_mean = jnp.matmul(utilities, z, precision=HIGHEST)  # nabla_mu J = sum u_k s_k
+        grad_std = jnp.matmul(utilities, z**2 - 1, precision=HIGHEST)  # sum u_k (s_k^2 - 1)
         lr_std = jnp.asarray((3 + math.log(d)) / (5 * math.sqrt(d)), dtype=dtype)
         mean = state.mean + state.std * grad_mean  # eta_mu = 1
         std = jnp.clip(state.std * jnp.exp(0.5 * lr_std * grad_std), SIGMA_MIN, SIGMA_MAX)
