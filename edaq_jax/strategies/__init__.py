@@ -1,10 +1,12 @@
-"""Search strategies: EDA_Q (the paper's method, discrete and continuous) and its baselines.
+"""Search strategies: EDA_Q (the paper's method, discrete and continuous), its
+baselines and its peers (CMA-ES, SNES).
 
 All share the evosax-style functional shape ``init / ask / tell`` on
 immutable configuration (see ``base.Strategy``).
 """
 
 from edaq_jax.strategies.base import METRIC_NAMES, Strategy
+from edaq_jax.strategies.cmaes import CMAES, CMAESParams, CMAESState
 from edaq_jax.strategies.edaq import (
     EDAQ,
     READINGS,
@@ -21,9 +23,13 @@ from edaq_jax.strategies.random_search import (
     RandomSearchParams,
     RandomSearchState,
 )
+from edaq_jax.strategies.snes import SNES, SNESParams, SNESState
 from edaq_jax.strategies.umda import UMDA, UMDAParams, UMDAState
 
 __all__ = [
+    "CMAES",
+    "CMAESParams",
+    "CMAESState",
     "EDAQ",
     "EDAQChain",
     "EDAQChainParams",
@@ -37,6 +43,9 @@ __all__ = [
     "RandomSearch",
     "RandomSearchParams",
     "RandomSearchState",
+    "SNES",
+    "SNESParams",
+    "SNESState",
     "Strategy",
     "UMDA",
     "UMDAParams",
