@@ -18,7 +18,7 @@ import pytest
 
 from edaq_jax import optimize, run, sweep
 from edaq_jax.search.sweeps import optimize_sweep
-from edaq_jax.strategies import CMAES, SNES
+from edaq_jax.strategies import CMAES, SNES, EDAQChain
 from edaq_jax.strategies.cmaes import SIGMA_MAX, cma_constants
 from edaq_jax.strategies.snes import snes_utilities
 
@@ -315,14 +315,21 @@ RUN_ARGS = ["--preset", "paper", "--generations", "6", "--checkpoint-every", "2"
 RUN_ARGS += ["--checkpoint-seconds", "0", "--quiet"]
 
 
-@pytest.mark.parametrize("name", ["cmaes", "snes"])
+_PARAMETERS = {
+    "cmaes": {"init_std", "boundary_weight"},
+    "snes": {"init_std", "boundary_weight"},
+    "edaq_chain": {"mean_rate", "gamma", "w_f", "w_g", "init_std", "boundary_weight"},
+}
+
+
+@pytest.mark.parametrize("name", list(_PARAMETERS))
 def test_run_resumes_from_a_checkpoint_bit_identically(name, tmp_path: Path):
     """The State pytree checkpoints: resuming from generation 4 gives the
-    uninterrupted run's result."""
+    uninterrupted run's result (the peers and the continuous EDA_Q)."""
     ref = tmp_path / "reference"
     assert run.main([*RUN_ARGS, "--strategy", name, "--out", str(ref)]) == 0
     a = json.loads((ref / "result.json").read_text())
-    assert a["strategy"] == name and set(a["parameters"]) == {"init_std", "boundary_weight"}
+    assert a["strategy"] == name and set(a["parameters"]) == _PARAMETERS[name]
     out = tmp_path / "interrupted"
     shutil.copytree(ref, out)
     (out / "result.json").unlink()
@@ -334,11 +341,12 @@ def test_run_resumes_from_a_checkpoint_bit_identically(name, tmp_path: Path):
         assert a[key] == b[key], key
 
 
-def test_sweep_lane_equals_single_run_on_the_gait():
-    """Every lane of a CMA-ES sweep over seeds and the boundary weight is the
-    single run bitwise (CPU)."""
+@pytest.mark.parametrize("cls", [CMAES, EDAQChain])
+def test_sweep_lane_equals_single_run_on_the_gait(cls):
+    """Every lane of a CMA-ES (or continuous EDA_Q) sweep over seeds and the
+    boundary weight is the single run bitwise (CPU)."""
     problem = sweep.paper_problem()
-    s = CMAES.from_problem(problem)
+    s = cls.from_problem(problem)
     result = optimize_sweep(
         s, problem, 3, {"boundary_weight": [0.0, 100.0]}, 3, devices=jax.devices()[:1]
     )

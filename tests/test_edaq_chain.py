@@ -91,11 +91,14 @@ class _Quadratic:
         terms = s * d if self.linear else s * d**2
         return jnp.sum(terms, axis=(-2, -1)), {}
 
+    def evaluate(self, key_poses):
+        return {"cost": float(self.population_cost_and_aux(jnp.asarray(key_poses)[None])[0][0])}
+
 
 def _run(strategy, problem, seed: int, generations: int, **params):
     p = strategy.default_params()
     p = dataclasses.replace(
-        p, **{k: jnp.asarray(v, dtype=p.alpha.dtype) for k, v in params.items()}
+        p, **{k: jnp.asarray(v, dtype=p.gamma.dtype) for k, v in params.items()}
     )
     carry = init_run(strategy, problem, jax.random.key(seed), p)
     carry, history = jax.jit(lambda c: run_generations(strategy, problem, c, p, generations))(carry)
@@ -108,7 +111,7 @@ def test_step_size_grows_on_a_slope():
     box = np.full((3, 2), 1e3)
     problem = _Quadratic(-box, box, np.ones((3, 2)), np.zeros((3, 2)), linear=True)
     s = EDAQChain.from_bounds(-box, box, 16)
-    state, history = _run(s, problem, 0, 20, sigma_init=1e-4)
+    state, history = _run(s, problem, 0, 20, init_std=1e-4)
     assert float(state.sigma) > 10 * 1e-4
     assert np.all(np.diff(np.asarray(history["sigma"])) > 0)
 
@@ -122,7 +125,7 @@ def test_boundary_penalty_keeps_the_step_bounded(penalty):
     lower, upper = np.zeros((3, 2)), np.ones((3, 2))
     problem = _Quadratic(lower, upper, np.ones((3, 2)), np.zeros((3, 2)), linear=True)
     s = EDAQChain.from_bounds(lower, upper, 64)
-    state, history = _run(s, problem, 1, 100, boundary_penalty=penalty)
+    state, history = _run(s, problem, 1, 100, boundary_weight=penalty)
     sigma = np.asarray(history["sigma"])
     # Measured (seed 1): 0.18 at generation 30 and 0.038 at 100 with the
     # penalty; 1.8 to 2.4 from generation 30 on without it.

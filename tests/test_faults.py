@@ -502,7 +502,10 @@ def test_refused_before_anything_is_written(
 
 @pytest.mark.parametrize("name", run_config.STRATEGIES)
 def test_compiled_initial_state_equals_op_by_op(name: str) -> None:
-    """The run's jitted init (one cacheable program) gives init_run's carry bit for bit."""
+    """The run's jitted init (one cacheable program) gives init_run's carry: integer
+    leaves and the key bit for bit, float leaves to float32 rounding (EDA_Q's
+    marginals are sums of 20 products that the eager kernel and the compiled
+    program may add in another order on another CPU)."""
     import jax
     import numpy as np
 
@@ -516,7 +519,12 @@ def test_compiled_initial_state_equals_op_by_op(name: str) -> None:
     a, b = jax.tree.leaves(eager.state), jax.tree.leaves(jitted.state)
     assert len(a) == len(b) > 0
     for x, y in zip(a, b, strict=True):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+        x, y = np.asarray(x), np.asarray(y)
+        assert x.dtype == y.dtype and x.shape == y.shape
+        if np.issubdtype(x.dtype, np.floating):
+            np.testing.assert_allclose(x, y, rtol=1e-6, atol=0)
+        else:
+            np.testing.assert_array_equal(x, y)
     np.testing.assert_array_equal(jax.random.key_data(eager.key), jax.random.key_data(jitted.key))
 
 

@@ -67,7 +67,7 @@ PLAN_KEYS += ("max_memory_gb", "heatmap")
 MAX_MEMORY_GB = 2.0**30
 
 # Every float Params field of the known strategies (EDAQParams, UMDAParams,
-# GaussianEDAParams, CMAESParams, SNESParams); a flag --name-with-dashes each.
+# GaussianEDAParams, CMAESParams, SNESParams, EDAQChainParams); a flag --name-with-dashes each.
 # Kept here, not derived from the strategies, so ``--help`` needs no JAX import.
 HYPERPARAMETERS = (
     "alpha",
@@ -78,6 +78,7 @@ HYPERPARAMETERS = (
     "init_std",
     "std_floor",
     "boundary_weight",
+    "mean_rate",
 )
 
 SIZE_FIELDS = ("population_size", "num_elites", "num_levels")

@@ -39,7 +39,7 @@ NO_VALUE = object()  # a ConfigError that names no single value
 
 # The strategies every tool knows (``--strategy``, ``--strategies``) and the name
 # each prints; here, free of JAX, so that a tool's ``--help`` imports none.
-STRATEGIES = ("edaq", "umda", "random", "gaussian", "cmaes", "snes")
+STRATEGIES = ("edaq", "umda", "random", "gaussian", "cmaes", "snes", "edaq_chain")
 STRATEGY_NAMES = {
     "edaq": "EDA_Q",
     "umda": "UMDA",
@@ -47,6 +47,7 @@ STRATEGY_NAMES = {
     "gaussian": "Gaussian EDA",
     "cmaes": "CMA-ES",
     "snes": "SNES",
+    "edaq_chain": "EDA_Q (Gaussian chain)",
 }
 
 

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 from edaq_jax.biped.problem import GaitProblem
 from edaq_jax.io.config import ConfigError
 from edaq_jax.io.run_config import COMPARE_STRATEGY, STRATEGIES, RunConfig, build_problem
-from edaq_jax.strategies import CMAES, EDAQ, SNES, UMDA, GaussianEDA, RandomSearch
+from edaq_jax.strategies import CMAES, EDAQ, SNES, UMDA, EDAQChain, GaussianEDA, RandomSearch
 
 __all__ = [
     "STRATEGY_SETTINGS",
@@ -55,6 +55,8 @@ def build_strategy(name: str, problem: GaitProblem, config: RunConfig) -> tuple[
             strategy = GaussianEDA.from_problem(problem, n, nb, constraint_handling=ch)
         elif name == "random":
             strategy = RandomSearch.from_problem(problem, n)
+        elif name == "edaq_chain":
+            strategy = EDAQChain.from_problem(problem, n, nb, constraint_handling=ch)
         elif name == "cmaes":
             strategy = CMAES.from_problem(problem, n, constraint_handling=ch)
         elif name == "snes":

@@ -231,6 +231,9 @@ def _state_bytes(name: str, n: int, nd: int, itemsize: int) -> int:
     base = small - 2 * v * itemsize  # random search: best gait, cost, counter, key
     if name == "cmaes":  # mean, paths, eigenvalues; C and B; sigma; the unit samples
         return base + (4 * v + 2 * v * v + 1 + n * v) * itemsize
+    if name == "edaq_chain":  # mean, paths; blocks and factors (2 Nm - 1 each); sigma; samples
+        blocks = (2 * nm - 1) * nq * nq
+        return base + (3 * v + 2 * blocks + 1 + n * v) * itemsize
     if name == "snes":  # mean, steps; the unit samples
         return base + (2 * v + n * v) * itemsize
     return base

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from edaq_jax._checks import FieldTypeError, describe, is_traced
-from edaq_jax.strategies import CMAES, EDAQ, SNES, UMDA, GaussianEDA, RandomSearch
+from edaq_jax.strategies import CMAES, EDAQ, SNES, UMDA, EDAQChain, GaussianEDA, RandomSearch
 
 __all__ = [
     "HYPERPARAMETER_RANGES",
@@ -43,13 +43,14 @@ HYPERPARAMETER_RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "epsilon": (0.0, 1.0, True, True),  # exploration floor
     "init_std": (0.0, 1.0, False, True),  # Gaussian EDA, CMA-ES, SNES: fractions of a range
     "std_floor": (0.0, 1.0, True, True),
-    "boundary_weight": (0.0, math.inf, True, False),  # CMA-ES, SNES: the box penalty
+    "boundary_weight": (0.0, math.inf, True, False),  # CMA-ES, SNES, EDAQChain: box penalty
+    "mean_rate": (0.0, 1.0, False, True),  # EDAQChain: its means' learning rate
 }
 
 # The order of hyperparameter columns in tables; others follow alphabetically.
 _FIELD_ORDER = tuple(HYPERPARAMETER_RANGES)
 
-STRATEGY_NAMES = ("edaq", "umda", "random", "gaussian", "cmaes", "snes")
+STRATEGY_NAMES = ("edaq", "umda", "random", "gaussian", "cmaes", "snes", "edaq_chain")
 
 _SEED_LIMIT = 2**32
 
@@ -77,6 +78,8 @@ def make_strategy(
         return GaussianEDA.from_problem(problem, population_size, num_elites)
     if name == "random":
         return RandomSearch.from_problem(problem, population_size)
+    if name == "edaq_chain":
+        return EDAQChain.from_problem(problem, population_size, num_elites)
     if name == "cmaes":
         return CMAES.from_problem(problem, population_size)
     if name == "snes":

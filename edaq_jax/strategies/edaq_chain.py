@@ -11,7 +11,7 @@ model" maps every line to its equation):
   conditional ``u[i+1] = m[i+1] + B[i] (u[i] - m[i]) + A[i+1] z``, so poses
   are sampled ancestrally along the chain, as ``EDAQ.ask`` samples levels;
 - the Q-learning rewards of eq. (15)-(17) (the same ``edaq_rewards``, the
-  same readings) weight the update: each pose's mean moves by ``alpha``
+  same readings) weight the update: each pose's mean moves by ``mean_rate``
   towards the elites' mean weighted by the Q value of reaching that pose
   (its reward plus gamma times the value of the poses after it, the
   continuous reading of eq. (12)'s target), and the chain's covariance
@@ -25,7 +25,7 @@ model" maps every line to its equation):
 
 The search runs in the box normalised to [0, 1] per variable.  Samples
 outside it are evaluated clipped, and ranked by the cost plus
-``boundary_penalty * ||u - clip(u)||^2`` (the boundary handling measured for
+``boundary_weight * ||u - clip(u)||^2`` (the boundary handling measured for
 the peers, docs/edaq.md), so the step size cannot run away.
 """
 
@@ -47,9 +47,8 @@ from edaq_jax.strategies.base import (
     finish_generation,
     float_dtype,
     no_best_yet,
-    sanitize_fitness,
-    select_elites,
 )
+from edaq_jax.strategies.cmaes import CMAConstants, boundary_penalty, cma_constants, ranking
 from edaq_jax.strategies.edaq import (
     DEFAULT_VARIANT,
     EDAQReading,
@@ -73,21 +72,22 @@ class EDAQChainParams:
     """Float hyperparameters (arrays, so a sweep can vmap them).
 
     Attributes:
-      alpha: learning rate of the means (the eq. (12)-(13) rate; 1.0, the
-        whole Q-weighted step, as CMA-ES moves its mean).
+      mean_rate: learning rate of the means, the continuous model's alpha of
+        eq. (13) (1.0, the whole Q-weighted step, as CMA-ES's c_m; named apart
+        from the tables' alpha, whose 0.1 would stall a Gaussian's mean).
       gamma: discount of the value of the later poses in the Q target (paper: 0.1).
       w_f, w_g: weights of the local and global rewards, eq. (15) (paper: 0.5, 0.5).
-      sigma_init: initial step size, in box widths (0.25).
-      boundary_penalty: weight of the squared distance outside the box in
-        the ranking fitness (100, the value measured for CMA-ES on the gait).
+      init_std: initial step size, in box widths (0.25).
+      boundary_weight: w of the boundary penalty w ||u - clip(u)||^2 in the
+        ranking fitness (100, as the peers', docs/edaq.md, "The peers").
     """
 
-    alpha: jax.Array
+    mean_rate: jax.Array
     gamma: jax.Array
     w_f: jax.Array
     w_g: jax.Array
-    sigma_init: jax.Array
-    boundary_penalty: jax.Array
+    init_std: jax.Array
+    boundary_weight: jax.Array
 
 
 @pytree_dataclass
@@ -130,13 +130,13 @@ class EDAQChain(BoxStrategy):
       lower, upper: (Nm, Nq) joint limits in radians (stored as tuples).
       population_size: N samples per generation.
       num_elites: Nb selected samples (0: N // 2, CMA-ES's mu).
-      variant: the reading whose rewards weight the update (a name in
+      reward_reading: the reading whose rewards weight the update (a name in
         ``edaq.READINGS`` or an ``EDAQReading``; its ``normalization`` and
         ``reward`` are used, the table-update switches do not apply).
     """
 
     num_elites: int = 0
-    variant: str | EDAQReading = DEFAULT_VARIANT
+    reward_reading: str | EDAQReading = DEFAULT_VARIANT
 
     def _check(self) -> None:
         name = type(self).__name__
@@ -147,12 +147,12 @@ class EDAQChain(BoxStrategy):
             raise ValueError(f"{name}.num_elites = {nb!r}: must be an integer")
         if nb != 0:
             check_config(name, n, int(nb))
-        resolve_reading(self.variant)
+        resolve_reading(self.reward_reading)
 
     @property
     def reading(self) -> EDAQReading:
         """The ``EDAQReading`` whose rewards weight the update."""
-        return resolve_reading(self.variant)
+        return resolve_reading(self.reward_reading)
 
     @property
     def elites(self) -> int:
@@ -171,36 +171,26 @@ class EDAQChain(BoxStrategy):
         runs along the first axis (a chain over D scalars is shape (D, 1))."""
         return cls(lower, upper, *args, **kwargs)
 
-    def _rates(self) -> dict[str, float]:
-        """CMA-ES's learning rates (Hansen 2016, table 1) for D and the
-        recombination weights of ``_rank_weights``."""
-        d = self.dimension
-        w = math.log(self.elites + 0.5) - np.log(np.arange(1, self.elites + 1))
-        w /= w.sum()
-        mu_eff = 1.0 / np.sum(w**2)
-        c_sigma = (mu_eff + 2.0) / (d + mu_eff + 5.0)
-        d_sigma = 1.0 + 2.0 * max(0.0, math.sqrt((mu_eff - 1.0) / (d + 1.0)) - 1.0) + c_sigma
-        c_c = (4.0 + mu_eff / d) / (d + 4.0 + 2.0 * mu_eff / d)
-        c_1 = 2.0 / ((d + 1.3) ** 2 + mu_eff)
-        c_mu = min(1.0 - c_1, 2.0 * (mu_eff - 2.0 + 1.0 / mu_eff) / ((d + 2.0) ** 2 + mu_eff))
-        chi_n = math.sqrt(d) * (1.0 - 1.0 / (4.0 * d) + 1.0 / (21.0 * d * d))
-        return dict(c_sigma=c_sigma, d_sigma=d_sigma, c_c=c_c, c_1=c_1, c_mu=c_mu, chi_n=chi_n)
+    def constants(self) -> CMAConstants:
+        """CMA-ES's learning rates (Hansen 2016, table 1) for D and mu = Nb: those
+        of a population of 2 Nb, whose positive weights are ``_rank_weights``'."""
+        return cma_constants(2 * self.elites, self.dimension)
 
     def default_params(self) -> EDAQChainParams:
-        """alpha 1, the paper's gamma, w_f and w_g, step 0.25, penalty 100."""
+        """mean_rate 1, the paper's gamma, w_f and w_g, step 0.25, penalty 100."""
         dtype = float_dtype()
         f = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
         return EDAQChainParams(
-            alpha=f(1.0),
+            mean_rate=f(1.0),
             gamma=f(0.1),
             w_f=f(0.5),
             w_g=f(0.5),
-            sigma_init=f(0.25),
-            boundary_penalty=f(100.0),
+            init_std=f(0.25),
+            boundary_weight=f(100.0),
         )
 
     def init(self, key: jax.Array, params: EDAQChainParams) -> EDAQChainState:
-        """Mean at the box's middle, identity covariance, step ``sigma_init``."""
+        """Mean at the box's middle, identity covariance, step ``init_std``."""
         del key
         dtype = float_dtype()
         nm, nq = self.shape
@@ -211,7 +201,7 @@ class EDAQChain(BoxStrategy):
         chol, regression = _chain_factors(cov_diag, cov_next)
         return EDAQChainState(
             mean=jnp.full((nm, nq), 0.5, dtype=dtype),
-            sigma=jnp.clip(jnp.asarray(params.sigma_init).astype(dtype), _SIGMA_MIN, _SIGMA_MAX),
+            sigma=jnp.clip(jnp.asarray(params.init_std).astype(dtype), _SIGMA_MIN, _SIGMA_MAX),
             cov_diag=cov_diag,
             cov_next=cov_next,
             chol=chol,
@@ -266,23 +256,27 @@ class EDAQChain(BoxStrategy):
         del key
         nm, nq = self.shape
         n, nb = self.population_size, self.elites
-        rates = self._rates()
-        fitness, finite = sanitize_fitness(fitness, n)
-        dtype = fitness.dtype
+        rates = self.constants()
+        dtype = float_dtype()
         f = lambda v: jnp.asarray(v).astype(dtype)  # noqa: E731
-        alpha, gamma = f(params.alpha), f(params.gamma)
+        mean_rate, gamma = f(params.mean_rate), f(params.gamma)
 
+        # Ranked by the cost plus the boundary penalty (the peers' ranking:
+        # under feasibility-first the penalty joins the violation).
         u = state.unclipped
-        outside = jnp.sum((u - jnp.clip(u, 0.0, 1.0)) ** 2, axis=(1, 2))
-        ranking = jnp.where(finite, fitness + f(params.boundary_penalty) * outside, jnp.inf)
-        elite, valid = select_elites(ranking, finite, nb, self.selection_violation(aux))
+        unit = u.reshape(n, -1)
+        weight = f(params.boundary_weight)
+        order, fitness, finite = ranking(self, fitness, unit, weight, aux)
+        elite = order[:nb]
+        told = jnp.where(finite, fitness + boundary_penalty(unit, weight), jnp.inf)
+        valid = finite[elite] & jnp.isfinite(told[elite])
         local_cost, global_cost = _reward_inputs(aux, n, nm, nq)
         reward = edaq_rewards(
             None if local_cost is None else local_cost[elite],
             None if global_cost is None else global_cost[elite],
             valid,
             params,
-            fitness=ranking[elite],
+            fitness=told[elite],
             reading=self.reading,
             shape=(nb, nm, nq),
         )  # eq. (15)-(17), (Nb, Nm, Nq)
@@ -307,12 +301,12 @@ class EDAQChain(BoxStrategy):
 
         y = (u[elite] - state.mean) / state.sigma  # (Nb, Nm, Nq) steps in sigma units
         step = jnp.einsum("bi,bij->ij", weights, y)  # Q-weighted mean step per pose
-        mean = state.mean + alpha * state.sigma * step  # eq. (13), continuous
+        mean = state.mean + mean_rate * state.sigma * step  # eq. (13), continuous
         mu_eff = 1.0 / jnp.sum(whole**2)
 
         # Cumulative step-size adaptation on the whitened mean step.
-        c_sigma, c_c = rates["c_sigma"], rates["c_c"]
-        z_step = _chain_whiten(state.chol, state.regression, alpha * step)
+        c_sigma, c_c = rates.c_sigma, rates.c_c
+        z_step = _chain_whiten(state.chol, state.regression, mean_rate * step)
         path_sigma = (1.0 - c_sigma) * state.path_sigma + jnp.sqrt(
             c_sigma * (2.0 - c_sigma) * mu_eff
         ) * z_step
@@ -320,15 +314,15 @@ class EDAQChain(BoxStrategy):
         gen = (state.generation + 1).astype(dtype)
         h_sigma = (
             norm / jnp.sqrt(1.0 - (1.0 - c_sigma) ** (2.0 * gen))
-            < (1.4 + 2.0 / (self.dimension + 1.0)) * rates["chi_n"]
+            < (1.4 + 2.0 / (self.dimension + 1.0)) * rates.chi_n
         )
         path_cov = (1.0 - c_c) * state.path_cov + h_sigma.astype(dtype) * jnp.sqrt(
             c_c * (2.0 - c_c) * mu_eff
-        ) * alpha * step
+        ) * mean_rate * step
 
         # The chain's blocks move towards the elites' weighted second moments
         # (rank mu) and the evolution path (rank one).
-        c_1, c_mu = rates["c_1"], rates["c_mu"]
+        c_1, c_mu = rates.c_1, rates.c_mu
         keep = 1.0 - c_1 - c_mu
         moment_diag = jnp.einsum("b,bij,bik->ijk", whole, y, y)
         moment_next = jnp.einsum("b,bij,bik->ijk", whole, y[:, 1:], y[:, :-1])
@@ -336,7 +330,7 @@ class EDAQChain(BoxStrategy):
         rank_one_next = jnp.einsum("ij,ik->ijk", path_cov[1:], path_cov[:-1])
         cov_diag = keep * state.cov_diag + c_1 * rank_one_diag + c_mu * moment_diag
         cov_next = keep * state.cov_next + c_1 * rank_one_next + c_mu * moment_next
-        log_step = rates["c_sigma"] / rates["d_sigma"] * (norm / rates["chi_n"] - 1.0)
+        log_step = rates.c_sigma / rates.d_sigma * (norm / rates.chi_n - 1.0)
         sigma = jnp.clip(state.sigma * jnp.exp(log_step), _SIGMA_MIN, _SIGMA_MAX)
         chol, regression = _chain_factors(cov_diag, cov_next)
 

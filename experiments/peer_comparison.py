@@ -1,0 +1,308 @@
+"""EDA_Q against CMA-ES: the pre-registered comparison of issue 28.
+
+    python experiments/peer_comparison.py --update-docs
+
+runs every EDA_Q reading, the continuous EDA_Q (``edaq_chain``), CMA-ES,
+SNES and UMDA on the gait and the synthetic problems at the protocol's
+budgets, 30 seeds a cell, and writes the table between
+``<!-- peers:start -->`` and ``<!-- peers:end -->`` in docs/results.md
+(section "EDA_Q against CMA-ES"; the protocol is written there, above the
+block). ``--out DIR`` writes peers.json, peers.csv and peers.md into DIR;
+without either it prints the block. ``--help`` lists the sizes.
+
+``run_comparison`` is the importable entry point (small defaults for tests).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import edaq_jax as e
+from edaq_jax.io.export import write_text_atomic
+from edaq_jax.search.fused import init_run, run_generations
+from edaq_jax.strategies import CMAES, SNES, UMDA, EDAQChain
+from edaq_jax.strategies.edaq import READINGS
+from edaq_jax.strategies.synthetic import COUPLED_PROBLEMS, SYNTHETIC_PROBLEMS, SyntheticProblem
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _cli  # noqa: E402
+from compare_strategies import write_block  # noqa: E402
+from edaq_readings import _holm  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
+RESULTS_MD = REPO / "docs" / "results.md"
+START, END = "<!-- peers:start -->", "<!-- peers:end -->"
+
+PROBLEMS = ("gait", *SYNTHETIC_PROBLEMS, *COUPLED_PROBLEMS)
+READING_NAMES = tuple(f"edaq:{r}" for r in READINGS)
+STRATEGIES = (*READING_NAMES, "edaq_chain", "cmaes", "snes", "umda")
+EDAQ_FORMS = (*READING_NAMES, "edaq_chain")
+REFERENCE = "cmaes"
+# The protocol's budgets: (population, generations) splits; B3 keeps, per
+# strategy and problem, the split with the lowest median.
+BUDGETS: dict[str, tuple[tuple[int, int], ...]] = {
+    "B1": ((16, 100),),
+    "B2": ((1024, 200),),
+    "B3": ((64, 3200), (256, 800), (1024, 200), (4096, 50)),
+}
+SEED_KEY = 2028  # jax.random.split(jax.random.key(2028), seeds)
+
+
+def make_problem(name: str) -> Any:
+    """The gait (the paper preset's cost) or a synthetic problem."""
+    return e.GaitProblem.paper() if name == "gait" else SyntheticProblem(name)
+
+
+def make_strategy(name: str, problem: Any, n: int) -> Any:
+    """A strategy of the protocol at population ``n`` (EDAs: Nb = n / 4, 20 levels)."""
+    nb = max(1, n // 4)
+    if name.startswith("edaq:"):
+        return e.EDAQ.from_problem(problem, n, nb, 20, variant=name.partition(":")[2])
+    if name == "umda":
+        return UMDA.from_problem(problem, n, nb, 20)
+    if name == "edaq_chain":
+        return EDAQChain.from_problem(problem, n)
+    if name == "cmaes":
+        return CMAES.from_problem(problem, n)
+    if name == "snes":
+        return SNES.from_problem(problem, n)
+    raise ValueError(f"strategy = {name!r}: must be one of {', '.join(STRATEGIES)}")
+
+
+def run_cell(strategy: Any, problem: Any, keys: jax.Array, generations: int) -> dict:
+    """Every seed of one cell in one compiled call: best costs, best gaits, timing."""
+    params = strategy.default_params()
+
+    def one(key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        carry = init_run(strategy, problem, key, params)
+        carry, _ = run_generations(strategy, problem, carry, params, generations)
+        return carry.state.best_cost, carry.state.best_key_poses
+
+    t0 = time.perf_counter()
+    compiled = jax.jit(jax.vmap(one)).lower(keys).compile()
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    cost, best = jax.block_until_ready(compiled(keys))
+    run_s = time.perf_counter() - t0
+    return {
+        "best_cost": np.asarray(cost, dtype=np.float64),
+        "best_key_poses": np.asarray(best),
+        "compile_s": compile_s,
+        "s_per_generation": run_s / generations,
+    }
+
+
+def dense_feasible(problem: Any, best_key_poses: np.ndarray) -> list[bool]:
+    """Whether each seed's search best passes the gait's dense check."""
+    return [bool(problem.evaluate(jnp.asarray(x)).dense_feasible) for x in best_key_poses]
+
+
+def summarise(cell: Mapping[str, Any]) -> dict:
+    q25, med, q75 = np.percentile(cell["best_cost"], [25, 50, 75])
+    row = {"median": float(med), "q25": float(q25), "q75": float(q75)}
+    row["s_per_generation"] = cell["s_per_generation"]
+    if "dense_feasible" in cell:
+        row["dense_feasible"] = int(sum(cell["dense_feasible"]))
+    return row
+
+
+def statistics(cells: Mapping[tuple, Mapping[str, Any]]) -> dict:
+    """Rows per (problem, budget, strategy) at each budget's chosen split, the
+    best EDA_Q form (lowest gait median at B2) and its Holm-corrected tests."""
+    from scipy.stats import mannwhitneyu
+
+    chosen: dict[tuple, tuple] = {}
+    for problem, budget, strategy, split in cells:
+        key = (problem, budget, strategy)
+        median = np.median(cells[(problem, budget, strategy, split)]["best_cost"])
+        if key not in chosen or median < np.median(cells[(*key, chosen[key])]["best_cost"]):
+            chosen[key] = split
+    rows = {}
+    for key, split in chosen.items():
+        row = summarise(cells[(*key, split)])
+        row.update(problem=key[0], budget=key[1], strategy=key[2], split=f"{split[0]}x{split[1]}")
+        rows[key] = row
+    forms = [
+        r
+        for r in rows.values()
+        if r["problem"] == "gait" and r["budget"] == "B2" and r["strategy"] in EDAQ_FORMS
+    ] or [r for r in rows.values() if r["strategy"] in EDAQ_FORMS]
+    best_form = min(forms, key=lambda r: r["median"])["strategy"] if forms else None
+    raw = {}
+    for (problem, budget, strategy), split in chosen.items():
+        ref = chosen.get((problem, budget, REFERENCE))
+        if strategy == REFERENCE or ref is None:
+            continue
+        mine = cells[(problem, budget, strategy, split)]["best_cost"]
+        theirs = cells[(problem, budget, REFERENCE, ref)]["best_cost"]
+        p = float(mannwhitneyu(mine, theirs, alternative="less").pvalue)
+        rows[(problem, budget, strategy)]["p_less_than_cmaes"] = p
+        if strategy == best_form:
+            raw[(problem, budget)] = p
+    for (problem, budget), p in _holm(raw).items():
+        rows[(problem, budget, best_form)]["p_holm"] = p
+    return {"rows": rows, "best_form": best_form}
+
+
+def markdown(stats: Mapping[str, Any], command: str, seconds: float, load: str) -> str:
+    rows = stats["rows"]
+    lines = [
+        f"Made by `{command}` ({seconds:.0f} s; load average {load}). Best cost median "
+        "[IQR] at each budget's chosen split; `p` is the one-sided Mann-Whitney p that the "
+        f"row is below CMA-ES (Holm-corrected for the best EDA_Q form, "
+        f"`{stats['best_form']}`, marked *); dense: seeds whose search best passes the "
+        "dense check (gait only).",
+        "",
+        "| problem | budget | strategy | split | median [IQR] | p vs CMA-ES | dense | s / gen |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for key in sorted(rows, key=lambda k: (PROBLEMS.index(k[0]), k[1], STRATEGIES.index(k[2]))):
+        r = rows[key]
+        p = r.get("p_holm", r.get("p_less_than_cmaes"))
+        mark = "*" if "p_holm" in r else ""
+        lines.append(
+            f"| {r['problem']} | {r['budget']} | {r['strategy']}{mark} | {r['split']} | "
+            f"{r['median']:.4g} [{r['q25']:.4g}, {r['q75']:.4g}] | "
+            f"{'-' if p is None else f'{p:.2g}'} | {r.get('dense_feasible', '-')} | "
+            f"{r['s_per_generation']:.3g} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def run_comparison(
+    seeds: int = 2,
+    problems: Sequence[str] = ("chain-shift",),
+    strategies: Sequence[str] = ("edaq:pooled", "edaq_chain", "cmaes"),
+    budgets: Mapping[str, Sequence[tuple[int, int]]] | None = None,
+    out: Path | None = None,
+    update_docs: Path | None = None,
+    command: str = "python experiments/peer_comparison.py",
+    log: Callable[[str], None] = print,
+) -> dict:
+    """Run the cells, compute the statistics, write the outputs (small defaults for tests)."""
+    budgets = {"B1": ((8, 3),)} if budgets is None else budgets
+    keys = jax.random.split(jax.random.key(SEED_KEY), seeds)
+    t0 = time.perf_counter()
+    cells = {}
+    for problem_name in problems:
+        problem = make_problem(problem_name)
+        for budget, splits in budgets.items():
+            for n, g in splits:
+                for name in strategies:
+                    cell = run_cell(make_strategy(name, problem, n), problem, keys, g)
+                    if problem_name == "gait":
+                        cell["dense_feasible"] = dense_feasible(problem, cell["best_key_poses"])
+                    cells[(problem_name, budget, name, (n, g))] = cell
+                    log(
+                        f"{problem_name:18s} {budget} {n:5d}x{g:<5d} {name:20s} median "
+                        f"{np.median(cell['best_cost']):.4g} (compile {cell['compile_s']:.1f} s)"
+                    )
+    stats = statistics(cells)
+    seconds = time.perf_counter() - t0
+    load = ", ".join(f"{v:.1f}" for v in _load())
+    block = markdown(stats, command, seconds, load)
+    result = {
+        "rows": list(stats["rows"].values()),
+        "best_form": stats["best_form"],
+        "seeds": seeds,
+        "seconds": seconds,
+        "command": command,
+        "load_average": load,
+    }
+    if out is not None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(out / "peers.json", json.dumps(result, indent=1))
+        buf = io.StringIO(newline="")
+        fields = sorted({k for r in result["rows"] for k in r})
+        writer = csv.DictWriter(buf, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(result["rows"])
+        write_text_atomic(out / "peers.csv", buf.getvalue())
+        write_text_atomic(out / "peers.md", block)
+    if update_docs is not None:
+        write_block(Path(update_docs), START, END, block, "EDA_Q against CMA-ES: results")
+    if out is None and update_docs is None:
+        log(block)
+    return result
+
+
+def _load() -> tuple[float, float, float]:
+    import os
+
+    return os.getloadavg()
+
+
+def _names(kind: str, allowed: Sequence[str]) -> Callable[[str], list[str]]:
+    def parse(text: str) -> list[str]:
+        items = [t.strip() for t in text.split(",") if t.strip()]
+        bad = [t for t in items if t not in allowed]
+        if not items or bad:
+            raise argparse.ArgumentTypeError(
+                f"{text!r}: must be a comma list of names from {', '.join(allowed)}"
+            )
+        return items
+
+    parse.__name__ = kind
+    return parse
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _cli.parser(
+        "peer_comparison.py",
+        "The pre-registered comparison of EDA_Q against CMA-ES (docs/results.md).",
+        "docs/results.md",
+    )
+    p.add_argument("--seeds", type=_cli.positive_int, default=30, help="seeds (default 30)")
+    p.add_argument(
+        "--problems",
+        type=_names("problems", PROBLEMS),
+        default=list(PROBLEMS),
+        help=f"comma list from {', '.join(PROBLEMS)} (default all)",
+    )
+    p.add_argument(
+        "--strategies",
+        type=_names("strategies", STRATEGIES),
+        default=list(STRATEGIES),
+        help="comma list of strategies (default all)",
+    )
+    p.add_argument(
+        "--budgets",
+        type=_names("budgets", tuple(BUDGETS)),
+        default=list(BUDGETS),
+        help="comma list from B1 (16 x 100), B2 (1024 x 200), B3 (204,800 at the best "
+        "split) (default all)",
+    )
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = build_parser()
+    args = p.parse_args(argv)
+    out = _cli.check_out(p, args.out)
+    run_comparison(
+        seeds=args.seeds,
+        problems=args.problems,
+        strategies=args.strategies,
+        budgets={b: BUDGETS[b] for b in args.budgets},
+        out=out,
+        update_docs=RESULTS_MD if args.update_docs else None,
+        command=_cli.command_line("peer_comparison.py", sys.argv[1:] if argv is None else argv),
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
