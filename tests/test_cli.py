@@ -277,7 +277,7 @@ def test_unused_setting_names_the_strategies_that_use_it(
     out = tmp_path / "out"
     line = _main_error(["--strategy", "gaussian", "--gamma", "0.5", "--out", str(out)], capsys)
     assert "gamma: 0.5 (strategy gaussian does not use gamma)" in line
-    assert "a strategy that uses it (edaq)" in line
+    assert "a strategy that uses it (edaq, edaq_chain)" in line
     # With --compare the setting may be the main strategy's: EDA_Q uses gamma, UMDA does not.
     plan = run_plan.prepare_run({"gamma": 0.5, "compare": True, "out": str(out)})
     assert plan.config.gamma == 0.5 and not out.exists()

@@ -89,8 +89,9 @@ def test_cmaes_adapter_is_reproducible():
     from edaq_jax.search.sweeps import optimize_sweep
 
     s = compare_strategies.CMAES.from_problem(TOY)
-    a = optimize_sweep(s, TOY, [3, 3], None, 10)
-    np.testing.assert_array_equal(a.best_cost[0], a.best_cost[1])
+    # optimize_sweep refuses a repeated seed: the same seed in two sweeps.
+    a, b = (optimize_sweep(s, TOY, [3], None, 10) for _ in range(2))
+    np.testing.assert_array_equal(a.best_cost, b.best_cost)
     assert np.all(a.best_key_poses >= TOY.lower) and np.all(a.best_key_poses <= TOY.upper)
     assert np.all(np.isfinite(a.history["entropy"]))
 

@@ -6,6 +6,10 @@ the NumPy reference, a fused paper-size run, value-and-gradient, sweeps, and
 EDA_Q's ask + tell against evosax CMA-ES.  ``run_bench`` returns the
 bench.json dictionary; ``write_outputs`` writes bench.json, bench.md and
 throughput.png.  Speed is shown, never asserted in tests.
+
+One concept (the bench: each measurement beside the bench.json row it fills,
+with the memory and size bounds checked before any of them runs), so one
+module over 500 lines.
 """
 
 from __future__ import annotations

@@ -7,6 +7,10 @@ strategies and plans one compiled program per strategy and size combination
 (``edaq_jax.search.sweeps.plan_sweep``). Bad input is a ``SweepInputError``
 (a ``ConfigError``): ``<field>: <value>; allowed: <what>``. Nothing here imports
 JAX at import time (``--help`` stays fast).
+
+One concept (the sweep's request, from flags, config file or a sealed
+plan.json, to the plan it runs), so one module over 500 lines: the plan's
+seal is checked where the plan is read, beside the flags it must agree with.
 """
 
 from __future__ import annotations

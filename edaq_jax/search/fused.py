@@ -108,7 +108,8 @@ def _check_shapes(strategy: Strategy, problem: Any) -> None:
 
 
 _STRATEGY_METHODS = ("default_params", "init", "ask", "tell")
-_PROBLEM_METHODS = ("lower", "upper", "population_cost_and_aux", "evaluate")
+# What a run's generations call; ``optimize`` (its report) also calls evaluate.
+_PROBLEM_METHODS = ("lower", "upper", "population_cost_and_aux")
 
 
 def check_strategy(strategy: Any) -> Strategy:
@@ -121,12 +122,14 @@ def check_strategy(strategy: Any) -> Strategy:
     return strategy
 
 
-def check_problem(problem: Any) -> Any:
-    """``problem``, or ``FieldTypeError`` if it lacks what a run calls."""
-    if isinstance(problem, type) or not all(hasattr(problem, m) for m in _PROBLEM_METHODS):
+def check_problem(problem: Any, *, report: bool = False) -> Any:
+    """``problem``, or ``FieldTypeError`` if it lacks what a run calls (with
+    ``report``, also ``evaluate``, which ``optimize``'s report calls)."""
+    methods = _PROBLEM_METHODS + (("evaluate",) if report else ())
+    if isinstance(problem, type) or not all(hasattr(problem, m) for m in methods):
         raise FieldTypeError(
             f"problem = {describe(problem)}: must be a problem with "
-            f"{', '.join(_PROBLEM_METHODS)} (a GaitProblem, e.g. GaitProblem.paper())"
+            f"{', '.join(methods)} (a GaitProblem, e.g. GaitProblem.paper())"
         )
     return problem
 
@@ -255,6 +258,7 @@ def optimize(
         strategy whose shape differs from the problem's bounds.
     """
     num_generations = check_count("num_generations", num_generations)
+    check_problem(problem, report=True)
     params = check_run(strategy, problem, params)
     carry = init_run(strategy, problem, key, params)
     carry, history = run_generations(strategy, problem, carry, params, num_generations)

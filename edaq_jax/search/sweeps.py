@@ -29,6 +29,9 @@ The run table (seeds x hyperparameters, their checks) is
 file, ``merge_results``) is ``edaq_jax.search.sweep_results``.  This module
 plans (memory estimate, chunks, devices) and runs; it re-exports the public
 names of both, so a user imports a sweep from here alone.
+
+One concept (planning and running a sweep, the checks of its arguments
+included, which optimize shares), so one module over 500 lines.
 """
 
 from __future__ import annotations

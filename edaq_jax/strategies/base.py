@@ -443,6 +443,17 @@ def finish_generation(
     return new_state, generation_metrics(fitness, finite, aux, best_cost, gen_best, entropy)
 
 
+def finite_update(state: Any, any_valid: jax.Array, **model: jax.Array) -> dict[str, jax.Array]:
+    """The model's new arrays, or all of the state's old ones when the update is
+    unusable: no valid sample this generation (``any_valid`` False) or a new
+    array that is not finite everywhere. For the continuous models (CMA-ES,
+    SNES, EDAQChain), whose step sizes and factorisations can overflow."""
+    ok = jnp.asarray(any_valid)
+    for value in model.values():
+        ok = ok & jnp.all(jnp.isfinite(value))
+    return {name: jnp.where(ok, value, getattr(state, name)) for name, value in model.items()}
+
+
 def generation_metrics(
     fitness: jax.Array,
     finite: jax.Array,

@@ -29,6 +29,7 @@ from edaq_jax._pytree import pytree_dataclass
 from edaq_jax.strategies.base import (
     BoxStrategy,
     finish_generation,
+    finite_update,
     float_dtype,
     no_best_yet,
     sanitize_fitness,
@@ -316,25 +317,16 @@ class CMAES(BoxStrategy):
         )  # eq. (47)
         cov, basis, eig_std = eigen(cov)
 
-        ok = (
-            jnp.any(finite)
-            & jnp.all(jnp.isfinite(mean))
-            & jnp.isfinite(sigma)
-            & jnp.all(jnp.isfinite(cov))
-            & jnp.all(jnp.isfinite(basis))
-            & jnp.all(jnp.isfinite(eig_std))
-            & jnp.all(jnp.isfinite(path_sigma))
-            & jnp.all(jnp.isfinite(path_c))
-        )
-        keep = lambda new, old: jnp.where(ok, new, old)  # noqa: E731
-        model = dict(
-            mean=keep(mean, state.mean),
-            sigma=keep(sigma, state.sigma),
-            path_sigma=keep(path_sigma, state.path_sigma),
-            path_c=keep(path_c, state.path_c),
-            cov=keep(cov, state.cov),
-            eig_basis=keep(basis, state.eig_basis),
-            eig_std=keep(eig_std, state.eig_std),
+        model = finite_update(
+            state,
+            jnp.any(finite),
+            mean=mean,
+            sigma=sigma,
+            path_sigma=path_sigma,
+            path_c=path_c,
+            cov=cov,
+            eig_basis=basis,
+            eig_std=eig_std,
         )
         # The per-variable Gaussians' entropy in radians, 0.5 log(2 pi e) +
         # mean(log std), std = sigma sqrt(C_jj) (upper_j - lower_j), as logs. The

@@ -45,6 +45,7 @@ from edaq_jax.strategies.base import (
     BoxStrategy,
     check_config,
     finish_generation,
+    finite_update,
     float_dtype,
     no_best_yet,
 )
@@ -336,23 +337,17 @@ class EDAQChain(BoxStrategy):
 
         # A generation with no finite elite, or whose update is not finite,
         # leaves the model as it was.
-        ok = (
-            jnp.any(valid)
-            & jnp.all(jnp.isfinite(mean))
-            & jnp.isfinite(sigma)
-            & jnp.all(jnp.isfinite(chol))
-            & jnp.all(jnp.isfinite(regression))
-        )
-        keep_old = lambda new, old: jnp.where(ok, new, old)  # noqa: E731
-        model = dict(
-            mean=keep_old(mean, state.mean),
-            sigma=keep_old(sigma, state.sigma),
-            cov_diag=keep_old(cov_diag, state.cov_diag),
-            cov_next=keep_old(cov_next, state.cov_next),
-            chol=keep_old(chol, state.chol),
-            regression=keep_old(regression, state.regression),
-            path_sigma=keep_old(path_sigma, state.path_sigma),
-            path_cov=keep_old(path_cov, state.path_cov),
+        model = finite_update(
+            state,
+            jnp.any(valid),
+            mean=mean,
+            sigma=sigma,
+            cov_diag=cov_diag,
+            cov_next=cov_next,
+            chol=chol,
+            regression=regression,
+            path_sigma=path_sigma,
+            path_cov=path_cov,
         )
         lower, upper = self.bounds()
         new_state, metrics = finish_generation(

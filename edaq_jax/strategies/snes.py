@@ -24,6 +24,7 @@ from edaq_jax._pytree import pytree_dataclass
 from edaq_jax.strategies.base import (
     BoxStrategy,
     finish_generation,
+    finite_update,
     float_dtype,
     gaussian_entropy,
     no_best_yet,
@@ -150,10 +151,6 @@ class SNES(BoxStrategy):
         lr_std = jnp.asarray((3 + math.log(d)) / (5 * math.sqrt(d)), dtype=dtype)
         mean = state.mean + state.std * grad_mean  # eta_mu = 1
         std = jnp.clip(state.std * jnp.exp(0.5 * lr_std * grad_std), SIGMA_MIN, SIGMA_MAX)
-        ok = jnp.any(finite) & jnp.all(jnp.isfinite(mean)) & jnp.all(jnp.isfinite(std))
-        mean = jnp.where(ok, mean, state.mean)
-        std = jnp.where(ok, std, state.std)
-        entropy = gaussian_entropy(std.reshape(self.shape) * (upper - lower))
-        return finish_generation(
-            state, population, fitness, finite, aux, entropy, mean=mean, std=std
-        )
+        model = finite_update(state, jnp.any(finite), mean=mean, std=std)
+        entropy = gaussian_entropy(model["std"].reshape(self.shape) * (upper - lower))
+        return finish_generation(state, population, fitness, finite, aux, entropy, **model)
