@@ -102,3 +102,15 @@ def write_out(out: Path | None, name: str, markdown: str, figures: Sequence[Path
     for f in figures:
         if Path(f).resolve().parent != out.resolve():
             write_bytes_atomic(out / Path(f).name, Path(f).read_bytes())
+
+
+def write_rows_csv(path: Path, rows: Sequence[dict]) -> None:
+    """``rows`` (dicts) as a CSV file, one column per key any row has, sorted."""
+    import csv
+    import io
+
+    buf = io.StringIO(newline="")
+    writer = csv.DictWriter(buf, fieldnames=sorted({k for r in rows for k in r}))
+    writer.writeheader()
+    writer.writerows(rows)
+    write_text_atomic(Path(path), buf.getvalue())

@@ -13,8 +13,6 @@ docs/results.md.
 from __future__ import annotations
 
 import argparse
-import csv
-import io
 import json
 import math
 import sys
@@ -28,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
+import _cli  # noqa: E402
 from compare_strategies import _environment, _g, write_block  # noqa: E402
 
 import edaq_jax as e  # noqa: E402
@@ -244,11 +243,7 @@ def run_readings(
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
         write_text_atomic(out / "readings.json", json.dumps(result, indent=1))
-        buf = io.StringIO(newline="")
-        writer = csv.DictWriter(buf, fieldnames=sorted({k for r in rows.values() for k in r}))
-        writer.writeheader()
-        writer.writerows(rows.values())
-        write_text_atomic(out / "readings.csv", buf.getvalue())
+        _cli.write_rows_csv(out / "readings.csv", list(rows.values()))
     if update_docs is not None:
         block = markdown(rows, winner, score, command, seconds, seeds)
         write_block(Path(update_docs), START, END, block, "EDA_Q readings: results")

@@ -16,9 +16,8 @@ without either it prints the block. ``--help`` lists the sizes.
 from __future__ import annotations
 
 import argparse
-import csv
-import io
 import json
+import os
 import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -211,7 +210,7 @@ def run_comparison(
                     )
     stats = statistics(cells)
     seconds = time.perf_counter() - t0
-    load = ", ".join(f"{v:.1f}" for v in _load())
+    load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     block = markdown(stats, command, seconds, load)
     result = {
         "rows": list(stats["rows"].values()),
@@ -225,24 +224,13 @@ def run_comparison(
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
         write_text_atomic(out / "peers.json", json.dumps(result, indent=1))
-        buf = io.StringIO(newline="")
-        fields = sorted({k for r in result["rows"] for k in r})
-        writer = csv.DictWriter(buf, fieldnames=fields)
-        writer.writeheader()
-        writer.writerows(result["rows"])
-        write_text_atomic(out / "peers.csv", buf.getvalue())
+        _cli.write_rows_csv(out / "peers.csv", result["rows"])
         write_text_atomic(out / "peers.md", block)
     if update_docs is not None:
         write_block(Path(update_docs), START, END, block, "EDA_Q against CMA-ES: results")
     if out is None and update_docs is None:
         log(block)
     return result
-
-
-def _load() -> tuple[float, float, float]:
-    import os
-
-    return os.getloadavg()
 
 
 def _names(kind: str, allowed: Sequence[str]) -> Callable[[str], list[str]]:

@@ -58,6 +58,9 @@ SMALL = {
     ],
     "experiments/cost_layouts.py": ["--population", "16", "--repeats", "1"],
     "experiments/cmaes_boundary.py": ["--populations", "8", "--generations", "2", "--seeds", "2"],
+    "experiments/peer_comparison.py": [
+        *("--seeds", "2", "--problems", "chain-shift", "--strategies", "cmaes,edaq_chain"),
+    ],
     # Its smallest size: the paper budget (16 x 100), one seed, one reading.
     "experiments/edaq_diagnosis.py": [
         *("--budgets", "paper", "--seeds", "1", "--variants", "literal"),

@@ -150,16 +150,7 @@ def test_a_chunk_of_another_sweep_is_recomputed(
 
 # Items 7, 8, 9: signals ---------------------------------------------------------------
 
-
-def _signal_during(monkeypatch: pytest.MonkeyPatch, owner, name: str, signum: int) -> None:
-    """Make ``owner.name`` receive a real ``signum`` (to this process) as it starts."""
-    original = getattr(owner, name)
-
-    def with_signal(*args, **kwargs):
-        signal.raise_signal(signum)
-        return original(*args, **kwargs)
-
-    monkeypatch.setattr(owner, name, with_signal)
+from test_faults import _signal_during  # noqa: E402  (tests/test_faults.py)
 
 
 @pytest.mark.parametrize(
