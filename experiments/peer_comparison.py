@@ -180,6 +180,31 @@ def markdown(stats: Mapping[str, Any], command: str, seconds: float, load: str) 
     return "\n".join(lines) + "\n"
 
 
+def _cell_path(store: Path, problem: str, strategy: str, n: int, g: int, seeds: int) -> Path:
+    return store / f"{problem}__{strategy.replace(':', '-')}__{n}x{g}__{seeds}seeds.npz"
+
+
+def _load_cell(path: Path) -> dict | None:
+    """A cell stored by an earlier (interrupted) comparison, or None."""
+    try:
+        with np.load(path) as f:
+            cell = {k: f[k] for k in f.files}
+    except (OSError, ValueError):
+        return None
+    for k in ("compile_s", "s_per_generation"):
+        cell[k] = float(cell[k])
+    if "dense_feasible" in cell:
+        cell["dense_feasible"] = [bool(v) for v in cell["dense_feasible"]]
+    return cell
+
+
+def _save_cell(path: Path, cell: Mapping[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, **{k: np.asarray(v) for k, v in cell.items()})
+    os.replace(tmp, path)
+
+
 def run_comparison(
     seeds: int = 2,
     problems: Sequence[str] = ("chain-shift",),
@@ -190,19 +215,39 @@ def run_comparison(
     command: str = "python experiments/peer_comparison.py",
     log: Callable[[str], None] = print,
 ) -> dict:
-    """Run the cells, compute the statistics, write the outputs (small defaults for tests)."""
+    """Run the cells, compute the statistics, write the outputs (small defaults for tests).
+
+    A cell is one (problem, strategy, population, generations) on every seed;
+    a split that two budgets share (B2's 1024 x 200 is one of B3's) runs once.
+    With ``out``, each cell is stored under ``out/cells/`` as it finishes and
+    a later call with the same ``out`` takes it from there instead of running
+    it again (an interrupted comparison resumes; the seeds' keys depend only
+    on their number, which the file name carries).
+    """
     budgets = {"B1": ((8, 3),)} if budgets is None else budgets
     keys = jax.random.split(jax.random.key(SEED_KEY), seeds)
+    store = None if out is None else Path(out) / "cells"
     t0 = time.perf_counter()
+    done: dict[tuple, dict] = {}
     cells = {}
     for problem_name in problems:
         problem = make_problem(problem_name)
         for budget, splits in budgets.items():
             for n, g in splits:
                 for name in strategies:
-                    cell = run_cell(make_strategy(name, problem, n), problem, keys, g)
-                    if problem_name == "gait":
-                        cell["dense_feasible"] = dense_feasible(problem, cell["best_key_poses"])
+                    where = (problem_name, name, n, g)
+                    path = None if store is None else _cell_path(store, *where, seeds)
+                    cell = done.get(where)
+                    if cell is None and path is not None:
+                        cell = _load_cell(path)
+                    if cell is None:
+                        cell = run_cell(make_strategy(name, problem, n), problem, keys, g)
+                        if problem_name == "gait":
+                            best = cell["best_key_poses"]
+                            cell["dense_feasible"] = dense_feasible(problem, best)
+                        if path is not None:
+                            _save_cell(path, cell)
+                    done[where] = cell
                     cells[(problem_name, budget, name, (n, g))] = cell
                     log(
                         f"{problem_name:18s} {budget} {n:5d}x{g:<5d} {name:20s} median "

@@ -71,3 +71,25 @@ def test_run_comparison_small(tmp_path):
     assert saved["best_form"] == result["best_form"]
     assert "| problem | budget |" in (tmp_path / "peers.md").read_text()
     assert (tmp_path / "peers.csv").read_text().startswith("budget,")
+
+
+def test_cells_are_stored_shared_and_resumed(tmp_path, monkeypatch):
+    """A split two budgets share runs once, and a second call with the same out
+    takes every cell from out/cells/ (an interrupted comparison resumes)."""
+    calls = []
+    real = peer_comparison.run_cell
+
+    def counting(strategy, problem, keys, generations):
+        calls.append((type(strategy).__name__, strategy.population_size, generations))
+        return real(strategy, problem, keys, generations)
+
+    monkeypatch.setattr(peer_comparison, "run_cell", counting)
+    budgets = {"B2": ((8, 2),), "B3": ((8, 2), (4, 4))}
+    kwargs = dict(seeds=2, problems=("chain-ellipsoid",), strategies=("cmaes",), log=lambda _: None)
+    first = peer_comparison.run_comparison(budgets=budgets, out=tmp_path, **kwargs)
+    assert calls == [("CMAES", 8, 2), ("CMAES", 4, 4)]
+    assert len(list((tmp_path / "cells").glob("*.npz"))) == 2
+    calls.clear()
+    again = peer_comparison.run_comparison(budgets=budgets, out=tmp_path, **kwargs)
+    assert calls == []
+    assert [r["median"] for r in again["rows"]] == [r["median"] for r in first["rows"]]
