@@ -38,9 +38,7 @@ def parser(script: str, description: str, doc: str | None) -> Parser:
         description=description,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    from edaq_jax._version import __version__
-
-    p.add_argument("--version", action="version", version=f"%(prog)s (edaq_jax {__version__})")
+    add_version(p)
     p.add_argument(
         "--out",
         metavar="DIR",
@@ -54,6 +52,14 @@ def parser(script: str, description: str, doc: str | None) -> Parser:
             help=f"replace this script's block in {doc} and its figures in docs/figures/ "
             "(off by default)",
         )
+    return p
+
+
+def add_version(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """``--version``: the script's name and the edaq_jax version (every script has it)."""
+    from edaq_jax._version import __version__
+
+    p.add_argument("--version", action="version", version=f"%(prog)s (edaq_jax {__version__})")
     return p
 
 

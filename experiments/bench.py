@@ -8,6 +8,7 @@ tests call.  The numbers go into docs/performance.md.
 from __future__ import annotations
 
 import sys
+from collections.abc import Sequence
 
 from edaq_jax import bench
 from edaq_jax.cli import bench_tool
@@ -22,8 +23,13 @@ def run_bench_small(out_dir: str) -> dict:
     return result
 
 
-if __name__ == "__main__":
-    argv = sys.argv[1:]
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m edaq_jax.bench`` at full size, into bench_out/full unless --out is given."""
+    argv = list(sys.argv[1:] if argv is None else argv)
     if "--out" not in argv:
         argv += ["--out", "bench_out/full"]
-    raise SystemExit(bench.main(argv))
+    return bench.main(argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

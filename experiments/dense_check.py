@@ -43,6 +43,9 @@ from edaq_jax.io import run_config
 from edaq_jax.io.export import write_text_atomic
 from edaq_jax.search import runs
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _cli  # noqa: E402
+
 
 def run_throughput(population_size: int = 256, repeats: int = 3) -> dict[str, Any]:
     """gaits/s of the paper (20-sample) and dense population costs, float32.
@@ -157,6 +160,7 @@ def markdown(throughput: dict[str, Any], search: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = OneLineParser(prog="experiments/dense_check.py", description=__doc__.splitlines()[0])
+    _cli.add_version(p)
     p.add_argument("--population-size", type=int, default=1024)
     p.add_argument("--num-elites", type=int, default=64)
     p.add_argument("--generations", type=int, default=200)

@@ -29,6 +29,9 @@ from edaq_jax.search.fused import init_run
 from edaq_jax.strategies.base import select_elites
 from edaq_jax.strategies.edaq import READINGS, _reward_inputs, edaq_rewards
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _cli  # noqa: E402
+
 REPO = Path(__file__).resolve().parent.parent
 FIGURE = REPO / "docs" / "figures" / "edaq_diagnosis.png"
 BUDGETS = {"paper": (16, 4, 100), "large": (1024, 64, 200)}
@@ -215,6 +218,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = OneLineParser(
         prog="edaq_diagnosis.py", description="Diagnose EDA_Q's table updates on the gait problem."
     )
+    _cli.add_version(parser)
     parser.add_argument(
         "--variants",
         type=_names(tuple(READINGS)),

@@ -268,6 +268,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         prog="edaq_readings.py",
         description="Run the pre-registered comparison of EDA_Q readings (docs/results.md).",
     )
+    _cli.add_version(parser)
     parser.add_argument("--seeds", type=int, default=30, help="seeds 0..N-1 (default 30)")
     parser.add_argument(
         "--budgets",

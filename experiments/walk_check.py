@@ -38,6 +38,9 @@ from edaq_jax.io import export, replay_files, run_config
 from edaq_jax.io import results as run_results
 from edaq_jax.search import run_plan, runs
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _cli  # noqa: E402
+
 DOCS_BEGIN = "<!-- walk_check:begin -->"
 DOCS_END = "<!-- walk_check:end -->"
 ROOT = Path(__file__).resolve().parents[1]
@@ -356,6 +359,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="write the table into docs/results.md and the frame strip into docs/figures/",
     )
+    _cli.add_version(p)
     return p
 
 

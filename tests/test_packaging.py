@@ -56,10 +56,22 @@ def test_console_scripts_cover_every_cli():
     }
 
 
-@pytest.mark.parametrize(
-    "script", ["sensitivity", "compare_strategies", "paper_experiment", "refine_check"]
+# Every script of experiments/ (the folder's listing, so a new script without
+# --version fails here); _cli.py is their shared command line, not a script.
+EXPERIMENT_SCRIPTS = sorted(
+    p.stem for p in (REPO / "experiments").glob("*.py") if not p.name.startswith("_")
 )
+
+
+def test_experiment_scripts_are_listed():
+    assert {"dense_check", "edaq_diagnosis", "edaq_readings", "walk_check", "bench"} <= set(
+        EXPERIMENT_SCRIPTS
+    )
+
+
+@pytest.mark.parametrize("script", EXPERIMENT_SCRIPTS)
 def test_experiment_scripts_print_the_version(script, capsys):
+    """The README's promise: every experiments script answers --version (exit 0)."""
     main = importlib.import_module(script).main
     with pytest.raises(SystemExit) as err:
         main(["--version"])
