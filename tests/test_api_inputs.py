@@ -124,7 +124,7 @@ def test_params_of_another_strategy_are_a_type_error():
         (lambda: GaitProblem(None, None, None), ("GaitProblem.model = None", "BipedModel")),
         (lambda: EDAQ.from_problem(None), ("problem = None", "lower and upper")),
         (lambda: UMDA.from_problem("paper"), ("problem = 'paper'",)),
-        (lambda: EDAQ("a", "b"), ("EDAQ.lower = 'a'", "real (Nm, Nq) array")),
+        (lambda: EDAQ("a", "b"), ("EDAQ.lower = 'a'", "real (Nm, Nq) or (D,) array")),
         (lambda: EDAQ.from_bounds(None, None), ("EDAQ.lower = None",)),
         (lambda: EDAQ(PROBLEM.lower + 0j, PROBLEM.upper), ("EDAQ.lower", "complex128")),
         (lambda: GaussianEDA(PROBLEM.lower, PROBLEM.upper > 0), ("GaussianEDA.upper", "bool")),

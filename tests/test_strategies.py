@@ -378,7 +378,8 @@ def test_constructor_rejects_bad_bounds():
     with pytest.raises(ValueError, match="lower < upper"):
         EDAQ(lower, lower)
     with pytest.raises(ValueError, match="shape"):
-        UMDA(np.zeros(6), np.ones(6))
+        UMDA(np.zeros((1, 1, 6)), np.ones((1, 1, 6)))
+    assert UMDA(np.zeros(6), np.ones(6)).shape == (6, 1)  # a flat box: D scalars
     with pytest.raises(ValueError, match="finite"):
         GaussianEDA(lower, np.full((3, 6), np.inf))
 

@@ -22,21 +22,24 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from edaq_jax._checks import FieldTypeError, check_count, describe
 from edaq_jax._pytree import pytree_dataclass
 from edaq_jax.search.run_table import check_params
-from edaq_jax.strategies.base import Strategy, problem_bounds
+from edaq_jax.strategies.base import Strategy, box_shape, problem_bounds
 
 __all__ = [
     "OptimizeResult",
     "RunCarry",
+    "as_problem_shape",
     "check_problem",
     "check_run",
     "check_strategy",
     "concatenate_histories",
     "finish",
     "init_run",
+    "key_batch",
     "optimize",
     "run_generations",
     "step",
@@ -65,7 +68,8 @@ class OptimizeResult:
         ``best_cost`` (best so far, never increasing), ``gen_best``,
         ``gen_mean``, ``entropy``, ``feasible_fraction`` (and any
         strategy-specific extras).
-      best_key_poses: (Nm, Nq) radians, the best sample seen.
+      best_key_poses: (Nm, Nq) radians, the best sample seen (in the shape of
+        the problem's box: (D,) for a flat one).
       best_cost: () its cost (+inf if no evaluation was finite).
       final_state: the strategy state after the last generation.
       report: ``problem.evaluate(best_key_poses)``.
@@ -100,16 +104,47 @@ class _ByIdentity:
 def _check_shapes(strategy: Strategy, problem: Any) -> None:
     lower, _ = problem_bounds(problem)
     shape = getattr(strategy, "shape", None)
-    if shape is not None and tuple(shape) != lower.shape:
+    if shape is not None and tuple(shape) != box_shape(lower.shape):
         raise ValueError(
             f"strategy {type(strategy).__name__} has key-pose shape {tuple(shape)}: must equal "
             f"the problem's bounds shape {lower.shape}"
+            + (f" (as {box_shape(lower.shape)})" if lower.ndim == 1 else "")
         )
+
+
+def as_problem_shape(problem: Any, x: jax.Array, lead: int = 1) -> jax.Array:
+    """``x`` (``lead`` leading axes, then the strategy's (Nm, Nq)) in the shape of
+    the problem's box: a problem with a flat (D,) box gets (..., D), not the
+    strategy's (..., D, 1); any other box is unchanged."""
+    shape = np.shape(problem.lower)
+    return x if x.shape[lead:] == shape else x.reshape(x.shape[:lead] + shape)
 
 
 _STRATEGY_METHODS = ("default_params", "init", "ask", "tell")
 # What a run's generations call; ``optimize`` (its report) also calls evaluate.
 _PROBLEM_METHODS = ("lower", "upper", "population_cost_and_aux")
+
+
+def key_batch(key: Any) -> tuple[jax.Array, bool]:
+    """``key`` as an array of keys with a leading batch axis, and whether it had one.
+
+    One key (``jax.random.key(0)``: shape (), or a raw ``PRNGKey``: (2,)) or a
+    batch (S,) of them (``jax.random.split(key, S)``: (S,), raw (S, 2)).
+
+    Raises:
+      ValueError: any other shape.
+    """
+    key = jnp.asarray(key)
+    typed = jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
+    single = 0 if typed else 1
+    if key.ndim not in (single, single + 1) or (not typed and key.shape[-1:] != (2,)):
+        allowed = "() or (S,)" if typed else "(2,) or (S, 2)"
+        raise ValueError(
+            f"key has shape {key.shape}: must be one PRNG key or a batch of S keys, shape "
+            f"{allowed} (jax.random.key(seed), jax.random.split(key, S))"
+        )
+    batched = key.ndim == single + 1
+    return (key if batched else key[None]), batched
 
 
 def check_strategy(strategy: Any) -> Strategy:
@@ -169,7 +204,7 @@ def step(
     """
     next_key, ask_key, tell_key = jax.random.split(carry.key, 3)
     population, state = strategy.ask(ask_key, carry.state, params)
-    fitness, aux = problem.population_cost_and_aux(population)
+    fitness, aux = problem.population_cost_and_aux(as_problem_shape(problem, population))
     state, metrics = strategy.tell(tell_key, population, fitness, state, params, aux=aux)
     return RunCarry(state=state, key=next_key), metrics
 
@@ -222,12 +257,13 @@ def finish(
     if not isinstance(history, Mapping):
         history = concatenate_histories(history)
     state = carry.state
+    best = as_problem_shape(problem, state.best_key_poses, 0)
     return OptimizeResult(
         history=dict(history),
-        best_key_poses=state.best_key_poses,
+        best_key_poses=best,
         best_cost=state.best_cost,
         final_state=state,
-        report=problem.evaluate(state.best_key_poses),
+        report=problem.evaluate(best),
     )
 
 
@@ -244,7 +280,12 @@ def optimize(
       strategy: e.g. ``EDAQ.from_problem(problem)``.
       problem: has ``lower``, ``upper``, ``population_cost_and_aux`` and
         ``evaluate``.
-      key: PRNG key; the same key gives the same result.
+      key: one PRNG key, or a batch (S,) of keys (``jax.random.split(key, S)``):
+        the S runs are one vmapped, compiled call and every array of the
+        result (the report too) has a leading axis S; lane s equals
+        ``optimize`` with ``key[s]`` to float rounding (the batched
+        population costs may round differently, as in ``hybrid``).
+        The same key gives the same result.
       params: strategy params; ``None`` means the strategy's defaults.
         Checked as ``optimize_sweep`` checks them (``check_params``: the
         strategy's params type, every value real, finite and in
@@ -260,6 +301,35 @@ def optimize(
     num_generations = check_count("num_generations", num_generations)
     check_problem(problem, report=True)
     params = check_run(strategy, problem, params)
-    carry = init_run(strategy, problem, key, params)
-    carry, history = run_generations(strategy, problem, carry, params, num_generations)
-    return finish(problem, carry, history)
+    keys, batched = key_batch(key)
+    if not batched:
+        carry = init_run(strategy, problem, keys[0], params)
+        carry, history = run_generations(strategy, problem, carry, params, num_generations)
+        return finish(problem, carry, history)
+    carry, history = _run_batch_jit(strategy, _ByIdentity(problem), keys, params, num_generations)
+    state = carry.state
+    # One report per lane, outside the vmap: a problem's evaluate may be
+    # eager Python (SyntheticProblem's returns floats), and each lane's report
+    # is then exactly the single run's for its best gait.
+    bests = as_problem_shape(problem, state.best_key_poses)
+    reports = [problem.evaluate(best) for best in bests]
+    return OptimizeResult(
+        history=dict(history),
+        best_key_poses=bests,
+        best_cost=state.best_cost,
+        final_state=state,
+        report=jax.tree_util.tree_map(lambda *lanes: jnp.stack(lanes), *reports),
+    )
+
+
+@functools.partial(jax.jit, static_argnames=("strategy", "problem_ref", "num"))
+def _run_batch_jit(
+    strategy: Strategy, problem_ref: _ByIdentity, keys: jax.Array, params: Any, num: int
+) -> tuple[RunCarry, dict[str, jax.Array]]:
+    """S runs of ``num`` generations, one per key, vmapped in one compile."""
+
+    def one(key: jax.Array) -> tuple[RunCarry, dict[str, jax.Array]]:
+        carry = init_run(strategy, problem_ref.value, key, params)
+        return _run_generations_jit(strategy, problem_ref, carry, params, num)
+
+    return jax.vmap(one)(keys)

@@ -24,7 +24,7 @@ import optax
 from edaq_jax._checks import FieldTypeError, check_count, describe
 from edaq_jax._pytree import pytree_dataclass, static_field
 from edaq_jax.biped.problem import KEY_POSES_SHAPE, GaitProblem, gait_report
-from edaq_jax.search.fused import OptimizeResult, _ByIdentity, check_run, optimize
+from edaq_jax.search.fused import OptimizeResult, _ByIdentity, check_run, key_batch, optimize
 from edaq_jax.search.gradient import (
     _population_cost,
     _population_value_and_grad,
@@ -405,10 +405,7 @@ def hybrid(
             f"num_refine = {num_refine}: strategy {type(strategy).__name__} keeps no "
             "population levels in its state; use num_refine=0 (refine the best so far)"
         )
-    key = jnp.asarray(key)
-    typed = jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
-    batched = key.ndim == (1 if typed else 2)
-    keys = key if batched else key[None]
+    keys, batched = key_batch(key)
     if params is None:
         params = strategy.default_params()
     eda, starts, start_costs = _eda_and_starts(

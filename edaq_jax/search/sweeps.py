@@ -49,7 +49,13 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from edaq_jax._checks import check_count, check_size
-from edaq_jax.search.fused import _ByIdentity, check_run, init_run, run_generations
+from edaq_jax.search.fused import (
+    _ByIdentity,
+    as_problem_shape,
+    check_run,
+    init_run,
+    run_generations,
+)
 from edaq_jax.search.run_table import (
     HYPERPARAMETER_RANGES,
     STRATEGY_NAMES,
@@ -134,7 +140,7 @@ def _lane(strategy: Any, problem: Any, num_generations: int, seed: jax.Array, pa
     state = carry.state
     return {
         "best_cost": state.best_cost,
-        "best_key_poses": state.best_key_poses,
+        "best_key_poses": as_problem_shape(problem, state.best_key_poses, 0),
         "history": history,
     }
 

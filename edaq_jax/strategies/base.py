@@ -25,7 +25,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Mapping
-from typing import Any, Protocol
+from typing import Any, Protocol, Self
 
 import jax
 import jax.numpy as jnp
@@ -109,24 +109,36 @@ def _real_array(cls_name: str, name: str, value: Any) -> np.ndarray:
         array = np.asarray(None, dtype=object)
     if array.dtype.kind not in "iuf":
         raise FieldTypeError(
-            f"{cls_name}.{name} = {describe(value)}: must be a real (Nm, Nq) array of joint "
-            "limits in radians (float or integer)"
+            f"{cls_name}.{name} = {describe(value)}: must be a real (Nm, Nq) or (D,) array "
+            "of joint limits in radians (float or integer)"
         )
     return array.astype(np.float64)
+
+
+def box_shape(shape: tuple[int, ...]) -> tuple[int, ...]:
+    """The (Nm, Nq) shape a strategy searches for a box of ``shape``: a flat
+    (D,) box is (D, 1), D scalar variables in a chain; others are unchanged."""
+    return (shape[0], 1) if len(shape) == 1 else tuple(shape)
 
 
 def bounds_to_tuples(cls_name: str, lower: Any, upper: Any) -> tuple[tuple, tuple]:
     """Validate a joint-limit box and return it as hashable tuples of tuples.
 
     Args:
-      lower, upper: (Nm, Nq) joint limits in radians (key poses x joints):
-        real numbers (float or integer; complex, boolean, text and None are
-        refused with a ``FieldTypeError``, not cast).
+      lower, upper: (Nm, Nq) joint limits in radians (key poses x joints), or
+        a flat (D,) box, stored as (D, 1) (``box_shape``): real numbers
+        (float or integer; complex, boolean, text and None are refused with
+        a ``FieldTypeError``, not cast).
     """
     lo = _real_array(cls_name, "lower", lower)
     hi = _real_array(cls_name, "upper", upper)
-    if lo.ndim != 2:
-        raise ValueError(f"{cls_name}.lower has shape {lo.shape}: must be 2-D (key poses, joints)")
+    if lo.ndim not in (1, 2):
+        raise ValueError(
+            f"{cls_name}.lower has shape {lo.shape}: must be 2-D (key poses, joints) or a "
+            "flat (D,) box"
+        )
+    if hi.ndim == lo.ndim == 1:
+        lo, hi = lo[:, None], hi[:, None]
     if hi.shape != lo.shape:
         raise ValueError(
             f"{cls_name}.upper has shape {hi.shape}: must equal lower's shape {lo.shape}"
@@ -151,7 +163,8 @@ class BoxStrategy:
 
     Attributes:
       lower, upper: (Nm, Nq) joint limits in radians, stored as tuples so the
-        strategy is hashable (arrays are accepted and converted).
+        strategy is hashable (arrays are accepted and converted); a flat (D,)
+        box is stored as (D, 1), a chain over D scalar variables.
       population_size: N, samples per generation.
       constraint_handling: ``"penalty"`` (selection by the penalised cost, the
         paper) or ``"feasibility_first"`` (Deb 2000, ``select_elites``; needs
@@ -206,6 +219,19 @@ class BoxStrategy:
         ``num_levels``), and the keyword-only ``constraint_handling``.
         """
         return cls(*problem_bounds(problem), *args, **kwargs)
+
+    @classmethod
+    def from_bounds(cls, lower: Any, upper: Any, *args: Any, **kwargs: Any) -> Self:
+        """This strategy on any box objective: ``lower``, ``upper`` of shape
+        (Nm, Nq), or (D,) (stored as (D, 1)).
+
+        Populations have shape (N, Nm, Nq) (N, D, 1 for a flat box;
+        ``optimize`` and the sweeps hand a problem with a flat box its own
+        (N, D)).  A chain (EDA_Q, EDAQChain) runs along the first axis.  The
+        other arguments are those of ``from_problem``: the class's own fields
+        after the box, in order, and the keyword-only ``constraint_handling``.
+        """
+        return cls(lower, upper, *args, **kwargs)
 
     @property
     def shape(self) -> tuple[int, int]:

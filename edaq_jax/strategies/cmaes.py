@@ -19,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Mapping
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -198,13 +197,6 @@ class CMAES(BoxStrategy):
     D = Nm Nq (``cma_constants``); the default N of 16 is the paper's (the
     tutorial's default for D = 18 is 4 + 3 ln 18 = 12).
     """
-
-    @classmethod
-    def from_bounds(cls, lower: Any, upper: Any, *args: Any, **kwargs: Any) -> CMAES:
-        """CMA-ES on any box objective: ``lower``, ``upper`` of shape (Nm, Nq),
-        populations of shape (N, Nm, Nq); the other arguments are the class's
-        own (``population_size``, keyword ``constraint_handling``)."""
-        return cls(lower, upper, *args, **kwargs)
 
     @property
     def num_dims(self) -> int:

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Mapping
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -310,18 +309,6 @@ class EDAQ(BoxStrategy):
     def reading(self) -> EDAQReading:
         """The ``EDAQReading`` this strategy runs."""
         return resolve_reading(self.variant)
-
-    @classmethod
-    def from_bounds(cls, lower: Any, upper: Any, *args: Any, **kwargs: Any) -> EDAQ:
-        """EDA_Q on any box objective: ``lower``, ``upper`` of shape (Nm, Nq).
-
-        The chain runs along the first axis (Nm "poses", each with Nq
-        variables): a chain over D scalar variables is shape (D, 1).
-        Populations have the box's shape with N in front.  The other
-        arguments are the class's own, in order (``population_size``,
-        ``num_elites``, ``num_levels``, ``variant``, ``regrid_every``).
-        """
-        return cls(lower, upper, *args, **kwargs)
 
     def default_params(self) -> EDAQParams:
         """The paper's hyperparameters plus the exploration floor 1e-3."""

@@ -34,7 +34,6 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Mapping
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -165,12 +164,6 @@ class EDAQChain(BoxStrategy):
         """D = Nm * Nq."""
         nm, nq = self.shape
         return nm * nq
-
-    @classmethod
-    def from_bounds(cls, lower: Any, upper: Any, *args: Any, **kwargs: Any) -> EDAQChain:
-        """On any box objective: ``lower``, ``upper`` of shape (Nm, Nq); the chain
-        runs along the first axis (a chain over D scalars is shape (D, 1))."""
-        return cls(lower, upper, *args, **kwargs)
 
     def constants(self) -> CMAConstants:
         """CMA-ES's learning rates (Hansen 2016, table 1) for D and mu = Nb: those

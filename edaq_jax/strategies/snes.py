@@ -14,7 +14,6 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Mapping
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -75,13 +74,6 @@ class SNES(BoxStrategy):
     The learning rates are the paper's defaults for D = Nm Nq: 1 for the
     mean, (3 + ln D) / (5 sqrt D) for the steps.
     """
-
-    @classmethod
-    def from_bounds(cls, lower: Any, upper: Any, *args: Any, **kwargs: Any) -> SNES:
-        """SNES on any box objective: ``lower``, ``upper`` of shape (Nm, Nq),
-        populations of shape (N, Nm, Nq); the other arguments are the class's
-        own (``population_size``, keyword ``constraint_handling``)."""
-        return cls(lower, upper, *args, **kwargs)
 
     @property
     def num_dims(self) -> int:
