@@ -58,6 +58,7 @@ _LAZY = {
     "optimize_sweep": "search.sweeps",
     "plan_sweep": "search.sweeps",
     "process_runs": "search.sweeps",
+    "enable_compile_cache": "io.compile_cache",
 }
 
 if TYPE_CHECKING:  # what static tools see: the eager imports
@@ -73,6 +74,7 @@ if TYPE_CHECKING:  # what static tools see: the eager imports
     from edaq_jax.biped.mjcf import to_mjcf
     from edaq_jax.biped.model import JOINT_NAMES, BipedModel
     from edaq_jax.biped.problem import GaitProblem
+    from edaq_jax.io.compile_cache import enable_compile_cache
     from edaq_jax.search.fused import OptimizeResult, optimize
     from edaq_jax.search.gradient import forward_value_and_grad, population_value_and_grad
     from edaq_jax.search.hybrid import (
@@ -284,6 +286,7 @@ __all__ = [
     "SNES",
     "SweepResult",
     "count_budget",
+    "enable_compile_cache",
     "evaluate_gait",
     "forward_value_and_grad",
     "gradient_cost_ratio",

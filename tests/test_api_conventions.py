@@ -8,6 +8,9 @@ seconds), never the gait problem.
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -192,3 +195,71 @@ def test_bad_flat_boxes_are_refused(lower, upper, fragment):
 def test_a_strategy_of_another_length_is_refused_for_a_flat_box():
     with pytest.raises(ValueError, match=r"bounds shape \(5,\) \(as \(5, 1\)\)"):
         optimize(UMDA.from_bounds(np.zeros(4), np.ones(4)), FlatSphere(), jax.random.key(0))
+
+
+# The compilation cache for API and notebook users -----------------------------
+
+_CACHE_SCRIPT = """
+import json, os, sys
+import jax, jax.numpy as jnp
+import edaq_jax
+from edaq_jax._checks import FieldTypeError
+
+tmp = sys.argv[1]
+out = {}
+out["default"] = edaq_jax.enable_compile_cache()  # EDAQ_JAX_COMPILE_CACHE names tmp/env
+folder = os.path.join(tmp, "cache")
+out["returned"] = edaq_jax.enable_compile_cache(folder)
+out["config_dir"] = jax.config.jax_compilation_cache_dir
+out["enabled"] = jax.config.jax_enable_compilation_cache
+# A compiled program lands in the folder (every program, for the check).
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+jax.jit(lambda x: jnp.sin(x) * 3.0)(jnp.arange(7.0)).block_until_ready()
+out["files"] = len(os.listdir(folder))
+open(os.path.join(tmp, "a_file"), "w").close()
+errors = []
+for bad in (os.path.join(tmp, "a_file"), os.path.join(tmp, "a_file", "below"), 3):
+    try:
+        edaq_jax.enable_compile_cache(bad)
+    except (ValueError, FieldTypeError) as exc:
+        errors.append([type(exc).__name__, str(exc)])
+out["errors"] = errors
+out["dir_after_errors"] = jax.config.jax_compilation_cache_dir
+print(json.dumps(out))
+"""
+
+
+def test_enable_compile_cache_sets_jax_config_and_refuses_bad_paths(tmp_path):
+    """In a subprocess: JAX's cache settings are the whole process's."""
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    env["EDAQ_JAX_COMPILE_CACHE"] = str(tmp_path / "env")
+    proc = subprocess.run(
+        [sys.executable, "-c", _CACHE_SCRIPT, str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+    )
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["default"] == str(tmp_path / "env")
+    assert out["returned"] == out["config_dir"] == str(tmp_path / "cache")
+    assert out["enabled"] is True
+    assert out["files"] >= 1
+    (file_kind, file_text), (below_kind, below_text), (type_kind, type_text) = out["errors"]
+    assert file_kind == below_kind == "ValueError" and type_kind == "FieldTypeError"
+    assert file_text == (
+        f"enable_compile_cache: path = {str(tmp_path / 'a_file')!r}: exists and is not a "
+        "folder; allowed: a folder this process can create and write"
+    )
+    assert "a_file/below" in below_text and "cannot be created" in below_text
+    assert type_text.startswith("enable_compile_cache: path = 3: must be a folder")
+    assert "\n" not in file_text + below_text + type_text
+    assert out["dir_after_errors"] == str(tmp_path / "cache")  # a refusal changes nothing
+
+
+def test_enable_compile_cache_is_public_and_lazy():
+    assert "enable_compile_cache" in edaq_jax.__all__
+    from edaq_jax.io.compile_cache import enable_compile_cache
+
+    assert edaq_jax.enable_compile_cache is enable_compile_cache
