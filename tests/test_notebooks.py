@@ -66,6 +66,8 @@ def test_notebook_is_stored_without_outputs_and_has_size_parameters(path):
             assert cell.outputs == [] and cell.execution_count is None, f"cell {i} has outputs"
     source = _first_code_cell(nb).source
     assert "EDAQ_NB_SMALL" in source and "NUM_" in source, "first code cell: size parameters"
+    # The API's compilation cache (issue 30): a second session skips the compiles.
+    assert "edaq_jax.enable_compile_cache()" in source, "first code cell: the compilation cache"
 
 
 @pytest.fixture
