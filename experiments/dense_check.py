@@ -16,7 +16,7 @@ Two measurements (docs/model.md, "Feasibility between samples"):
 Full size (docs/results.md, docs/performance.md)::
 
     .venv/bin/python experiments/dense_check.py --population-size 1024 \\
-        --num-elites 64 --generations 200 --refine-steps 200 --out dense_out
+        --num-elites 64 --generations 200 --refine-steps 200 --out runs/dense_check
 
 Importable: ``run_throughput(...)`` and ``run_search(...)`` with small
 defaults, which the tests call.
@@ -167,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--refine-steps", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--throughput-population", type=int, default=4096)
-    p.add_argument("--out", default="dense_out")
+    p.add_argument("--out", default="runs/dense_check")
     a = p.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -313,6 +313,40 @@ def test_each_command_case_is_a_work_unit_of_its_own(request):
     assert request.node.get_closest_marker("xdist_group").args == ("tests/test_docs_commands.py",)
 
 
+def _doc_out_folders() -> list[tuple[str, str]]:
+    """(folder, source) of every ``--out`` a doc command names inside the
+    checkout (DIR, a folder of the user's choice, and absolute paths such as a
+    cluster's /shared/ aside)."""
+    found = []
+    for item in _items():
+        if item.kind != "command":
+            continue
+        words = shlex.split(item.text.replace("\\\n", " "))
+        for i, word in enumerate(words[:-1]):
+            if word == "--out" and words[i + 1] != PLACEHOLDER and words[i + 1][0] != "/":
+                found.append((words[i + 1], item.source))
+    return found
+
+
+@pytest.mark.skipif(not (REPO / ".git").exists(), reason="not a git checkout")
+def test_every_documented_output_folder_is_git_ignored():
+    """A user who copies a doc's command must not fill the checkout with
+    untracked files: every ``--out`` the docs name is ignored by .gitignore."""
+    found = _doc_out_folders()
+    assert ("runs/sens-small", "docs/results.md:9") in found  # the README's example
+    folders = sorted({folder for folder, _ in found})
+    proc = subprocess.run(
+        ["git", "check-ignore", "--no-index", *folders],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode in (0, 1), proc.stderr  # 1: some path is not ignored
+    ignored = set(proc.stdout.split())
+    bad = [f"{source}: --out {folder}" for folder, source in found if folder not in ignored]
+    assert not bad, "not git-ignored (put it under runs/):\n" + "\n".join(bad)
+
+
 def _session_cache(tmp_path_factory) -> str:
     """The session's compilation cache (tests/conftest.py sets EDAQ_JAX_COMPILE_CACHE;
     both xdist workers inherit it, so their in-process CLIs and every subprocess
