@@ -1,8 +1,9 @@
 # edaq_jax developer targets.  Works on a machine with only python3.11 (or
 # python3) and pip: the first target that needs it creates .venv and installs
 # the project into it; it is reinstalled only when pyproject.toml changes.
-# `make run` installs only what a run needs (the project's dependencies);
-# test, lint and bench add the test and experiments extras.
+# `make run` installs only what a run needs (the project's dependencies and
+# the replay extra, MuJoCo); test, lint and bench add the test and
+# experiments extras.
 
 PYTHON ?= $(shell command -v python3.11 >/dev/null 2>&1 && echo python3.11 || echo python3)
 VENV := .venv
@@ -25,10 +26,11 @@ $(STAMP): pyproject.toml
 	$(VPY) -m pip install -e '.[test,experiments]'
 	touch $(STAMP) $(RUN_STAMP)
 
-# The project alone (no extras): about 30 % less to install than the full set.
+# The project and the replay extra (MuJoCo, for the run's --replay), nothing
+# of the test and experiments extras.
 $(RUN_STAMP): pyproject.toml
 	test -x $(VPY) || $(PYTHON) -m venv $(VENV)
-	$(VPY) -m pip install -e .
+	$(VPY) -m pip install -e '.[replay]'
 	touch $(RUN_STAMP)
 
 # The walking preset, then the gait played 10 steps in MuJoCo.

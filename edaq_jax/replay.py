@@ -19,7 +19,7 @@ import sys
 from collections.abc import Sequence
 
 from edaq_jax import _moved_names
-from edaq_jax.biped.simulate import ReplayConfig
+from edaq_jax.biped.simulate import MUJOCO_MISSING, ReplayConfig, mujoco_available
 from edaq_jax.cli.common import OneLineParser
 from edaq_jax.cli.replay_tool import (
     MAX_PHYSICS_STEPS,
@@ -123,6 +123,9 @@ def config_from_args(args: argparse.Namespace, run_dir: str) -> ReplayConfig:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if not mujoco_available():  # the replay extra: one line, before anything runs
+        print(f"{PROG}: error: {MUJOCO_MISSING}", file=sys.stderr)
+        return 2
     if args.render:
         os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco's first import
     try:

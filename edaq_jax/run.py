@@ -254,6 +254,12 @@ def _main(argv: Sequence[str] | None) -> int:
     resume = values.pop("resume", None)
     overwrite = values.pop("overwrite", False)
     replay = values.pop("replay", False)
+    if replay:  # the replay extra, checked before the run, not after it
+        from edaq_jax.biped.simulate import MUJOCO_MISSING, mujoco_available
+
+        if not mujoco_available():
+            print(f"{PROG}: error: --replay: {MUJOCO_MISSING}", file=sys.stderr)
+            return 2
     compile_cache.configure(enabled=not values.pop("no_compile_cache", False))
     try:
         plan = run_plan.prepare_run(

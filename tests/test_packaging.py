@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib
 import importlib.metadata
+import importlib.util
 import shutil
 import subprocess
 import sys
@@ -121,3 +122,55 @@ def test_dependency_bounds_hold_here():
         assert any(s.operator == ">=" for s in requirement.specifier), f"{line}: no lower bound"
         have = version(requirement.name)
         assert requirement.specifier.contains(have, prereleases=True), (line, have)
+
+
+def test_mujoco_is_the_replay_extra():
+    """MuJoCo is not a dependency of an optimise-only install: it is the replay
+    extra, which make run installs and the test extra includes (the oracle)."""
+    deps = [d.split(">")[0].split("=")[0].strip() for d in PYPROJECT["project"]["dependencies"]]
+    assert "mujoco" not in deps
+    extras = PYPROJECT["project"]["optional-dependencies"]
+    assert any(d.startswith("mujoco>=") for d in extras["replay"])
+    assert "edaq_jax[replay]" in extras["test"] and "edaq_jax[replay]" in extras["experiments"]
+    makefile = (REPO / "Makefile").read_text()
+    assert "pip install -e '.[replay]'" in makefile
+
+
+_WITHOUT_MUJOCO = """
+import sys
+sys.modules["mujoco"] = None  # as if the replay extra were not installed
+from edaq_jax.biped import simulate
+assert not simulate.mujoco_available()
+try:
+    simulate.import_mujoco()
+except ImportError as exc:
+    print("library:", exc)
+from edaq_jax import replay, run
+print("replay status:", replay.main([sys.argv[1]]))
+print("run status:", run.main(["--replay", "--out", sys.argv[2], "--generations", "1"]))
+"""
+
+
+def test_the_replay_asks_for_its_extra_when_mujoco_is_missing(tmp_path):
+    """One line naming the extra, exit 2, before anything is read or run."""
+    out = tmp_path / "new-run"
+    proc = subprocess.run(
+        [sys.executable, "-c", _WITHOUT_MUJOCO, str(tmp_path / "no-such-run"), str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=REPO,
+    )
+    assert proc.returncode == 0, proc.stderr
+    fix = "mujoco is not installed; pip install 'edaq_jax[replay]'"
+    assert f"library: edaq_jax replay: {fix}" in proc.stdout
+    assert "replay status: 2" in proc.stdout and "run status: 2" in proc.stdout
+    assert proc.stderr.splitlines() == [
+        f"edaq_jax.replay: error: {fix}",
+        f"edaq_jax.run: error: --replay: {fix}",
+    ]
+    assert not out.exists()  # the run refused before it made its folder
+    # With MuJoCo installed (this environment), the check passes.
+    from edaq_jax.biped import simulate
+
+    assert simulate.mujoco_available() is (importlib.util.find_spec("mujoco") is not None)

@@ -9,7 +9,9 @@ it open loop) for N steps with the legs
 alternating, from the gait's first pose and joint velocities;
 ``largest_push`` and ``robustness`` replay it perturbed.  No
 files: ``edaq_jax.io.replay_files`` writes the plots and the command is
-``python -m edaq_jax.replay``.  MuJoCo is imported on the first simulation.
+``python -m edaq_jax.replay``.  MuJoCo is imported on the first simulation;
+it is the ``replay`` extra (``pip install 'edaq_jax[replay]'``), and without
+it a simulation raises ``ImportError`` naming the extra (``MUJOCO_MISSING``).
 docs/walking.md describes the model, the servo choices and the measurements.
 
 This module is over 500 lines, kept whole: one concept, the replay loop, with the
@@ -25,7 +27,9 @@ are q for even k and S q (``gait.LEG_SWAP``) for odd k.
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import math
+import sys
 from collections.abc import Sequence
 from typing import Any
 
@@ -268,8 +272,30 @@ def _ground_contacts(mujoco: Any, m: Any, d: Any, ids: _Ids, buf: np.ndarray, sw
     return fz_sum, moment, other, fx_sum, fz_swing
 
 
+#: Why a replay cannot run without MuJoCo, and the fix: it is the ``replay``
+#: extra, so a user who only optimises does not install it.
+MUJOCO_MISSING = "mujoco is not installed; pip install 'edaq_jax[replay]'"
+
+
+def mujoco_available() -> bool:
+    """Whether ``import mujoco`` would find MuJoCo, without importing it (the
+    tools check before anything runs, and before ``MUJOCO_GL`` is final)."""
+    if "mujoco" in sys.modules:
+        return sys.modules["mujoco"] is not None
+    return importlib.util.find_spec("mujoco") is not None
+
+
+def import_mujoco() -> Any:
+    """The ``mujoco`` module, or an ``ImportError`` saying which extra has it."""
+    try:
+        import mujoco
+    except ImportError as exc:
+        raise ImportError(f"edaq_jax replay: {MUJOCO_MISSING}", name="mujoco") from exc
+    return mujoco
+
+
 def _build(model: BipedModel, config: ReplayConfig) -> tuple[Any, Any, Any]:
-    import mujoco
+    mujoco = import_mujoco()
 
     sim_model = model
     if config.torso_mass_scale != 1.0:
