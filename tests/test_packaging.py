@@ -174,3 +174,55 @@ def test_the_replay_asks_for_its_extra_when_mujoco_is_missing(tmp_path):
     from edaq_jax.biped import simulate
 
     assert simulate.mujoco_available() is (importlib.util.find_spec("mujoco") is not None)
+
+
+def _setup_module():
+    """setup.py's build hook, imported without running setup()."""
+    spec = importlib.util.spec_from_file_location("edaq_setup", REPO / "setup.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_a_wheel_build_records_the_commit(tmp_path):
+    """The hook writes HEAD (and -dirty) into the built package, which is what an
+    installed wheel's result.json records; an editable build writes nothing.
+    (`pip wheel . --no-deps` and the wheel's edaq_jax/_commit.txt: 30 s and the
+    index, so the build itself is checked by hand, docs/performance.md.)"""
+    from setuptools.dist import Distribution
+
+    from edaq_jax.io import results
+
+    setup = _setup_module()
+    head = setup._git("rev-parse", "HEAD")
+    if head is None:
+        pytest.skip("not a git checkout")
+    hook = setup.BuildPyWithCommit(Distribution({"packages": []}))
+    hook.initialize_options()
+    hook.finalize_options()
+    hook.build_lib = str(tmp_path)
+    (tmp_path / "edaq_jax").mkdir()
+    hook.run()
+    recorded = results.recorded_commit(tmp_path / "edaq_jax")
+    assert recorded is not None and recorded.removesuffix("-dirty") == head
+    assert recorded == results.git_commit(REPO)  # the same text the checkout reports
+    # An editable install (a source checkout) records nothing: git is asked there.
+    (tmp_path / "edaq_jax" / results.COMMIT_FILE).unlink()
+    hook.editable_mode = True
+    hook.run()
+    assert results.recorded_commit(tmp_path / "edaq_jax") is None
+
+
+def test_result_json_commit_prefers_the_recorded_one(tmp_path, monkeypatch):
+    from edaq_jax.io import results
+
+    assert results.recorded_commit(tmp_path) is None  # no file
+    (tmp_path / results.COMMIT_FILE).write_text("  \n")
+    assert results.recorded_commit(tmp_path) is None  # an empty record
+    # This checkout has no record (never in a source tree): git's commit.
+    assert not (REPO / "edaq_jax" / results.COMMIT_FILE).exists()
+    assert results.source_commit() == results.git_commit()
+    # An installed wheel, outside any checkout: the recorded commit.
+    monkeypatch.setattr(results, "recorded_commit", lambda: "0123abc")
+    monkeypatch.setattr(results, "git_commit", lambda: None)
+    assert results.source_commit() == "0123abc"

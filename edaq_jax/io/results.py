@@ -33,12 +33,15 @@ from edaq_jax.io.rundir import read_manifest, record_written
 
 __all__ = [
     "BEST_GAIT_FILES",
+    "COMMIT_FILE",
     "NO_FINITE",
     "OUTPUT_FILES",
     "RESULT_FILE",
     "ExperimentResult",
     "RunOutcome",
     "git_commit",
+    "recorded_commit",
+    "source_commit",
     "numpy_report",
     "result_json",
     "write_outputs",
@@ -137,6 +140,27 @@ class ExperimentResult:
 
 def numpy_report(report: GaitReport) -> GaitReport:
     return jax.tree.map(np.asarray, report)
+
+
+#: Written into a wheel at build time by setup.py (never in a source tree).
+COMMIT_FILE = "_commit.txt"
+
+
+def recorded_commit(package: str | os.PathLike | None = None) -> str | None:
+    """The commit an installed wheel was built from (``COMMIT_FILE`` in the package
+    folder, default this package's), or None where none was recorded."""
+    folder = Path(package) if package is not None else Path(__file__).resolve().parents[1]
+    try:
+        text = (folder / COMMIT_FILE).read_text().strip()
+    except OSError:
+        return None
+    return text or None
+
+
+def source_commit() -> str | None:
+    """The commit of the code that runs: the one recorded in an installed wheel,
+    else the git checkout's (a source tree or an editable install), else None."""
+    return recorded_commit() or git_commit()
 
 
 def git_commit(path: str | os.PathLike | None = None) -> str | None:
@@ -240,7 +264,7 @@ def result_json(result: ExperimentResult) -> dict[str, Any]:
     settings = {name: strategy_settings(*build_strategy(name, p, c)) for name in result.runs}
     out = {
         "config": c.to_dict(),
-        "commit": git_commit(),
+        "commit": source_commit(),
         "created_utc": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "seed": c.seed,
         "generations": c.generations,
