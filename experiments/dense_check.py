@@ -16,7 +16,7 @@ Two measurements (docs/model.md, "Feasibility between samples"):
 Full size (docs/results.md, docs/performance.md)::
 
     .venv/bin/python experiments/dense_check.py --population-size 1024 \\
-        --num-elites 64 --generations 200 --refine-steps 200 --out dense_out
+        --num-elites 64 --generations 200 --refine-steps 200 --out runs/dense_check
 
 Importable: ``run_throughput(...)`` and ``run_search(...)`` with small
 defaults, which the tests call.
@@ -42,6 +42,9 @@ from edaq_jax.cli.common import OneLineParser
 from edaq_jax.io import run_config
 from edaq_jax.io.export import write_text_atomic
 from edaq_jax.search import runs
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _cli  # noqa: E402
 
 
 def run_throughput(population_size: int = 256, repeats: int = 3) -> dict[str, Any]:
@@ -157,13 +160,14 @@ def markdown(throughput: dict[str, Any], search: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = OneLineParser(prog="experiments/dense_check.py", description=__doc__.splitlines()[0])
+    _cli.add_version(p)
     p.add_argument("--population-size", type=int, default=1024)
     p.add_argument("--num-elites", type=int, default=64)
     p.add_argument("--generations", type=int, default=200)
     p.add_argument("--refine-steps", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--throughput-population", type=int, default=4096)
-    p.add_argument("--out", default="dense_out")
+    p.add_argument("--out", default="runs/dense_check")
     a = p.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)

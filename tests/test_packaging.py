@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib
 import importlib.metadata
+import importlib.util
 import shutil
 import subprocess
 import sys
@@ -56,10 +57,22 @@ def test_console_scripts_cover_every_cli():
     }
 
 
-@pytest.mark.parametrize(
-    "script", ["sensitivity", "compare_strategies", "paper_experiment", "refine_check"]
+# Every script of experiments/ (the folder's listing, so a new script without
+# --version fails here); _cli.py is their shared command line, not a script.
+EXPERIMENT_SCRIPTS = sorted(
+    p.stem for p in (REPO / "experiments").glob("*.py") if not p.name.startswith("_")
 )
+
+
+def test_experiment_scripts_are_listed():
+    assert {"dense_check", "edaq_diagnosis", "edaq_readings", "walk_check", "bench"} <= set(
+        EXPERIMENT_SCRIPTS
+    )
+
+
+@pytest.mark.parametrize("script", EXPERIMENT_SCRIPTS)
 def test_experiment_scripts_print_the_version(script, capsys):
+    """The README's promise: every experiments script answers --version (exit 0)."""
     main = importlib.import_module(script).main
     with pytest.raises(SystemExit) as err:
         main(["--version"])
@@ -109,3 +122,107 @@ def test_dependency_bounds_hold_here():
         assert any(s.operator == ">=" for s in requirement.specifier), f"{line}: no lower bound"
         have = version(requirement.name)
         assert requirement.specifier.contains(have, prereleases=True), (line, have)
+
+
+def test_mujoco_is_the_replay_extra():
+    """MuJoCo is not a dependency of an optimise-only install: it is the replay
+    extra, which make run installs and the test extra includes (the oracle)."""
+    deps = [d.split(">")[0].split("=")[0].strip() for d in PYPROJECT["project"]["dependencies"]]
+    assert "mujoco" not in deps
+    extras = PYPROJECT["project"]["optional-dependencies"]
+    assert any(d.startswith("mujoco>=") for d in extras["replay"])
+    assert "edaq_jax[replay]" in extras["test"] and "edaq_jax[replay]" in extras["experiments"]
+    makefile = (REPO / "Makefile").read_text()
+    assert "pip install -e '.[replay]'" in makefile
+
+
+_WITHOUT_MUJOCO = """
+import sys
+sys.modules["mujoco"] = None  # as if the replay extra were not installed
+from edaq_jax.biped import simulate
+assert not simulate.mujoco_available()
+try:
+    simulate.import_mujoco()
+except ImportError as exc:
+    print("library:", exc)
+from edaq_jax import replay, run
+print("replay status:", replay.main([sys.argv[1]]))
+print("run status:", run.main(["--replay", "--out", sys.argv[2], "--generations", "1"]))
+"""
+
+
+def test_the_replay_asks_for_its_extra_when_mujoco_is_missing(tmp_path):
+    """One line naming the extra, exit 2, before anything is read or run."""
+    out = tmp_path / "new-run"
+    proc = subprocess.run(
+        [sys.executable, "-c", _WITHOUT_MUJOCO, str(tmp_path / "no-such-run"), str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=REPO,
+    )
+    assert proc.returncode == 0, proc.stderr
+    fix = "mujoco is not installed; pip install 'edaq_jax[replay]'"
+    assert f"library: edaq_jax replay: {fix}" in proc.stdout
+    assert "replay status: 2" in proc.stdout and "run status: 2" in proc.stdout
+    assert proc.stderr.splitlines() == [
+        f"edaq_jax.replay: error: {fix}",
+        f"edaq_jax.run: error: --replay: {fix}",
+    ]
+    assert not out.exists()  # the run refused before it made its folder
+    # With MuJoCo installed (this environment), the check passes.
+    from edaq_jax.biped import simulate
+
+    assert simulate.mujoco_available() is (importlib.util.find_spec("mujoco") is not None)
+
+
+def _setup_module():
+    """setup.py's build hook, imported without running setup()."""
+    spec = importlib.util.spec_from_file_location("edaq_setup", REPO / "setup.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_a_wheel_build_records_the_commit(tmp_path):
+    """The hook writes HEAD (and -dirty) into the built package, which is what an
+    installed wheel's result.json records; an editable build writes nothing.
+    (`pip wheel . --no-deps` and the wheel's edaq_jax/_commit.txt: 30 s and the
+    index, so the build itself is checked by hand, docs/performance.md.)"""
+    from setuptools.dist import Distribution
+
+    from edaq_jax.io import results
+
+    setup = _setup_module()
+    head = setup._git("rev-parse", "HEAD")
+    if head is None:
+        pytest.skip("not a git checkout")
+    hook = setup.BuildPyWithCommit(Distribution({"packages": []}))
+    hook.initialize_options()
+    hook.finalize_options()
+    hook.build_lib = str(tmp_path)
+    (tmp_path / "edaq_jax").mkdir()
+    hook.run()
+    recorded = results.recorded_commit(tmp_path / "edaq_jax")
+    assert recorded is not None and recorded.removesuffix("-dirty") == head
+    assert recorded == results.git_commit(REPO)  # the same text the checkout reports
+    # An editable install (a source checkout) records nothing: git is asked there.
+    (tmp_path / "edaq_jax" / results.COMMIT_FILE).unlink()
+    hook.editable_mode = True
+    hook.run()
+    assert results.recorded_commit(tmp_path / "edaq_jax") is None
+
+
+def test_result_json_commit_prefers_the_recorded_one(tmp_path, monkeypatch):
+    from edaq_jax.io import results
+
+    assert results.recorded_commit(tmp_path) is None  # no file
+    (tmp_path / results.COMMIT_FILE).write_text("  \n")
+    assert results.recorded_commit(tmp_path) is None  # an empty record
+    # This checkout has no record (never in a source tree): git's commit.
+    assert not (REPO / "edaq_jax" / results.COMMIT_FILE).exists()
+    assert results.source_commit() == results.git_commit()
+    # An installed wheel, outside any checkout: the recorded commit.
+    monkeypatch.setattr(results, "recorded_commit", lambda: "0123abc")
+    monkeypatch.setattr(results, "git_commit", lambda: None)
+    assert results.source_commit() == "0123abc"
