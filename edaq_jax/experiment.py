@@ -3,68 +3,68 @@
 The old names still import from here for one release, with a
 ``DeprecationWarning``. Where each went (docs/architecture.md)::
 
-  ASYNC_CHECKPOINTS      edaq_jax.search.runs
+  ASYNC_CHECKPOINTS      edaq_jax.search.checkpointed
   BEST_GAIT_FILES        edaq_jax.io.results
   CHECKPOINTS_KEPT       edaq_jax.io.checkpoints
   CHECKPOINT_FORMAT      edaq_jax.io.checkpoints
   CHECKPOINT_SUBDIR      edaq_jax.io.rundir
-  COMPARE_STRATEGY       edaq_jax.io.run_config
-  CONFIG_KEYS            edaq_jax.io.run_config
+  COMPARE_STRATEGY       edaq_jax.io.run_settings
+  CONFIG_KEYS            edaq_jax.io.run_settings
   ConfigError            edaq_jax.io.config
   DAMAGED_SUBDIR         edaq_jax.io.checkpoints
-  DEFAULT_PRESET         edaq_jax.io.run_config
+  DEFAULT_PRESET         edaq_jax.io.run_settings
   ExperimentResult       edaq_jax.io.results
   INTEGRITY_FILE         edaq_jax.io.checkpoints
   LOCK_FILE              edaq_jax.io.rundir
   MANIFEST_FILE          edaq_jax.io.rundir
-  MAX_SEED               edaq_jax.io.run_config
-  MAX_TRAJECTORY_ROWS    edaq_jax.search.run_plan
+  MAX_SEED               edaq_jax.io.run_settings
+  MAX_TRAJECTORY_ROWS    edaq_jax.search.preflight
   NO_FINITE              edaq_jax.io.results
   OUTPUT_FILES           edaq_jax.io.results
-  PRESETS                edaq_jax.io.run_config
+  PRESETS                edaq_jax.io.run_settings
   RESULT_FILE            edaq_jax.io.results
-  ROBOT_TABLES           edaq_jax.io.run_config
-  RunConfig              edaq_jax.io.run_config
+  ROBOT_TABLES           edaq_jax.io.run_settings
+  RunConfig              edaq_jax.io.run_settings
   RunOutcome             edaq_jax.io.results
-  RunPlan                edaq_jax.search.run_plan
-  RunSetup               edaq_jax.io.run_setup
-  STRATEGIES             edaq_jax.io.run_config
-  STRATEGY_NAMES         edaq_jax.io.run_config
-  STRATEGY_SETTINGS      edaq_jax.io.run_setup
-  SizeEstimate           edaq_jax.search.run_plan
-  WALKING_VARIANT        edaq_jax.io.run_config
-  build_problem          edaq_jax.io.run_config
-  build_runs             edaq_jax.io.run_setup
-  build_strategy         edaq_jax.io.run_setup
+  RunPlan                edaq_jax.search.preflight
+  RunSetup               edaq_jax.search.strategy_setup
+  STRATEGIES             edaq_jax.io.run_settings
+  STRATEGY_NAMES         edaq_jax.io.run_settings
+  STRATEGY_SETTINGS      edaq_jax.search.strategy_setup
+  SizeEstimate           edaq_jax.search.preflight
+  WALKING_VARIANT        edaq_jax.io.run_settings
+  build_problem          edaq_jax.io.run_settings
+  build_runs             edaq_jax.search.strategy_setup
+  build_strategy         edaq_jax.search.strategy_setup
   check_out_path         edaq_jax.io.rundir
-  check_run_size         edaq_jax.search.run_plan
-  check_settings_used    edaq_jax.io.run_setup
+  check_run_size         edaq_jax.search.preflight
+  check_settings_used    edaq_jax.search.strategy_setup
   check_stop             edaq_jax.io.stop
   check_unlocked         edaq_jax.io.rundir
   checkpoint_damage      edaq_jax.io.checkpoints
-  chunk_lengths          edaq_jax.search.runs
+  chunk_lengths          edaq_jax.search.checkpointed
   default_out_dir        edaq_jax.io.rundir
-  estimate_run_size      edaq_jax.search.run_plan
-  execute                edaq_jax.search.runs
+  estimate_run_size      edaq_jax.search.preflight
+  execute                edaq_jax.search.checkpointed
   format_summary         edaq_jax.cli.summary
   git_commit             edaq_jax.io.results
   latest_checkpoint      edaq_jax.io.checkpoints
-  load_config_file       edaq_jax.io.run_config
-  load_model_file        edaq_jax.io.run_config
-  load_run_config        edaq_jax.io.run_config
+  load_config_file       edaq_jax.io.run_settings
+  load_model_file        edaq_jax.io.run_settings
+  load_run_config        edaq_jax.io.run_settings
   lock_out_dir           edaq_jax.io.rundir
   numerics               edaq_jax.io.checkpoints
   os_error_line          edaq_jax.cli.common
   os_error_of            edaq_jax.cli.common
-  prepare_run            edaq_jax.search.run_plan
-  preset_config          edaq_jax.io.run_config
+  prepare_run            edaq_jax.search.preflight
+  preset_config          edaq_jax.io.run_settings
   raise_or_defer         edaq_jax.io.stop.request_stop
   read_manifest          edaq_jax.io.rundir
   record_written         edaq_jax.io.rundir
   remove_recorded        edaq_jax.io.rundir
   result_json            edaq_jax.io.results
-  run_experiment         edaq_jax.search.runs
-  strategy_settings      edaq_jax.io.run_setup
+  run_experiment         edaq_jax.search.checkpointed
+  strategy_settings      edaq_jax.search.strategy_setup
   write_outputs          edaq_jax.io.results
 
 Private helpers of the old module are not re-exported.
@@ -76,8 +76,8 @@ from __future__ import annotations
 import warnings
 
 warnings.warn(
-    "edaq_jax.experiment is split into edaq_jax.io.run_config, io.run_setup, io.rundir, "
-    "io.checkpoints, io.results, search.run_plan, search.runs and cli.summary; the old "
+    "edaq_jax.experiment is split into edaq_jax.io.run_settings, search.strategy_setup, io.rundir, "
+    "io.checkpoints, io.results, search.preflight, search.checkpointed and cli.summary; the old "
     "module is removed in the next release",
     DeprecationWarning,
     stacklevel=2,
@@ -106,7 +106,7 @@ from edaq_jax.io.results import (
     result_json,
     write_outputs,
 )
-from edaq_jax.io.run_config import (
+from edaq_jax.io.run_settings import (
     COMPARE_STRATEGY,
     CONFIG_KEYS,
     DEFAULT_PRESET,
@@ -123,14 +123,6 @@ from edaq_jax.io.run_config import (
     load_run_config,
     preset_config,
 )
-from edaq_jax.io.run_setup import (
-    STRATEGY_SETTINGS,
-    RunSetup,
-    build_runs,
-    build_strategy,
-    check_settings_used,
-    strategy_settings,
-)
 from edaq_jax.io.rundir import (
     CHECKPOINT_SUBDIR,
     LOCK_FILE,
@@ -145,7 +137,8 @@ from edaq_jax.io.rundir import (
 )
 from edaq_jax.io.stop import check_stop
 from edaq_jax.io.stop import request_stop as raise_or_defer
-from edaq_jax.search.run_plan import (
+from edaq_jax.search.checkpointed import ASYNC_CHECKPOINTS, chunk_lengths, execute, run_experiment
+from edaq_jax.search.preflight import (
     MAX_TRAJECTORY_ROWS,
     RunPlan,
     SizeEstimate,
@@ -153,7 +146,14 @@ from edaq_jax.search.run_plan import (
     estimate_run_size,
     prepare_run,
 )
-from edaq_jax.search.runs import ASYNC_CHECKPOINTS, chunk_lengths, execute, run_experiment
+from edaq_jax.search.strategy_setup import (
+    STRATEGY_SETTINGS,
+    RunSetup,
+    build_runs,
+    build_strategy,
+    check_settings_used,
+    strategy_settings,
+)
 
 __all__ = [
     "ASYNC_CHECKPOINTS",

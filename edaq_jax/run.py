@@ -1,8 +1,8 @@
 """Command line: ``python -m edaq_jax.run`` runs the paper's experiment.
 
 Thin by design: it parses the flags and calls the library
-(``edaq_jax.search.run_plan.prepare_run`` validates everything and writes
-nothing, ``edaq_jax.search.runs.execute`` runs and writes the outputs,
+(``edaq_jax.search.preflight.prepare_run`` validates everything and writes
+nothing, ``edaq_jax.search.checkpointed.execute`` runs and writes the outputs,
 ``edaq_jax.cli.summary.format_summary`` gives the closing table).
 """
 
@@ -80,11 +80,11 @@ def build_parser() -> argparse.ArgumentParser:
     """The parser; a flag not given is absent from the namespace (so it can be
     told apart from a default and a --config file can fill it)."""
     from edaq_jax._version import __version__
-    from edaq_jax.io import run_config
+    from edaq_jax.io import run_settings
     from edaq_jax.strategies.base import CONSTRAINT_HANDLING
     from edaq_jax.strategies.edaq import READINGS
 
-    d = run_config.preset_config(run_config.DEFAULT_PRESET)
+    d = run_settings.preset_config(run_settings.DEFAULT_PRESET)
     p = OneLineParser(
         prog=PROG,
         description="EDA_Q biped gait optimisation (Hu, Zhou, Sun, IROS 2006):\n"
@@ -98,13 +98,13 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("strategy (the walking preset by default)")
     g.add_argument(
         "--preset",
-        choices=tuple(run_config.PRESETS),
-        help=f"starting values of every setting below (default {run_config.DEFAULT_PRESET}; "
+        choices=tuple(run_settings.PRESETS),
+        help=f"starting values of every setting below (default {run_settings.DEFAULT_PRESET}; "
         "paper: the paper's 16 x 100 experiment)",
     )
     g.add_argument(
         "--strategy",
-        choices=run_config.STRATEGIES,
+        choices=run_settings.STRATEGIES,
         help=f"optimiser (default: {d.strategy}; umda is the paper's classic EDA)",
     )
     g.add_argument(
@@ -169,7 +169,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="N",
         help="after the run, N gradient steps on the best gait and the final elites "
         "(the EDA_Q -> gradient hybrid; default 0, the paper; at most "
-        f"{run_config.MAX_REFINE_STEPS}: each step is a value-and-gradient call and a row of "
+        f"{run_settings.MAX_REFINE_STEPS}: each step is a value-and-gradient call and a row of "
         "result.json's history)",
     )
     r.add_argument(
@@ -179,7 +179,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="after the refinement, up to N SLSQP iterations on the best gait: eq. (10) on "
         "the dense grid subject to the dense check's constraints (edaq_jax.search.polish; the "
         "walking preset's 200; default 0, the paper; at most "
-        f"{run_config.MAX_POLISH_ITERATIONS}: it converges in tens)",
+        f"{run_settings.MAX_POLISH_ITERATIONS}: it converges in tens)",
     )
     r.add_argument(
         "--replay",
@@ -245,7 +245,7 @@ def _main(argv: Sequence[str] | None) -> int:
     from edaq_jax.cli.summary import format_summary  # imports JAX (seconds)
     from edaq_jax.io import compile_cache
     from edaq_jax.io.config import ConfigError
-    from edaq_jax.search import run_plan, runs
+    from edaq_jax.search import checkpointed, preflight
 
     _cli.check_stop()
     parser = build_parser()
@@ -256,7 +256,7 @@ def _main(argv: Sequence[str] | None) -> int:
     replay = values.pop("replay", False)
     compile_cache.configure(enabled=not values.pop("no_compile_cache", False))
     try:
-        plan = run_plan.prepare_run(
+        plan = preflight.prepare_run(
             values, config_file=config_file, resume=resume, overwrite=overwrite
         )
     except ValueError as exc:  # ConfigError, or a library check naming its field
@@ -264,7 +264,7 @@ def _main(argv: Sequence[str] | None) -> int:
     _cli.check_stop()
     try:
         with _cli.library_messages(quiet=plan.quiet):
-            result = runs.execute(plan)
+            result = checkpointed.execute(plan)
     except ConfigError as exc:
         parser.error(str(exc))
     except KeyboardInterrupt as exc:

@@ -39,9 +39,9 @@ from edaq_jax.biped.cost import dense_summary
 from edaq_jax.biped.problem import GaitProblem
 from edaq_jax.cli.bench_tool import _gaits, _median_time, machine
 from edaq_jax.cli.common import OneLineParser
-from edaq_jax.io import run_config
+from edaq_jax.io import run_settings
 from edaq_jax.io.export import write_text_atomic
-from edaq_jax.search import runs
+from edaq_jax.search import checkpointed
 
 
 def run_throughput(population_size: int = 256, repeats: int = 3) -> dict[str, Any]:
@@ -100,7 +100,7 @@ def run_search(
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) if out is None else Path(out)
         for name, dense in (("paper", False), ("dense", True)):
-            config = run_config.RunConfig(
+            config = run_settings.RunConfig(
                 strategy="umda",
                 population_size=population_size,
                 num_elites=num_elites,
@@ -111,7 +111,7 @@ def run_search(
                 robot={"model": {}, "gait": {"dense_cost": True} if dense else {}, "weights": {}},
             )
             t0 = time.perf_counter()
-            result = runs.run_experiment(config, root / name, progress=False)
+            result = checkpointed.run_experiment(config, root / name, progress=False)
             wall_s = time.perf_counter() - t0
             run = result.main
             results[name] = {

@@ -34,9 +34,9 @@ from typing import Any
 from edaq_jax.biped import simulate as sim
 from edaq_jax.cli import replay_tool
 from edaq_jax.cli.common import OneLineParser
-from edaq_jax.io import export, replay_files, run_config
+from edaq_jax.io import export, replay_files, run_settings
 from edaq_jax.io import results as run_results
-from edaq_jax.search import run_plan, runs
+from edaq_jax.search import checkpointed, preflight
 
 DOCS_BEGIN = "<!-- walk_check:begin -->"
 DOCS_END = "<!-- walk_check:end -->"
@@ -66,9 +66,9 @@ def _run_seed(seed: int, out: Path, run_overrides: Mapping[str, Any]) -> tuple[d
                 )
         return result, 0.0
     values = {**run_overrides, "seed": seed, "out": str(out), "quiet": True}
-    plan = run_plan.prepare_run(values)
+    plan = preflight.prepare_run(values)
     t0 = time.perf_counter()
-    runs.execute(plan)
+    checkpointed.execute(plan)
     elapsed = time.perf_counter() - t0
     return json.loads(result_path.read_text()), elapsed
 
@@ -89,7 +89,7 @@ def run_walk_check(
       num_seeds: seeds first_seed .. first_seed + num_seeds - 1.
       out_dir: one sub-folder per seed, and walk_check.json.
       run_overrides: run settings to change from the default preset, as
-        ``run_plan.prepare_run`` takes them (e.g. ``{"preset": "paper",
+        ``preflight.prepare_run`` takes them (e.g. ``{"preset": "paper",
         "generations": 2}`` for a small check); default none.
       num_steps: steps each replay walks (``ReplayConfig`` defaults otherwise,
         at the run's servo rate).
@@ -111,7 +111,7 @@ def run_walk_check(
     for key in ("seed", "out", "quiet"):
         if key in run_overrides:
             raise ValueError(f"run_overrides.{key}: set by walk_check itself; leave it out")
-    run_config.load_run_config(run_overrides)  # the preset merged and checked: before any run
+    run_settings.load_run_config(run_overrides)  # the preset merged and checked: before any run
     balance = balance_settings(sim.ReplayConfig(**dict(balance or {})))
     out_root = Path(out_dir)
     rows = []
@@ -322,11 +322,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/walk_check", help="output folder (default %(default)s)")
     p.add_argument(
         "--preset",
-        choices=tuple(run_config.PRESETS),
+        choices=tuple(run_settings.PRESETS),
         default=None,
-        help=f"run preset (default: the run's, {run_config.DEFAULT_PRESET})",
+        help=f"run preset (default: the run's, {run_settings.DEFAULT_PRESET})",
     )
-    p.add_argument("--strategy", choices=run_config.STRATEGIES, default=None)
+    p.add_argument("--strategy", choices=run_settings.STRATEGIES, default=None)
     p.add_argument("--population-size", type=int, default=None)
     p.add_argument("--num-elites", type=int, default=None)
     p.add_argument("--generations", type=int, default=None)

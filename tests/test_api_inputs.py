@@ -26,7 +26,7 @@ from edaq_jax.biped.model import BipedModel
 from edaq_jax.io.config import library_error
 from edaq_jax.search.hybrid import hybrid
 from edaq_jax.search.refine import refine
-from edaq_jax.search.run_table import check_params, make_run_table
+from edaq_jax.search.sweep_table import check_params, make_run_table
 from edaq_jax.strategies import EDAQ, UMDA, GaussianEDA, RandomSearch
 
 PROBLEM = GaitProblem.paper()

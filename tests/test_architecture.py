@@ -18,6 +18,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import edaq_jax as e
 from edaq_jax.biped import cost, reference_numpy
@@ -49,6 +50,16 @@ def test_every_package_folder_is_in_the_doc() -> None:
     assert folders == ["biped", "cli", "io", "search", "strategies"]
     for name in folders:
         assert f"`edaq_jax/{name}/`" in _doc(), name
+
+
+@pytest.mark.parametrize("folder", ["io", "search"])
+def test_every_module_of_io_and_search_is_in_the_doc(folder: str) -> None:
+    """The table names each module of the two folders the run's pieces live in,
+    so a renamed or new module there shows up in the doc."""
+    package = Path(e.__file__).parent / folder
+    modules = sorted(p.stem for p in package.glob("*.py") if p.stem != "__init__")
+    row = next(line for line in _doc().splitlines() if line.startswith(f"| `edaq_jax/{folder}/`"))
+    assert [m for m in modules if f"`{m}`" not in row] == []
 
 
 def _dense_margins_keys(problem: e.GaitProblem) -> set[str]:

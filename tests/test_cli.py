@@ -25,9 +25,9 @@ import pytest
 from edaq_jax import run
 from edaq_jax.biped.cost import CONSTRAINTS, DENSE_CONSTRAINTS
 from edaq_jax.biped.model import JOINT_NAMES
-from edaq_jax.io import checkpoints, run_config, rundir
+from edaq_jax.io import checkpoints, run_settings, rundir
 from edaq_jax.io.config import ConfigError
-from edaq_jax.search import run_plan, runs
+from edaq_jax.search import checkpointed, preflight
 
 # The paper preset: small populations (the default walking preset is 1024 x 200).
 SMALL = ["--preset", "paper", "--generations", "6", "--checkpoint-every", "2"]
@@ -208,7 +208,7 @@ def test_dense_cost_model_file_and_summary(
     r = json.loads((out / "result.json").read_text())
     assert r["refine"]["steps"] == 2 and r["polish"]["max_iterations"] == 3
     assert r["gait"]["dense_cost"] is True and r["dense_check"]["check_points_per_step"] == 200
-    problem = run_config.build_problem(run_config.RunConfig(robot=r["config"]["robot"]))
+    problem = run_settings.build_problem(run_settings.RunConfig(robot=r["config"]["robot"]))
     assert problem.gait.dense_cost and problem.gait.check_points_per_step == 200
     # best_cost is the dense cost of the best gait (float32 rounding).
     best = np.asarray(r["best_key_poses_rad"], np.float32)
@@ -279,7 +279,7 @@ def test_unused_setting_names_the_strategies_that_use_it(
     assert "gamma: 0.5 (strategy gaussian does not use gamma)" in line
     assert "a strategy that uses it (edaq, edaq_chain)" in line
     # With --compare the setting may be the main strategy's: EDA_Q uses gamma, UMDA does not.
-    plan = run_plan.prepare_run({"gamma": 0.5, "compare": True, "out": str(out)})
+    plan = preflight.prepare_run({"gamma": 0.5, "compare": True, "out": str(out)})
     assert plan.config.gamma == 0.5 and not out.exists()
     config = tmp_path / "run.toml"
     config.write_text('strategy = "umda"\ngamma = 0.3\n')  # a config file is checked too
@@ -376,7 +376,7 @@ def test_resume_refusals(
     other = tmp_path / "other"
     assert "out: " in _main_error(["--resume", str(done), "--out", str(other)], capsys)
     # Values equal to the stored ones are accepted.
-    plan = run_plan.prepare_run({"seed": 0, "generations": 6}, resume=done, overwrite=True)
+    plan = preflight.prepare_run({"seed": 0, "generations": 6}, resume=done, overwrite=True)
     assert plan.resume and plan.config.generations == 6 and plan.config.checkpoint_every == 2
 
 
@@ -404,21 +404,21 @@ def test_config_merging_and_paths(tmp_path: Path) -> None:
     (tmp_path / "robot.toml").write_text("torso_mass_kg = 1.5\nperiod_s = 0.8\n")
     config = tmp_path / "run.json"
     config.write_text(json.dumps({"model": "robot.toml", "generations": 7, "alpha": 0.2}))
-    plan = run_plan.prepare_run({"alpha": 0.3, "out": str(tmp_path / "o")}, config_file=config)
+    plan = preflight.prepare_run({"alpha": 0.3, "out": str(tmp_path / "o")}, config_file=config)
     c = plan.config
     assert (c.generations, c.alpha, c.gamma) == (7, 0.3, 0.1)
     assert c.robot["model"] == {"torso_mass_kg": 1.5} and c.robot["gait"] == {"period_s": 0.8}
-    assert run_config.build_problem(c).gait.period_s == 0.8
-    assert run_config.RunConfig.from_dict(c.to_dict()) == c
+    assert run_settings.build_problem(c).gait.period_s == 0.8
+    assert run_settings.RunConfig.from_dict(c.to_dict()) == c
     assert not (tmp_path / "o").exists()
 
 
 def test_chunk_lengths() -> None:
-    assert runs.chunk_lengths(0, 100, 10) == [10] * 10
-    assert runs.chunk_lengths(0, 25, 10) == [10, 10, 5]
-    assert runs.chunk_lengths(20, 25, 10) == [5]
-    assert runs.chunk_lengths(0, 3, 10) == [3]
-    assert runs.chunk_lengths(25, 25, 10) == []
+    assert checkpointed.chunk_lengths(0, 100, 10) == [10] * 10
+    assert checkpointed.chunk_lengths(0, 25, 10) == [10, 10, 5]
+    assert checkpointed.chunk_lengths(20, 25, 10) == [5]
+    assert checkpointed.chunk_lengths(0, 3, 10) == [3]
+    assert checkpointed.chunk_lengths(25, 25, 10) == []
 
 
 def test_half_written_steps_are_not_checkpoints(tmp_path: Path) -> None:
@@ -559,17 +559,17 @@ def test_refine_steps_hybrid(tmp_path: Path, capsys: pytest.CaptureFixture[str])
 
 def test_presets(tmp_path: Path) -> None:
     """The walking preset is the default; a flag wins over its preset; paper is the old default."""
-    walking = run_plan.prepare_run({"out": str(tmp_path / "w")}).config
-    assert walking.preset == "walking" and walking == run_config.preset_config("walking")
+    walking = preflight.prepare_run({"out": str(tmp_path / "w")}).config
+    assert walking.preset == "walking" and walking == run_settings.preset_config("walking")
     assert (walking.population_size, walking.num_elites, walking.generations) == (1024, 64, 200)
-    assert walking.edaq_variant == run_config.WALKING_VARIANT
-    paper = run_plan.prepare_run({"preset": "paper", "out": str(tmp_path / "p")}).config
-    assert paper == run_config.RunConfig(), "the paper preset is the paper's values"
+    assert walking.edaq_variant == run_settings.WALKING_VARIANT
+    paper = preflight.prepare_run({"preset": "paper", "out": str(tmp_path / "p")}).config
+    assert paper == run_settings.RunConfig(), "the paper preset is the paper's values"
     assert paper.edaq_variant == "literal" and paper.population_size == 16
-    mixed = run_plan.prepare_run({"preset": "paper", "population_size": 64}).config
+    mixed = preflight.prepare_run({"preset": "paper", "population_size": 64}).config
     assert mixed.population_size == 64 and mixed.generations == 100
     with pytest.raises(ConfigError, match="preset: 'fast'"):
-        run_plan.prepare_run({"preset": "fast"})
+        preflight.prepare_run({"preset": "fast"})
 
 
 @pytest.mark.parametrize(

@@ -226,14 +226,14 @@ def classify_config(item: DocItem) -> tuple[str, str]:
     """(program, flag) that reads a documented config file, from its keys."""
     data = tomllib.loads(item.text) if item.lang == "toml" else json.loads(item.text)
     from edaq_jax import sweep
-    from edaq_jax.io import run_config
+    from edaq_jax.io import run_settings
 
     keys = set(data)
     if keys <= set(sweep.CONFIG_KEYS):
         return "edaq_jax.sweep", "--config"
     if keys & {"model", "gait", "weights"}:
         return "edaq_jax.run", "--model"
-    if keys <= set(run_config.CONFIG_KEYS):
+    if keys <= set(run_settings.CONFIG_KEYS):
         return "edaq_jax.run", "--config"
     raise ValueError(f"{item.source}: config with keys {sorted(keys)} matches no program")
 
@@ -387,10 +387,10 @@ def _small(program: str, args: list[str]) -> list[str]:
     if program == "edaq_jax.run":
         # A preset that refines and polishes (the default walking preset) does
         # 2 refinement steps and 3 polish iterations here.
-        from edaq_jax.io import run_config
+        from edaq_jax.io import run_settings
 
         preset = args[args.index("--preset") + 1] if "--preset" in args else None
-        values = run_config.PRESETS.get(preset or run_config.DEFAULT_PRESET, {})
+        values = run_settings.PRESETS.get(preset or run_settings.DEFAULT_PRESET, {})
         for flag, key in (
             ("--refine-steps", "refine_steps"),
             ("--polish-iterations", "polish_iterations"),

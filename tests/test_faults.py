@@ -28,10 +28,10 @@ import pytest
 
 from edaq_jax import run
 from edaq_jax.cli import summary as cli_summary
-from edaq_jax.io import checkpoints, compile_cache, run_config, run_setup, rundir
+from edaq_jax.io import checkpoints, compile_cache, run_settings, rundir
 from edaq_jax.io import results as run_results
 from edaq_jax.io.config import ConfigError
-from edaq_jax.search import run_plan, runs
+from edaq_jax.search import checkpointed, preflight, strategy_setup
 
 # The paper preset's sizes (the default walking preset is 1024 x 200 with refinement).
 ARGS = ["--preset", "paper", "--generations", "6", "--checkpoint-every", "2"]
@@ -173,7 +173,7 @@ def test_resume_refuses_another_precision(
     reference: tuple[Path, dict], x64: None, capsys: pytest.CaptureFixture[str]
 ) -> None:
     with pytest.raises(ConfigError) as info:
-        run_plan.prepare_run({}, resume=reference[0], overwrite=True)
+        preflight.prepare_run({}, resume=reference[0], overwrite=True)
     text = str(info.value)
     assert info.value.field == "resume"
     assert "precision float32" in text and "float64" in text and "JAX_ENABLE_X64" in text
@@ -191,9 +191,9 @@ def test_resume_refuses_another_jax_version_or_strategy_options(
     checkpoints._seal(_step(out, 6), 6)
     line = _one_error_line(capsys, ["--resume", str(out)], 2)
     assert "jax version 0.0.1" in line and "resume: " in line
-    meta["numerics"]["jax"] = checkpoints.numerics(run_setup.build_runs(run_config.RunConfig()))[
-        "jax"
-    ]
+    meta["numerics"]["jax"] = checkpoints.numerics(
+        strategy_setup.build_runs(run_settings.RunConfig())
+    )["jax"]
     meta["numerics"]["strategies"]["edaq"] = meta["numerics"]["strategies"]["edaq"].replace(
         "num_levels=20", "num_levels=21"
     )
@@ -476,7 +476,7 @@ def test_sigterm_stops_with_143_and_a_resumable_folder(tmp_path: Path) -> None:
     )
     assert "Traceback" not in log.read_text()
     assert not (out / "result.json").exists() and not (out / rundir.LOCK_FILE).exists()
-    plan = run_plan.prepare_run({}, resume=out)
+    plan = preflight.prepare_run({}, resume=out)
     assert plan.resume and plan.config.generations == 100000
 
 
@@ -500,7 +500,7 @@ def test_refused_before_anything_is_written(
     assert not out.exists()
 
 
-@pytest.mark.parametrize("name", run_config.STRATEGIES)
+@pytest.mark.parametrize("name", run_settings.STRATEGIES)
 def test_compiled_initial_state_equals_op_by_op(name: str) -> None:
     """The run's jitted init (one cacheable program) gives init_run's carry: integer
     leaves and the key bit for bit, float leaves to float32 rounding (EDA_Q's
@@ -511,11 +511,11 @@ def test_compiled_initial_state_equals_op_by_op(name: str) -> None:
 
     from edaq_jax.search.fused import _ByIdentity, init_run
 
-    config = run_config.RunConfig(strategy=name)
-    setup = run_setup.build_runs(config)[name]
+    config = run_settings.RunConfig(strategy=name)
+    setup = strategy_setup.build_runs(config)[name]
     key = jax.random.key(7)
     eager = init_run(setup.strategy, setup.problem, key, setup.params)
-    jitted = runs._init_run(setup.strategy, _ByIdentity(setup.problem), key, setup.params)
+    jitted = checkpointed._init_run(setup.strategy, _ByIdentity(setup.problem), key, setup.params)
     a, b = jax.tree.leaves(eager.state), jax.tree.leaves(jitted.state)
     assert len(a) == len(b) > 0
     for x, y in zip(a, b, strict=True):
@@ -571,7 +571,7 @@ def test_run_outputs_larger_than_the_free_disk_are_refused(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     usage = shutil.disk_usage(tmp_path)
-    monkeypatch.setattr(run_plan.shutil, "disk_usage", lambda p: usage._replace(free=10_000))
+    monkeypatch.setattr(preflight.shutil, "disk_usage", lambda p: usage._replace(free=10_000))
     out = tmp_path / "out"
     line = _one_error_line(capsys, [*ARGS, "--generations", "1000", "--out", str(out)], 2)
     assert "error: generations: 1000 (the outputs would take about " in line
@@ -655,7 +655,7 @@ def test_bench_checks_and_locks_out_before_measuring(
     assert list(locked.iterdir()) == []
 
 
-@pytest.mark.parametrize("name", run_config.STRATEGIES)
+@pytest.mark.parametrize("name", run_settings.STRATEGIES)
 def test_size_estimate_counts_the_search_state_exactly(name: str) -> None:
     """The formula (no strategy is built at the run's size) equals the state's shapes."""
     import jax
@@ -664,9 +664,9 @@ def test_size_estimate_counts_the_search_state_exactly(name: str) -> None:
     from edaq_jax.strategies.base import float_dtype
 
     for n, nd in ((10, 7), (33, 12)):
-        config = run_config.RunConfig(strategy=name, population_size=n, num_levels=nd)
+        config = run_settings.RunConfig(strategy=name, population_size=n, num_levels=nd)
         config = config.replace(num_elites=3)
-        s = run_setup.build_runs(config)[name]
+        s = strategy_setup.build_runs(config)[name]
         state = jax.eval_shape(
             lambda k, s=s: init_run(s.strategy, s.problem, k, s.params), jax.random.key(0)
         )
@@ -674,7 +674,7 @@ def test_size_estimate_counts_the_search_state_exactly(name: str) -> None:
             8 if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x.size * x.dtype.itemsize
             for x in jax.tree.leaves(state)
         )
-        assert run_plan._state_bytes(name, n, nd, float_dtype().itemsize) == measured
+        assert preflight._state_bytes(name, n, nd, float_dtype().itemsize) == measured
 
 
 def test_size_estimate_report_is_affine_in_num_samples() -> None:
@@ -682,16 +682,16 @@ def test_size_estimate_report_is_affine_in_num_samples() -> None:
     import jax
     import jax.numpy as jnp
 
-    config = run_config.RunConfig()
+    config = run_settings.RunConfig()
     isz = jnp.zeros(()).dtype.itemsize
-    intercept, slope = run_plan._report_bytes_per_sample(
+    intercept, slope = preflight._report_bytes_per_sample(
         json.dumps(config.robot, sort_keys=True), isz
     )
-    problem = run_config.build_problem(config)
+    problem = run_settings.build_problem(config)
     p = problem.replace(gait=dataclasses.replace(problem.gait, num_samples=60))
     x = jax.ShapeDtypeStruct((3, 6), jnp.asarray(p.lower).dtype)
-    assert run_plan._leaf_bytes(jax.eval_shape(p.evaluate, x)) == intercept + slope * 60
-    est = run_plan.estimate_run_size(config)  # the default run: a few tens of MiB
+    assert preflight._leaf_bytes(jax.eval_shape(p.evaluate, x)) == intercept + slope * 60
+    est = preflight.estimate_run_size(config)  # the default run: a few tens of MiB
     assert 0 < est.device_bytes < 2**30 and est.parts["population reports"] > 0
 
 
@@ -738,8 +738,8 @@ def test_no_finite_evaluation_is_reported_not_the_placeholder(
 def test_first_generation_without_a_finite_cost_is_not_reported_as_one(tmp_path: Path) -> None:
     """A run that found gaits later: result.json, the summary and torques.png say
     the first generation had none (its history entry made non-finite)."""
-    config = run_config.preset_config("paper").replace(generations=2, checkpoint_every=2)
-    result = runs.run_experiment(config, None, progress=False)
+    config = run_settings.preset_config("paper").replace(generations=2, checkpoint_every=2)
+    result = checkpointed.run_experiment(config, None, progress=False)
     main = result.main
     main.history["best_cost"][0] = np.inf
     assert main.found and not main.first_found
@@ -864,7 +864,7 @@ def test_signal_before_a_checkpoint_exits_cleanly_leaving_nothing(
     point, exit 130/143, no --resume hint, and the folder it made is gone."""
     import signal
 
-    owner = run_plan if where == "prepare_run" else runs._Runner
+    owner = preflight if where == "prepare_run" else checkpointed._Runner
     _signal_during(monkeypatch, owner, where, getattr(signal, signame))
     out = tmp_path / "run"
     capsys.readouterr()

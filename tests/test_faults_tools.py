@@ -327,10 +327,10 @@ def test_bench_sweep_sizes_too_large_are_refused(
     [("refine_steps", 10**12, 100_000), ("polish_iterations", 10**12, 10_000)],
 )
 def test_run_refine_and_polish_sizes_are_bounded(name: str, value: int, bound: int) -> None:
-    from edaq_jax.io import run_config
+    from edaq_jax.io import run_settings
     from edaq_jax.io.config import ConfigError
 
-    config = run_config.preset_config("paper")
+    config = run_settings.preset_config("paper")
     match = rf"{name}: {value}; allowed: an integer in \[0, {bound}\]"
     with pytest.raises(ConfigError, match=match):
         config.replace(**{name: value})

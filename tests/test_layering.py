@@ -166,12 +166,12 @@ def test_the_old_experiment_module_warns_and_re_exports_its_names() -> None:
 
     from edaq_jax.cli import summary
     from edaq_jax.io import config, rundir
-    from edaq_jax.search import run_plan, runs
+    from edaq_jax.search import checkpointed, preflight
 
     sys.modules.pop("edaq_jax.experiment", None)
     with pytest.warns(DeprecationWarning, match="edaq_jax.experiment is split into"):
         old = importlib.import_module("edaq_jax.experiment")
-    assert old.prepare_run is run_plan.prepare_run and old.execute is runs.execute
+    assert old.prepare_run is preflight.prepare_run and old.execute is checkpointed.execute
     assert old.ConfigError is config.ConfigError and old.MANIFEST_FILE == rundir.MANIFEST_FILE
     assert old.format_summary is summary.format_summary
     assert all(hasattr(old, name) for name in old.__all__)
@@ -182,7 +182,7 @@ def test_a_config_file_is_read_one_way_for_run_and_sweep(tmp_path: Path) -> None
     """One reader (io.config.read_config_file): paths relative to the file,
     unknown keys refused naming the allowed ones, in the run's and the sweep's file."""
     from edaq_jax.cli import sweep_spec
-    from edaq_jax.io import run_config
+    from edaq_jax.io import run_settings
     from edaq_jax.io.config import ConfigError
 
     path = tmp_path / "sub" / "c.toml"
@@ -194,9 +194,9 @@ def test_a_config_file_is_read_one_way_for_run_and_sweep(tmp_path: Path) -> None
         "alpha": [0.1],
     }
     path.write_text('out = "o"\ngenerations = 2\n')
-    assert run_config.load_config_file(path) == {"out": str(path.parent / "o"), "generations": 2}
+    assert run_settings.load_config_file(path) == {"out": str(path.parent / "o"), "generations": 2}
     for text, load, field in [
-        ("beta = 1\n", run_config.load_config_file, "config.beta"),
+        ("beta = 1\n", run_settings.load_config_file, "config.beta"),
         ("beta = 1\n", sweep_spec.load_config_file, "config.beta"),
         ("[grid]\nbeta = [1]\n", sweep_spec.load_config_file, "config.grid.beta"),
     ]:

@@ -24,8 +24,8 @@ from edaq_jax import run
 from edaq_jax.biped import cost
 from edaq_jax.biped.problem import GaitProblem
 from edaq_jax.io import results as run_results
-from edaq_jax.io import run_config
-from edaq_jax.search import polish, run_phases
+from edaq_jax.io import run_settings
+from edaq_jax.search import finishing, polish
 
 FIXTURES = Path(__file__).parent / "fixtures"
 
@@ -197,7 +197,7 @@ def test_feasible_depth_is_positive_with_the_default_torso_limit_and_negative_at
 def test_run_outcome_takes_the_polished_gait_only_when_it_is_dense_feasible(
     tmp_path: Path, capsys: pytest.CaptureFixture
 ) -> None:
-    """run_phases.polish_phase: the fixture gait (dense-infeasible) is replaced by the
+    """finishing.polish_phase: the fixture gait (dense-infeasible) is replaced by the
     polished one, at a higher penalty cost; a 3-iteration polish of a 4-generation
     paper run is recorded in result.json and the summary but not taken."""
     problem = GaitProblem.paper()
@@ -214,9 +214,10 @@ def test_run_outcome_takes_the_polished_gait_only_when_it_is_dense_feasible(
         evaluations=0,
         compile_time_s=0.0,
         run_time_s=0.0,
+        settings={"settings": {}, "parameters": {}},
     )
-    polished = run_phases.polish_phase(
-        run_outcome, problem, run_config.RunConfig(polish_iterations=200)
+    polished = finishing.polish_phase(
+        run_outcome, problem, run_settings.RunConfig(polish_iterations=200)
     )
     info = polished.polish
     assert info["accepted"] and info["dense_feasible"] and not info["dense_feasible_start"]

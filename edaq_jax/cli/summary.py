@@ -14,7 +14,7 @@ import numpy as np
 
 from edaq_jax.biped.cost import CONSTRAINTS, dense_summary
 from edaq_jax.io.results import NO_FINITE, ExperimentResult
-from edaq_jax.io.run_config import STRATEGY_NAMES
+from edaq_jax.io.run_settings import STRATEGY_NAMES
 
 __all__ = ["format_summary"]
 

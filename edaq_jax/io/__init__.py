@@ -1,8 +1,8 @@
 """What lands on disk, and what is read from it.
 
 ``config`` (bad input as ``ConfigError`` and the one config-file reader),
-``run_config`` and ``run_setup`` (a run's settings and the strategies they
-build), ``rundir`` (the output-folder rule: default, checks, manifest,
+``run_settings`` (a run's ``RunConfig``, its presets, config and model
+files), ``rundir`` (the output-folder rule: default, checks, manifest,
 ``--overwrite``, lock), ``checkpoints`` (a run's orbax steps, sealed and
 checked), ``results`` (result.json and a run's files), ``atomic`` (the one
 atomic writer), ``export`` (CSV, MJCF), ``figures`` (the paper's Figs. 4-7

@@ -29,8 +29,7 @@ import numpy as np
 
 from edaq_jax.io.atomic import link_error, write_json_atomic, write_text_atomic
 from edaq_jax.io.config import ConfigError
-from edaq_jax.io.run_config import RunConfig
-from edaq_jax.io.run_setup import RunSetup
+from edaq_jax.io.run_settings import RunConfig
 from edaq_jax.io.rundir import (
     CHECKPOINT_SUBDIR,
     DAMAGED_SUBDIR,
@@ -126,7 +125,7 @@ def stored_checkpoint(out_dir: Path) -> tuple[RunConfig, dict[str, Any], int]:
     """(config, metadata, step) of the newest intact checkpoint; ``ConfigError`` if none.
 
     Reads only: a damaged step is skipped here and moved aside by the resumed
-    run (``restore_newest``, from ``edaq_jax.search.runs``). When no step is
+    run (``restore_newest``, from ``edaq_jax.search.checkpointed``). When no step is
     intact, the metadata of the newest step whose integrity record still
     vouches for it (``settings_of_damaged``) is returned, with ``meta["rerun"]``
     set: the resumed run starts again from generation 0 with those settings.
@@ -366,8 +365,12 @@ def package_version(package: str) -> str:
         return "unknown"
 
 
-def numerics(setups: Mapping[str, RunSetup]) -> dict[str, Any]:
+def numerics(setups: Mapping[str, Any]) -> dict[str, Any]:
     """What, besides the config, changes a run's numbers: stored in every checkpoint.
+
+    ``setups``: name -> a run's setup with ``strategy`` and ``params``
+    (``edaq_jax.search.strategy_setup.RunSetup``, taken as plain data: io
+    imports nothing of search).
 
     The floating-point precision (``JAX_ENABLE_X64``), the jax and jaxlib
     versions, and each strategy's static options (its repr) and parameters.

@@ -27,8 +27,7 @@ from edaq_jax.biped.model import JOINT_NAMES
 from edaq_jax.biped.problem import GaitProblem
 from edaq_jax.io.atomic import to_strict_json, write_json_atomic
 from edaq_jax.io.checkpoints import package_version
-from edaq_jax.io.run_config import STRATEGY_NAMES, RunConfig
-from edaq_jax.io.run_setup import build_strategy, strategy_settings
+from edaq_jax.io.run_settings import STRATEGY_NAMES, RunConfig
 from edaq_jax.io.rundir import read_manifest, record_written
 
 __all__ = [
@@ -74,7 +73,10 @@ class RunOutcome:
       report, first_report: ``GaitReport`` of the two;
       evaluations: population size x generations;
       compile_time_s, run_time_s: seconds compiling chunks and running them
-        (summed over resumed sessions).
+        (summed over resumed sessions);
+      settings: ``{"settings": ..., "parameters": ...}``, every setting the
+        strategy ran with (``edaq_jax.search.strategy_setup.strategy_settings``),
+        recorded in result.json.
     """
 
     name: str
@@ -87,6 +89,7 @@ class RunOutcome:
     evaluations: int
     compile_time_s: float
     run_time_s: float
+    settings: dict[str, Any]
     refine: dict[str, Any] | None = None
     polish: dict[str, Any] | None = None
 
@@ -237,7 +240,6 @@ def _run_json_all(run: RunOutcome, settings: Mapping[str, Any]) -> dict[str, Any
 def result_json(result: ExperimentResult) -> dict[str, Any]:
     """The content of result.json (JSON-ready: lists, floats, None for non-finite)."""
     c, p = result.config, result.problem
-    settings = {name: strategy_settings(*build_strategy(name, p, c)) for name in result.runs}
     out = {
         "config": c.to_dict(),
         "commit": git_commit(),
@@ -245,7 +247,7 @@ def result_json(result: ExperimentResult) -> dict[str, Any]:
         "seed": c.seed,
         "generations": c.generations,
         "population_size": c.population_size,
-        **_run_json(result.main, settings[c.strategy]),
+        **_run_json(result.main, result.main.settings),
         "model": _fields(p.model),
         "gait": _fields(p.gait),
         "weights": _fields(p.weights),
@@ -269,7 +271,7 @@ def result_json(result: ExperimentResult) -> dict[str, Any]:
     }
     compare = [r for n, r in result.runs.items() if n != c.strategy]
     if compare:
-        out["compare"] = _run_json(compare[0], settings[compare[0].name])
+        out["compare"] = _run_json(compare[0], compare[0].settings)
     return to_strict_json(out)
 
 

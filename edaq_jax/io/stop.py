@@ -6,7 +6,7 @@ on) or a callback from XLA's compiler (which crashed). So the handlers of the
 command lines only record the signal (``request_stop``); the run raises it at
 its next safe point (``check_stop``): after the imports, after each compile,
 between chunks, before the outputs; ``stop_deferred`` marks a block no signal
-interrupts (a checkpoint write). The run (``edaq_jax.search.runs``) and the
+interrupts (a checkpoint write). The run (``edaq_jax.search.checkpointed``) and the
 checkpoint writer (``edaq_jax.io.checkpoints``) call these, so they sit in the
 io layer rather than with the command lines; nothing here imports JAX, so the
 handlers can be installed before the seconds JAX takes to import.

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 
 from edaq_jax._checks import FieldTypeError, check_count, describe
 from edaq_jax._pytree import pytree_dataclass
-from edaq_jax.search.run_table import check_params
+from edaq_jax.search.sweep_table import check_params
 from edaq_jax.strategies.base import Strategy, problem_bounds
 
 __all__ = [

@@ -181,7 +181,7 @@ class CompileInBackground:
 
     XLA compiles without holding Python's GIL, so on a machine with a core
     to spare the polish's compile overlaps the search's compiles and runs
-    (``search.runs.run_experiment`` starts it first, ``polish(...,
+    (``search.checkpointed.run_experiment`` starts it first, ``polish(...,
     compiling=...)`` waits for it).  A daemon thread, so that an interrupted
     run exits without waiting for it; an error in the compile is raised by
     ``result()``.  The caller's float64 setting (which ``jax.enable_x64``

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from edaq_jax.biped.problem import GaitProblem, gait_report
-from edaq_jax.search.run_table import RunTable
+from edaq_jax.search.sweep_table import RunTable
 
 __all__ = [
     "DamagedFileError",

@@ -25,7 +25,7 @@ differently: results agree to float rounding, not bitwise (docs/sweeps.md).
 compiles the same nested computation, which is what makes the bits agree.)
 
 The run table (seeds x hyperparameters, their checks) is
-``edaq_jax.search.run_table``; what a sweep returns (``SweepResult``, its
+``edaq_jax.search.sweep_table``; what a sweep returns (``SweepResult``, its
 file, ``merge_results``) is ``edaq_jax.search.sweep_results``.  This module
 plans (memory estimate, chunks, devices) and runs; it re-exports the public
 names of both, so a user imports a sweep from here alone.
@@ -50,7 +50,13 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from edaq_jax._checks import check_count, check_size
 from edaq_jax.search.fused import _ByIdentity, check_run, init_run, run_generations
-from edaq_jax.search.run_table import (
+from edaq_jax.search.sweep_results import (
+    DamagedFileError,
+    SweepResult,
+    best_gait_summary,
+    merge_results,
+)
+from edaq_jax.search.sweep_table import (
     HYPERPARAMETER_RANGES,
     STRATEGY_NAMES,
     RunTable,
@@ -62,12 +68,6 @@ from edaq_jax.search.run_table import (
     hyperparameter_names,
     make_run_table,
     make_strategy,
-)
-from edaq_jax.search.sweep_results import (
-    DamagedFileError,
-    SweepResult,
-    best_gait_summary,
-    merge_results,
 )
 
 __all__ = [

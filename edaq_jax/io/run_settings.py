@@ -4,8 +4,8 @@
 ``RunConfig`` checks every value (``ConfigError`` names the field, the value
 and what is allowed); ``load_model_file`` reads a robot description and
 ``build_problem`` turns the config's robot into a ``GaitProblem``. Writes
-nothing and runs nothing: ``edaq_jax.io.run_setup`` builds the strategies,
-``edaq_jax.search.run_plan`` validates a whole invocation.
+nothing and runs nothing: ``edaq_jax.search.strategy_setup`` builds the
+strategies, ``edaq_jax.search.preflight`` validates a whole invocation.
 """
 
 from __future__ import annotations

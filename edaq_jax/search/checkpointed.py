@@ -7,7 +7,7 @@ the multiples of ``checkpoint_every``; a resumed run takes the same chunks
 from its checkpoint on, and the key schedule of ``edaq_jax.search.fused``
 makes the result bit-identical to an uninterrupted run (and to
 ``edaq_jax.optimize`` with the same key). ``execute`` carries out a plan of
-``edaq_jax.search.run_plan.prepare_run``: the folder, the run, the outputs::
+``edaq_jax.search.preflight.prepare_run``: the folder, the run, the outputs::
 
     plan = prepare_run({"generations": 20}, out="runs/demo")   # validates, writes nothing
     result = execute(plan)                                      # run, checkpoints, outputs
@@ -41,13 +41,13 @@ from edaq_jax.io.checkpoints import (
 )
 from edaq_jax.io.config import ConfigError
 from edaq_jax.io.results import ExperimentResult, RunOutcome, numpy_report, write_outputs
-from edaq_jax.io.run_config import COMPARE_STRATEGY, STRATEGY_NAMES, RunConfig
-from edaq_jax.io.run_setup import RunSetup, build_runs
+from edaq_jax.io.run_settings import COMPARE_STRATEGY, STRATEGY_NAMES, RunConfig
 from edaq_jax.io.rundir import CHECKPOINT_SUBDIR, MANIFEST_FILE, lock_out_dir, remove_recorded
 from edaq_jax.io.stop import check_stop
+from edaq_jax.search.finishing import polish_phase, refine_phase
 from edaq_jax.search.fused import RunCarry, _ByIdentity, init_run, step
-from edaq_jax.search.run_phases import polish_phase, refine_phase
-from edaq_jax.search.run_plan import RunPlan
+from edaq_jax.search.preflight import RunPlan
+from edaq_jax.search.strategy_setup import RunSetup, build_runs, strategy_settings
 
 logger = logging.getLogger(__name__)
 
@@ -286,6 +286,7 @@ def run_experiment(
             evaluations=setup.strategy.population_size * total,
             compile_time_s=runners[name].compile_time_s,
             run_time_s=runners[name].run_time_s,
+            settings=strategy_settings(setup.strategy, setup.params),
         )
     phases = {f"{STRATEGY_NAMES[n]} chunks": r.compile_time_s for n, r in runners.items()}
     phases["initial state"] = init_time_s

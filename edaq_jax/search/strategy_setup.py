@@ -15,7 +15,7 @@ import jax.numpy as jnp
 
 from edaq_jax.biped.problem import GaitProblem
 from edaq_jax.io.config import ConfigError
-from edaq_jax.io.run_config import COMPARE_STRATEGY, STRATEGIES, RunConfig, build_problem
+from edaq_jax.io.run_settings import COMPARE_STRATEGY, STRATEGIES, RunConfig, build_problem
 from edaq_jax.strategies import CMAES, EDAQ, SNES, UMDA, EDAQChain, GaussianEDA, RandomSearch
 
 __all__ = [

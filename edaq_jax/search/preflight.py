@@ -4,7 +4,7 @@
 the stored checkpoint's config, checks every value, the output folder (not
 locked, no earlier result without ``--overwrite``), the size of the outputs
 and the memory and disk the run needs (``estimate_run_size``, from array
-shapes alone), and returns a ``RunPlan``; ``edaq_jax.search.runs.execute``
+shapes alone), and returns a ``RunPlan``; ``edaq_jax.search.checkpointed.execute``
 carries it out.
 """
 
@@ -35,7 +35,7 @@ from edaq_jax.io.checkpoints import (
 )
 from edaq_jax.io.config import ConfigError
 from edaq_jax.io.results import RESULT_FILE
-from edaq_jax.io.run_config import (
+from edaq_jax.io.run_settings import (
     COMPARE_STRATEGY,
     RESULT_NEUTRAL,
     RunConfig,
@@ -43,7 +43,6 @@ from edaq_jax.io.run_config import (
     cached_problem,
     load_run_config,
 )
-from edaq_jax.io.run_setup import build_runs, check_settings_used
 from edaq_jax.io.rundir import (
     CHECKPOINT_SUBDIR,
     MANIFEST_FILE,
@@ -52,6 +51,7 @@ from edaq_jax.io.rundir import (
     check_writable,
     default_out_dir,
 )
+from edaq_jax.search.strategy_setup import build_runs, check_settings_used
 
 __all__ = [
     "MAX_TRAJECTORY_ROWS",

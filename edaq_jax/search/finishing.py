@@ -19,8 +19,8 @@ import numpy as np
 
 from edaq_jax.biped.problem import GaitProblem
 from edaq_jax.io.results import RunOutcome, numpy_report
-from edaq_jax.io.run_config import RunConfig
-from edaq_jax.io.run_setup import RunSetup
+from edaq_jax.io.run_settings import RunConfig
+from edaq_jax.search.strategy_setup import RunSetup
 
 __all__ = ["polish_phase", "refine_phase"]
 
