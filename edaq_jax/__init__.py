@@ -11,13 +11,7 @@ SIGINT and SIGTERM before the seconds JAX takes to import.
 from __future__ import annotations
 
 import importlib
-import importlib.abc
-import importlib.machinery
-import importlib.util
 import os
-import sys
-import types
-import warnings
 from typing import TYPE_CHECKING, Any
 
 # name -> the submodule that defines it (the version too: reading the installed
@@ -100,113 +94,6 @@ if TYPE_CHECKING:  # what static tools see: the eager imports
         GaussianEDA,
         RandomSearch,
     )
-
-
-# Modules that moved when the package was split into layers (docs/architecture.md):
-# the old dotted paths keep working for one release, with a DeprecationWarning.
-# A tuple: the module was split, and its old path serves the names of all the
-# pieces (looked up in order on first use).
-_MOVED: dict[str, str | tuple[str, ...]] = {
-    "model": "biped.model",
-    "gait": "biped.gait",
-    "dynamics": "biped.dynamics",
-    "cost": "biped.cost",
-    "problem": "biped.problem",
-    "mjcf": "biped.mjcf",
-    "reference_numpy": "biped.reference_numpy",
-    "_linalg": "biped._linalg",
-    "synthetic": "strategies.synthetic",
-    "optimization": "search.fused",
-    "sweeps": "search.sweeps",
-    "processes": "search.processes",
-    "gradient": ("search.gradient", "search.refine", "search.hybrid"),
-    "polish": "search.polish",
-    "export": "io.export",
-    "figures": "io.figures",
-    "compile_cache": "io.compile_cache",
-    "_cli": "cli.common",
-}
-
-
-def _lookup(name: str, pieces: tuple[str, ...], warn: bool) -> Any:
-    """A module ``__getattr__`` (PEP 562) serving the attributes of ``pieces``
-    (the first that has it), with a DeprecationWarning each time if ``warn``."""
-
-    def attribute(attr: str) -> Any:
-        if not (attr.startswith("__") and attr.endswith("__")):
-            for piece in pieces:
-                found = importlib.import_module(piece)
-                if hasattr(found, attr):
-                    if warn:
-                        warnings.warn(
-                            f"{name}.{attr} moved to {piece}.{attr}; the old name is removed "
-                            "in the next release",
-                            DeprecationWarning,
-                            stacklevel=2,
-                        )
-                    return getattr(found, attr)
-        raise AttributeError(f"module {name!r} has no attribute {attr!r}")
-
-    return attribute
-
-
-def _moved_names(name: str, *pieces: str) -> Any:
-    """``__getattr__`` for a command module whose library code moved to ``pieces``:
-    its old names keep working for one release, with a DeprecationWarning.
-
-    List the pieces bottom layer first, so a name is reported where it is
-    defined, not where a later piece imports it.
-    """
-    return _lookup(name, pieces, warn=True)
-
-
-def _split_module(name: str, pieces: tuple[str, ...]) -> types.ModuleType:
-    """A module ``name`` whose attributes are those of ``pieces`` (the first that has
-    it: list them in import order, as ``_moved_names``)."""
-    module = types.ModuleType(name, f"Moved: {', '.join(pieces)} (this path is deprecated).")
-    module.__getattr__ = _lookup(name, pieces, warn=False)  # PEP 562; the import warned
-    module.__all__ = sorted(
-        {n for piece in pieces for n in getattr(importlib.import_module(piece), "__all__", ())}
-    )
-    return module
-
-
-class _MovedLoader(importlib.abc.Loader):
-    """Loads an old module path as the module it moved to (the same object),
-    or, for a module that was split, as one serving the names of its pieces."""
-
-    def __init__(self, new: str | tuple[str, ...]) -> None:
-        self.new = new
-
-    def create_module(self, spec: importlib.machinery.ModuleSpec) -> Any:
-        where = self.new if isinstance(self.new, str) else ", ".join(self.new)
-        warnings.warn(
-            f"{spec.name} moved to {where}; the old path is removed in the next release",
-            DeprecationWarning,
-            stacklevel=2,
-        )
-        if isinstance(self.new, str):
-            return importlib.import_module(self.new)
-        return _split_module(spec.name, self.new)
-
-    def exec_module(self, module: Any) -> None:  # already executed under its new name
-        pass
-
-
-class _MovedFinder(importlib.abc.MetaPathFinder):
-    def find_spec(self, fullname: str, path: Any, target: Any = None) -> Any:
-        head, _, tail = fullname.partition(".")
-        if head != __name__ or tail not in _MOVED:
-            return None
-        new = _MOVED[tail]
-        if isinstance(new, str):
-            return importlib.util.spec_from_loader(fullname, _MovedLoader(f"{__name__}.{new}"))
-        pieces = tuple(f"{__name__}.{piece}" for piece in new)
-        return importlib.util.spec_from_loader(fullname, _MovedLoader(pieces))
-
-
-if not any(isinstance(f, _MovedFinder) for f in sys.meta_path):
-    sys.meta_path.append(_MovedFinder())
 
 
 #: XLA:CPU's multi-output fusion, asked for in ``XLA_FLAGS`` (below).

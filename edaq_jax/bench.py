@@ -25,7 +25,6 @@ import argparse
 import contextlib
 import sys
 
-from edaq_jax import _moved_names
 from edaq_jax.cli.bench_tool import (
     MAX_REPEATS,
     check_sizes,
@@ -164,9 +163,6 @@ def _main(argv: list[str] | None) -> int:
     print(markdown_table(result))
     return 0
 
-
-# The measurements moved to edaq_jax.cli.bench_tool (issue 17).
-__getattr__ = _moved_names(__name__, "edaq_jax.cli.bench_tool")
 
 if __name__ == "__main__":
     from edaq_jax.cli.common import run_command

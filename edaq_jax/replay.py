@@ -18,7 +18,6 @@ import os
 import sys
 from collections.abc import Sequence
 
-from edaq_jax import _moved_names
 from edaq_jax.biped.simulate import ReplayConfig
 from edaq_jax.cli.common import OneLineParser
 from edaq_jax.cli.replay_tool import (
@@ -147,16 +146,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"replay: {summary_line(report)}")
     print(f"outputs in {args.dir}")
     return 0
-
-
-# The library code moved (issue 17): its old names here keep working for one release.
-__getattr__ = _moved_names(
-    __name__,
-    "edaq_jax.biped.planned",
-    "edaq_jax.biped.simulate",
-    "edaq_jax.io.replay_files",
-    "edaq_jax.cli.replay_tool",
-)
 
 
 if __name__ == "__main__":

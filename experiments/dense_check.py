@@ -9,7 +9,7 @@ Two measurements (docs/model.md, "Feasibility between samples"):
 - search: UMDA (population x generations, seed) then the hybrid's gradient
   refinement of the best gait and the final elites (``--refine-steps``), once
   on the paper cost and once on the dense cost, through
-  ``edaq_jax.experiment.run_experiment`` as ``python -m edaq_jax.run`` runs
+  ``edaq_jax.search.checkpointed.run_experiment`` as ``python -m edaq_jax.run`` runs
   it; for each best gait: its cost, feasible at the samples, feasible on the
   dense grid, and the dense check's worst margins.
 

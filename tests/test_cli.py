@@ -1,4 +1,4 @@
-"""``python -m edaq_jax.run`` and ``edaq_jax.experiment``: outputs, bad input, kill and resume.
+"""``python -m edaq_jax.run`` and its library pieces: outputs, bad input, kill and resume.
 
 In-process runs (``run.main``) share compiled chunks: equal robot
 descriptions give the same problem object, so only the first run of each

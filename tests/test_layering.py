@@ -11,7 +11,7 @@ a deferred import is still a dependency.  The layers, bottom to top:
 - ``edaq_jax.io`` (what lands on disk);
 - ``edaq_jax.search`` (runs, sweeps, gradients, the polish);
 - the tools: ``edaq_jax.cli`` and the command modules at the top level
-  (``run``, ``sweep``, ``bench``, ``replay``, ``experiment``).
+  (``run``, ``sweep``, ``bench``, ``replay``).
 """
 
 from __future__ import annotations
@@ -146,36 +146,27 @@ def test_a_wrong_way_import_is_reported(module: str, line: str, expected: str) -
     assert layering_violations(sources) == [expected]
 
 
-def test_the_old_module_paths_still_import_with_a_warning() -> None:
-    import importlib
+@pytest.mark.parametrize("old", ["edaq_jax.cost", "edaq_jax.sweeps", "edaq_jax.experiment"])
+def test_the_module_paths_of_before_the_split_are_gone(old: str) -> None:
+    """No alias for a pre-split path (0.1.0 has no published users): it fails to
+    import in a fresh interpreter, and the package has no import hook left.
+
+    The interpreter sees this checkout's package only (``-S``: no site-packages,
+    whose editable install may point at another checkout); ``import edaq_jax``
+    needs nothing outside the standard library.
+    """
+    import os
+    import subprocess
     import sys
 
-    from edaq_jax.search import sweeps
-
-    sys.modules.pop("edaq_jax.sweeps", None)
-    with pytest.warns(DeprecationWarning, match="edaq_jax.sweeps moved to edaq_jax.search.sweeps"):
-        old = importlib.import_module("edaq_jax.sweeps")
-    assert old is sweeps
-
-
-def test_the_old_experiment_module_warns_and_re_exports_its_names() -> None:
-    """edaq_jax.experiment was split by concern; its public names still import
-    from it for one release (the same objects), with a DeprecationWarning."""
-    import importlib
-    import sys
-
-    from edaq_jax.cli import summary
-    from edaq_jax.io import config, rundir
-    from edaq_jax.search import checkpointed, preflight
-
-    sys.modules.pop("edaq_jax.experiment", None)
-    with pytest.warns(DeprecationWarning, match="edaq_jax.experiment is split into"):
-        old = importlib.import_module("edaq_jax.experiment")
-    assert old.prepare_run is preflight.prepare_run and old.execute is checkpointed.execute
-    assert old.ConfigError is config.ConfigError and old.MANIFEST_FILE == rundir.MANIFEST_FILE
-    assert old.format_summary is summary.format_summary
-    assert all(hasattr(old, name) for name in old.__all__)
-    sys.modules.pop("edaq_jax.experiment", None)
+    env = {**os.environ, "PYTHONPATH": str(PACKAGE.parent)}
+    done = subprocess.run(
+        [sys.executable, "-S", "-c", f"import {old}"], capture_output=True, text=True, env=env
+    )
+    assert done.returncode == 1
+    assert f"ModuleNotFoundError: No module named '{old}'" in done.stderr
+    assert not hasattr(edaq_jax, "_MOVED")
+    assert not any(type(f).__module__ == "edaq_jax" for f in sys.meta_path)
 
 
 def test_a_config_file_is_read_one_way_for_run_and_sweep(tmp_path: Path) -> None:
@@ -205,39 +196,6 @@ def test_a_config_file_is_read_one_way_for_run_and_sweep(tmp_path: Path) -> None
             load(path)
         assert info.value.field == field
         assert str(info.value).startswith(f"{field}: ") and "; allowed: " in str(info.value)
-
-
-def test_a_split_module_s_old_path_serves_every_piece() -> None:
-    import importlib
-    import sys
-
-    from edaq_jax.search import gradient, hybrid, refine
-
-    sys.modules.pop("edaq_jax.gradient", None)
-    with pytest.warns(DeprecationWarning, match="edaq_jax.gradient moved to edaq_jax.search"):
-        old = importlib.import_module("edaq_jax.gradient")
-    assert old.refine is refine.refine and old.RefineResult is refine.RefineResult
-    assert old.hybrid is hybrid.hybrid and old.count_budget is hybrid.count_budget
-    assert old.forward_value_and_grad is gradient.forward_value_and_grad
-    assert {"refine", "hybrid", "population_value_and_grad"} <= set(old.__all__)
-    with pytest.raises(AttributeError, match="no attribute 'nothing'"):
-        old.nothing  # noqa: B018
-
-
-def test_a_command_module_s_moved_names_warn() -> None:
-    from edaq_jax import bench, replay
-    from edaq_jax.biped import planned, simulate
-    from edaq_jax.cli import bench_tool
-
-    with pytest.warns(DeprecationWarning, match="replay.simulate moved to edaq_jax.biped.simulate"):
-        assert replay.simulate is simulate.simulate
-    # Reported where it is defined, not where another piece imports it.
-    with pytest.warns(DeprecationWarning, match="moved to edaq_jax.biped.planned.spline_deriv"):
-        assert replay.spline_derivatives is planned.spline_derivatives
-    with pytest.warns(DeprecationWarning, match="bench.SWEEP_BATCH moved to edaq_jax.cli"):
-        assert bench.SWEEP_BATCH == bench_tool.SWEEP_BATCH
-    with pytest.raises(AttributeError, match="no attribute 'nothing'"):
-        replay.nothing  # noqa: B018
 
 
 LONG_MODULE_LINES = 550
