@@ -41,7 +41,7 @@ def _sizes(text: str) -> tuple[int, ...]:
     except ValueError:
         values = ()
     if not values or min(values) < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: must be a comma list of integers >= 1")
+        raise argparse.ArgumentTypeError(f"{text!r}; allowed: a comma list of integers >= 1")
     return values
 
 
@@ -52,7 +52,7 @@ def _repeats(text: str) -> int:
     except ValueError:
         value = 0
     if value < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: must be an integer >= 1")
+        raise argparse.ArgumentTypeError(f"{text!r}; allowed: an integer >= 1")
     return value
 
 

@@ -19,7 +19,7 @@ import sys
 from collections.abc import Sequence
 
 from edaq_jax.biped.simulate import ReplayConfig
-from edaq_jax.cli.common import OneLineParser
+from edaq_jax.cli.common import OneLineParser, integer, number
 from edaq_jax.cli.replay_tool import (
     MAX_PHYSICS_STEPS,
     add_balance_flags,
@@ -44,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dir", metavar="DIR", help="a run's output folder (holds result.json)")
     p.add_argument(
         "--steps",
-        type=int,
+        type=integer,
         default=d.num_steps,
         help=f"steps to walk (default {d.num_steps}); a walk of more than "
         f"{MAX_PHYSICS_STEPS:.0e} physics steps (steps x period / --timestep) or whose "
@@ -52,37 +52,37 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--kp",
-        type=float,
+        type=number,
         default=d.kp_nm_rad,
         help=f"servo stiffness N m/rad (default {d.kp_nm_rad:g})",
     )
     # One add_argument a ReplayConfig field: argparse's shape, repeated per flag.
     p.add_argument(
         "--kv",
-        type=float,
+        type=number,
         default=d.kv_nm_s_rad,
         help=f"servo damping N m s/rad (default {d.kv_nm_s_rad:g})",
     )
     p.add_argument(
         "--servo-hz",
-        type=float,
+        type=number,
         default=None,
         help="servo update rate (default: the run's servo_hz)",
     )
     p.add_argument(
         "--timestep",
-        type=float,
+        type=number,
         default=d.timestep_s,
         help=f"physics step s (default {d.timestep_s:g})",
     )
     p.add_argument(
         "--torque-limit",
-        type=float,
+        type=number,
         default=None,
         help="servo torque clamp N m (default: the model's; larger only as a diagnostic)",
     )
     p.add_argument(
-        "--friction", type=float, default=None, help="ground friction (default: the model's)"
+        "--friction", type=number, default=None, help="ground friction (default: the model's)"
     )
     add_balance_flags(p)
     p.add_argument(

@@ -16,7 +16,7 @@ from collections.abc import Sequence
 
 # Nothing here imports JAX: main() takes SIGINT/SIGTERM first, then imports it.
 from edaq_jax.cli import common as _cli
-from edaq_jax.cli.common import OneLineParser
+from edaq_jax.cli.common import OneLineParser, integer, number, one_of
 
 PROG = "edaq_jax.run"
 
@@ -98,44 +98,54 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("strategy (the walking preset by default)")
     g.add_argument(
         "--preset",
+        type=one_of(tuple(run_settings.PRESETS)),
         choices=tuple(run_settings.PRESETS),
         help=f"starting values of every setting below (default {run_settings.DEFAULT_PRESET}; "
         "paper: the paper's 16 x 100 experiment)",
     )
     g.add_argument(
         "--strategy",
+        type=one_of(run_settings.STRATEGIES),
         choices=run_settings.STRATEGIES,
         help=f"optimiser (default: {d.strategy}; umda is the paper's classic EDA)",
     )
     g.add_argument(
-        "--population-size", type=int, metavar="N", help=f"N (default {d.population_size})"
+        "--population-size", type=integer, metavar="N", help=f"N (default {d.population_size})"
     )
-    g.add_argument("--num-elites", type=int, metavar="NB", help=f"Nb < N (default {d.num_elites})")
-    g.add_argument("--num-levels", type=int, metavar="ND", help=f"Nd >= 2 (default {d.num_levels})")
-    g.add_argument("--alpha", type=float, help=f"learning rate in (0, 1] (default {d.alpha})")
-    g.add_argument("--gamma", type=float, help=f"EDA_Q discount in [0, 1] (default {d.gamma})")
-    g.add_argument("--w-f", type=float, help=f"EDA_Q torque reward weight (default {d.w_f})")
-    g.add_argument("--w-g", type=float, help=f"EDA_Q ZMP reward weight (default {d.w_g})")
+    g.add_argument(
+        "--num-elites", type=integer, metavar="NB", help=f"Nb < N (default {d.num_elites})"
+    )
+    g.add_argument(
+        "--num-levels", type=integer, metavar="ND", help=f"Nd >= 2 (default {d.num_levels})"
+    )
+    g.add_argument("--alpha", type=number, help=f"learning rate in (0, 1] (default {d.alpha})")
+    g.add_argument("--gamma", type=number, help=f"EDA_Q discount in [0, 1] (default {d.gamma})")
+    g.add_argument("--w-f", type=number, help=f"EDA_Q torque reward weight (default {d.w_f})")
+    g.add_argument("--w-g", type=number, help=f"EDA_Q ZMP reward weight (default {d.w_g})")
     g.add_argument(
         "--edaq-variant",
+        type=one_of(tuple(READINGS)),
         choices=tuple(READINGS),
         help=f"EDA_Q's reading of eq. (12)-(17), docs/edaq.md (default {d.edaq_variant})",
     )
     g.add_argument(
         "--constraint-handling",
+        type=one_of(CONSTRAINT_HANDLING),
         choices=CONSTRAINT_HANDLING,
         help="selection: penalty (the paper's penalised cost) or feasibility_first "
         f"(Deb 2000; default {d.constraint_handling})",
     )
     g.add_argument(
         "--regrid-every",
-        type=int,
+        type=integer,
         metavar="K",
         help="EDA_Q/UMDA multi-resolution grid: narrow each variable's levels around its "
         f"distribution every K generations (0: fixed grid; default {d.regrid_every})",
     )
-    g.add_argument("--generations", type=int, metavar="G", help=f"budget (default {d.generations})")
-    g.add_argument("--seed", type=int, help=f"PRNG seed (default {d.seed})")
+    g.add_argument(
+        "--generations", type=integer, metavar="G", help=f"budget (default {d.generations})"
+    )
+    g.add_argument("--seed", type=integer, help=f"PRNG seed (default {d.seed})")
     g.add_argument(
         "--compare",
         action=argparse.BooleanOptionalAction,
@@ -150,22 +160,22 @@ def build_parser() -> argparse.ArgumentParser:
     )
     r.add_argument(
         "--checkpoint-every",
-        type=int,
+        type=integer,
         metavar="N",
         help=f"generations per chunk; checkpoints go between chunks (default {d.checkpoint_every})",
     )
     r.add_argument(
         "--checkpoint-seconds",
-        type=float,
+        type=number,
         metavar="S",
         help="write a checkpoint after a chunk once S seconds have passed since the last "
         f"(and after the last chunk); 0: after every chunk (default {d.checkpoint_seconds:g})",
     )
     r.add_argument("--resume", metavar="DIR", help="continue the interrupted run in DIR")
-    r.add_argument("--servo-hz", type=float, help=f"trajectory.csv rate (default {d.servo_hz:g})")
+    r.add_argument("--servo-hz", type=number, help=f"trajectory.csv rate (default {d.servo_hz:g})")
     r.add_argument(
         "--refine-steps",
-        type=int,
+        type=integer,
         metavar="N",
         help="after the run, N gradient steps on the best gait and the final elites "
         "(the EDA_Q -> gradient hybrid; default 0, the paper; at most "
@@ -174,7 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     r.add_argument(
         "--polish-iterations",
-        type=int,
+        type=integer,
         metavar="N",
         help="after the refinement, up to N SLSQP iterations on the best gait: eq. (10) on "
         "the dense grid subject to the dense check's constraints (edaq_jax.search.polish; the "

@@ -62,9 +62,9 @@ def positive_int(text: str) -> int:
     try:
         value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: must be an integer >= 1") from None
+        raise argparse.ArgumentTypeError(f"{text!r}; allowed: an integer >= 1") from None
     if value < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: must be an integer >= 1")
+        raise argparse.ArgumentTypeError(f"{text!r}; allowed: an integer >= 1")
     return value
 
 
@@ -74,7 +74,7 @@ def float_list(text: str) -> tuple[float, ...]:
     try:
         values = tuple(float(t) for t in items)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: must be a comma list of numbers") from None
+        raise argparse.ArgumentTypeError(f"{text!r}; allowed: a comma list of numbers") from None
     return values
 
 

@@ -38,7 +38,7 @@ import numpy as np
 from edaq_jax.biped.cost import dense_summary
 from edaq_jax.biped.problem import GaitProblem
 from edaq_jax.cli.bench_tool import _gaits, _median_time, machine
-from edaq_jax.cli.common import OneLineParser
+from edaq_jax.cli.common import OneLineParser, integer
 from edaq_jax.io import run_settings
 from edaq_jax.io.export import write_text_atomic
 from edaq_jax.search import checkpointed
@@ -157,12 +157,12 @@ def markdown(throughput: dict[str, Any], search: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = OneLineParser(prog="experiments/dense_check.py", description=__doc__.splitlines()[0])
-    p.add_argument("--population-size", type=int, default=1024)
-    p.add_argument("--num-elites", type=int, default=64)
-    p.add_argument("--generations", type=int, default=200)
-    p.add_argument("--refine-steps", type=int, default=200)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--throughput-population", type=int, default=4096)
+    p.add_argument("--population-size", type=integer, default=1024)
+    p.add_argument("--num-elites", type=integer, default=64)
+    p.add_argument("--generations", type=integer, default=200)
+    p.add_argument("--refine-steps", type=integer, default=200)
+    p.add_argument("--seed", type=integer, default=0)
+    p.add_argument("--throughput-population", type=integer, default=4096)
     p.add_argument("--out", default="dense_out")
     a = p.parse_args(argv)
     out = Path(a.out)

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import edaq_jax as e
-from edaq_jax.cli.common import OneLineParser
+from edaq_jax.cli.common import OneLineParser, integer
 from edaq_jax.io.export import save_figure, write_npz_atomic, write_text_atomic
 from edaq_jax.search.fused import init_run
 from edaq_jax.strategies.base import select_elites
@@ -224,7 +224,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--budgets", type=_names(tuple(BUDGETS)), default=list(BUDGETS), help="paper, large"
     )
-    parser.add_argument("--seeds", type=int, default=10, help="seeds 0..N-1 (default 10)")
+    parser.add_argument("--seeds", type=integer, default=10, help="seeds 0..N-1 (default 10)")
     parser.add_argument("--out", type=Path, default=Path("runs/edaq_diagnosis"))
     parser.add_argument(
         "--update-docs", action="store_true", help=f"write {FIGURE.relative_to(REPO)}"

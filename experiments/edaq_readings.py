@@ -30,7 +30,10 @@ import _cli  # noqa: E402
 from compare_strategies import _environment, _g, write_block  # noqa: E402
 
 import edaq_jax as e  # noqa: E402
-from edaq_jax.cli.common import OneLineParser  # noqa: E402
+from edaq_jax.cli.common import (
+    OneLineParser,  # noqa: E402
+    integer,  # noqa: E402
+)
 from edaq_jax.io.export import write_text_atomic  # noqa: E402
 from edaq_jax.search.fused import init_run, step  # noqa: E402
 from edaq_jax.strategies.synthetic import SYNTHETIC_PROBLEMS, SyntheticProblem, grid_optimum  # noqa: E402
@@ -250,13 +253,13 @@ def run_readings(
     return result
 
 
-def _list(kind: str, allowed: Sequence[str]):
+def _list(allowed: Sequence[str]):
     def parse(text: str) -> list[str]:
         items = [t.strip() for t in text.split(",") if t.strip()]
         bad = [t for t in items if t not in allowed]
         if not items or bad:
             raise argparse.ArgumentTypeError(
-                f"{kind}: {text!r}; allowed: comma-separated names from {', '.join(allowed)}"
+                f"{text!r}; allowed: comma-separated names from {', '.join(allowed)}"
             )
         return items
 
@@ -268,22 +271,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         prog="edaq_readings.py",
         description="Run the pre-registered comparison of EDA_Q readings (docs/results.md).",
     )
-    parser.add_argument("--seeds", type=int, default=30, help="seeds 0..N-1 (default 30)")
+    parser.add_argument("--seeds", type=integer, default=30, help="seeds 0..N-1 (default 30)")
     parser.add_argument(
         "--budgets",
-        type=_list("budgets", tuple(BUDGETS)),
+        type=_list(tuple(BUDGETS)),
         default=list(BUDGETS),
         help="paper (16 x 100) and/or large (1024 x 200); default both",
     )
     parser.add_argument(
         "--problems",
-        type=_list("problems", PROBLEMS),
+        type=_list(PROBLEMS),
         default=list(PROBLEMS),
         help="gait and/or synthetic problem names; default all",
     )
     parser.add_argument(
         "--strategies",
-        type=_list("strategies", STRATEGIES),
+        type=_list(STRATEGIES),
         default=list(STRATEGIES),
         help="readings and controls; default all",
     )

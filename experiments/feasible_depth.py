@@ -38,6 +38,7 @@ from _cli import parser as script_parser  # noqa: E402
 
 from edaq_jax import GaitProblem  # noqa: E402
 from edaq_jax.biped.closed_chain import TRAJECTORIES  # noqa: E402
+from edaq_jax.cli.common import integer, one_of  # noqa: E402
 from edaq_jax.io import export  # noqa: E402
 from edaq_jax.search import polish  # noqa: E402
 
@@ -87,6 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--trajectory",
+        type=one_of(TRAJECTORIES),
         choices=TRAJECTORIES,
         default="spline",
         help="GaitSpec.trajectory of the problem (default %(default)s; docs/model.md)",
@@ -98,7 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--max-iterations",
-        type=int,
+        type=integer,
         default=None,
         metavar="N",
         help="cap both SLSQP solves at N iterations (default: 200 for the depth, 100 for "

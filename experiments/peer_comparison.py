@@ -239,7 +239,7 @@ def _names(kind: str, allowed: Sequence[str]) -> Callable[[str], list[str]]:
         bad = [t for t in items if t not in allowed]
         if not items or bad:
             raise argparse.ArgumentTypeError(
-                f"{text!r}: must be a comma list of names from {', '.join(allowed)}"
+                f"{text!r}; allowed: a comma list of names from {', '.join(allowed)}"
             )
         return items
 

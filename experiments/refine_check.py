@@ -49,6 +49,8 @@ from edaq_jax.search.refine import DEFAULT_LEARNING_RATE, PARAMETERIZATIONS, ref
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _cli  # noqa: E402
 
+from edaq_jax.cli.common import integer  # noqa: E402
+
 CHOICE_SCHEDULES = (None, 1e-1, 1e-2, 1e-3, 1e-4)
 
 
@@ -217,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--num-seeds", type=_cli.positive_int, default=30, help="(30)")
     parser.add_argument("--num-generations", type=_cli.positive_int, default=100, help="(100)")
     parser.add_argument("--refine-steps", type=_cli.positive_int, default=200, help="(200)")
-    parser.add_argument("--seed", type=int, default=0, help="first PRNG seed (0)")
+    parser.add_argument("--seed", type=integer, default=0, help="first PRNG seed (0)")
     parser.add_argument("--choices", action="store_true", help="also run the choice table")
     parser.add_argument("--optimizers", action="store_true", help="also compare L-BFGS with Adam")
     parser.add_argument("--json", default=None, help="also write the result to this file")

@@ -351,7 +351,7 @@ def _weights(text: str) -> tuple[tuple[float, float], ...]:
             pair = ()
         if len(pair) != 2:
             raise argparse.ArgumentTypeError(
-                f"{text!r}: must be w_f:w_g pairs separated by commas, e.g. 0.5:0.5,0.8:0.2"
+                f"{text!r}; allowed: w_f:w_g pairs separated by commas, e.g. 0.5:0.5,0.8:0.2"
             )
         pairs.append(pair)
     return tuple(pairs)

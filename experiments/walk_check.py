@@ -33,7 +33,7 @@ from typing import Any
 
 from edaq_jax.biped import simulate as sim
 from edaq_jax.cli import replay_tool
-from edaq_jax.cli.common import OneLineParser
+from edaq_jax.cli.common import OneLineParser, integer, one_of
 from edaq_jax.io import export, replay_files, run_settings
 from edaq_jax.io import results as run_results
 from edaq_jax.search import checkpointed, preflight
@@ -315,23 +315,31 @@ def build_parser() -> argparse.ArgumentParser:
         description=__doc__.splitlines()[0],
         epilog="Run options not given keep the default preset of python -m edaq_jax.run.",
     )
-    p.add_argument("--seeds", type=int, default=30, help="N seeds: FIRST .. FIRST+N-1 (default 30)")
     p.add_argument(
-        "--first-seed", type=int, default=0, metavar="FIRST", help="the first seed (default 0)"
+        "--seeds", type=integer, default=30, help="N seeds: FIRST .. FIRST+N-1 (default 30)"
+    )
+    p.add_argument(
+        "--first-seed", type=integer, default=0, metavar="FIRST", help="the first seed (default 0)"
     )
     p.add_argument("--out", default="runs/walk_check", help="output folder (default %(default)s)")
     p.add_argument(
         "--preset",
+        type=one_of(tuple(run_settings.PRESETS)),
         choices=tuple(run_settings.PRESETS),
         default=None,
         help=f"run preset (default: the run's, {run_settings.DEFAULT_PRESET})",
     )
-    p.add_argument("--strategy", choices=run_settings.STRATEGIES, default=None)
-    p.add_argument("--population-size", type=int, default=None)
-    p.add_argument("--num-elites", type=int, default=None)
-    p.add_argument("--generations", type=int, default=None)
-    p.add_argument("--refine-steps", type=int, default=None)
-    p.add_argument("--polish-iterations", type=int, default=None)
+    p.add_argument(
+        "--strategy",
+        type=one_of(run_settings.STRATEGIES),
+        choices=run_settings.STRATEGIES,
+        default=None,
+    )
+    p.add_argument("--population-size", type=integer, default=None)
+    p.add_argument("--num-elites", type=integer, default=None)
+    p.add_argument("--generations", type=integer, default=None)
+    p.add_argument("--refine-steps", type=integer, default=None)
+    p.add_argument("--polish-iterations", type=integer, default=None)
     p.add_argument(
         "--model",
         default=None,
@@ -339,7 +347,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="a --model file of the runs (robot, gait and weights fields, docs/model.md)",
     )
     replay_tool.add_balance_flags(p)  # the replay's controller flags, as edaq_jax.replay has them
-    p.add_argument("--steps", type=int, default=10, help="replay steps (default 10)")
+    p.add_argument("--steps", type=integer, default=10, help="replay steps (default 10)")
     p.add_argument(
         "--pushes",
         default=",".join(f"{x:g}" for x in sim.DEFAULT_PUSHES_NS),

@@ -572,32 +572,68 @@ def test_presets(tmp_path: Path) -> None:
         preflight.prepare_run({"preset": "fast"})
 
 
+def _one_line_parser():
+    from edaq_jax.cli.common import OneLineParser, integer, number, one_of
+
+    p = OneLineParser(prog="tool")
+    p.add_argument("--preset", type=one_of(("paper", "walking")), choices=("paper", "walking"))
+    p.add_argument("--population-size", type=integer)
+    p.add_argument("--alpha", type=number)
+    p.add_argument("DIR", nargs="?")
+    return p
+
+
+@pytest.mark.parametrize(
+    ("argv", "line"),
+    [
+        (["--preset", "x"], "preset: 'x'; allowed: paper, walking"),
+        (["--population-size", "x"], "population_size: 'x'; allowed: an integer"),
+        (["--alpha", "a"], "alpha: 'a'; allowed: a number"),
+        # argparse's own messages: kept, on one line, after the field they are about
+        (["--alpha"], "alpha: expected one argument"),
+        (["--bogus"], "unrecognized arguments: --bogus"),
+    ],
+)
+def test_every_tool_writes_one_error_form(
+    argv: list[str], line: str, capsys: pytest.CaptureFixture
+) -> None:
+    """The argument types refuse in the project's words; argparse only adds the field."""
+    with pytest.raises(SystemExit) as info:
+        _one_line_parser().parse_args(argv)
+    err = capsys.readouterr().err
+    assert info.value.code == 2 and err.count("\n") == 1
+    assert err == f"tool: error: {line} (usage: tool [options]; see --help)\n"
+
+
 @pytest.mark.parametrize(
     ("message", "line"),
     [
-        (
-            "argument --preset: invalid choice: 'x' (choose from 'paper', 'walking')",
-            "preset: 'x'; allowed: paper, walking",
-        ),
-        (
-            "argument --population-size: invalid int value: 'x'",
-            "population_size: 'x'; allowed: an integer",
-        ),
-        ("argument --alpha: invalid float value: 'a'", "alpha: 'a'; allowed: a number"),
-        (
-            "argument --repeats: '0': must be an integer >= 1",
-            "repeats: '0'; allowed: an integer >= 1",
-        ),
         (
             "ReplayConfig.kp_nm_rad = -1.0: must be a finite number > 0",
             "kp_nm_rad: -1.0; allowed: a finite number > 0",
         ),
         # already in the form, or naming no value: kept as they are
         ("alpha: 0.0; allowed: 0 < alpha <= 1", "alpha: 0.0; allowed: 0 < alpha <= 1"),
-        ("unrecognized arguments: --bogus", "unrecognized arguments: --bogus"),
+        ("a message\non two lines", "a message on two lines"),
     ],
 )
-def test_every_tool_writes_one_error_form(message: str, line: str) -> None:
+def test_a_library_message_takes_the_one_error_form(message: str, line: str) -> None:
     from edaq_jax.cli.common import error_text
 
     assert error_text(message) == line
+
+
+def test_no_tool_leaves_a_value_to_argparse_s_own_errors() -> None:
+    """Every flag of run, sweep, bench and replay that converts or restricts its
+    value does it with a type of the project's (cli.common's validators or a
+    tool's own), never argparse's int, float or a bare choices list."""
+    import argparse
+
+    from edaq_jax import bench, replay, sweep
+
+    for tool in (run, sweep, bench, replay):
+        for action in tool.build_parser()._actions:
+            if isinstance(action, (argparse._HelpAction, argparse._VersionAction)):
+                continue
+            assert action.type not in (int, float), (tool.__name__, action.dest)
+            assert action.choices is None or action.type is not None, (tool.__name__, action.dest)

@@ -19,7 +19,7 @@ import os
 import re
 import signal
 import sys
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -27,28 +27,9 @@ from typing import Any, NoReturn
 # call it too, so it lives in the io layer (edaq_jax.io.stop); re-exported here.
 from edaq_jax.io.stop import check_stop, clear_stop, request_stop, stop_deferred
 
-# argparse's own messages and the library's "<name> = <value>: must be <what>",
-# each rewritten into every tool's one form "<field>: <value>; allowed: <what>".
-_ARGPARSE_FORMS = (
-    (
-        re.compile(r"^argument (\S+): invalid choice: (.*) \(choose from (.*)\)$"),
-        lambda m: f"{_field(m[1])}: {m[2]}; allowed: {m[3].replace(chr(39), '')}",
-    ),
-    (
-        re.compile(r"^argument (\S+): invalid (int|float) value: (.*)$"),
-        lambda m: (
-            f"{_field(m[1])}: {m[3]}; allowed: " + ("an integer" if m[2] == "int" else "a number")
-        ),
-    ),
-    (
-        re.compile(r"^argument (\S+): (.+?): must be (.*)$"),
-        lambda m: f"{_field(m[1])}: {m[2]}; allowed: {m[3]}",
-    ),
-    (
-        re.compile(r"^(?:[A-Z]\w*\.)?([a-z_]\w*) = (.+?): must be (.*)$"),
-        lambda m: f"{m[1]}: {m[2]}; allowed: {m[3]}",
-    ),
-)
+# The library's own "<Class.>name = <value>: must be <what>" (edaq_jax._checks),
+# as a tool's one form "<name>: <value>; allowed: <what>".
+_LIBRARY_FORM = re.compile(r"^(?:[A-Z]\w*\.)?([a-z_]\w*) = (.+?): must be (.*)$")
 
 
 def _field(argument: str) -> str:
@@ -59,16 +40,49 @@ def _field(argument: str) -> str:
 
 def error_text(message: str) -> str:
     """One line of a bad-input error, in the form every tool uses:
-    ``<field>: <value>; allowed: <what>`` where the message names a value
-    (argparse's type and choice errors and the library's "must be"
-    messages are rewritten into it); any other message as it is, on one line.
+    ``<field>: <value>; allowed: <what>``.
+
+    The library's "must be" messages are put in that form; any other message
+    (a ``ConfigError``, already in it, or one of argparse's own) is kept as it
+    is, on one line.
     """
     text = " ".join(str(message).split())
-    for pattern, form in _ARGPARSE_FORMS:
-        m = pattern.match(text)
-        if m:
-            return form(m)
-    return text
+    m = _LIBRARY_FORM.match(text)
+    return f"{m[1]}: {m[2]}; allowed: {m[3]}" if m else text
+
+
+# Argument types: each refuses a value with the project's text, which the
+# parser prefixes with the field ("<field>: <value>; allowed: <what>"), so no
+# line depends on the wording of argparse's own int, float and choice errors.
+
+
+def integer(text: str) -> int:
+    """``type=`` for an integer flag."""
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}; allowed: an integer") from None
+
+
+def number(text: str) -> float:
+    """``type=`` for a number flag (``inf`` and ``nan`` parse; the checks behind refuse them)."""
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}; allowed: a number") from None
+
+
+def one_of(names: Sequence[str]) -> Callable[[str], str]:
+    """``type=`` for a flag whose value is one of ``names`` (pass ``choices=names``
+    too, for ``--help``'s ``{a,b}``: this refuses first, in the project's words)."""
+    allowed = tuple(names)
+
+    def choice(text: str) -> str:
+        if text not in allowed:
+            raise argparse.ArgumentTypeError(f"{text!r}; allowed: {', '.join(allowed)}")
+        return text
+
+    return choice
 
 
 @contextlib.contextmanager
@@ -103,8 +117,21 @@ class OneLineParser(argparse.ArgumentParser):
     """
 
     def __init__(self, *args: Any, usage_hint: str = "[options]", **kwargs: Any) -> None:
+        # argparse's ArgumentError reaches parse_known_args below, whose field
+        # and message are its attributes: no parsing of argparse's English.
+        kwargs.setdefault("exit_on_error", False)
         super().__init__(*args, **kwargs)
         self.usage_hint = usage_hint
+
+    def parse_known_args(self, args: Any = None, namespace: Any = None) -> Any:
+        try:
+            return super().parse_known_args(args, namespace)
+        except argparse.ArgumentError as err:
+            if err.argument_name is None:
+                self.error(err.message)
+            # a type's refusal ("'x'; allowed: an integer") or argparse's own
+            # ("expected one argument"), after the field it is about
+            self.error(f"{_field(err.argument_name)}: {err.message}")
 
     def error(self, message: str) -> NoReturn:
         text = error_text(message)
@@ -117,6 +144,9 @@ __all__ = [
     "OneLineParser",
     "library_messages",
     "error_text",
+    "integer",
+    "number",
+    "one_of",
     "cannot_write",
     "naming",
     "check_stop",

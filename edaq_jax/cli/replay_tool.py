@@ -23,6 +23,7 @@ from edaq_jax.biped.simulate import (
     robustness,
     simulate,
 )
+from edaq_jax.cli.common import number
 from edaq_jax.io import export
 from edaq_jax.io.replay_files import (
     ANIMATION_FILE,
@@ -99,13 +100,13 @@ def add_balance_flags(p: argparse.ArgumentParser) -> None:
     d = ReplayConfig()
     p.add_argument(
         "--pitch-feedback",
-        type=float,
+        type=number,
         default=d.pitch_feedback,
         help=f"torso-pitch feedback gain on the stance hip, rad/rad (default {d.pitch_feedback:g})",
     )
     p.add_argument(
         "--pitch-rate-feedback",
-        type=float,
+        type=number,
         default=d.pitch_rate_feedback,
         help=f"its rate term, s (default {d.pitch_rate_feedback:g})",
     )
@@ -118,20 +119,20 @@ def add_balance_flags(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--foot-placement-gain",
-        type=float,
+        type=number,
         default=d.foot_placement_gain,
         help="swing foot lands this x the capture-point error beyond the deadband ahead "
         f"(default {d.foot_placement_gain:g})",
     )
     p.add_argument(
         "--foot-placement-deadband",
-        type=float,
+        type=number,
         default=d.foot_placement_deadband_m,
         help=f"m (default {d.foot_placement_deadband_m:g})",
     )
     p.add_argument(
         "--foot-placement-max",
-        type=float,
+        type=number,
         default=d.foot_placement_max_m,
         help=f"clamp of the landing offset, m (default {d.foot_placement_max_m:g})",
     )
@@ -145,20 +146,20 @@ def add_balance_flags(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--retime-gain",
-        type=float,
+        type=number,
         default=d.retime_gain,
         help="gait clock rate 1 + this x the capture-point error beyond the deadband, 1/m "
         f"(default {d.retime_gain:g}: the spline against the wall clock)",
     )
     p.add_argument(
         "--retime-deadband",
-        type=float,
+        type=number,
         default=d.retime_deadband_m,
         help=f"m (default {d.retime_deadband_m:g})",
     )
     p.add_argument(
         "--retime-max-rate",
-        type=float,
+        type=number,
         default=d.retime_max_rate,
         help=f"the clock rate's clamp, [1/R, R] (default {d.retime_max_rate:g})",
     )
