@@ -31,8 +31,15 @@ def pytree_dataclass(cls: type[T]) -> type[T]:
     of a link length may be negative), and validating them would refuse a
     correct ``jax.grad`` with respect to the problem.  Construction by the
     user still validates.
+
+    The class gets ``.replace(**changes)`` (as ``flax.struct.dataclass`` gives
+    it): a copy with those fields changed, through ``dataclasses.replace``, so
+    ``__init__`` and its checks run on the new values.  A class that defines
+    its own ``replace`` (``GaitProblem``) keeps it.
     """
     cls = dataclasses.dataclass(frozen=True)(cls)
+    if "replace" not in cls.__dict__:
+        cls.replace = _replace
     fields = dataclasses.fields(cls)
     data = tuple(f.name for f in fields if not f.metadata.get("static", False))
     meta = tuple(f.name for f in fields if f.metadata.get("static", False))
@@ -56,6 +63,6 @@ def pytree_dataclass(cls: type[T]) -> type[T]:
     return cls
 
 
-def replace(obj: T, **changes: Any) -> T:
-    """``dataclasses.replace`` that keeps the pytree registration."""
-    return dataclasses.replace(obj, **changes)
+def _replace(self: T, **changes: Any) -> T:
+    """A copy with ``changes`` (field name -> new value); the other fields are shared."""
+    return dataclasses.replace(self, **changes)

@@ -383,6 +383,56 @@ def test_constructor_rejects_bad_bounds():
         GaussianEDA(lower, np.full((3, 6), np.inf))
 
 
+@pytest.mark.parametrize("name", ["edaq", "cmaes"])
+def test_params_and_state_replace(name):
+    """``.replace`` (evosax/flax style) on a Params and a State: the field given
+    changes, every other is the same object, and the copy is the same pytree,
+    usable in the jitted ask and under jit itself."""
+    import dataclasses
+
+    s = STRATEGIES[name]
+    init, ask, _ = jitted(name)
+    params = s.default_params()
+    field = next(
+        f.name for f in dataclasses.fields(params) if np.ndim(getattr(params, f.name)) == 0
+    )
+    old = getattr(params, field)
+    new_params = params.replace(**{field: jnp.asarray(0.25, dtype=jnp.asarray(old).dtype)})
+    assert type(new_params) is type(params) and float(getattr(new_params, field)) == 0.25
+    assert float(getattr(params, field)) == float(old)  # the original is untouched
+    for f in dataclasses.fields(params):
+        if f.name != field:
+            assert getattr(new_params, f.name) is getattr(params, f.name), f.name
+
+    state = init(jax.random.key(0), params)
+    best = jnp.asarray(-1.0, dtype=state.best_cost.dtype)
+    new_state = state.replace(best_cost=best)
+    assert float(new_state.best_cost) == -1.0 and float(state.best_cost) == np.inf
+    for f in dataclasses.fields(state):
+        if f.name != "best_cost":
+            assert getattr(new_state, f.name) is getattr(state, f.name), f.name
+    assert jax.tree.structure(new_state) == jax.tree.structure(state)
+
+    population, _ = ask(jax.random.key(1), new_state, new_params)
+    assert population.shape == (N, *np.shape(PROBLEM.lower))
+    lowered = jax.jit(lambda st: st.replace(best_cost=st.best_cost - 1.0))(new_state)
+    assert type(lowered) is type(state) and float(lowered.best_cost) == -2.0
+    with pytest.raises(TypeError, match="unexpected keyword argument 'nothing'"):
+        params.replace(nothing=1.0)
+
+
+def test_every_params_and_state_class_has_replace():
+    import edaq_jax.strategies as strategies
+
+    classes = [
+        c
+        for n, c in vars(strategies).items()
+        if isinstance(c, type) and n.endswith(("Params", "State"))
+    ]
+    assert len(classes) >= 2 * len(STRATEGY_NAMES)
+    assert [c.__name__ for c in classes if not callable(getattr(c, "replace", None))] == []
+
+
 def test_strategies_are_hashable_static_config():
     a = EDAQ.from_problem(PROBLEM)
     b = EDAQ.from_problem(PROBLEM)
