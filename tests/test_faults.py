@@ -133,6 +133,47 @@ def test_damaged_newest_checkpoint_falls_back_bit_identically(
     assert checkpoints.checkpoint_damage(_step(out, 6), 6) is None
 
 
+def test_orbax_alone_restores_a_flipped_byte_silently_the_seal_names_it(tmp_path: Path) -> None:
+    """Why the sha256 record exists beside orbax's atomic commit (docs/edaq.md).
+
+    Orbax's commit (a temporary folder renamed, ``commit_success.txt``) keeps a
+    killed write from looking complete, but nothing in a committed step checks
+    its array bytes: with a byte flipped mid-file, orbax-checkpoint 0.12
+    restores different numbers without an error.  If a later orbax refuses
+    it, the integrity record may be redundant: reconsider it then.
+    """
+    import orbax.checkpoint as ocp
+
+    rng = np.random.default_rng(0)
+    tree = {
+        "marginals": rng.random((3, 6, 20)).astype(np.float32),
+        "history": rng.random(600).astype(np.float32),
+    }
+    meta = {"generation": 6}
+    writer = checkpoints.Checkpointer(tmp_path, 0.0, async_save=False)
+    try:
+        writer.save(6, tree, meta)
+    finally:
+        writer.close()
+    step_dir = tmp_path / "6"
+    assert (step_dir / "commit_success.txt").exists()  # orbax's own commit marker
+    assert checkpoints.checkpoint_damage(step_dir, 6) is None
+    _flip_byte(step_dir)
+    manager = checkpoints._manager(tmp_path, create=False)
+    try:
+        restored = manager.restore(
+            6,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(tree), meta=ocp.args.JsonRestore()
+            ),
+        )
+    finally:
+        manager.close()
+    changed = [k for k in tree if not np.array_equal(restored["state"][k], tree[k])]
+    assert len(changed) == 1 and restored["meta"] == meta
+    assert "differs from what was written (sha256)" in checkpoints.checkpoint_damage(step_dir, 6)
+
+
 def test_no_intact_checkpoint_reruns_from_generation_0_and_says_so(
     reference: tuple[Path, dict], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

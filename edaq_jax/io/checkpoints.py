@@ -2,8 +2,11 @@
 
 Every step is sealed after orbax has finalised it: an integrity record
 (``INTEGRITY_FILE``, the size and sha256 of each of its files) is written
-last. ``checkpoint_damage`` says why a step cannot be trusted; a damaged step
-is moved to ``checkpoints-damaged/`` (``DAMAGED_SUBDIR``), never deleted.
+last.  Orbax's atomic commit keeps a cut-short write from looking like a
+step; only this record checks a committed step's bytes (orbax restores a
+byte flipped in an array file silently; docs/edaq.md).
+``checkpoint_damage`` says why a step cannot be trusted; a damaged step is
+moved to ``checkpoints-damaged/`` (``DAMAGED_SUBDIR``), never deleted.
 ``Checkpointer`` writes the steps of a run (in orbax's background thread when
 asked; a signal never interrupts a write); ``restore_newest`` reads the newest
 intact one; ``numerics`` is what besides the config changes a run's numbers,
