@@ -1,8 +1,8 @@
 """Command line: ``python -m edaq_jax.run`` runs the paper's experiment.
 
 Thin by design: it parses the flags and calls the library
-(``edaq_jax.search.run_plan.prepare_run`` validates everything and writes
-nothing, ``edaq_jax.search.runs.execute`` runs and writes the outputs,
+(``edaq_jax.search.preflight.prepare_run`` validates everything and writes
+nothing, ``edaq_jax.search.checkpointed.execute`` runs and writes the outputs,
 ``edaq_jax.cli.summary.format_summary`` gives the closing table).
 """
 
@@ -16,7 +16,7 @@ from collections.abc import Sequence
 
 # Nothing here imports JAX: main() takes SIGINT/SIGTERM first, then imports it.
 from edaq_jax.cli import common as _cli
-from edaq_jax.cli.common import OneLineParser
+from edaq_jax.cli.common import OneLineParser, integer, number, one_of
 
 PROG = "edaq_jax.run"
 
@@ -80,11 +80,11 @@ def build_parser() -> argparse.ArgumentParser:
     """The parser; a flag not given is absent from the namespace (so it can be
     told apart from a default and a --config file can fill it)."""
     from edaq_jax._version import __version__
-    from edaq_jax.io import run_config
+    from edaq_jax.io import run_settings
     from edaq_jax.strategies.base import CONSTRAINT_HANDLING
     from edaq_jax.strategies.edaq import READINGS
 
-    d = run_config.preset_config(run_config.DEFAULT_PRESET)
+    d = run_settings.preset_config(run_settings.DEFAULT_PRESET)
     p = OneLineParser(
         prog=PROG,
         description="EDA_Q biped gait optimisation (Hu, Zhou, Sun, IROS 2006):\n"
@@ -98,44 +98,54 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("strategy (the walking preset by default)")
     g.add_argument(
         "--preset",
-        choices=tuple(run_config.PRESETS),
-        help=f"starting values of every setting below (default {run_config.DEFAULT_PRESET}; "
+        type=one_of(tuple(run_settings.PRESETS)),
+        choices=tuple(run_settings.PRESETS),
+        help=f"starting values of every setting below (default {run_settings.DEFAULT_PRESET}; "
         "paper: the paper's 16 x 100 experiment)",
     )
     g.add_argument(
         "--strategy",
-        choices=run_config.STRATEGIES,
+        type=one_of(run_settings.STRATEGIES),
+        choices=run_settings.STRATEGIES,
         help=f"optimiser (default: {d.strategy}; umda is the paper's classic EDA)",
     )
     g.add_argument(
-        "--population-size", type=int, metavar="N", help=f"N (default {d.population_size})"
+        "--population-size", type=integer, metavar="N", help=f"N (default {d.population_size})"
     )
-    g.add_argument("--num-elites", type=int, metavar="NB", help=f"Nb < N (default {d.num_elites})")
-    g.add_argument("--num-levels", type=int, metavar="ND", help=f"Nd >= 2 (default {d.num_levels})")
-    g.add_argument("--alpha", type=float, help=f"learning rate in (0, 1] (default {d.alpha})")
-    g.add_argument("--gamma", type=float, help=f"EDA_Q discount in [0, 1] (default {d.gamma})")
-    g.add_argument("--w-f", type=float, help=f"EDA_Q torque reward weight (default {d.w_f})")
-    g.add_argument("--w-g", type=float, help=f"EDA_Q ZMP reward weight (default {d.w_g})")
+    g.add_argument(
+        "--num-elites", type=integer, metavar="NB", help=f"Nb < N (default {d.num_elites})"
+    )
+    g.add_argument(
+        "--num-levels", type=integer, metavar="ND", help=f"Nd >= 2 (default {d.num_levels})"
+    )
+    g.add_argument("--alpha", type=number, help=f"learning rate in (0, 1] (default {d.alpha})")
+    g.add_argument("--gamma", type=number, help=f"EDA_Q discount in [0, 1] (default {d.gamma})")
+    g.add_argument("--w-f", type=number, help=f"EDA_Q torque reward weight (default {d.w_f})")
+    g.add_argument("--w-g", type=number, help=f"EDA_Q ZMP reward weight (default {d.w_g})")
     g.add_argument(
         "--edaq-variant",
+        type=one_of(tuple(READINGS)),
         choices=tuple(READINGS),
         help=f"EDA_Q's reading of eq. (12)-(17), docs/edaq.md (default {d.edaq_variant})",
     )
     g.add_argument(
         "--constraint-handling",
+        type=one_of(CONSTRAINT_HANDLING),
         choices=CONSTRAINT_HANDLING,
         help="selection: penalty (the paper's penalised cost) or feasibility_first "
         f"(Deb 2000; default {d.constraint_handling})",
     )
     g.add_argument(
         "--regrid-every",
-        type=int,
+        type=integer,
         metavar="K",
         help="EDA_Q/UMDA multi-resolution grid: narrow each variable's levels around its "
         f"distribution every K generations (0: fixed grid; default {d.regrid_every})",
     )
-    g.add_argument("--generations", type=int, metavar="G", help=f"budget (default {d.generations})")
-    g.add_argument("--seed", type=int, help=f"PRNG seed (default {d.seed})")
+    g.add_argument(
+        "--generations", type=integer, metavar="G", help=f"budget (default {d.generations})"
+    )
+    g.add_argument("--seed", type=integer, help=f"PRNG seed (default {d.seed})")
     g.add_argument(
         "--compare",
         action=argparse.BooleanOptionalAction,
@@ -150,36 +160,36 @@ def build_parser() -> argparse.ArgumentParser:
     )
     r.add_argument(
         "--checkpoint-every",
-        type=int,
+        type=integer,
         metavar="N",
         help=f"generations per chunk; checkpoints go between chunks (default {d.checkpoint_every})",
     )
     r.add_argument(
         "--checkpoint-seconds",
-        type=float,
+        type=number,
         metavar="S",
         help="write a checkpoint after a chunk once S seconds have passed since the last "
         f"(and after the last chunk); 0: after every chunk (default {d.checkpoint_seconds:g})",
     )
     r.add_argument("--resume", metavar="DIR", help="continue the interrupted run in DIR")
-    r.add_argument("--servo-hz", type=float, help=f"trajectory.csv rate (default {d.servo_hz:g})")
+    r.add_argument("--servo-hz", type=number, help=f"trajectory.csv rate (default {d.servo_hz:g})")
     r.add_argument(
         "--refine-steps",
-        type=int,
+        type=integer,
         metavar="N",
         help="after the run, N gradient steps on the best gait and the final elites "
         "(the EDA_Q -> gradient hybrid; default 0, the paper; at most "
-        f"{run_config.MAX_REFINE_STEPS}: each step is a value-and-gradient call and a row of "
+        f"{run_settings.MAX_REFINE_STEPS}: each step is a value-and-gradient call and a row of "
         "result.json's history)",
     )
     r.add_argument(
         "--polish-iterations",
-        type=int,
+        type=integer,
         metavar="N",
         help="after the refinement, up to N SLSQP iterations on the best gait: eq. (10) on "
         "the dense grid subject to the dense check's constraints (edaq_jax.search.polish; the "
         "walking preset's 200; default 0, the paper; at most "
-        f"{run_config.MAX_POLISH_ITERATIONS}: it converges in tens)",
+        f"{run_settings.MAX_POLISH_ITERATIONS}: it converges in tens)",
     )
     r.add_argument(
         "--replay",
@@ -245,7 +255,7 @@ def _main(argv: Sequence[str] | None) -> int:
     from edaq_jax.cli.summary import format_summary  # imports JAX (seconds)
     from edaq_jax.io import compile_cache
     from edaq_jax.io.config import ConfigError
-    from edaq_jax.search import run_plan, runs
+    from edaq_jax.search import checkpointed, preflight
 
     _cli.check_stop()
     parser = build_parser()
@@ -262,7 +272,7 @@ def _main(argv: Sequence[str] | None) -> int:
             return 2
     compile_cache.configure(enabled=not values.pop("no_compile_cache", False))
     try:
-        plan = run_plan.prepare_run(
+        plan = preflight.prepare_run(
             values, config_file=config_file, resume=resume, overwrite=overwrite
         )
     except ValueError as exc:  # ConfigError, or a library check naming its field
@@ -270,7 +280,7 @@ def _main(argv: Sequence[str] | None) -> int:
     _cli.check_stop()
     try:
         with _cli.library_messages(quiet=plan.quiet):
-            result = runs.execute(plan)
+            result = checkpointed.execute(plan)
     except ConfigError as exc:
         parser.error(str(exc))
     except KeyboardInterrupt as exc:

@@ -9,7 +9,7 @@ Two measurements (docs/model.md, "Feasibility between samples"):
 - search: UMDA (population x generations, seed) then the hybrid's gradient
   refinement of the best gait and the final elites (``--refine-steps``), once
   on the paper cost and once on the dense cost, through
-  ``edaq_jax.experiment.run_experiment`` as ``python -m edaq_jax.run`` runs
+  ``edaq_jax.search.checkpointed.run_experiment`` as ``python -m edaq_jax.run`` runs
   it; for each best gait: its cost, feasible at the samples, feasible on the
   dense grid, and the dense check's worst margins.
 
@@ -38,10 +38,10 @@ import numpy as np
 from edaq_jax.biped.cost import dense_summary
 from edaq_jax.biped.problem import GaitProblem
 from edaq_jax.cli.bench_tool import _gaits, _median_time, machine
-from edaq_jax.cli.common import OneLineParser
-from edaq_jax.io import run_config
+from edaq_jax.cli.common import OneLineParser, integer
+from edaq_jax.io import run_settings
 from edaq_jax.io.export import write_text_atomic
-from edaq_jax.search import runs
+from edaq_jax.search import checkpointed
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _cli  # noqa: E402
@@ -103,7 +103,7 @@ def run_search(
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) if out is None else Path(out)
         for name, dense in (("paper", False), ("dense", True)):
-            config = run_config.RunConfig(
+            config = run_settings.RunConfig(
                 strategy="umda",
                 population_size=population_size,
                 num_elites=num_elites,
@@ -114,7 +114,7 @@ def run_search(
                 robot={"model": {}, "gait": {"dense_cost": True} if dense else {}, "weights": {}},
             )
             t0 = time.perf_counter()
-            result = runs.run_experiment(config, root / name, progress=False)
+            result = checkpointed.run_experiment(config, root / name, progress=False)
             wall_s = time.perf_counter() - t0
             run = result.main
             results[name] = {
@@ -161,12 +161,12 @@ def markdown(throughput: dict[str, Any], search: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> int:
     p = OneLineParser(prog="experiments/dense_check.py", description=__doc__.splitlines()[0])
     _cli.add_version(p)
-    p.add_argument("--population-size", type=int, default=1024)
-    p.add_argument("--num-elites", type=int, default=64)
-    p.add_argument("--generations", type=int, default=200)
-    p.add_argument("--refine-steps", type=int, default=200)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--throughput-population", type=int, default=4096)
+    p.add_argument("--population-size", type=integer, default=1024)
+    p.add_argument("--num-elites", type=integer, default=64)
+    p.add_argument("--generations", type=integer, default=200)
+    p.add_argument("--refine-steps", type=integer, default=200)
+    p.add_argument("--seed", type=integer, default=0)
+    p.add_argument("--throughput-population", type=integer, default=4096)
     p.add_argument("--out", default="runs/dense_check")
     a = p.parse_args(argv)
     out = Path(a.out)

@@ -33,10 +33,10 @@ from typing import Any
 
 from edaq_jax.biped import simulate as sim
 from edaq_jax.cli import replay_tool
-from edaq_jax.cli.common import OneLineParser
-from edaq_jax.io import export, replay_files, run_config
+from edaq_jax.cli.common import OneLineParser, integer, one_of
+from edaq_jax.io import export, replay_files, run_settings
 from edaq_jax.io import results as run_results
-from edaq_jax.search import run_plan, runs
+from edaq_jax.search import checkpointed, preflight
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _cli  # noqa: E402
@@ -69,9 +69,9 @@ def _run_seed(seed: int, out: Path, run_overrides: Mapping[str, Any]) -> tuple[d
                 )
         return result, 0.0
     values = {**run_overrides, "seed": seed, "out": str(out), "quiet": True}
-    plan = run_plan.prepare_run(values)
+    plan = preflight.prepare_run(values)
     t0 = time.perf_counter()
-    runs.execute(plan)
+    checkpointed.execute(plan)
     elapsed = time.perf_counter() - t0
     return json.loads(result_path.read_text()), elapsed
 
@@ -92,7 +92,7 @@ def run_walk_check(
       num_seeds: seeds first_seed .. first_seed + num_seeds - 1.
       out_dir: one sub-folder per seed, and walk_check.json.
       run_overrides: run settings to change from the default preset, as
-        ``run_plan.prepare_run`` takes them (e.g. ``{"preset": "paper",
+        ``preflight.prepare_run`` takes them (e.g. ``{"preset": "paper",
         "generations": 2}`` for a small check); default none.
       num_steps: steps each replay walks (``ReplayConfig`` defaults otherwise,
         at the run's servo rate).
@@ -114,7 +114,7 @@ def run_walk_check(
     for key in ("seed", "out", "quiet"):
         if key in run_overrides:
             raise ValueError(f"run_overrides.{key}: set by walk_check itself; leave it out")
-    run_config.load_run_config(run_overrides)  # the preset merged and checked: before any run
+    run_settings.load_run_config(run_overrides)  # the preset merged and checked: before any run
     balance = balance_settings(sim.ReplayConfig(**dict(balance or {})))
     out_root = Path(out_dir)
     rows = []
@@ -318,23 +318,31 @@ def build_parser() -> argparse.ArgumentParser:
         description=__doc__.splitlines()[0],
         epilog="Run options not given keep the default preset of python -m edaq_jax.run.",
     )
-    p.add_argument("--seeds", type=int, default=30, help="N seeds: FIRST .. FIRST+N-1 (default 30)")
     p.add_argument(
-        "--first-seed", type=int, default=0, metavar="FIRST", help="the first seed (default 0)"
+        "--seeds", type=integer, default=30, help="N seeds: FIRST .. FIRST+N-1 (default 30)"
+    )
+    p.add_argument(
+        "--first-seed", type=integer, default=0, metavar="FIRST", help="the first seed (default 0)"
     )
     p.add_argument("--out", default="runs/walk_check", help="output folder (default %(default)s)")
     p.add_argument(
         "--preset",
-        choices=tuple(run_config.PRESETS),
+        type=one_of(tuple(run_settings.PRESETS)),
+        choices=tuple(run_settings.PRESETS),
         default=None,
-        help=f"run preset (default: the run's, {run_config.DEFAULT_PRESET})",
+        help=f"run preset (default: the run's, {run_settings.DEFAULT_PRESET})",
     )
-    p.add_argument("--strategy", choices=run_config.STRATEGIES, default=None)
-    p.add_argument("--population-size", type=int, default=None)
-    p.add_argument("--num-elites", type=int, default=None)
-    p.add_argument("--generations", type=int, default=None)
-    p.add_argument("--refine-steps", type=int, default=None)
-    p.add_argument("--polish-iterations", type=int, default=None)
+    p.add_argument(
+        "--strategy",
+        type=one_of(run_settings.STRATEGIES),
+        choices=run_settings.STRATEGIES,
+        default=None,
+    )
+    p.add_argument("--population-size", type=integer, default=None)
+    p.add_argument("--num-elites", type=integer, default=None)
+    p.add_argument("--generations", type=integer, default=None)
+    p.add_argument("--refine-steps", type=integer, default=None)
+    p.add_argument("--polish-iterations", type=integer, default=None)
     p.add_argument(
         "--model",
         default=None,
@@ -342,7 +350,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="a --model file of the runs (robot, gait and weights fields, docs/model.md)",
     )
     replay_tool.add_balance_flags(p)  # the replay's controller flags, as edaq_jax.replay has them
-    p.add_argument("--steps", type=int, default=10, help="replay steps (default 10)")
+    p.add_argument("--steps", type=integer, default=10, help="replay steps (default 10)")
     p.add_argument(
         "--pushes",
         default=",".join(f"{x:g}" for x in sim.DEFAULT_PUSHES_NS),
