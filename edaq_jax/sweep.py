@@ -95,7 +95,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--strategies",
         help=f"comma list of {', '.join(STRATEGIES)}, or edaq:<variant> for an EDA_Q reading "
-        "(docs/edaq.md; default edaq)",
+        "(docs/edaq.md; edaq alone runs the default reading, pooled, as the run and the API "
+        "do; edaq:literal is the paper preset's; default edaq)",
     )
     p.add_argument("--seeds", help="count, range a:b, or list (default 32)")
     for name in HYPERPARAMETERS:

@@ -49,6 +49,7 @@ from edaq_jax.strategies.base import (
     sanitize_fitness,
     update_best,
 )
+from edaq_jax.strategies.edaq import DEFAULT_VARIANT
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _cli  # noqa: E402
@@ -58,13 +59,14 @@ RESULTS_MD = REPO / "docs" / "results.md"
 FIGURES = REPO / "docs" / "figures"
 START, END = "<!-- compare:start -->", "<!-- compare:end -->"
 
+# EDA_Q is sweeps.make_strategy("edaq"): the library's default reading, named.
 LABELS = {
-    "edaq": "EDA_Q",
+    "edaq": f"EDA_Q ({DEFAULT_VARIANT})",
     "umda": "UMDA (classic EDA)",
     "random": "random search",
     "gaussian": "Gaussian EDA",
     "cmaes": "CMA-ES (evosax)",
-    "edaq+refine": "EDA_Q + gradient refine",
+    "edaq+refine": f"EDA_Q ({DEFAULT_VARIANT}) + gradient refine",
 }
 
 

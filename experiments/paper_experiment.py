@@ -35,7 +35,7 @@ def run_paper_experiment(num_seeds: int = 3, num_generations: int = 100) -> dict
     # The paper's experiment: EDA_Q as the paper's text reads (the "literal"
     # reading, docs/edaq.md) against UMDA.
     strategies = {
-        "EDA_Q": e.EDAQ.from_problem(problem, variant="literal"),
+        "EDA_Q (literal)": e.EDAQ.from_problem(problem, variant="literal"),
         "UMDA": e.UMDA.from_problem(problem),
     }
     for name, strategy in strategies.items():

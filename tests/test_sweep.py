@@ -331,6 +331,13 @@ def test_cli_must_show(must_show, gait_sweeps, tmp_path):
     summary = json.loads((must_show / "summary.json").read_text())
     assert len(summary["configurations"]) == 2 * len(ALPHAS)
     assert all(c["n"] == SEEDS for c in summary["configurations"])
+    # UMDA has no reading: an empty cell, no "reading" among its settings.
+    assert all(r["reading"] == "" for r in rows if r["strategy"] == "umda")
+    assert all(
+        "reading" not in c["settings"] and c["label"] == "UMDA"
+        for c in summary["configurations"]
+        if c["strategy"] == "umda"
+    )
     for name in ("convergence.png", "heatmap.png", "plan.json"):
         assert (must_show / name).stat().st_size > 0
 
@@ -517,3 +524,53 @@ def test_cli_config_file_and_flag_override(tmp_path):
     json_config.write_text(json.dumps({"strategies": "random", "seeds": [4, 9], "generations": G}))
     spec, groups, _, _ = sweep.prepare({"out": str(out)}, config_file=str(json_config))
     assert spec.seeds == (4, 9) and groups[0].plan.table.fields == ()
+
+
+def test_cli_names_the_edaq_reading_in_every_output(tmp_path, capsys):
+    """Must show (issue 30): ``--strategies edaq`` runs the default reading and says
+    which in plan.json, summary.json, sweep.csv, the closing table and the figures."""
+    import dataclasses
+
+    from edaq_jax.strategies.edaq import DEFAULT_VARIANT, READINGS
+
+    out = tmp_path / "A"
+    argv = ["--strategies", "edaq", "--seeds", "2", "--generations", "5", "--out", str(out)]
+    assert sweep.main(argv) == 0
+    printed = capsys.readouterr().out
+    reading = dataclasses.asdict(READINGS[DEFAULT_VARIANT])
+    plan = json.loads((out / "plan.json").read_text())
+    assert plan["strategy_settings"]["edaq"]["variant"] == DEFAULT_VARIANT == "pooled"
+    assert plan["strategy_settings"]["edaq"]["reading"] == reading
+    (config,) = json.loads((out / "summary.json").read_text())["configurations"]
+    assert config["label"] == "EDA_Q (pooled)"
+    assert config["settings"] == plan["strategy_settings"]["edaq"]
+    rows = _read_csv(out / "sweep.csv")
+    assert [r["reading"] for r in rows] == ["pooled", "pooled"]
+    (line,) = [x for x in printed.splitlines() if x.startswith("EDA_Q")]
+    assert line.startswith("EDA_Q (pooled) ")
+    # Another reading by name, beside the default: each labelled as it ran.
+    from edaq_jax.cli.sweep_spec import strategy_settings
+
+    assert strategy_settings("edaq:literal")["reading"] == dataclasses.asdict(READINGS["literal"])
+    assert strategy_settings("edaq:literal")["variant"] == "literal"
+
+
+def test_cli_draws_the_reading_in_figure_titles(tmp_path, monkeypatch):
+    from edaq_jax.cli import sweep_outputs
+    from edaq_jax.cli.sweep_spec import resolve_spec
+
+    titles = []
+
+    def keep(fig, path, **kwargs):
+        titles.extend(ax.get_title() for ax in fig.axes)
+
+    monkeypatch.setattr(sweep_outputs, "save_figure", keep)
+    spec, _ = resolve_spec({"strategies": ["edaq", "edaq:literal"], "seeds": 2, "generations": 2})
+    from types import SimpleNamespace
+
+    groups = [SimpleNamespace(strategy_name=n, sizes={}) for n in spec.strategies]
+    history = {"best_cost": np.ones((2, 2), np.float32)}
+    table = SimpleNamespace(configuration=np.zeros(2, int), values={}, fields=())
+    results = [SimpleNamespace(history=history, table=table, best_cost=np.ones(2)) for _ in groups]
+    sweep_outputs.draw_convergence(tmp_path / "c.png", spec, groups, results)
+    assert titles[0].startswith("EDA_Q (pooled) (") and titles[1].startswith("EDA_Q (literal) (")

@@ -35,9 +35,10 @@ from edaq_jax.cli.sweep_spec import (
     Group,
     SweepSpec,
     hyperparameter_columns,
+    strategy_settings,
 )
 from edaq_jax.io.atomic import save_figure, write_npz_atomic
-from edaq_jax.io.config import STRATEGY_NAMES
+from edaq_jax.io.config import strategy_label
 
 __all__ = [
     "draw_convergence",
@@ -50,12 +51,6 @@ __all__ = [
 ]
 
 PROG = "edaq_jax.sweep"
-
-
-def strategy_label(name: str) -> str:
-    """``"EDA_Q"`` for edaq, ``"EDA_Q (pooled)"`` for edaq:pooled, ..."""
-    base, colon, variant = name.partition(":")
-    return STRATEGY_NAMES[base] + (f" ({variant})" if colon else "")
 
 
 def sizes_text(sizes: Mapping[str, int]) -> str:
@@ -74,14 +69,17 @@ def sweep_rows(
 ) -> tuple[list[str], list[list[str]]]:
     """Header and rows of sweep.csv, one row per run."""
     hp = hyperparameter_columns(groups)
-    header = ["run", "strategy", "seed", *SIZE_FIELDS, "generations", *hp]
+    # "reading": EDA_Q's reading, named also for plain "edaq" (its default); '' for others.
+    header = ["run", "strategy", "reading", "seed", *SIZE_FIELDS, "generations", *hp]
     header += ["best_cost", "feasible", "zmp_margin_min_m", "peak_torque_nm", "evaluations"]
     header.append("best_gait")
     rows = []
     for g, res in zip(groups, results, strict=True):
         t = res.table
         for r in range(len(res)):
-            row = [str(g.offset + int(t.run_index[r])), g.strategy_name, str(int(t.seeds[r]))]
+            reading = strategy_settings(g.strategy_name).get("variant", "")
+            row = [str(g.offset + int(t.run_index[r])), g.strategy_name, reading]
+            row.append(str(int(t.seeds[r])))
             row += [str(g.sizes[f]) if f in g.sizes else "" for f in SIZE_FIELDS]
             row.append(str(res.num_generations))
             row += [_num(t.values[f][r]) if f in t.values else "" for f in hp]
@@ -131,6 +129,8 @@ def summary(spec: SweepSpec, groups: Sequence[Group], results: Sequence[Any]) ->
         entries.append(
             {
                 "strategy": g.strategy_name,
+                "label": strategy_label(g.strategy_name),
+                "settings": strategy_settings(g.strategy_name),
                 **{f: g.sizes.get(f) for f in SIZE_FIELDS},
                 "generations": res.num_generations,
                 "hyperparameters": c["hyperparameters"],
@@ -387,16 +387,21 @@ def write_outputs(
 
 
 def format_summary(summary_json: Mapping[str, Any], shown: Sequence[str] = ()) -> str:
-    """A closing table: one line per configuration, labelled by the ``shown`` fields."""
+    """A closing table: one line per configuration, labelled by the ``shown`` fields.
+
+    The strategy column is ``strategy_label``'s: EDA_Q's reading always named.
+    """
+    labels = [strategy_label(e["strategy"]) for e in summary_json["configurations"]]
+    width = max([14, *map(len, labels)])
     lines = [
-        f"{'strategy':<14} {'configuration':<34} {'n':>4} {'median':>12} {'IQR':>12} "
+        f"{'strategy':<{width}} {'configuration':<34} {'n':>4} {'median':>12} {'IQR':>12} "
         f"{'feasible':>8}"
     ]
-    for e in summary_json["configurations"]:
+    for e, label in zip(summary_json["configurations"], labels, strict=True):
         hp = ", ".join(f"{k}={v:g}" for k, v in e["hyperparameters"].items() if k in shown)
         fmt = lambda x: "-" if x is None else f"{x:.6g}"  # noqa: E731
         lines.append(
-            f"{strategy_label(e['strategy']):<14} {hp[:34]:<34} {e['n']:>4} "
+            f"{label:<{width}} {hp[:34]:<34} {e['n']:>4} "
             f"{fmt(e['median']):>12} {fmt(e['iqr']):>12} {e['feasible_fraction']:>8.2f}"
         )
     return "\n".join(lines)

@@ -57,14 +57,17 @@ PLAN_FILE = "plan.json"
 
 # 2: plan.json carries the sha256 of its own content (``SweepSpec.digest``), and
 # each chunk file records it (issue 31): an edited plan is refused on --resume.
-PLAN_FORMAT = 2
+# 3: it records each strategy's static settings, EDA_Q's reading among them
+# (issue 30): "edaq" alone runs the library's default reading, and a plan must
+# say which.
+PLAN_FORMAT = 3
 PLAN_SEAL_KEY = "sha256"
 _PLAN_ALLOWED = "the plan.json a sweep of this version writes (start a new sweep)"
 
 # Keys every plan.json holds (besides "format").
 PLAN_KEYS = ("strategies", "seeds", "grid", "sizes", "generations", "chunk_size", "batch_size")
 
-PLAN_KEYS += ("max_memory_gb", "heatmap")
+PLAN_KEYS += ("max_memory_gb", "heatmap", "strategy_settings")
 
 # --max-memory-gb above this (1 EiB) is refused: no machine has it, and the byte
 # count must stay an integer.
@@ -261,6 +264,7 @@ class SweepSpec:
             "batch_size": self.batch_size,
             "max_memory_gb": self.max_memory_gb,
             "heatmap": list(self.heatmap) if self.heatmap else None,
+            "strategy_settings": {name: strategy_settings(name) for name in self.strategies},
         }
 
     @classmethod
@@ -444,6 +448,27 @@ def paper_problem() -> Any:
     from edaq_jax.biped.problem import GaitProblem
 
     return GaitProblem.paper()
+
+
+@functools.cache
+def strategy_settings(name: str) -> dict[str, Any]:
+    """The static settings a sweep runs strategy ``name`` with, besides its sizes.
+
+    What a name alone does not say: EDA_Q's reading (``variant``, the default
+    reading for plain ``edaq``, and the reading's fields under ``reading``),
+    the constraint handling, the regrid interval. Read off the strategy the
+    sweep builds (``edaq_jax.io.run_setup.strategy_settings``, as result.json
+    records a run's), so the record cannot drift from what runs.
+    """
+    from edaq_jax.io.run_setup import strategy_settings as settings_of
+    from edaq_jax.search import sweeps
+
+    strategy = sweeps.make_strategy(name, paper_problem(), 16, 4, 20)
+    recorded = settings_of(strategy, strategy.default_params())
+    out = {k: v for k, v in recorded["settings"].items() if k not in SIZE_FIELDS}
+    if "reading" in recorded:
+        out["reading"] = recorded["reading"]
+    return out
 
 
 def build_groups(spec: SweepSpec) -> list[Group]:

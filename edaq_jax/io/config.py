@@ -33,6 +33,7 @@ __all__ = [
     "library_error",
     "read_config_file",
     "read_table",
+    "strategy_label",
 ]
 
 NO_VALUE = object()  # a ConfigError that names no single value
@@ -49,6 +50,23 @@ STRATEGY_NAMES = {
     "snes": "SNES",
     "edaq_chain": "EDA_Q (Gaussian chain)",
 }
+
+
+def strategy_label(name: str, variant: str | None = None) -> str:
+    """The name a tool prints for strategy ``name``, EDA_Q's reading always named.
+
+    ``"edaq"`` runs a reading (``variant``, else the library's default), so its
+    label says which: ``"EDA_Q (pooled)"``, ``"EDA_Q (literal)"``; ``"edaq:<reading>"``
+    (the sweep's form) names its own. Other strategies have one form each.
+    """
+    base, colon, named = name.partition(":")
+    if base != "edaq":
+        return STRATEGY_NAMES[base]
+    if not colon and variant is None:
+        from edaq_jax.strategies.edaq import DEFAULT_VARIANT  # imports JAX: only when asked
+
+        variant = DEFAULT_VARIANT
+    return f"{STRATEGY_NAMES[base]} ({named if colon else variant})"
 
 
 class ConfigError(ValueError):

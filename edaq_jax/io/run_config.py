@@ -93,8 +93,9 @@ class RunConfig:
       regrid_every: EDA_Q and UMDA: generations between multi-resolution
         steps of the level grid (0: the paper's fixed grid).
       edaq_variant: EDA_Q's reading of eq. (12)-(17), a name in
-        ``edaq_jax.strategies.edaq.READINGS`` (docs/edaq.md); the paper's
-        values use ``"literal"``.
+        ``edaq_jax.strategies.edaq.READINGS`` (docs/edaq.md); the paper
+        preset (these defaults) uses ``"literal"``, the paper's text as
+        written; the walking preset, like the library, ``DEFAULT_VARIANT``.
       generations: G, the budget (paper: 100).
       seed: PRNG seed, 0 <= seed < 2**32.
       checkpoint_every: generations per chunk; a checkpoint can be written
@@ -199,9 +200,13 @@ CONFIG_KEYS = tuple(f.name for f in dataclasses.fields(RunConfig) if f.name != "
 RESULT_NEUTRAL = ("model", "checkpoint_seconds")
 
 # Named starting points of a run; a flag or config key given explicitly wins
-# over its preset's value. "paper" is the paper's experiment as the project
-# first read it; "walking" (the CLI's default) is what docs/results.md
-# ("A gait that walks") measured to give gaits that walk (docs/edaq.md).
+# over its preset's value. "paper" is the paper's experiment as its text reads:
+# 16 x 100 and EDA_Q's "literal" reading of eq. (12)-(17), kept so that the
+# paper's own run can be repeated (every output names the reading: result.json's
+# settings.variant and label, the summary, the figure titles); "walking" (the
+# CLI's default) runs the library's default reading (DEFAULT_VARIANT, pooled,
+# as the sweep, the notebooks and EDAQ.from_problem do) and is what
+# docs/results.md ("A gait that walks") measured to give gaits that walk.
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "walking": {

@@ -99,7 +99,8 @@ def strategy_settings(strategy: Any, params: Any) -> dict[str, Any]:
 
     Returns ``{"settings": {name: int or str}, "parameters": {name: float}}``
     (sizes, constraint handling, EDA_Q's variant; the bounds are the problem's
-    and are left out); EDA_Q's epsilon and the Gaussian EDA's
+    and are left out), and for EDA_Q and EDA_Q chain ``"reading"``: the
+    reading's fields (``EDAQReading``, docs/edaq.md); EDA_Q's epsilon and the Gaussian EDA's
     init_std and std_floor appear here although no flag sets them.
     """
     settings = {
@@ -108,7 +109,13 @@ def strategy_settings(strategy: Any, params: Any) -> dict[str, Any]:
         if isinstance(getattr(strategy, f.name), (bool, int, float, str))
     }
     parameters = {f.name: float(getattr(params, f.name)) for f in dataclasses.fields(params)}
-    return {"settings": settings, "parameters": parameters}
+    out = {"settings": settings, "parameters": parameters}
+    reading = getattr(strategy, "reading", None)
+    if dataclasses.is_dataclass(reading):
+        # EDA_Q's reading by name is in settings; its four choices spelled out here,
+        # so an output says what it ran even where the name's meaning changes.
+        out["reading"] = dataclasses.asdict(reading)
+    return out
 
 
 def check_settings_used(config: RunConfig, explicit: set[str]) -> None:
