@@ -18,6 +18,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -191,9 +192,11 @@ def test_model_file_and_compare(tmp_path: Path, paper_run: tuple[Path, dict]) ->
 
 
 def test_dense_cost_model_file_and_summary(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """[gait] dense_cost = true: the search optimises the dense cost; the table shows the check."""
+    """[gait] dense_cost = true: the search optimises the dense cost; the table shows the check,
+    says why each phase changed the best, and the figures name the gait they show."""
+    titles = _figure_titles(monkeypatch)
     model = tmp_path / "dense.toml"  # the file of docs/results.md
     model.write_text("[gait]\ndense_cost = true\n")
     out = tmp_path / "out"
@@ -222,6 +225,26 @@ def test_dense_cost_model_file_and_summary(
     assert float(lines["dense: zmp margin min (m)"]) == pytest.approx(
         dense["zmp_margin_min_m"], rel=1e-3
     )
+    # One line a phase, in order, each with the reason the result.json fields give.
+    heads = ("generations:", "refinement:", "polish:", "reported:")
+    story = [line for line in table.splitlines() if line.startswith(heads)]
+    assert [line.partition(":")[0] + ":" for line in story] == list(heads)
+    polish = r["polish"]
+    if polish["dense_feasible_start"]:
+        assert "passes the dense check" in story[2]
+    else:
+        assert "fails the dense check" in story[2]
+        assert all(name in story[2] for name in polish["dense_violations_start"])
+        assert polish["dense_violations_start"], "a gait failing the check violates something"
+    assert ("becomes the best" in story[2]) == polish["accepted"]
+    assert story[3].endswith(f"cost {r['best_cost']:.6g}")
+    # The figures name the gait the run reports (the polished one when it was accepted).
+    gait = "polished gait" if polish["accepted"] else None
+    shown = gait or titles["zmp.png"][0].partition("ZMP of the ")[2].partition(" (cost")[0]
+    assert shown in story[3]
+    assert titles["zmp.png"][0].startswith(f"EDA_Q (pooled): ZMP of the {shown} (cost ")
+    assert f"reported best is the {shown}" in titles["convergence.png"][0]
+    assert titles["gait.png"][0].startswith(f"EDA_Q (pooled): {shown} (cost ")
 
 
 # Bad input -----------------------------------------------------------------
@@ -601,3 +624,153 @@ def test_every_tool_writes_one_error_form(message: str, line: str) -> None:
     from edaq_jax.cli.common import error_text
 
     assert error_text(message) == line
+
+
+# What the outputs say: EDA_Q's reading, each phase's reason, the gait figures show ----
+
+
+def _figure_titles(monkeypatch: pytest.MonkeyPatch) -> dict[str, list[str]]:
+    """file name -> the titles (suptitle first) of every figure saved from now on."""
+    from edaq_jax.io import figures, gait_figure, plotting
+
+    titles: dict[str, list[str]] = {}
+
+    def keep(fig: Any, path: Any) -> str:
+        sup = [fig._suptitle.get_text()] if fig._suptitle is not None else []
+        titles[Path(path).name] = sup + [ax.get_title() for ax in fig.axes]
+        return plotting._save(fig, path)
+
+    monkeypatch.setattr(figures, "_save", keep)
+    monkeypatch.setattr(gait_figure, "_save", keep)
+    return titles
+
+
+def test_paper_preset_names_its_reading_everywhere(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Must show (issue 30): the paper preset runs EDA_Q's literal reading and says so in
+    result.json, the terminal summary and the figure titles; stage lines go to stderr."""
+    import dataclasses
+
+    from edaq_jax.strategies.edaq import DEFAULT_VARIANT, READINGS
+
+    titles = _figure_titles(monkeypatch)
+    out = tmp_path / "B"
+    argv = ["--strategy", "edaq", "--preset", "paper", "--generations", "5"]
+    assert run.main([*argv, "--out", str(out)]) == 0
+    printed = capsys.readouterr()
+    r = json.loads((out / "result.json").read_text())
+    assert r["label"] == "EDA_Q (literal)" and r["settings"]["variant"] == "literal"
+    assert r["reading"] == dataclasses.asdict(READINGS["literal"])
+    assert r["config"]["edaq_variant"] == "literal"
+    header = printed.out.splitlines()[0].split()
+    assert header == ["EDA_Q", "(literal)"]
+    assert f"EDA_Q reading literal (the default is {DEFAULT_VARIANT}" in printed.out
+    assert titles["zmp.png"][0] == (
+        f"EDA_Q (literal): ZMP of the best gait of 5 generations (cost {r['best_cost']:.4g})"
+    )
+    assert any(t.startswith("EDA_Q (literal): best gait of 5") for t in titles["gait.png"])
+    assert any("the best gait of 5 generations" in t for t in titles["torques.png"])
+    assert "reported best is the best gait of 5 generations" in titles["convergence.png"][0]
+    # Stage messages on stderr, one a phase, and none with --quiet.
+    assert "compiling EDA_Q" in printed.err and "writing the figures" in printed.err
+    assert run.main([*argv, "--out", str(tmp_path / "quiet"), "--quiet"]) == 0
+    quiet = capsys.readouterr()
+    assert quiet.out == "" and quiet.err == ""
+
+
+def test_the_api_and_the_walking_preset_share_the_default_reading() -> None:
+    from edaq_jax import EDAQ, GaitProblem
+    from edaq_jax.strategies.edaq import DEFAULT_VARIANT
+
+    assert DEFAULT_VARIANT == "pooled"
+    assert EDAQ.from_problem(GaitProblem.paper()).variant == DEFAULT_VARIANT
+    assert run_config.preset_config("walking").edaq_variant == DEFAULT_VARIANT
+    helptext = run.build_parser().format_help()
+    assert f"{DEFAULT_VARIANT} reading" in helptext and "literal reading" in helptext
+
+
+def _phase_run(**fields: Any) -> Any:
+    """A RunOutcome stand-in with the fields ``phase_story`` reads."""
+    from types import SimpleNamespace
+
+    return SimpleNamespace(**{"found": True, "refine": None, "polish": None, **fields})
+
+
+def _polish(**fields: Any) -> dict[str, Any]:
+    base = {"iterations": 12, "message": "Optimization terminated successfully"}
+    return {**base, "dense_violations_start": {}, **fields}
+
+
+def test_phase_story_gives_each_phase_its_reason() -> None:
+    from edaq_jax.cli.summary import phase_story
+
+    refine = {"steps": 100, "num_starts": 65, "eda_best_cost": 0.9, "refined_best_cost": 0.1357}
+    polish = _polish(
+        dense_feasible_start=False,
+        dense_violations_start={"ZM": 0.0021, "TP": 0.05},
+        dense_feasible=True,
+        cost_start=0.1357,
+        cost=0.2764,
+        accepted=True,
+    )
+    story = phase_story(_phase_run(refine=refine, polish=polish, best_cost=0.2764), 200)
+    assert story == [
+        "generations: the search's best gait costs 0.9",
+        "refinement: 100 gradient steps from 65 starts lowered the best cost to 0.1357",
+        "polish: the refined gait fails the dense check (ZM 2.1 mm, TP 0.05 rad); the "
+        "dense-feasible polished gait costs 0.2764 (more: the penalty cost does not see the "
+        "dense check) and becomes the best",
+        "reported: the polished gait, cost 0.2764",
+    ]
+    # The refinement found nothing better; the polish found no dense-feasible gait.
+    refine = {**refine, "refined_best_cost": 0.95}
+    polish = _polish(
+        dense_feasible_start=False,
+        dense_violations_start={"GND": 0.0004},
+        dense_feasible=False,
+        cost_start=0.9,
+        cost=0.8,
+        accepted=False,
+    )
+    story = phase_story(_phase_run(refine=refine, polish=polish, best_cost=0.9), 200)
+    assert story[1] == (
+        "refinement: 100 gradient steps from 65 starts found nothing below 0.9; the search's "
+        "gait stays"
+    )
+    assert story[2].startswith("polish: the search's gait fails the dense check (GND 0.4 mm); ")
+    assert "found no dense-feasible gait" in story[2] and story[2].endswith(
+        "the search's gait stays"
+    )
+    assert story[3] == "reported: the best gait of 200 generations, cost 0.9"
+    # A dense-feasible start, polished to a lower cost; then one the polish did not better.
+    polish = _polish(
+        dense_feasible_start=True, dense_feasible=True, cost_start=0.5, cost=0.4, accepted=True
+    )
+    story = phase_story(_phase_run(polish=polish, best_cost=0.4), 7)
+    assert story[0] == "generations: the search's best gait costs 0.5"
+    assert story[1] == (
+        "polish: the search's gait passes the dense check; the polished gait passes it too at a "
+        "lower cost, 0.4, and becomes the best"
+    )
+    polish = {**polish, "cost": 0.6, "accepted": False}
+    story = phase_story(_phase_run(polish=polish, best_cost=0.5), 7)
+    assert story[1] == (
+        "polish: the search's gait passes the dense check; the polished gait costs 0.6, not "
+        "less, so the search's gait stays"
+    )
+    assert story[2] == "reported: the best gait of 7 generations, cost 0.5"
+
+
+def test_a_failed_write_is_one_line_whatever_its_cause_says() -> None:
+    """Every tool prints ``cannot_write``'s text after ``<prog>: error:``; a cause whose
+    message spans lines (an exception's text) must not break the one-line form."""
+    from edaq_jax.cli.common import cannot_write
+
+    assert cannot_write(OSError("disk\nfull\n  at offset 4"), "runs/x") == (
+        "cannot write runs/x: disk full at offset 4"
+    )
+    err = OSError(28, "No space left on device", "runs/x/zmp.png")
+    assert cannot_write(err, "runs/x") == (
+        "cannot write runs/x/zmp.png: No space left on device (ENOSPC)"
+    )

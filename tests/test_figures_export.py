@@ -364,3 +364,64 @@ def test_write_bytes_atomic_cleans_up_on_failure(tmp_path):
     export.write_bytes_atomic(path, b"second")
     assert path.read_bytes() == b"second"
     assert sorted(os.listdir(tmp_path)) == ["blob.bin", "occupied"]
+
+
+def _saved_figures(monkeypatch) -> list:
+    """Every figure ``edaq_jax.io.figures`` saves from now on (still written to disk)."""
+    from edaq_jax.io import gait_figure
+
+    saved = []
+
+    def keep(fig, path):
+        saved.append(fig)
+        return plotting._save(fig, path)
+
+    monkeypatch.setattr(figures, "_save", keep)
+    monkeypatch.setattr(gait_figure, "_save", keep)
+    return saved
+
+
+def test_convergence_shows_the_polish_and_names_the_reported_best(tmp_path, monkeypatch):
+    """The polish is a point after the refinement; the title names the reported gait."""
+    saved = _saved_figures(monkeypatch)
+    history = _fake_history()
+    g = len(history["best_cost"])
+    refined = np.linspace(history["best_cost"][-1], history["best_cost"][-1] / 2, 5)
+    refinement = {"EDA_Q (pooled)": (g + np.arange(1, 6) * 2.5, refined)}
+    polish = {"EDA_Q (pooled)": (g + 14.0, 0.2764, True)}
+    path = tmp_path / "convergence.png"
+    figures.plot_convergence(
+        {"EDA_Q (pooled)": history},
+        path,
+        refinement=refinement,
+        polish=polish,
+        best=("EDA_Q (pooled)", "polished gait (cost 0.2764)"),
+    )
+    _assert_png(path, str(path))
+    (ax,) = saved[0].axes
+    assert ax.get_title().endswith(
+        "EDA_Q (pooled): reported best is the polished gait (cost 0.2764)"
+    )
+    labels = ax.get_legend_handles_labels()[1]
+    assert (
+        "EDA_Q (pooled): polish (SLSQP, dense check), cost 0.2764, accepted: the reported best"
+        in (labels)
+    )
+    # The polish's point is on the axes, after the refinement's last point.
+    (point,) = [line for line in ax.get_lines() if line.get_marker() == "*"]
+    assert point.get_xdata()[0] == g + 14.0 and point.get_ydata()[0] == 0.2764
+    assert ax.get_xlim()[1] >= g + 14.0
+
+
+def test_gait_and_torque_figures_name_their_gait(tmp_path, reports, problem, monkeypatch):
+    saved = _saved_figures(monkeypatch)
+    before, after = reports
+    figures.plot_torques(
+        before, after, tmp_path / "t.png", 2.94, after="After learning: the refined gait (cost 1)"
+    )
+    figures.plot_gait(
+        after, problem.model, tmp_path / "g.png", title="EDA_Q (literal): refined gait"
+    )
+    titles = [ax.get_title() for ax in saved[0].axes]
+    assert any(t.startswith("After learning: the refined gait (cost 1): cost ") for t in titles)
+    assert saved[1]._suptitle.get_text().startswith("EDA_Q (literal): refined gait\nGait as stick")

@@ -13,10 +13,16 @@ import jax
 import numpy as np
 
 from edaq_jax.biped.cost import CONSTRAINTS, dense_summary
-from edaq_jax.io.results import NO_FINITE, ExperimentResult
-from edaq_jax.io.run_config import STRATEGY_NAMES
+from edaq_jax.io.config import strategy_label
+from edaq_jax.io.results import NO_FINITE, ExperimentResult, best_gait_name
+from edaq_jax.strategies.edaq import DEFAULT_VARIANT
 
-__all__ = ["format_summary"]
+__all__ = ["format_summary", "phase_story"]
+
+# The dense constraints measured in metres (printed in mm) and in radians;
+# the others are in their own units (N, N m, rad/s), printed as they are.
+_METRES = ("ZM", "GND", "SOLE")
+_RADIANS = ("TP",)
 
 
 def format_summary(result: ExperimentResult) -> str:
@@ -125,23 +131,31 @@ def format_summary(result: ExperimentResult) -> str:
         )
     row("compile time (s)", [r.compile_time_s for r in runs], "{:.2f}")
     row("run time (s)", [r.run_time_s for r in runs], "{:.3f}")
-    header = ("", [STRATEGY_NAMES[r.name] for r in runs])
+    c = result.config
+    names = {r.name: strategy_label(r.name, c.edaq_variant) for r in runs}
+    header = ("", [names[r.name] for r in runs])
     width = max(len(label) for label, _ in rows)
     cols = [max(len(header[1][i]), *(len(vals[i]) for _, vals in rows)) for i in range(len(runs))]
     lines = []
     for label, vals in [header, *rows]:
         cells = "  ".join(v.rjust(w) for v, w in zip(vals, cols, strict=True))
         lines.append(f"{label.ljust(width)}  {cells}")
-    c = result.config
-    variant = f", EDA_Q reading {c.edaq_variant}" if c.strategy == "edaq" else ""
+    variant = ""
+    if c.strategy == "edaq":
+        variant = f", EDA_Q reading {c.edaq_variant}"
+        if c.edaq_variant != DEFAULT_VARIANT:  # say how to run the default
+            variant += f" (the default is {DEFAULT_VARIANT}: --edaq-variant {DEFAULT_VARIANT})"
     lines.append(
         f"(preset {c.preset}: {c.generations} generations x {c.population_size} samples"
         f"{variant}, seed {c.seed}; '!' marks a violated constraint)"
     )
     for r in runs:
+        if r.found and (r.refine is not None or r.polish is not None):
+            prefix = f"{names[r.name]}, " if len(runs) > 1 else ""
+            lines += [prefix + line for line in phase_story(r, c.generations)]
         if not r.found:
             lines.append(
-                f"{STRATEGY_NAMES[r.name]}: {NO_FINITE} in {r.evaluations} samples: no best "
+                f"{names[r.name]}: {NO_FINITE} in {r.evaluations} samples: no best "
                 "gait (its rows are '-'; no gait figures, gait.xml or trajectory.csv)"
             )
     phases = ", ".join(f"{k} {v:.2f} s" for k, v in result.compile_phases.items())
@@ -152,6 +166,77 @@ def format_summary(result: ExperimentResult) -> str:
         f"{result.checkpoint_time_s:.2f} s waited for"
     )
     return "\n".join(lines)
+
+
+def _violation(name: str, value: float) -> str:
+    if name in _METRES:
+        return f"{name} {value * 1e3:.2g} mm"
+    if name in _RADIANS:
+        return f"{name} {value:.2g} rad"
+    return f"{name} {value:.3g}"
+
+
+def phase_story(run: Any, generations: int) -> list[str]:
+    """One line per phase of a run saying why its best cost changed (or did not).
+
+    The generations, then the refinement and the polish when they ran; the
+    last line names the gait the run reports (``best_gait_name``).
+    """
+    if not run.found:
+        return []
+    refine, polish = run.refine, run.polish
+    search_cost = run.best_cost if refine is None else refine["eda_best_cost"]
+    if polish is not None and refine is None:
+        search_cost = polish["cost_start"]
+    lines = [f"generations: the search's best gait costs {search_cost:.6g}"]
+    start = "search's gait"
+    if refine is not None:
+        if refine["refined_best_cost"] < refine["eda_best_cost"]:
+            start = "refined gait"
+            lines.append(
+                f"refinement: {refine['steps']} gradient steps from {refine['num_starts']} "
+                f"starts lowered the best cost to {refine['refined_best_cost']:.6g}"
+            )
+        else:
+            lines.append(
+                f"refinement: {refine['steps']} gradient steps from {refine['num_starts']} "
+                f"starts found nothing below {refine['eda_best_cost']:.6g}; the search's gait stays"
+            )
+    if polish is not None:
+        violated = ", ".join(
+            _violation(k, v) for k, v in polish.get("dense_violations_start", {}).items()
+        )
+        if not polish["dense_feasible_start"]:
+            fails = f"the {start} fails the dense check" + (f" ({violated})" if violated else "")
+            if polish["accepted"]:
+                higher = polish["cost"] > polish["cost_start"]
+                lines.append(
+                    f"polish: {fails}; the dense-feasible polished gait costs {polish['cost']:.6g}"
+                    + (" (more: the penalty cost does not see the dense check)" if higher else "")
+                    + " and becomes the best"
+                )
+            else:
+                lines.append(
+                    f"polish: {fails}; {polish['iterations']} SLSQP iterations found no "
+                    f"dense-feasible gait ({polish['message']}), so the {start} stays"
+                )
+        elif polish["accepted"]:
+            lines.append(
+                f"polish: the {start} passes the dense check; the polished gait passes it too "
+                f"at a lower cost, {polish['cost']:.6g}, and becomes the best"
+            )
+        else:
+            why = (
+                f"costs {polish['cost']:.6g}, not less"
+                if polish["dense_feasible"]
+                else "fails the dense check"
+            )
+            lines.append(
+                f"polish: the {start} passes the dense check; the polished gait {why}, "
+                f"so the {start} stays"
+            )
+    lines.append(f"reported: the {best_gait_name(run, generations)}, cost {run.best_cost:.6g}")
+    return lines
 
 
 def _cache_text() -> str:

@@ -168,6 +168,7 @@ def plot_torques(
     report_after: Any,
     path: str | os.PathLike,
     torque_limit_nm: float,
+    after: str = "After learning",
 ) -> str:
     """Paper Figs. 5-6: joint torques before (first generation's best) and after learning.
 
@@ -177,6 +178,8 @@ def plot_torques(
         evaluation (its panel says so instead of drawing a gait).
       path: PNG file to write.
       torque_limit_nm: servo rating, drawn as ±lines (paper: 30 kg cm = 2.94 N m).
+      after: the lower panel's title, naming the gait it shows (a run says
+        which: "After learning: the polished gait (cost 0.2764)").
 
     Returns:
       ``path`` as a string.  Two panels, one curve per joint (``JOINT_NAMES``:
@@ -202,7 +205,7 @@ def plot_torques(
         ax_before.set_yticks([])
     else:
         _torque_panel(ax_before, report_before, limit, "Before learning (first generation's best)")
-    _torque_panel(ax_after, report_after, limit, "After learning")
+    _torque_panel(ax_after, report_after, limit, after)
     ax_after.set_xlabel("time in the cycle (s)")
     handles, labels = (
         ax_before if report_before is not None else ax_after
@@ -240,6 +243,8 @@ def plot_convergence(
     histories: Mapping[str, Mapping[str, Any]],
     path: str | os.PathLike,
     refinement: Mapping[str, tuple[Any, Any]] | None = None,
+    polish: Mapping[str, tuple[float, float, bool]] | None = None,
+    best: tuple[str, str] | None = None,
 ) -> str:
     """Paper Fig. 7: objective value against epoch for one or more strategies.
 
@@ -252,6 +257,11 @@ def plot_convergence(
       refinement: strategy name -> (x, best_cost), each (S,): a gradient
         refinement after the generations, drawn as its own dashed phase;
         x in generation equivalents (evaluation equivalents / population size).
+      polish: strategy name -> (x, cost, accepted): the constrained polish
+        after them, a marked point joined to the last phase's end (filled when
+        its gait became the best, hollow when it was not accepted).
+      best: (strategy name, what its reported best is, e.g. "polished gait
+        (cost 0.2764)"), named in the title; None leaves the paper's title.
 
     Returns:
       ``path`` as a string.  The y axis is logarithmic when the positive
@@ -260,6 +270,7 @@ def plot_convergence(
     """
     if not isinstance(histories, Mapping) or not histories:
         raise ValueError("histories: expected a non-empty mapping of strategy name -> history dict")
+    reported = best  # (the refinement's loop below reuses the name)
     fig = _figure(8.0, 4.5)
     ax = fig.add_subplot()
     values = []
@@ -298,18 +309,42 @@ def plot_convergence(
         ax.plot(x, best, color=color, lw=2.0, ls="--", label=f"{name}: gradient refinement")
         ax.axvline(x[0], color=color, lw=0.8, ls=":", alpha=0.7)
         values.append(best[np.isfinite(best)])
+    ends = {name: (x[-1], best[-1]) for name, (x, best) in (refinement or {}).items()}
+    for name, (x, cost, accepted) in (polish or {}).items():
+        color = f"C{names.index(name) % 10}" if name in names else "k"
+        if name not in ends and name in histories:
+            last = _finite(np.asarray(histories[name].get("best_cost", [np.nan]), np.float64))
+            ends[name] = (float(last.shape[-1]), float(np.ravel(last)[-1]))
+        if name in ends and math.isfinite(cost):
+            ax.plot([ends[name][0], x], [ends[name][1], cost], color=color, lw=1.0, ls=":")
+        what = "accepted: the reported best" if accepted else "not accepted"
+        ax.plot(
+            [x],
+            [cost],
+            marker="*",
+            ms=13,
+            ls="none",
+            color=color,
+            mfc=color if accepted else "white",
+            label=f"{name}: polish (SLSQP, dense check), cost {cost:.4g}, {what}",
+        )
+        if math.isfinite(cost):
+            values.append(np.asarray([cost]))
     v = np.concatenate(values) if values else np.zeros(0)
     positive = v[v > 0]
     if positive.size and v.size == positive.size and positive.max() > _LOG_RATIO * positive.min():
         ax.set_yscale("log")
     ax.set_xlabel(
-        "epoch (generation; refinement in evaluation equivalents / population)"
-        if refinement
+        "epoch (generation; refinement and polish in evaluation equivalents / population)"
+        if refinement or polish
         else "epoch (generation)"
     )
     integer_ticks(ax.xaxis)  # generations are whole numbers: no tick at 2.5
     ax.set_ylabel("objective function (cost)")
-    ax.set_title("Objective function against epoch (cf. paper Fig. 7)")
+    title = "Objective function against epoch (cf. paper Fig. 7)"
+    if reported is not None:
+        title += f"\n{reported[0]}: reported best is the {reported[1]}"
+    ax.set_title(title)
     never = [
         name
         for name, h in histories.items()

@@ -108,13 +108,17 @@ def _draw_pose(
     ax.plot(pts["hip"][k, 0] + dx, pts["hip"][k, 1], "o", color="0.25", ms=lw + 1, alpha=alpha)
 
 
-def plot_gait(report: Any, model: BipedModel, path: str | os.PathLike) -> str:
+def plot_gait(
+    report: Any, model: BipedModel, path: str | os.PathLike, title: str | None = None
+) -> str:
     """Stick figures of one cycle: overlaid poses, joint angles and a strip in time order.
 
     Args:
       report: ``GaitReport`` of one gait (its landmarks and absolute angles).
       model: the robot the report was evaluated with (link lengths).
       path: PNG file to write.
+      title: which gait this is (a run names it: "EDA_Q (pooled): polished
+        gait (cost 0.2764)"), put before the figure's own title.
 
     Returns:
       ``path`` as a string.  Top left: every sample overlaid in the stance
@@ -153,7 +157,8 @@ def plot_gait(report: Any, model: BipedModel, path: str | os.PathLike) -> str:
     grid = fig.add_gridspec(2, 2, height_ratios=[5.2, strip_height], width_ratios=[1.0, 1.25])
     status = "feasible" if bool(report.feasible) else "infeasible"
     fig.suptitle(
-        f"Gait as stick figures: one step, {ns} samples over {cycle.period:.2f} s; "
+        ("" if title is None else f"{title}\n")
+        + f"Gait as stick figures: one step, {ns} samples over {cycle.period:.2f} s; "
         f"cost {float(report.cost):.4g}, {status}"
     )
 

@@ -27,7 +27,8 @@ from edaq_jax.biped.model import JOINT_NAMES
 from edaq_jax.biped.problem import GaitProblem
 from edaq_jax.io.atomic import to_strict_json, write_json_atomic
 from edaq_jax.io.checkpoints import package_version
-from edaq_jax.io.run_config import STRATEGY_NAMES, RunConfig
+from edaq_jax.io.config import strategy_label
+from edaq_jax.io.run_config import RunConfig
 from edaq_jax.io.run_setup import build_strategy, strategy_settings
 from edaq_jax.io.rundir import read_manifest, record_written
 
@@ -38,6 +39,7 @@ __all__ = [
     "RESULT_FILE",
     "ExperimentResult",
     "RunOutcome",
+    "best_gait_name",
     "git_commit",
     "numpy_report",
     "result_json",
@@ -165,6 +167,20 @@ def git_commit(path: str | os.PathLike | None = None) -> str | None:
     return head + ("-dirty" if dirty else "") if head else None
 
 
+def best_gait_name(run: RunOutcome, generations: int) -> str:
+    """Which gait a run's best is, in the words the figures and the summary use.
+
+    ``"polished gait"`` when the polish's gait was accepted, ``"refined gait"``
+    when the refinement lowered the search's best, else ``"best gait of G
+    generations"`` (the search's own).
+    """
+    if run.polish is not None and run.polish["accepted"]:
+        return "polished gait"
+    if run.refine is not None and run.refine["refined_best_cost"] < run.refine["eda_best_cost"]:
+        return "refined gait"
+    return f"best gait of {generations} generations"
+
+
 def _fields(obj: Any) -> dict[str, Any]:
     return {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
 
@@ -179,7 +195,14 @@ def _run_json(run: RunOutcome, settings: Mapping[str, Any]) -> dict[str, Any]:
     if not run.found:
         # No gait was ever evaluated finite: no best gait, no report of one.
         samples = run.evaluations
-        keep = ("strategy", "history", "key_pose_joint_names", "first_generation", "evaluations")
+        keep = (
+            "strategy",
+            "label",
+            "history",
+            "key_pose_joint_names",
+            "first_generation",
+            "evaluations",
+        )
         keep += ("evaluation_equivalents", "refine", "polish", "compile_time_s", "run_time_s")
         keep += ("finite_evaluation", *settings)
         out = {k: (v if k in keep else None) for k, v in out.items()}
@@ -195,6 +218,8 @@ def _run_json_all(run: RunOutcome, settings: Mapping[str, Any]) -> dict[str, Any
     r = run.report
     return {
         "strategy": run.name,
+        # The name the summary and the figures print: EDA_Q's reading named.
+        "label": strategy_label(run.name, settings["settings"].get("variant")),
         **settings,
         "best_cost": run.best_cost,
         # Every metric tell returned, under tell's own names (as in the sweep's history.npz).
@@ -273,6 +298,14 @@ def result_json(result: ExperimentResult) -> dict[str, Any]:
     return to_strict_json(out)
 
 
+def _polish_x(run: RunOutcome, config: RunConfig) -> float:
+    """Where the polish's point goes on convergence.png: after the last phase
+    before it, its cost evaluations added, in generations of this run's population."""
+    per_generation = run.evaluations / config.generations
+    before = run.evaluations if run.refine is None else run.refine["evaluation_equivalents"]
+    return (before + run.polish["evaluations"]) / per_generation
+
+
 def write_outputs(out_dir: str | os.PathLike, result: ExperimentResult) -> dict[str, Path]:
     """Write the figures, gait.xml, trajectory.csv and, last, result.json.
 
@@ -299,18 +332,23 @@ def write_outputs(out_dir: str | os.PathLike, result: ExperimentResult) -> dict[
                     paths[name].unlink()
             del paths[name]
     record_written(out, *paths)
-    title = f"{STRATEGY_NAMES[main.name]}: best gait of {config.generations} generations"
+    labels = {n: strategy_label(n, config.edaq_variant) for n in result.runs}
+    # Every figure names the gait it shows: the polished, the refined or the search's.
+    gait = f"{best_gait_name(main, config.generations)} (cost {main.best_cost:.4g})"
     if main.found:
-        figures.plot_zmp(main.report, paths["zmp.png"], title=title)
+        figures.plot_zmp(
+            main.report, paths["zmp.png"], title=f"{labels[main.name]}: ZMP of the {gait}"
+        )
         figures.plot_torques(
             main.first_report if main.first_found else None,
             main.report,
             paths["torques.png"],
             float(problem.model.torque_limit_nm),
+            after=f"After learning: the {gait}",
         )
-    histories = {STRATEGY_NAMES[n]: r.history for n, r in result.runs.items()}
+    histories = {labels[n]: r.history for n, r in result.runs.items()}
     refinement = {
-        STRATEGY_NAMES[n]: (
+        labels[n]: (
             # evaluation equivalents in generations of this run's population
             r.refine["history"]["evaluation_equivalents"] * config.generations / r.evaluations,
             r.refine["history"]["best_cost"],
@@ -318,9 +356,22 @@ def write_outputs(out_dir: str | os.PathLike, result: ExperimentResult) -> dict[
         for n, r in result.runs.items()
         if r.refine is not None and config.refine_steps > 0
     }
-    figures.plot_convergence(histories, paths["convergence.png"], refinement=refinement)
+    polish = {
+        labels[n]: (_polish_x(r, config), r.polish["cost"], r.polish["accepted"])
+        for n, r in result.runs.items()
+        if r.polish is not None
+    }
+    figures.plot_convergence(
+        histories,
+        paths["convergence.png"],
+        refinement=refinement,
+        polish=polish,
+        best=(labels[main.name], gait) if main.found else None,
+    )
     if main.found:
-        figures.plot_gait(main.report, problem.model, paths["gait.png"])
+        figures.plot_gait(
+            main.report, problem.model, paths["gait.png"], title=f"{labels[main.name]}: {gait}"
+        )
         export.write_replay_mjcf(
             paths["gait.xml"], problem.model, main.best_key_poses, problem.gait
         )

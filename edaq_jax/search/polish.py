@@ -35,6 +35,7 @@ import functools
 import math
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -238,6 +239,7 @@ def polish(
     max_iterations: int = 100,
     tolerance: float | None = None,
     compiling: CompileInBackground | None = None,
+    callback: Callable[[], None] | None = None,
 ) -> PolishResult:
     """Minimise eq. (10) on the dense grid subject to the dense check's constraints.
 
@@ -255,6 +257,8 @@ def polish(
       compiling: a ``CompileInBackground`` of this problem, the start's dtype
         and ``beta``, started earlier; the polish waits for it (None: the
         pass compiles here, on its first call).
+      callback: called with no argument after each SLSQP iteration
+        (scipy's ``callback``; a progress bar's count), or None.
 
     Returns:
       A ``PolishResult``; its ``dense_feasible`` is the dense check of the
@@ -309,6 +313,7 @@ def polish(
         bounds=list(zip(lower, upper, strict=True)),
         method="SLSQP",
         options={"maxiter": int(max_iterations), "ftol": float(tolerance)},
+        callback=None if callback is None else lambda xk: callback(),
     )
     seconds = time.perf_counter() - t0
     x = np.clip(np.asarray(res.x, dtype=np.float64), lower, upper)

@@ -10,6 +10,8 @@ record (``refine``, ``polish``) and, when it found a better gait, that gait.
 from __future__ import annotations
 
 import dataclasses
+import logging
+import sys
 import time
 from typing import Any
 
@@ -17,12 +19,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from edaq_jax.biped.cost import DENSE_CONSTRAINTS
 from edaq_jax.biped.problem import GaitProblem
 from edaq_jax.io.results import RunOutcome, numpy_report
 from edaq_jax.io.run_config import RunConfig
 from edaq_jax.io.run_setup import RunSetup
 
 __all__ = ["polish_phase", "refine_phase"]
+
+logger = logging.getLogger(__name__)
 
 
 def refine_phase(
@@ -48,12 +53,18 @@ def refine_phase(
         starts.append(np.asarray(population)[order[: strategy.num_elites]])
         ranking = len(costs)
     starts = jnp.asarray(np.concatenate(starts), dtype=jnp.asarray(run.best_key_poses).dtype)
+    logger.info(
+        "refinement: compiling and running %d gradient steps from %d starts ...",
+        config.refine_steps,
+        int(starts.shape[0]),
+    )
     t0 = time.perf_counter()
     refined = refine(problem, starts, steps=config.refine_steps)
     jax.block_until_ready(refined.cost)
     refine_time_s = time.perf_counter() - t0
     costs = np.asarray(refined.cost)
     i = int(np.argmin(np.where(np.isfinite(costs), costs, np.inf)))
+    logger.info("measuring the cost of a gradient against a cost evaluation ...")
     t0 = time.perf_counter()
     ratio = gradient_cost_ratio(problem)
     ratio_time_s = time.perf_counter() - t0
@@ -99,7 +110,11 @@ def refine_phase(
 
 
 def polish_phase(
-    run: RunOutcome, problem: GaitProblem, config: RunConfig, compiling: Any = None
+    run: RunOutcome,
+    problem: GaitProblem,
+    config: RunConfig,
+    compiling: Any = None,
+    progress: bool = False,
 ) -> RunOutcome:
     """The constrained polish (edaq_jax.search.polish) of the best gait so far.
 
@@ -108,13 +123,35 @@ def polish_phase(
     cost of the problem like every best_cost (no penalty is left), so it may
     be above the infeasible gait's it replaces.  ``compiling``: the polish's
     pass compiling since the run began (``polish.CompileInBackground``), or None.
+    ``progress``: a bar on stderr over the SLSQP iterations (it stops at
+    convergence, usually well before ``polish_iterations``).
     """
+    from tqdm import tqdm
+
     from edaq_jax.search import polish
 
-    t0 = time.perf_counter()
-    res = polish.polish(
-        problem, run.best_key_poses, max_iterations=config.polish_iterations, compiling=compiling
+    logger.info(
+        "polish: SLSQP on the dense check's constraints, up to %d iterations "
+        "(waiting for its compile first if it is not done) ...",
+        config.polish_iterations,
     )
+    t0 = time.perf_counter()
+    bar = tqdm(
+        total=config.polish_iterations,
+        unit="it",
+        desc="polish",
+        file=sys.stderr,
+        disable=not progress,
+        dynamic_ncols=True,
+    )
+    with bar:
+        res = polish.polish(
+            problem,
+            run.best_key_poses,
+            max_iterations=config.polish_iterations,
+            compiling=compiling,
+            callback=lambda: bar.update(1),
+        )
     elapsed = time.perf_counter() - t0
     start_dense = bool(run.report.dense_feasible)
     kp = jnp.asarray(res.key_poses, dtype=jnp.asarray(run.best_key_poses).dtype)
@@ -132,6 +169,13 @@ def polish_phase(
         "min_margin": res.min_margin,
         "backoff": polish.DEFAULT_BACKOFF,
         "dense_feasible_start": start_dense,
+        # Which dense constraints the gait it started from violates, and by how
+        # much (each in its own unit): the summary says why the best changed.
+        "dense_violations_start": {
+            name: float(run.report.dense_max_violation[name])
+            for name in DENSE_CONSTRAINTS
+            if not bool(run.report.dense_satisfied[name])
+        },
         "dense_feasible": res.dense_feasible,
         "cost_start": run.best_cost,
         "cost": cost,

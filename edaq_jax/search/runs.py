@@ -271,6 +271,7 @@ def run_experiment(
             bar.close()
         if checkpointer is not None:
             checkpointer.close()
+    logger.info("evaluating the best gaits' reports ...")
     outcomes = {}
     for name, setup in setups.items():
         state = carries[name].state
@@ -299,7 +300,9 @@ def run_experiment(
         phases["gradient/cost ratio (compile and measure)"] = outcomes[main].refine["ratio_time_s"]
     if config.polish_iterations > 0:
         main = config.strategy
-        outcomes[main] = polish_phase(outcomes[main], problem, config, polish_compile)
+        outcomes[main] = polish_phase(
+            outcomes[main], problem, config, polish_compile, progress=progress
+        )
         # The compile ran beside the search: this is what was left of it, and the solve.
         phases["polish (compile and solve)"] = outcomes[main].polish["time_s"]
     return ExperimentResult(
@@ -437,5 +440,6 @@ def _execute_locked(plan: RunPlan, out: Path) -> ExperimentResult:
                 logger.warning("--overwrite removed from %s: %s", out, ", ".join(removed))
         result = run_experiment(plan.config, out, resume=plan.resume, progress=not plan.quiet)
         check_stop()
+        logger.info("writing the figures, gait.xml, trajectory.csv and result.json ...")
         write_outputs(out, result)
     return result
