@@ -102,6 +102,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="R[,R...]",
         help="runs per sweep of the sweep rows (default: the preset's)",
     )
+    parser.add_argument(
+        "--quiet",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="no progress bar and no closing table",
+    )
     return parser
 
 
@@ -140,6 +146,7 @@ def _main(argv: list[str] | None) -> int:
                     repeats=args.repeats,
                     populations=args.populations,
                     sweep_sizes=args.sweep_sizes,
+                    progress=not args.quiet,
                 )
                 check_stop()  # the last safe point: from here the outputs are written whole
                 write_outputs(result, str(out))
@@ -161,7 +168,8 @@ def _main(argv: list[str] | None) -> int:
             raise
         print(f"{PROG}: error: {cannot_write(err, out)}", file=sys.stderr)
         return 1
-    print(markdown_table(result))
+    if not args.quiet:
+        print(markdown_table(result))
     return 0
 
 

@@ -20,7 +20,7 @@ from collections.abc import Sequence
 
 from edaq_jax import _moved_names
 from edaq_jax.biped.simulate import ReplayConfig
-from edaq_jax.cli.common import OneLineParser
+from edaq_jax.cli.common import OneLineParser, stage_messages
 from edaq_jax.cli.replay_tool import (
     MAX_PHYSICS_STEPS,
     add_balance_flags,
@@ -98,7 +98,18 @@ def build_parser() -> argparse.ArgumentParser:
         default=True,
         help="write replay.gif where headless rendering works (MUJOCO_GL, default egl)",
     )
-    p.add_argument("--overwrite", action="store_true", help="replace an existing replay.json")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace a replay.json this command wrote earlier (the run's own quick replay, "
+        "from python -m edaq_jax.run --replay, is replaced without it)",
+    )
+    p.add_argument(
+        "--quiet",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="no progress bar, no stage messages and no closing lines",
+    )
     return p
 
 
@@ -133,6 +144,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             with_robustness=args.robustness,
             render=args.render,
             overwrite=args.overwrite,
+            progress=None if args.quiet else stage_messages(quiet=False),
         )
     except ValueError as exc:
         parser.error(str(exc))
@@ -144,8 +156,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         print(f"{PROG}: error: {cannot_write(err, args.dir)}", file=sys.stderr)
         return 1
-    print(f"replay: {summary_line(report)}")
-    print(f"outputs in {args.dir}")
+    if not args.quiet:
+        print(f"replay: {summary_line(report)}")
+        print(f"outputs in {args.dir}")
     return 0
 
 

@@ -88,8 +88,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = OneLineParser(
         prog=PROG,
         description="EDA_Q biped gait optimisation (Hu, Zhou, Sun, IROS 2006):\n"
-        "by default the walking preset (docs/edaq.md); --preset paper runs the paper's\n"
-        "experiment.",
+        "by default the walking preset (docs/edaq.md; EDA_Q's default pooled reading);\n"
+        "--preset paper runs the paper's experiment (EDA_Q's literal reading).",
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
         argument_default=argparse.SUPPRESS,
@@ -99,8 +99,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument(
         "--preset",
         choices=tuple(run_config.PRESETS),
-        help=f"starting values of every setting below (default {run_config.DEFAULT_PRESET}; "
-        "paper: the paper's 16 x 100 experiment)",
+        help=f"starting values of every setting below (default {run_config.DEFAULT_PRESET}: "
+        f"EDA_Q's {run_config.WALKING_VARIANT} reading, the library's default; paper: the "
+        "paper's 16 x 100 experiment with EDA_Q's literal reading of eq. (12)-(17), the "
+        "paper's text as written)",
     )
     g.add_argument(
         "--strategy",
@@ -278,11 +280,18 @@ def _main(argv: Sequence[str] | None) -> int:
     if not plan.quiet:
         print(format_summary(result))
     if replay:
+        _cli.stage_messages(quiet=plan.quiet)("loading MuJoCo for the replay ...")
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering, before mujoco loads
         from edaq_jax.cli import replay_tool as replay_module
 
         try:
-            report = replay_module.replay_run(plan.out_dir, overwrite=True, with_robustness=False)
+            report = replay_module.replay_run(
+                plan.out_dir,
+                overwrite=True,
+                with_robustness=False,
+                written_by=replay_module.RUN_REPLAY,
+                progress=None if plan.quiet else _cli.stage_messages(quiet=False),
+            )
         except ValueError as exc:
             parser.error(str(exc))
         if not plan.quiet:

@@ -13,10 +13,15 @@ from edaq_jax import bench
 from edaq_jax.cli import bench_tool
 
 
-def run_bench_small(out_dir: str) -> dict:
+def run_bench_small(out_dir: str, progress: bool = False) -> dict:
     """Every measurement at tiny sizes (seconds, not minutes): for tests."""
     result = bench_tool.run_bench(
-        quick=True, repeats=1, populations=(16, 64), sweep_sizes=(4,), grad_populations=(16,)
+        quick=True,
+        repeats=1,
+        populations=(16, 64),
+        sweep_sizes=(4,),
+        grad_populations=(16,),
+        progress=progress,
     )
     bench_tool.write_outputs(result, out_dir)
     return result

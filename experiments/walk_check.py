@@ -31,6 +31,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from tqdm import tqdm
+
 from edaq_jax.biped import simulate as sim
 from edaq_jax.cli import replay_tool
 from edaq_jax.cli.common import OneLineParser
@@ -82,6 +84,7 @@ def run_walk_check(
     with_robustness: bool = True,
     balance: Mapping[str, Any] | None = None,
     first_seed: int = 0,
+    progress: bool = False,
 ) -> dict[str, Any]:
     """Run and replay ``num_seeds`` seeds; the per-seed rows and the summary.
 
@@ -99,6 +102,8 @@ def run_walk_check(
         (``sim.OPEN_LOOP`` plays open loop); default: ReplayConfig's.
       first_seed: the first seed (the balance controller's gains were tuned
         on seeds 100-104, docs/walking.md, away from the evaluation's 0-29).
+      progress: a bar on stderr over the seeds, naming the phase of the
+        current one (its run, its replay); off by default (tests).
 
     Returns:
       JSON-ready dict: ``rows`` (one per seed) and ``summary``.
@@ -115,9 +120,14 @@ def run_walk_check(
     balance = balance_settings(sim.ReplayConfig(**dict(balance or {})))
     out_root = Path(out_dir)
     rows = []
+    bar = tqdm(
+        total=num_seeds, unit="seed", desc="walk_check", file=sys.stderr, disable=not progress
+    )
     for seed in range(first_seed, first_seed + num_seeds):
         out = out_root / f"seed_{seed}"
+        bar.set_postfix_str(f"seed {seed}: run")
         result, run_time_s = _run_seed(seed, out, run_overrides)
+        bar.set_postfix_str(f"seed {seed}: replay")
         config = sim.ReplayConfig(
             num_steps=num_steps,
             servo_hz=float(result["config"]["servo_hz"]),
@@ -133,6 +143,7 @@ def run_walk_check(
             impulses_ns=impulses_ns,
         )
         replay_time_s = time.perf_counter() - t0
+        bar.update(1)
         row = {
             "seed": seed,
             "feasible": bool(result["feasible"]),
@@ -159,6 +170,7 @@ def run_walk_check(
                 from_rest_walked=rob["start_from_rest"]["walked"],
             )
         rows.append(row)
+    bar.close()
     out = {
         "rows": rows,
         "summary": summarise(rows),
@@ -356,6 +368,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="write the table into docs/results.md and the frame strip into docs/figures/",
     )
+    p.add_argument(
+        "--quiet",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="no progress bar over the seeds",
+    )
     return p
 
 
@@ -400,6 +418,7 @@ def main(argv: list[str] | None = None) -> int:
             args.robustness,
             balance=balance,
             first_seed=args.first_seed,
+            progress=not args.quiet,
         )
     except ValueError as exc:
         parser.error(str(exc))

@@ -26,7 +26,7 @@ KEYS = (
 )
 
 
-def test_small_bench_writes_all_keys(tmp_path, monkeypatch):
+def test_small_bench_writes_all_keys(tmp_path, monkeypatch, capsys):
     from bench import run_bench_small  # experiments/bench.py
 
     from edaq_jax.io import atomic as atomic_module
@@ -38,7 +38,13 @@ def test_small_bench_writes_all_keys(tmp_path, monkeypatch):
         return atomic(path, data)
 
     monkeypatch.setattr(atomic_module, "write_bytes_atomic", recording)
-    run_bench_small(str(tmp_path))
+    run_bench_small(str(tmp_path), progress=True)
+    # The bar over the measurements, on stderr, counted to the last.
+    from edaq_jax.cli.bench_tool import BENCH_CASES
+
+    err = capsys.readouterr().err
+    assert "bench: 100%" in err and f"{len(BENCH_CASES)}/{len(BENCH_CASES)}" in err
+    assert BENCH_CASES[-1] in err
     # Every file through the one atomic writer (issue 18: bench.md, throughput.png).
     files = sorted(str(p) for p in tmp_path.rglob("*") if p.is_file())
     assert files == sorted(set(written)) and len(files) == 3

@@ -673,7 +673,7 @@ def test_paper_preset_names_its_reading_everywhere(
     assert any("the best gait of 5 generations" in t for t in titles["torques.png"])
     assert "reported best is the best gait of 5 generations" in titles["convergence.png"][0]
     # Stage messages on stderr, one a phase, and none with --quiet.
-    assert "compiling EDA_Q" in printed.err and "writing the figures" in printed.err
+    assert "compiling EDA_Q" in printed.err and "writing convergence.png ..." in printed.err
     assert run.main([*argv, "--out", str(tmp_path / "quiet"), "--quiet"]) == 0
     quiet = capsys.readouterr()
     assert quiet.out == "" and quiet.err == ""
@@ -719,8 +719,8 @@ def test_phase_story_gives_each_phase_its_reason() -> None:
         "generations: the search's best gait costs 0.9",
         "refinement: 100 gradient steps from 65 starts lowered the best cost to 0.1357",
         "polish: the refined gait fails the dense check (ZM 2.1 mm, TP 0.05 rad); the "
-        "dense-feasible polished gait costs 0.2764 (more: the penalty cost does not see the "
-        "dense check) and becomes the best",
+        "dense-feasible polished gait costs 0.2764 (more than the refined gait's 0.1357: the "
+        "price of passing) and becomes the best",
         "reported: the polished gait, cost 0.2764",
     ]
     # The refinement found nothing better; the polish found no dense-feasible gait.

@@ -264,7 +264,8 @@ def test_bench_sigint_exits_130_without_a_crash(tmp_path: Path) -> None:
     """Item 8: the bench, interrupted, used to die by SIGSEGV after its line in 3 of 6
     trials (the interpreter's teardown with XLA's threads still running)."""
     startup = _startup_s("edaq_jax.bench")
-    args = ["--quick", "--repeats", "1", "--populations", "16", "--sweep-sizes", "2"]
+    # --quiet: no progress bar, so the interrupt's line is all of stderr.
+    args = ["--quick", "--repeats", "1", "--populations", "16", "--sweep-sizes", "2", "--quiet"]
     for i, delay in enumerate((startup + 2.0, startup + 6.0, startup + 10.0)):
         out = tmp_path / f"bench{i}"
         proc = subprocess.Popen(
@@ -437,12 +438,15 @@ def test_replay_full_disk_is_exit_1_naming_the_file(
     _enospc_on(monkeypatch, "replay.json")
     capsys.readouterr()
     argv = [str(out), "--steps", "1", "--no-robustness", "--no-render"]
-    assert replay.main(argv) == 1
-    (line,) = capsys.readouterr().err.strip().splitlines()
-    assert line == (
-        f"edaq_jax.replay: error: cannot write {out / 'replay.json'}: "
+    want = f"edaq_jax.replay: error: cannot write {out / 'replay.json'}: " + (
         "No space left on device (ENOSPC)"
-    ), line
+    )
+    # --quiet: the error is all of stderr; without it, the last line after the stage lines.
+    assert replay.main([*argv, "--quiet"]) == 1
+    assert capsys.readouterr().err.strip().splitlines() == [want]
+    assert replay.main(argv) == 1
+    err = capsys.readouterr().err
+    assert err.strip().splitlines()[-1] == want and "replaying 1 steps" in err
     assert not (out / "replay.json").exists()
 
 

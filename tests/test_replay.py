@@ -377,8 +377,13 @@ def test_cli_writes_outputs_and_refuses_bad_input(
     assert report["animation"] is None and "robustness" not in report
     assert report["config"]["ankle_cop_margin_m"] == sim.ReplayConfig().ankle_cop_margin_m
     assert (out / "replay.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert report["written_by"] == replay_tool.REPLAY_TOOL
     before = (out / "replay.json").read_bytes()
-    assert "--overwrite" in _cli_error([str(out), "--steps", "2"], capsys)
+    # A replay this command wrote is kept: one line in the tools' form names the way on.
+    assert _cli_error([str(out), "--steps", "2"], capsys).startswith(
+        f"edaq_jax.replay: error: DIR: {str(out)!r} (replay.json there was written by "
+        "edaq_jax.replay, not by the run's --replay); allowed: --overwrite to replace it"
+    )
     assert "num_steps" in _cli_error([str(out), "--steps", "0", "--overwrite"], capsys)
     assert "kp_nm_rad" in _cli_error([str(out), "--kp", "-3", "--overwrite"], capsys)
     # The balance controller's flags: the one error form, field as its config key.
@@ -426,7 +431,7 @@ def test_run_replay_flag(
     argv = ["--preset", "paper", "--generations", "2", "--checkpoint-every", "2"]
     argv += ["--out", str(out), "--replay"]
     assert run.main(argv) == 0
-    printed = capsys.readouterr().out
+    printed = capsys.readouterr()
     report = json.loads((out / "replay.json").read_text())
     assert report["config"]["num_steps"] == 10
     # The run's replay is the replay's default: the balance controller.
@@ -437,7 +442,21 @@ def test_run_replay_flag(
     assert default.ankle_cop_margin_m is not None and default.pitch_feedback > 0
     # run --replay leaves the robustness replays to python -m edaq_jax.replay DIR.
     assert "robustness" not in report
-    assert f"replay: {replay_tool.summary_line(report)}" in printed
+    assert f"replay: {replay_tool.summary_line(report)}" in printed.out
+    assert report["written_by"] == replay_tool.RUN_REPLAY
+    assert "replaying 10 steps in MuJoCo ..." in printed.err
+    # The replay of the folder the run just wrote works first time: it replaces the
+    # run's quick replay without --overwrite, saying on stderr what it is doing.
+    argv = [str(out), "--steps", "1", "--no-robustness", "--no-render"]
+    assert replay.main(argv) == 0
+    printed = capsys.readouterr()
+    assert "replay: " in printed.out and "replaying 1 steps in MuJoCo ..." in printed.err
+    report = json.loads((out / "replay.json").read_text())
+    assert report["written_by"] == replay_tool.REPLAY_TOOL
+    assert report["config"]["num_steps"] == 1
+    # --quiet: nothing on stdout or stderr.
+    assert replay.main([*argv, "--overwrite", "--quiet"]) == 0
+    assert capsys.readouterr() == ("", "")
 
 
 def test_cli_renders_a_gif_where_headless_rendering_works(tmp_path: Path):

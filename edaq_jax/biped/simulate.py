@@ -338,6 +338,7 @@ def simulate(
     *,
     frame_callback: Any = None,
     frame_hz: float = 25.0,
+    step_callback: Any = None,
 ) -> dict[str, Any]:
     """Play the gait on the walking MJCF; the measurements and per-tick series.
 
@@ -347,6 +348,8 @@ def simulate(
       config: how to play it (default ``ReplayConfig()``).
       frame_callback: optional f(mujoco, m, data) called at ``frame_hz``
         (rendering).
+      step_callback: optional f(step) called as each step of the walk begins
+        (0 .. num_steps - 1; a progress bar's count).
 
     Returns:
       A dict: ``metrics`` (JSON-ready numbers, see docs/walking.md) and
@@ -436,6 +439,7 @@ def simulate(
     fz_last = fx_last = 0.0  # the last tick's ground force (none before the first)
     other_contact = None
     ticks_run = 0
+    begun = -1  # the last step step_callback was told of
 
     for k in range(n):
         t = t_ticks[k]
@@ -450,6 +454,9 @@ def simulate(
             played[k] = row = _plan_at(plan, plan_step, clock.tau / dt_tick, step)
             phases[k] = phase
         ticks_run = k + 1
+        if step_callback is not None and step > begun:
+            begun = step
+            step_callback(step)
         q_plan_k = row[:NUM_JOINTS]
         stance = step % 2  # 0: foot A, 1: foot B
         qpos = d.qpos
@@ -591,17 +598,18 @@ def largest_push(
     config: ReplayConfig,
     direction: float,
     impulses_ns: Sequence[float] = DEFAULT_PUSHES_NS,
+    step_callback: Any = None,
 ) -> dict[str, Any]:
     """Largest impulse of the increasing ladder survived before the first fall.
 
     ``direction`` +1 pushes forward, -1 backward.  Returns ``largest_survived_ns``
     (0 if the first rung fells it), ``first_fall_ns`` (None if none did) and
-    the rungs tried.
+    the rungs tried.  ``step_callback``: ``simulate``'s, for every walk.
     """
     survived, first_fall, tried = 0.0, None, []
     for impulse in impulses_ns:
         cfg = dataclasses.replace(config, push_impulse_ns=direction * float(impulse))
-        fell = simulate(model, gait, key_poses, cfg)["metrics"]["fell"]
+        fell = simulate(model, gait, key_poses, cfg, step_callback=step_callback)["metrics"]["fell"]
         tried.append({"impulse_ns": float(impulse), "fell": fell})
         if fell:
             first_fall = float(impulse)
@@ -617,19 +625,29 @@ def robustness(
     key_poses: Any,
     config: ReplayConfig,
     impulses_ns: Sequence[float] = DEFAULT_PUSHES_NS,
+    step_callback: Any = None,
 ) -> dict[str, Any]:
-    """The replay with the torso 20 % heavier, friction 0.4, from rest, and pushes."""
+    """The replay with the torso 20 % heavier, friction 0.4, from rest, and pushes.
+
+    ``step_callback``: ``simulate``'s, passed to every walk (a progress count of
+    steps walked; the push ladders stop at the first fall, so the total is not
+    known ahead).
+    """
 
     def variant(**changes: Any) -> dict[str, Any]:
-        mt = simulate(model, gait, key_poses, dataclasses.replace(config, **changes))["metrics"]
+        cfg = dataclasses.replace(config, **changes)
+        mt = simulate(model, gait, key_poses, cfg, step_callback=step_callback)["metrics"]
         return {k: mt[k] for k in ("walked", "fall_reason", "steps_completed", "distance_m")}
+
+    def ladder(direction: float) -> dict[str, Any]:
+        return largest_push(model, gait, key_poses, config, direction, impulses_ns, step_callback)
 
     return {
         "torso_mass_x1.2": variant(torso_mass_scale=1.2 * config.torso_mass_scale),
         "friction_0.4": variant(friction=0.4),
         "start_from_rest": variant(start_from_rest=True),
-        "push_forward": largest_push(model, gait, key_poses, config, +1.0, impulses_ns),
-        "push_backward": largest_push(model, gait, key_poses, config, -1.0, impulses_ns),
+        "push_forward": ladder(+1.0),
+        "push_backward": ladder(-1.0),
         "push": {
             "step": config.push_step,
             "phase": config.push_phase,

@@ -399,41 +399,85 @@ def run_bench(
     populations: tuple[int, ...] | None = None,
     sweep_sizes: tuple[int, ...] | None = None,
     grad_populations: tuple[int, ...] | None = None,
+    progress: bool = False,
 ) -> dict:
     """Run every measurement; returns the bench.json dictionary.
 
     ``populations``, ``sweep_sizes`` and ``grad_populations`` (default: the
     first three populations) override the preset sizes (tests use tiny ones).
+    ``progress``: a bar on stderr over the measurements (``BENCH_CASES``),
+    the one running named beside it.
     """
     # Everything in the default float32 except the float64 throughput rows,
     # which switch float64 on for themselves and restore the flag.
-    return _run_bench(quick, repeats, populations, sweep_sizes, grad_populations)
+    return _run_bench(quick, repeats, populations, sweep_sizes, grad_populations, progress)
 
 
-def _run_bench(quick, repeats, populations, sweep_sizes, grad_populations) -> dict:
+# The measurements of run_bench, in order: the progress bar's cases.
+BENCH_CASES = (
+    "throughput (float32, float64)",
+    "floor",
+    "NumPy reference",
+    "paper run",
+    "gradient",
+    "sweep",
+    "EDA_Q against CMA-ES",
+)
+
+
+def _run_bench(quick, repeats, populations, sweep_sizes, grad_populations, progress) -> dict:
+    import sys
+
+    from tqdm import tqdm
+
     import edaq_jax as e
 
     repeats = repeats or (3 if quick else 7)
     problem = e.GaitProblem.paper()
     pops = populations or (POPULATIONS_QUICK if quick else POPULATIONS_FULL)
     result: dict[str, Any] = {"quick": quick, "repeats": repeats, "machine": machine()}
-    _median_loop_check()
-    result["evals_per_s"] = bench_throughput(problem, pops, repeats)
-    rates = result["evals_per_s"]["float32"]
-    best = max(rates, key=rates.get)  # the population of the best float32 rate
-    result.update(bench_floor(problem, int(best), repeats))
-    headline = rates[best]
-    result.update(bench_numpy(problem, headline, 10 if quick else 50))
-    result.update(bench_paper_run(problem, repeats))
-    result.update(bench_gradient(problem, grad_populations or pops[:3], repeats))
-    sizes = sweep_sizes or ((100,) if quick else (1000, 10000))
-    sweep = bench_sweep(problem, sizes, repeats if quick else 1)
-    result["sweep"] = sweep
-    largest = sweep[max(sweep, key=int)]
-    result["sweep_runs_per_s"] = largest["runs_per_s"]
-    result["sweep_ask_tell_share"] = largest["ask_tell_share"]
-    result.update(bench_edaq_vs_cmaes(problem, repeats))
-    _median_loop_check()
+    bar = tqdm(
+        total=len(BENCH_CASES),
+        unit="case",
+        desc="bench",
+        file=sys.stderr,
+        disable=not progress,
+        dynamic_ncols=True,
+    )
+    cases = iter(BENCH_CASES)
+
+    def case() -> None:
+        """The next measurement begins: the last one counted, this one named."""
+        if bar.n or bar.postfix:
+            bar.update(1)
+        bar.set_postfix_str(next(cases))
+
+    with bar:
+        _median_loop_check()
+        case()
+        result["evals_per_s"] = bench_throughput(problem, pops, repeats)
+        rates = result["evals_per_s"]["float32"]
+        best = max(rates, key=rates.get)  # the population of the best float32 rate
+        case()
+        result.update(bench_floor(problem, int(best), repeats))
+        headline = rates[best]
+        case()
+        result.update(bench_numpy(problem, headline, 10 if quick else 50))
+        case()
+        result.update(bench_paper_run(problem, repeats))
+        case()
+        result.update(bench_gradient(problem, grad_populations or pops[:3], repeats))
+        sizes = sweep_sizes or ((100,) if quick else (1000, 10000))
+        case()
+        sweep = bench_sweep(problem, sizes, repeats if quick else 1)
+        result["sweep"] = sweep
+        largest = sweep[max(sweep, key=int)]
+        result["sweep_runs_per_s"] = largest["runs_per_s"]
+        result["sweep_ask_tell_share"] = largest["ask_tell_share"]
+        case()
+        result.update(bench_edaq_vs_cmaes(problem, repeats))
+        bar.update(1)
+        _median_loop_check()
     return result
 
 

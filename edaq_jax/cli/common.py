@@ -113,9 +113,21 @@ class OneLineParser(argparse.ArgumentParser):
         )
 
 
+def stage_messages(*, quiet: bool) -> Callable[[str], None]:
+    """A function that prints one stage line ("polishing ...") on stderr, or
+    nothing when ``quiet``: every tool's word for a phase without a count."""
+
+    def say(message: str) -> None:
+        if not quiet:
+            print(message, file=sys.stderr, flush=True)
+
+    return say
+
+
 __all__ = [
     "OneLineParser",
     "library_messages",
+    "stage_messages",
     "error_text",
     "cannot_write",
     "naming",
@@ -242,11 +254,15 @@ def naming(path: str | os.PathLike) -> Iterator[None]:
 
 
 def cannot_write(err: OSError, where: str | os.PathLike | None) -> str:
-    """``cannot write <path>: <cause> (<ERRNO>)``: the path the error names, else ``where``."""
+    """``cannot write <path>: <cause> (<ERRNO>)``: the path the error names, else ``where``.
+
+    One line whatever the cause's text holds (an exception's message may span
+    several), as every tool's error is.
+    """
     name = errno.errorcode.get(err.errno, "") if err.errno else ""
     path = err.filename if err.filename is not None else where
     cause = err.strerror or str(err) or type(err).__name__
-    return f"cannot write {path}: {cause}" + (f" ({name})" if name else "")
+    return " ".join((f"cannot write {path}: {cause}" + (f" ({name})" if name else "")).split())
 
 
 def os_error_line(err: OSError, out_dir: str | os.PathLike | None) -> str:

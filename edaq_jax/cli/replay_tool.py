@@ -10,11 +10,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from edaq_jax.biped.balance import Balance
 from edaq_jax.biped.planned import gait_diagnostics
 from edaq_jax.biped.simulate import (
     DEFAULT_PUSHES_NS,
@@ -35,6 +37,7 @@ from edaq_jax.io.replay_files import (
 
 __all__ = [
     "MAX_PHYSICS_STEPS",
+    "RUN_REPLAY",
     "add_balance_flags",
     "balance_fields",
     "check_replay_size",
@@ -52,6 +55,14 @@ MAX_PHYSICS_STEPS = 10**8
 # clock), measured at ~0.5 KiB per servo tick; counted at twice that, for
 # retime_max_rate times the planned ticks (room for a slowed gait clock).
 BYTES_PER_TICK = 1024
+
+# replay.json's ``written_by`` when ``python -m edaq_jax.run --replay`` wrote it:
+# the run's quick replay (10 steps, no robustness checks), which a replay of
+# the folder replaces without --overwrite (docs/walking.md); a replay written by
+# ``python -m edaq_jax.replay`` (``written_by`` REPLAY_TOOL) is kept unless
+# --overwrite, since its robustness checks may have taken minutes.
+RUN_REPLAY = "edaq_jax.run --replay"
+REPLAY_TOOL = "edaq_jax.replay"
 
 
 def check_replay_size(config: ReplayConfig, period_s: float) -> None:
@@ -239,25 +250,43 @@ def replay_run(
     render: bool = True,
     overwrite: bool = False,
     impulses_ns: Sequence[float] | None = None,
+    written_by: str = REPLAY_TOOL,
+    progress: Any = None,
 ) -> dict[str, Any]:
     """Replay a run folder's best gait; writes replay.json, replay.png (and replay.gif).
 
-    ``config.servo_hz`` defaults to the run's servo_hz.  Refuses (ValueError)
-    to replace an existing replay.json unless ``overwrite``.  Returns the
-    content of replay.json.
+    ``config.servo_hz`` defaults to the run's servo_hz.  An existing
+    replay.json is replaced when the run wrote it (``written_by`` RUN_REPLAY:
+    its quick replay) or with ``overwrite``; otherwise refused (``ConfigError``,
+    one line).  ``written_by`` is recorded in replay.json.  ``progress``:
+    called with a one-line stage message before each long phase (None: silent).
+    Returns the content of replay.json.
     """
+    from edaq_jax.io.config import ConfigError
+
     out = Path(run_dir)
     model, gait, key_poses, result = load_run(out)
     if (out / REPLAY_FILE).exists() and not overwrite:
-        raise ValueError(
-            f"DIR = {str(run_dir)!r}: {REPLAY_FILE} exists there; pass --overwrite to replace it"
-        )
+        previous = _written_by(out / REPLAY_FILE)
+        if previous != RUN_REPLAY:
+            raise ConfigError(
+                "DIR",
+                str(run_dir),
+                "--overwrite to replace it",
+                reason=f"{REPLAY_FILE} there was written by "
+                f"{previous or 'an earlier replay'}, not by the run's --replay",
+            )
+    say = progress or (lambda message: None)
     if config is None:
         servo_hz = float(result.get("config", {}).get("servo_hz", ReplayConfig.servo_hz))
         config = ReplayConfig(servo_hz=servo_hz)
     check_replay_size(config, float(gait.period_s))
-    sim = simulate(model, gait, key_poses, config)
+    Balance.check_config(model, config)  # all input checked before the first line
+    say(f"replaying {config.num_steps} steps in MuJoCo ...")
+    with _step_bar(config.num_steps, progress is None) as bar:
+        sim = simulate(model, gait, key_poses, config, step_callback=lambda step: bar.update(1))
     report: dict[str, Any] = {
+        "written_by": written_by,
         "gait_feasible": result.get("feasible"),
         "seed": result.get("seed"),
         "config": dataclasses.asdict(config),
@@ -266,7 +295,16 @@ def replay_run(
     }
     if with_robustness:
         ladder = DEFAULT_PUSHES_NS if impulses_ns is None else impulses_ns
-        report["robustness"] = robustness(model, gait, key_poses, config, ladder)
+        say(
+            f"robustness: {config.num_steps} steps each with a heavier torso, friction 0.4, "
+            f"from rest, and {len(ladder)} pushes each way ..."
+        )
+        # At most 3 + 2 x len(ladder) walks (a ladder stops at its first fall).
+        walks = (3 + 2 * len(ladder)) * config.num_steps
+        with _step_bar(walks, progress is None, "robustness") as bar:
+            report["robustness"] = robustness(
+                model, gait, key_poses, config, ladder, step_callback=lambda step: bar.update(1)
+            )
     title = summary_line(report)
     from edaq_jax.cli.common import naming
     from edaq_jax.io.rundir import MANIFEST_FILE, record_written  # for the run's --overwrite
@@ -278,13 +316,54 @@ def replay_run(
     report["plot"] = PLOT_FILE
     report["animation"] = None
     if render:
-        with naming(out / ANIMATION_FILE):
-            reason = render_gif(model, gait, key_poses, config, out / ANIMATION_FILE)
+        # The GIF's frames at render_gif's 25 per second of the walk (fewer if it falls).
+        frames = math.ceil(config.num_steps * float(gait.period_s) * 25.0) + 1
+        say(f"rendering {ANIMATION_FILE}: {frames} frames ...")
+        with (
+            naming(out / ANIMATION_FILE),
+            _step_bar(frames, progress is None, "render", "frame") as bar,
+        ):
+            reason = render_gif(
+                model,
+                gait,
+                key_poses,
+                config,
+                out / ANIMATION_FILE,
+                frame_done=lambda: bar.update(1),
+                encoding=lambda: (bar.close(), say(f"encoding {ANIMATION_FILE} ...")),
+            )
         report["animation"] = ANIMATION_FILE if reason is None else reason
     report = export.to_strict_json(report)
     with naming(out / REPLAY_FILE):
         export.write_json_atomic(out / REPLAY_FILE, report)
     return report
+
+
+def _step_bar(total: int, quiet: bool, desc: str = "replay", unit: str = "step") -> Any:
+    """A tqdm bar on stderr over the walk's steps or frames (disabled when ``quiet``)."""
+    import sys
+
+    from tqdm import tqdm
+
+    return tqdm(
+        total=total,
+        unit=unit,
+        desc=desc,
+        file=sys.stderr,
+        disable=quiet,
+        dynamic_ncols=True,
+    )
+
+
+def _written_by(path: Path) -> str | None:
+    """replay.json's ``written_by`` (None for a file without it or unreadable)."""
+    import json
+
+    try:
+        value = json.loads(path.read_text()).get("written_by")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return value if isinstance(value, str) else None
 
 
 def summary_line(report: dict[str, Any]) -> str:

@@ -212,7 +212,12 @@ def phase_story(run: Any, generations: int) -> list[str]:
                 higher = polish["cost"] > polish["cost_start"]
                 lines.append(
                     f"polish: {fails}; the dense-feasible polished gait costs {polish['cost']:.6g}"
-                    + (" (more: the penalty cost does not see the dense check)" if higher else "")
+                    + (
+                        f" (more than the {start}'s {polish['cost_start']:.6g}: the price "
+                        "of passing)"
+                        if higher
+                        else ""
+                    )
                     + " and becomes the best"
                 )
             else:

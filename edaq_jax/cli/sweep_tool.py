@@ -21,6 +21,7 @@ from edaq_jax.cli.common import (
     check_stop,
     clear_stop,
     os_error_of,
+    stage_messages,
     stop_deferred,
     stop_signals,
     stopped_status,
@@ -202,6 +203,7 @@ def _execute(parser, spec, groups, out: Path, quiet: bool, resume, overwrite: bo
         results = run_sweep(spec, groups, out, quiet)
     except SweepInputError as exc:
         parser.error(str(exc))
+    stage_messages(quiet=quiet)("writing sweep.csv, history.npz, summary.json and the figures ...")
     with stop_deferred():  # the outputs are written whole; a signal now is dropped below
         write_outputs(out, spec, groups, results)
         clear_stop()

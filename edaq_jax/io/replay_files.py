@@ -102,11 +102,16 @@ def render_gif(
     fps: float = 25.0,
     width: int = 320,
     height: int = 240,
+    frame_done: Any = None,
+    encoding: Any = None,
 ) -> str | None:
     """Render the replay to an animated GIF; None if headless rendering fails.
 
     Needs an OpenGL backend (MUJOCO_GL=egl or osmesa, set before mujoco is
     first imported).  Returns the reason on failure instead of raising.
+    ``frame_done``: called with no argument after each frame is rendered (about
+    ``fps`` x the walk's seconds of them: a progress bar's count); ``encoding``:
+    called with no argument once the frames are in, before the GIF is encoded.
     """
     frames: list[Any] = []
     state: dict[str, Any] = {}
@@ -117,14 +122,25 @@ def render_gif(
         r = state["renderer"]
         r.update_scene(d, camera="side")
         frames.append(r.render().copy())
+        if frame_done is not None:
+            frame_done()
 
     try:
-        simulate(model, gait, key_poses, config, frame_callback=grab, frame_hz=fps)
+        simulate(
+            model,
+            gait,
+            key_poses,
+            config,
+            frame_callback=grab,
+            frame_hz=fps,
+        )
     except Exception as exc:  # no GL context: report, do not fail the replay
         return f"rendering unavailable: {type(exc).__name__}: {str(exc).splitlines()[0]}"
     finally:
         if "renderer" in state:
             state["renderer"].close()
+    if encoding is not None:
+        encoding()
     from PIL import Image
 
     images = [Image.fromarray(f) for f in frames]

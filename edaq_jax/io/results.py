@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import datetime
+import logging
 import math
 import os
 import sys
@@ -57,6 +58,8 @@ OUTPUT_FILES = (
     "trajectory.csv",
     RESULT_FILE,
 )
+
+logger = logging.getLogger(__name__)
 
 # What result.json and the summary say for a run without a finite evaluation.
 NO_FINITE = "no finite evaluation"
@@ -332,10 +335,13 @@ def write_outputs(out_dir: str | os.PathLike, result: ExperimentResult) -> dict[
                     paths[name].unlink()
             del paths[name]
     record_written(out, *paths)
+    # A line a figure: on a loaded machine each takes seconds (the tools show it).
+    say = lambda name: logger.info("writing %s ...", name)  # noqa: E731
     labels = {n: strategy_label(n, config.edaq_variant) for n in result.runs}
     # Every figure names the gait it shows: the polished, the refined or the search's.
     gait = f"{best_gait_name(main, config.generations)} (cost {main.best_cost:.4g})"
     if main.found:
+        say("zmp.png and torques.png")
         figures.plot_zmp(
             main.report, paths["zmp.png"], title=f"{labels[main.name]}: ZMP of the {gait}"
         )
@@ -361,6 +367,7 @@ def write_outputs(out_dir: str | os.PathLike, result: ExperimentResult) -> dict[
         for n, r in result.runs.items()
         if r.polish is not None
     }
+    say("convergence.png")
     figures.plot_convergence(
         histories,
         paths["convergence.png"],
@@ -369,6 +376,7 @@ def write_outputs(out_dir: str | os.PathLike, result: ExperimentResult) -> dict[
         best=(labels[main.name], gait) if main.found else None,
     )
     if main.found:
+        say("gait.png, gait.xml, trajectory.csv and result.json")
         figures.plot_gait(
             main.report, problem.model, paths["gait.png"], title=f"{labels[main.name]}: {gait}"
         )

@@ -9,10 +9,13 @@ record (``refine``, ``polish``) and, when it found a better gait, that gait.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import sys
+import threading
 import time
+from collections.abc import Iterator
 from typing import Any
 
 import jax
@@ -25,46 +28,98 @@ from edaq_jax.io.results import RunOutcome, numpy_report
 from edaq_jax.io.run_config import RunConfig
 from edaq_jax.io.run_setup import RunSetup
 
-__all__ = ["polish_phase", "refine_phase"]
+__all__ = ["phase", "polish_phase", "refine_phase"]
 
 logger = logging.getLogger(__name__)
 
+# Seconds between the ticks of a phase's elapsed-time line (``phase``).
+TICK_S = 1.0
+
+
+@contextlib.contextmanager
+def phase(message: str, desc: str, progress: bool) -> Iterator[None]:
+    """A phase with no count (tracing, compiling, a compiled loop): its line, then
+    with ``progress`` an elapsed-time line on stderr ticking every ``TICK_S``
+    (a thread refreshes it; XLA and tracing let it run), gone when the phase ends,
+    so a long compile never looks like a hang."""
+    logger.info(message)
+    if not progress:
+        yield
+        return
+    from tqdm import tqdm
+
+    bar = tqdm(desc=desc, bar_format="{desc}: {elapsed}", file=sys.stderr, leave=False)
+    done = threading.Event()
+
+    def tick() -> None:
+        while not done.wait(TICK_S):
+            bar.refresh()
+
+    thread = threading.Thread(target=tick, name="edaq_jax-phase-tick", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        done.set()
+        thread.join()
+        bar.close()
+
 
 def refine_phase(
-    run: RunOutcome, setup: RunSetup, state: Any, problem: GaitProblem, config: RunConfig
+    run: RunOutcome,
+    setup: RunSetup,
+    state: Any,
+    problem: GaitProblem,
+    config: RunConfig,
+    progress: bool = False,
 ) -> RunOutcome:
     """The hybrid: gradient refinement of the best gait and the final elites.
 
     Starts: the best so far, plus the ``num_elites`` best of the final
     population for strategies that keep its levels (EDA_Q, UMDA).  The
     budget is counted in evaluation equivalents with the measured ratio of
-    one value-and-gradient to one cost evaluation.
+    one value-and-gradient to one cost evaluation.  ``progress``: the phase's
+    elapsed-time line on stderr (``phase``).
     """
+    strategy = setup.strategy
+    ranked = hasattr(strategy, "num_levels") and hasattr(state, "levels")
+    message = (
+        f"refinement: {'ranking the final population, then ' if ranked else ''}compiling "
+        f"and running {config.refine_steps} gradient steps from "
+        f"{1 + (strategy.num_elites if ranked else 0)} starts, then measuring a gradient's "
+        "cost against a cost evaluation ..."
+    )
+    with phase(message, "refinement", progress):
+        return _refine(run, setup, state, problem, config, ranked)
+
+
+def _refine(
+    run: RunOutcome,
+    setup: RunSetup,
+    state: Any,
+    problem: GaitProblem,
+    config: RunConfig,
+    ranked: bool,
+) -> RunOutcome:
     from edaq_jax.search.hybrid import final_population, gradient_cost_ratio
     from edaq_jax.search.refine import refine
 
     strategy = setup.strategy
     starts = [np.asarray(run.best_key_poses)[None]]
     ranking = 0
-    if hasattr(strategy, "num_levels") and hasattr(state, "levels"):
+    if ranked:
         population = final_population(strategy, state)
         costs = np.asarray(problem.population_cost(population))
         order = np.argsort(np.where(np.isfinite(costs), costs, np.inf), kind="stable")
         starts.append(np.asarray(population)[order[: strategy.num_elites]])
         ranking = len(costs)
     starts = jnp.asarray(np.concatenate(starts), dtype=jnp.asarray(run.best_key_poses).dtype)
-    logger.info(
-        "refinement: compiling and running %d gradient steps from %d starts ...",
-        config.refine_steps,
-        int(starts.shape[0]),
-    )
     t0 = time.perf_counter()
     refined = refine(problem, starts, steps=config.refine_steps)
     jax.block_until_ready(refined.cost)
     refine_time_s = time.perf_counter() - t0
     costs = np.asarray(refined.cost)
     i = int(np.argmin(np.where(np.isfinite(costs), costs, np.inf)))
-    logger.info("measuring the cost of a gradient against a cost evaluation ...")
     t0 = time.perf_counter()
     ratio = gradient_cost_ratio(problem)
     ratio_time_s = time.perf_counter() - t0
@@ -130,12 +185,18 @@ def polish_phase(
 
     from edaq_jax.search import polish
 
+    t0 = time.perf_counter()
+    if compiling is not None:  # idempotent: the polish's own wait then returns at once
+        with phase(
+            "polish: waiting for its compile (started with the search) ...",
+            "polish compile",
+            progress,
+        ):
+            compiling.result()
     logger.info(
-        "polish: SLSQP on the dense check's constraints, up to %d iterations "
-        "(waiting for its compile first if it is not done) ...",
+        "polish: SLSQP on the dense check's constraints, up to %d iterations ...",
         config.polish_iterations,
     )
-    t0 = time.perf_counter()
     bar = tqdm(
         total=config.polish_iterations,
         unit="it",

@@ -46,7 +46,7 @@ from edaq_jax.io.run_setup import RunSetup, build_runs
 from edaq_jax.io.rundir import CHECKPOINT_SUBDIR, MANIFEST_FILE, lock_out_dir, remove_recorded
 from edaq_jax.io.stop import check_stop
 from edaq_jax.search.fused import RunCarry, _ByIdentity, init_run, step
-from edaq_jax.search.run_phases import polish_phase, refine_phase
+from edaq_jax.search.run_phases import phase, polish_phase, refine_phase
 from edaq_jax.search.run_plan import RunPlan
 
 logger = logging.getLogger(__name__)
@@ -174,6 +174,14 @@ def run_experiment(
       ``ExperimentResult``; histories, best cost and key poses are
       bit-identical whether or not the run was interrupted and resumed.
     """
+    logger.info(
+        "preparing %s: %d x %d, the problem and the initial state ...",
+        " and ".join(
+            STRATEGY_NAMES[n] for n in [config.strategy] + [COMPARE_STRATEGY] * config.compare
+        ),
+        config.population_size,
+        config.generations,
+    )
     setups = build_runs(config)
     problem = next(iter(setups.values())).problem
     total = config.generations
@@ -192,7 +200,9 @@ def run_experiment(
         dtype = np.asarray(carries[config.strategy].state.best_key_poses).dtype
         polish_compile = CompileInBackground(problem, dtype)
     first_length = min(config.checkpoint_every, total)
-    runners = {n: _Runner(s, carries[n], first_length) for n, s in setups.items()}
+    tracing = f"tracing the generation loop ({first_length} generations per chunk) ..."
+    with phase(tracing, "tracing", progress):
+        runners = {n: _Runner(s, carries[n], first_length) for n, s in setups.items()}
     histories = {n: _empty_history(r.metric_shapes, total) for n, r in runners.items()}
     first_best = {
         n: np.full(KEY_POSES_SHAPE, np.nan, np.asarray(c.state.best_key_poses).dtype)
@@ -226,20 +236,21 @@ def run_experiment(
                 note("resuming from checkpoint %d", generation)
         checkpointer = Checkpointer(directory, config.checkpoint_seconds, async_checkpoints)
     lengths = chunk_lengths(generation, total, config.checkpoint_every)
-    logger.info(
-        "compiling %s (%d generations per chunk) and the gait report ...",
-        " and ".join(STRATEGY_NAMES[n] for n in setups),
-        lengths[0] if lengths else 0,
+    names = " and ".join(STRATEGY_NAMES[n] for n in setups)
+    compiling = (
+        f"compiling {names} ({lengths[0] if lengths else 0} generations per chunk) "
+        "and the gait report ..."
     )
-    for name, runner in runners.items():
-        if lengths:
-            runner.compile(lengths[0], carries[name])
-        check_stop()
-    # Compile the full report now, not after the bar (same shapes as the best gait's).
-    t0 = time.perf_counter()
-    middle = ((problem.lower + problem.upper) / 2).astype(first_best[config.strategy].dtype)
-    jax.block_until_ready(problem.evaluate(middle))
-    report_compile_time_s = time.perf_counter() - t0
+    with phase(compiling, "compiling", progress):
+        for name, runner in runners.items():
+            if lengths:
+                runner.compile(lengths[0], carries[name])
+            check_stop()
+        # Compile the full report now, not after the bar (same shapes as the best gait's).
+        t0 = time.perf_counter()
+        middle = ((problem.lower + problem.upper) / 2).astype(first_best[config.strategy].dtype)
+        jax.block_until_ready(problem.evaluate(middle))
+        report_compile_time_s = time.perf_counter() - t0
     check_stop()
     numbers = numerics(setups)
     bar = _progress_bar(config, generation) if progress else None
@@ -294,7 +305,7 @@ def run_experiment(
     if config.refine_steps > 0:
         main = config.strategy
         outcomes[main] = refine_phase(
-            outcomes[main], setups[main], carries[main].state, problem, config
+            outcomes[main], setups[main], carries[main].state, problem, config, progress
         )
         phases["refinement (compile and run)"] = outcomes[main].refine["run_time_s"]
         phases["gradient/cost ratio (compile and measure)"] = outcomes[main].refine["ratio_time_s"]
@@ -440,6 +451,5 @@ def _execute_locked(plan: RunPlan, out: Path) -> ExperimentResult:
                 logger.warning("--overwrite removed from %s: %s", out, ", ".join(removed))
         result = run_experiment(plan.config, out, resume=plan.resume, progress=not plan.quiet)
         check_stop()
-        logger.info("writing the figures, gait.xml, trajectory.csv and result.json ...")
         write_outputs(out, result)
     return result
