@@ -19,7 +19,7 @@ import sys
 from collections.abc import Sequence
 
 from edaq_jax.biped.simulate import MUJOCO_MISSING, ReplayConfig, mujoco_available
-from edaq_jax.cli.common import OneLineParser, integer, number
+from edaq_jax.cli.common import OneLineParser, integer, number, stage_messages
 from edaq_jax.cli.replay_tool import (
     MAX_PHYSICS_STEPS,
     add_balance_flags,
@@ -97,7 +97,18 @@ def build_parser() -> argparse.ArgumentParser:
         default=True,
         help="write replay.gif where headless rendering works (MUJOCO_GL, default egl)",
     )
-    p.add_argument("--overwrite", action="store_true", help="replace an existing replay.json")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace a replay.json this command wrote earlier (the run's own quick replay, "
+        "from python -m edaq_jax.run --replay, is replaced without it)",
+    )
+    p.add_argument(
+        "--quiet",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="no progress bar, no stage messages and no closing lines",
+    )
     return p
 
 
@@ -135,6 +146,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             with_robustness=args.robustness,
             render=args.render,
             overwrite=args.overwrite,
+            progress=None if args.quiet else stage_messages(quiet=False),
         )
     except ValueError as exc:
         parser.error(str(exc))
@@ -146,8 +158,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         print(f"{PROG}: error: {cannot_write(err, args.dir)}", file=sys.stderr)
         return 1
-    print(f"replay: {summary_line(report)}")
-    print(f"outputs in {args.dir}")
+    if not args.quiet:
+        print(f"replay: {summary_line(report)}")
+        print(f"outputs in {args.dir}")
     return 0
 
 

@@ -44,7 +44,7 @@ from edaq_jax.io.results import ExperimentResult, RunOutcome, numpy_report, writ
 from edaq_jax.io.run_settings import COMPARE_STRATEGY, STRATEGY_NAMES, RunConfig
 from edaq_jax.io.rundir import CHECKPOINT_SUBDIR, MANIFEST_FILE, lock_out_dir, remove_recorded
 from edaq_jax.io.stop import check_stop
-from edaq_jax.search.finishing import polish_phase, refine_phase
+from edaq_jax.search.finishing import phase, polish_phase, refine_phase
 from edaq_jax.search.fused import RunCarry, _ByIdentity, init_run, step
 from edaq_jax.search.preflight import RunPlan
 from edaq_jax.search.strategy_setup import RunSetup, build_runs, strategy_settings
@@ -174,6 +174,14 @@ def run_experiment(
       ``ExperimentResult``; histories, best cost and key poses are
       bit-identical whether or not the run was interrupted and resumed.
     """
+    logger.info(
+        "preparing %s: %d x %d, the problem and the initial state ...",
+        " and ".join(
+            STRATEGY_NAMES[n] for n in [config.strategy] + [COMPARE_STRATEGY] * config.compare
+        ),
+        config.population_size,
+        config.generations,
+    )
     setups = build_runs(config)
     problem = next(iter(setups.values())).problem
     total = config.generations
@@ -192,7 +200,9 @@ def run_experiment(
         dtype = np.asarray(carries[config.strategy].state.best_key_poses).dtype
         polish_compile = CompileInBackground(problem, dtype)
     first_length = min(config.checkpoint_every, total)
-    runners = {n: _Runner(s, carries[n], first_length) for n, s in setups.items()}
+    tracing = f"tracing the generation loop ({first_length} generations per chunk) ..."
+    with phase(tracing, "tracing", progress):
+        runners = {n: _Runner(s, carries[n], first_length) for n, s in setups.items()}
     histories = {n: _empty_history(r.metric_shapes, total) for n, r in runners.items()}
     first_best = {
         n: np.full(KEY_POSES_SHAPE, np.nan, np.asarray(c.state.best_key_poses).dtype)
@@ -226,20 +236,21 @@ def run_experiment(
                 note("resuming from checkpoint %d", generation)
         checkpointer = Checkpointer(directory, config.checkpoint_seconds, async_checkpoints)
     lengths = chunk_lengths(generation, total, config.checkpoint_every)
-    logger.info(
-        "compiling %s (%d generations per chunk) and the gait report ...",
-        " and ".join(STRATEGY_NAMES[n] for n in setups),
-        lengths[0] if lengths else 0,
+    names = " and ".join(STRATEGY_NAMES[n] for n in setups)
+    compiling = (
+        f"compiling {names} ({lengths[0] if lengths else 0} generations per chunk) "
+        "and the gait report ..."
     )
-    for name, runner in runners.items():
-        if lengths:
-            runner.compile(lengths[0], carries[name])
-        check_stop()
-    # Compile the full report now, not after the bar (same shapes as the best gait's).
-    t0 = time.perf_counter()
-    middle = ((problem.lower + problem.upper) / 2).astype(first_best[config.strategy].dtype)
-    jax.block_until_ready(problem.evaluate(middle))
-    report_compile_time_s = time.perf_counter() - t0
+    with phase(compiling, "compiling", progress):
+        for name, runner in runners.items():
+            if lengths:
+                runner.compile(lengths[0], carries[name])
+            check_stop()
+        # Compile the full report now, not after the bar (same shapes as the best gait's).
+        t0 = time.perf_counter()
+        middle = ((problem.lower + problem.upper) / 2).astype(first_best[config.strategy].dtype)
+        jax.block_until_ready(problem.evaluate(middle))
+        report_compile_time_s = time.perf_counter() - t0
     check_stop()
     numbers = numerics(setups)
     bar = _progress_bar(config, generation) if progress else None
@@ -271,6 +282,7 @@ def run_experiment(
             bar.close()
         if checkpointer is not None:
             checkpointer.close()
+    logger.info("evaluating the best gaits' reports ...")
     outcomes = {}
     for name, setup in setups.items():
         state = carries[name].state
@@ -294,13 +306,15 @@ def run_experiment(
     if config.refine_steps > 0:
         main = config.strategy
         outcomes[main] = refine_phase(
-            outcomes[main], setups[main], carries[main].state, problem, config
+            outcomes[main], setups[main], carries[main].state, problem, config, progress
         )
         phases["refinement (compile and run)"] = outcomes[main].refine["run_time_s"]
         phases["gradient/cost ratio (compile and measure)"] = outcomes[main].refine["ratio_time_s"]
     if config.polish_iterations > 0:
         main = config.strategy
-        outcomes[main] = polish_phase(outcomes[main], problem, config, polish_compile)
+        outcomes[main] = polish_phase(
+            outcomes[main], problem, config, polish_compile, progress=progress
+        )
         # The compile ran beside the search: this is what was left of it, and the solve.
         phases["polish (compile and solve)"] = outcomes[main].polish["time_s"]
     return ExperimentResult(
