@@ -48,6 +48,17 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::", 1)[0]))
 
 
+def pytest_runtest_logreport(report: pytest.TestReport) -> None:
+    """With ``EDAQ_TEST_TIMES=FILE``, append each test phase's duration to FILE as it
+    ends (``nodeid<TAB>phase<TAB>seconds``): the times survive a run that is stopped,
+    which ``--durations`` (printed at the end) does not. Under xdist the controller
+    writes them (the workers' reports reach it)."""
+    path = os.environ.get("EDAQ_TEST_TIMES")
+    if path and "PYTEST_XDIST_WORKER" not in os.environ:
+        with open(path, "a", encoding="utf-8") as f:
+            f.write(f"{report.nodeid}\t{report.when}\t{report.duration:.3f}\n")
+
+
 def _full_size() -> bool:
     return bool(os.environ.get("EDAQ_FULL"))
 
