@@ -771,7 +771,7 @@ def test_no_finite_evaluation_is_reported_not_the_placeholder(
     assert best_row.split(None, 2)[2] == "no finite evaluation"
     peak_row = next(line for line in summary.splitlines() if line.startswith("peak torque"))
     assert peak_row.split()[-1] == "-"
-    assert "EDA_Q: no finite evaluation in 32 samples: no best gait" in summary
+    assert "EDA_Q (literal): no finite evaluation in 32 samples: no best gait" in summary
     with pytest.raises(ValueError, match="no finite evaluation, so it has no best gait"):
         replay_files.load_run(out)
 
