@@ -17,7 +17,7 @@ LINT_PATHS := $(wildcard edaq_jax tests experiments)
 RUN_ARGS ?=
 PYTEST_ARGS ?=
 
-.PHONY: venv run test lint bench clean
+.PHONY: venv run test test-all test-times lint bench clean
 
 venv: $(STAMP)
 
@@ -40,9 +40,23 @@ run: $(RUN_STAMP)
 lint: venv
 	$(VENV)/bin/ruff check $(LINT_PATHS)
 
+# The fast tier for the working day: every test not marked `long` (pyproject.toml's
+# markers; tests/conftest.py says how a test earns the mark).
 test: venv
 	$(VENV)/bin/ruff check $(LINT_PATHS)
+	$(VPY) -m pytest -q -n 2 --dist loadgroup -m 'not long' $(PYTEST_ARGS)
+
+# The whole suite, the long checks included: what CI runs (.ci/run).
+test-all: venv
+	$(VENV)/bin/ruff check $(LINT_PATHS)
 	$(VPY) -m pytest -q -n 2 --dist loadgroup $(PYTEST_ARGS)
+
+# The whole suite with each test's time recorded, then tests/durations.tsv (from
+# which the fast tier is chosen) written again from those times.
+test-times: venv
+	rm -f .test-times.tsv
+	EDAQ_TEST_TIMES=.test-times.tsv $(VPY) -m pytest -q -n 2 --dist loadgroup $(PYTEST_ARGS)
+	$(VPY) tests/tiers.py .test-times.tsv
 
 bench: venv
 	$(VPY) -m edaq_jax.bench --quick

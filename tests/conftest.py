@@ -25,6 +25,7 @@ from typing import Any
 import jax
 import pytest
 from hypothesis import HealthCheck, settings
+from tiers import DURATIONS_FILE, function_of, long_tests, read_durations
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -42,10 +43,14 @@ def pytest_unconfigure(config: pytest.Config) -> None:
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Group each test without an ``xdist_group`` mark by its file (see the docstring)."""
+    """Group each test without an ``xdist_group`` mark by its file (see the docstring),
+    and mark ``long`` the tests ``tiers.long_tests`` picks from tests/durations.tsv."""
+    long = long_tests(read_durations(DURATIONS_FILE))
     for item in items:
         if item.get_closest_marker("xdist_group") is None:
             item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::", 1)[0]))
+        if function_of(item.nodeid) in long:
+            item.add_marker(pytest.mark.long)
 
 
 def pytest_runtest_logreport(report: pytest.TestReport) -> None:

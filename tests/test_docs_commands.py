@@ -86,6 +86,8 @@ SKIPPED = {
     "pip": "installs the project (the suite runs on the installed package)",
     "pytest": "the test suite itself",
     "make test": "the test suite itself",
+    "make test-all": "the whole test suite itself",
+    "make test-times": "the whole test suite itself, timed",
     "make clean": "deletes caches and build artefacts in the checkout",
     "jupyter": "starts an interactive server (tests/test_notebooks.py runs the notebooks)",
     "cluster": "a cluster's coordinator address or shared folder "
