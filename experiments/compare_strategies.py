@@ -163,7 +163,7 @@ class CMAES(BoxStrategy):
         es_state, _ = self.es.tell(
             key, state.unit_population, told, state.es_state, self._es_params(params)
         )
-        best_cost, best_key_poses, gen_best = update_best(
+        best_cost, best_key_poses, _, gen_best = update_best(
             state.best_cost, state.best_key_poses, population, fitness, finite
         )
         lower, upper = self.bounds()

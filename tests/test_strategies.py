@@ -4,6 +4,7 @@ reference."""
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import sys
 from pathlib import Path
@@ -38,6 +39,7 @@ from edaq_jax.strategies import (
     edaq_rewards,
     propagate_marginals,
 )
+from edaq_jax.strategies.base import update_best
 
 sys.path.insert(0, str(Path(__file__).parent))
 from toy_problem import ToyProblem  # noqa: E402
@@ -187,6 +189,66 @@ def test_state_valid_after_tell_with_random_fitness(name):
         state, metrics = tell(k_tell, population, fitness, state, params, aux=aux)
         assert_valid_state(name, state, population)
     assert float(metrics["best_cost"]) == pytest.approx(float(state.best_cost))
+
+
+@pytest.mark.parametrize("name", STRATEGY_NAMES)
+def test_best_so_far_follows_the_selection_order(name):
+    """Under feasibility-first the best so far is the selection's best (Deb 2000).
+
+    Generation 1: the lowest fitness (sample 0) is infeasible and sample 1 is
+    the lowest feasible one. Generation 2: every sample is infeasible and
+    below every fitness of generation 1. Penalty selection keeps the lowest
+    fitness each time; feasibility-first keeps sample 1 of generation 1.
+    """
+    fitness = jnp.linspace(0.1, 1.6, N, dtype=jnp.float32)
+    violation = jnp.zeros((N,), jnp.float32).at[0].set(1.0).at[2].set(0.5)
+    for handling in ("penalty", "feasibility_first"):
+        s = dataclasses.replace(STRATEGIES[name], constraint_handling=handling)
+        params = s.default_params()
+        tell = jax.jit(s.tell)
+        state = s.init(jax.random.key(0), params)
+        first, state = s.ask(jax.random.key(1), state, params)
+        aux = {**EVALUATE(first)[1], "violation": violation}
+        state, metrics = tell(jax.random.key(2), first, fitness, state, params, aux=aux)
+        second, state = s.ask(jax.random.key(3), state, params)
+        aux = {**EVALUATE(second)[1], "violation": jnp.full((N,), 0.3, jnp.float32)}
+        state, _ = tell(jax.random.key(4), second, fitness - 1.0, state, params, aux=aux)
+        if handling == "penalty":
+            np.testing.assert_array_equal(state.best_key_poses, second[0])
+            assert float(state.best_cost) == pytest.approx(float(fitness[0]) - 1.0)
+            assert float(state.best_violation) == 0.0
+        else:
+            np.testing.assert_array_equal(state.best_key_poses, first[1])
+            assert float(state.best_cost) == float(fitness[1])
+            assert float(state.best_violation) == 0.0
+            # gen_best stays the generation's lowest fitness, infeasible or not.
+            assert float(metrics["gen_best"]) == float(fitness[0])
+
+
+def test_update_best_orders_infeasible_samples_by_violation():
+    """No feasible sample yet: the least violated wins, fitness breaks ties,
+    a NaN violation ranks last and a non-finite fitness never becomes the best."""
+    population = jnp.arange(5, dtype=jnp.float32)[:, None, None] * jnp.ones((1, 3, 6))
+    fitness = jnp.asarray([0.1, 0.4, 0.3, jnp.nan, 0.0], jnp.float32)
+    violation = jnp.asarray([0.9, 0.2, 0.2, 0.0, jnp.nan], jnp.float32)
+    start = (jnp.asarray(jnp.inf, jnp.float32), jnp.zeros((3, 6), jnp.float32))
+    finite = jnp.isfinite(fitness)
+    cost, best, best_violation, gen_best = update_best(
+        *start, population, fitness, finite, jnp.asarray(jnp.inf, jnp.float32), violation
+    )
+    assert (float(cost), float(best[0, 0]), float(best_violation)) == pytest.approx((0.3, 2, 0.2))
+    assert float(gen_best) == 0.0
+    # A later, less violated sample replaces it; a more violated, lower one does not.
+    cost, best, best_violation, _ = update_best(
+        cost, best, population, jnp.asarray([5.0, -1.0, 9.0, 9.0, 9.0]), finite,
+        best_violation, jnp.asarray([0.1, 0.5, 0.3, 0.3, 0.3]),
+    )  # fmt: skip
+    assert (float(cost), float(best[0, 0]), float(best_violation)) == pytest.approx((5.0, 0, 0.1))
+    # Only NaN violations: the lowest finite fitness is taken rather than nothing.
+    cost, best, best_violation, _ = update_best(
+        *start, population, fitness, finite, None, jnp.full((5,), jnp.nan, jnp.float32)
+    )
+    assert float(cost) == 0.0 and float(best[0, 0]) == 4.0 and float(best_violation) == np.inf
 
 
 @pytest.mark.parametrize("name", STRATEGY_NAMES)

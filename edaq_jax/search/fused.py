@@ -65,7 +65,9 @@ class OptimizeResult:
 
     Attributes:
       history: dict of (G,) arrays, one entry per ``tell`` metric:
-        ``best_cost`` (best so far, never increasing), ``gen_best``,
+        ``best_cost`` (best so far: never increasing under penalty
+        selection; under feasibility-first it can rise once, when the first
+        feasible sample replaces an infeasible best), ``gen_best``,
         ``gen_mean``, ``entropy``, ``feasible_fraction`` (and any
         strategy-specific extras).
       best_key_poses: (Nm, Nq) radians, the best sample seen (in the shape of

@@ -220,7 +220,7 @@ def _state_bytes(name: str, n: int, nd: int, itemsize: int) -> int:
     """Bytes of a strategy's search state (its leaves' shapes; tests check it)."""
     nm, nq = KEY_POSES_SHAPE
     v = nm * nq
-    small = 3 * v * itemsize + itemsize + 4 + 8  # best gait, bounds, costs, counter, key
+    small = 3 * v * itemsize + 2 * itemsize + 4 + 8  # best gait, bounds, cost, violation, step, key
     if name == "edaq":
         tables = nq * nd + (nm - 1) * nq * nd * nd + v * nd  # Q_1, transfer tables, grid
         return tables * itemsize + n * v * 4 + small
@@ -228,7 +228,7 @@ def _state_bytes(name: str, n: int, nd: int, itemsize: int) -> int:
         return v * nd * itemsize + n * v * 4 + small
     if name == "gaussian":
         return small
-    base = small - 2 * v * itemsize  # random search: best gait, cost, counter, key
+    base = small - 2 * v * itemsize  # random search: best gait, cost, violation, step, key
     if name == "cmaes":  # mean, paths, eigenvalues; C and B; sigma; the unit samples
         return base + (4 * v + 2 * v * v + 1 + n * v) * itemsize
     if name == "edaq_chain":  # mean, paths; blocks and factors (2 Nm - 1 each); sigma; samples

@@ -413,29 +413,58 @@ def update_best(
     population: jax.Array,
     fitness: jax.Array,
     finite: jax.Array,
-) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Best-so-far bookkeeping.
+    best_violation: jax.Array | None = None,
+    violation: jax.Array | None = None,
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Best-so-far bookkeeping, in the order selection uses.
+
+    Without ``violation`` (penalty selection) the best is the lowest finite
+    fitness. With ``violation`` (N,) (feasibility-first selection) it is
+    ``select_elites``' order (Deb 2000) applied across generations: a
+    feasible gait (violation 0) beats every infeasible one, feasible gaits
+    compare by fitness, infeasible ones by violation (fitness breaking a
+    tie; a NaN violation ranks as the largest). A sample with non-finite
+    fitness never becomes the best. Penalty selection is the same order
+    with every violation 0.
+
+    Args:
+      best_violation: () the best's violation so far (+inf before any best);
+        None is read as +inf.
 
     Returns:
-      (best_cost, best_key_poses (Nm, Nq), gen_best); gen_best is +inf when
-      no fitness value of the generation is finite.
+      (best_cost, best_key_poses (Nm, Nq), best_violation, gen_best);
+      gen_best is the generation's lowest finite fitness (+inf when none is
+      finite), which under feasibility-first need not be the candidate.
     """
     ranked = jnp.where(finite, fitness, jnp.inf)
-    i = jnp.argmin(ranked)
-    gen_best = ranked[i]
-    improved = gen_best < best_cost
-    best_cost = jnp.where(improved, gen_best, best_cost)
+    gen_best = jnp.min(ranked)
+    if best_violation is None:
+        best_violation = jnp.asarray(jnp.inf, dtype=best_cost.dtype)
+    if violation is None:
+        excess = jnp.zeros_like(ranked)
+        i = jnp.argmin(ranked)
+    else:
+        excess = jnp.where(jnp.isnan(violation), jnp.inf, jnp.maximum(violation, 0.0))
+        excess = jnp.where(finite, excess, jnp.inf).astype(ranked.dtype)
+        # Feasible by fitness, infeasible by violation then fitness.
+        i = jnp.lexsort((ranked, excess))[0]
+    improved = finite[i] & (
+        (excess[i] < best_violation) | ((excess[i] == best_violation) & (ranked[i] < best_cost))
+    )
+    best_cost = jnp.where(improved, ranked[i], best_cost)
+    best_violation = jnp.where(improved, excess[i], best_violation)
     candidate = population[i].astype(best_key_poses.dtype)
     best_key_poses = jnp.where(improved, candidate, best_key_poses)
-    return best_cost, best_key_poses, gen_best
+    return best_cost, best_key_poses, best_violation, gen_best
 
 
 def no_best_yet(lower: jax.Array, upper: jax.Array) -> dict[str, jax.Array]:
     """The best-so-far fields of a fresh state: no cost yet (+inf), the box's
-    middle as the best key poses, generation 0."""
+    middle as the best key poses, no violation yet (+inf), generation 0."""
     return dict(
         best_cost=jnp.asarray(jnp.inf, dtype=lower.dtype),
         best_key_poses=0.5 * (lower + upper),
+        best_violation=jnp.asarray(jnp.inf, dtype=lower.dtype),
         generation=jnp.asarray(0, dtype=jnp.int32),
     )
 
@@ -447,22 +476,32 @@ def finish_generation(
     finite: jax.Array,
     aux: Mapping[str, jax.Array] | None,
     entropy: jax.Array,
+    violation: jax.Array | None = None,
     **model: jax.Array,
 ) -> tuple[Any, dict[str, jax.Array]]:
     """The end of every strategy's ``tell``: the new state and the metrics.
 
     The new state is ``state`` with the model's new arrays (``model``, by
     field name), the best so far updated from this generation
-    (``update_best``) and the generation counter advanced; the metrics are
-    ``generation_metrics`` with the model's ``entropy``.
+    (``update_best``, in the selection's order: ``violation`` is
+    ``selection_violation(aux)``, None under penalty selection) and the
+    generation counter advanced; the metrics are ``generation_metrics`` with
+    the model's ``entropy``.
     """
-    best_cost, best_key_poses, gen_best = update_best(
-        state.best_cost, state.best_key_poses, population, fitness, finite
+    best_cost, best_key_poses, best_violation, gen_best = update_best(
+        state.best_cost,
+        state.best_key_poses,
+        population,
+        fitness,
+        finite,
+        state.best_violation,
+        violation,
     )
     new_state = dataclasses.replace(
         state,
         best_cost=best_cost,
         best_key_poses=best_key_poses,
+        best_violation=best_violation,
         generation=state.generation + 1,
         **model,
     )

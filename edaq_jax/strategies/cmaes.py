@@ -70,7 +70,8 @@ class CMAESState:
     eig_basis: (D, D) B, C's eigenvectors as columns (C = B diag(eig_std)^2 B^T).
     eig_std: (D,) the square roots of C's eigenvalues.
     unit_population: (N, D) the last ``ask``'s samples in u, before clipping.
-    best_cost, best_key_poses (Nm, Nq), generation: as in ``EDAQState``.
+    best_cost, best_key_poses (Nm, Nq), best_violation, generation: as in
+      ``EDAQState``.
     """
 
     mean: jax.Array
@@ -83,6 +84,7 @@ class CMAESState:
     unit_population: jax.Array
     best_cost: jax.Array
     best_key_poses: jax.Array
+    best_violation: jax.Array
     generation: jax.Array
 
 
@@ -332,4 +334,9 @@ class CMAES(BoxStrategy):
             + jnp.log(model["sigma"])
             + 0.5 * mean_log_var
         )
-        return finish_generation(state, population, fitness, finite, aux, entropy, **model)
+        # The best so far is a clipped sample, inside the box: the problem's
+        # violation alone orders it (the boundary penalty is the model's).
+        violation = self.selection_violation(aux)
+        return finish_generation(
+            state, population, fitness, finite, aux, entropy, violation, **model
+        )

@@ -185,8 +185,14 @@ class EDAQState:
       levels: (N, Nm, Nq) int32 levels of the last ``ask``, used by ``tell``.
       grid_lower, grid_upper: (Nm, Nq) the window the levels span (the joint
         limits unless ``regrid_every > 0``).
-      best_cost: () best finite fitness so far (+inf before any).
+      best_cost: () the best so far's fitness (+inf before any): the lowest
+        finite fitness under penalty selection; under feasibility-first the
+        fitness of the best in Deb's order, which can rise when a first
+        feasible sample replaces an infeasible one (``base.update_best``).
       best_key_poses: (Nm, Nq) radians, the sample that reached best_cost.
+      best_violation: () its total normalised violation under
+        feasibility-first selection (0 when feasible); 0 under penalty
+        selection once a best exists (+inf before any).
       generation: () int32 number of ``tell`` calls.
     """
 
@@ -198,6 +204,7 @@ class EDAQState:
     grid_upper: jax.Array
     best_cost: jax.Array
     best_key_poses: jax.Array
+    best_violation: jax.Array
     generation: jax.Array
 
 
@@ -463,6 +470,7 @@ class EDAQ(BoxStrategy):
             finite,
             aux,
             mean_entropy(marginals),
+            self.selection_violation(aux),
             first_pose_marginal=first,
             transfer_table=transfer,
             marginals=marginals,

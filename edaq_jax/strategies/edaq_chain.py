@@ -105,7 +105,7 @@ class EDAQChainState:
       path_sigma: (Nm, Nq) conjugate evolution path (step size).
       path_cov: (Nm, Nq) evolution path (rank-one update).
       unclipped: (N, Nm, Nq) the last ``ask``'s samples before clipping.
-      best_cost, best_key_poses, generation: as in ``EDAQState``.
+      best_cost, best_key_poses, best_violation, generation: as in ``EDAQState``.
     """
 
     mean: jax.Array
@@ -119,6 +119,7 @@ class EDAQChainState:
     unclipped: jax.Array
     best_cost: jax.Array
     best_key_poses: jax.Array
+    best_violation: jax.Array
     generation: jax.Array
 
 
@@ -350,6 +351,7 @@ class EDAQChain(BoxStrategy):
             finite,
             aux,
             _chain_entropy(model["chol"], model["sigma"], upper - lower),
+            self.selection_violation(aux),
             **model,
         )
         metrics["sigma"] = new_state.sigma

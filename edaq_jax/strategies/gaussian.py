@@ -45,13 +45,15 @@ class GaussianEDAState:
     """Attributes:
     mean: (Nm, Nq) radians, inside the limits.
     std: (Nm, Nq) radians, positive.
-    best_cost, best_key_poses (Nm, Nq), generation: as in ``EDAQState``.
+    best_cost, best_key_poses (Nm, Nq), best_violation, generation: as in
+      ``EDAQState``.
     """
 
     mean: jax.Array
     std: jax.Array
     best_cost: jax.Array
     best_key_poses: jax.Array
+    best_violation: jax.Array
     generation: jax.Array
 
 
@@ -136,5 +138,13 @@ class GaussianEDA(BoxStrategy):
         std = jnp.where(jnp.isfinite(std), jnp.clip(std, std_floor, width), state.std)
 
         return finish_generation(
-            state, population, fitness, finite, aux, gaussian_entropy(std), mean=mean, std=std
+            state,
+            population,
+            fitness,
+            finite,
+            aux,
+            gaussian_entropy(std),
+            self.selection_violation(aux),
+            mean=mean,
+            std=std,
         )

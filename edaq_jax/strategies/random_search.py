@@ -25,10 +25,11 @@ class RandomSearchParams:
 @pytree_dataclass
 class RandomSearchState:
     """No model, only the best so far: ``best_cost``, ``best_key_poses``
-    (Nm, Nq) and ``generation``, as in ``EDAQState``."""
+    (Nm, Nq), ``best_violation`` and ``generation``, as in ``EDAQState``."""
 
     best_cost: jax.Array
     best_key_poses: jax.Array
+    best_violation: jax.Array
     generation: jax.Array
 
 
@@ -73,4 +74,5 @@ class RandomSearch(BoxStrategy):
         del key, params
         fitness, finite = sanitize_fitness(fitness, self.population_size)
         no_model = jnp.zeros((), dtype=fitness.dtype)  # the entropy metric: no model
-        return finish_generation(state, population, fitness, finite, aux, no_model)
+        violation = self.selection_violation(aux)
+        return finish_generation(state, population, fitness, finite, aux, no_model, violation)

@@ -48,7 +48,8 @@ class SNESState:
     mean: (D,) mu in u.
     std: (D,) sigma of every variable, in box widths.
     unit_population: (N, D) the last ``ask``'s samples in u, before clipping.
-    best_cost, best_key_poses (Nm, Nq), generation: as in ``EDAQState``.
+    best_cost, best_key_poses (Nm, Nq), best_violation, generation: as in
+      ``EDAQState``.
     """
 
     mean: jax.Array
@@ -56,6 +57,7 @@ class SNESState:
     unit_population: jax.Array
     best_cost: jax.Array
     best_key_poses: jax.Array
+    best_violation: jax.Array
     generation: jax.Array
 
 
@@ -145,4 +147,7 @@ class SNES(BoxStrategy):
         std = jnp.clip(state.std * jnp.exp(0.5 * lr_std * grad_std), SIGMA_MIN, SIGMA_MAX)
         model = finite_update(state, jnp.any(finite), mean=mean, std=std)
         entropy = gaussian_entropy(model["std"].reshape(self.shape) * (upper - lower))
-        return finish_generation(state, population, fitness, finite, aux, entropy, **model)
+        violation = self.selection_violation(aux)
+        return finish_generation(
+            state, population, fitness, finite, aux, entropy, violation, **model
+        )

@@ -52,7 +52,8 @@ class UMDAState:
     levels: (N, Nm, Nq) int32 levels of the last ``ask``.
     grid_lower, grid_upper: (Nm, Nq) the window the levels span (the joint
       limits unless ``regrid_every > 0``).
-    best_cost, best_key_poses (Nm, Nq), generation: as in ``EDAQState``.
+    best_cost, best_key_poses (Nm, Nq), best_violation, generation: as in
+      ``EDAQState``.
     """
 
     marginals: jax.Array
@@ -61,6 +62,7 @@ class UMDAState:
     grid_upper: jax.Array
     best_cost: jax.Array
     best_key_poses: jax.Array
+    best_violation: jax.Array
     generation: jax.Array
 
 
@@ -164,6 +166,7 @@ class UMDA(BoxStrategy):
             finite,
             aux,
             mean_entropy(marginals),
+            self.selection_violation(aux),
             marginals=marginals,
             grid_lower=grid_lower,
             grid_upper=grid_upper,
