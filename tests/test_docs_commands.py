@@ -74,6 +74,11 @@ SMALL = {
     # A tiny run is made in DIR first, as for the replay; one torso limit and
     # 3 SLSQP iterations (each iteration is a dense-grid pass with its Jacobian).
     "experiments/feasible_depth.py": ["--limits", "0.35", "--max-iterations", "3"],
+    # One strategy, two arms (paper and dense cost), the tiny size of tests/test_dense_search.py.
+    "experiments/dense_search.py": [
+        *("--seeds", "2", "--population-size", "8", "--generations", "2"),
+        *("--strategies", "cmaes", "--arms", "paper-ff,dense-ff"),
+    ],
     "experiments/edaq_readings.py": [
         *("--seeds", "2", "--budgets", "paper", "--problems", "separable-sphere"),
         *("--strategies", "literal"),

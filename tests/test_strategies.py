@@ -506,6 +506,7 @@ def test_edaq_ancestral_sampling_follows_the_tables():
         grid_upper=s.bounds()[1],
         best_cost=jnp.float32(jnp.inf),
         best_key_poses=jnp.zeros((3, 6)),
+        best_violation=jnp.float32(jnp.inf),
         generation=jnp.int32(0),
     )
     population, state = jax.jit(s.ask)(jax.random.key(1), state, params)
