@@ -457,14 +457,16 @@ def strategy_settings(name: str) -> dict[str, Any]:
     What a name alone does not say: EDA_Q's reading (``variant``, the default
     reading for plain ``edaq``, and the reading's fields under ``reading``),
     the constraint handling, the regrid interval. Read off the strategy the
-    sweep builds (``edaq_jax.search.strategy_setup.strategy_settings``, as result.json
+    sweep builds (``edaq_jax.search.strategy_setup.static_settings``, as result.json
     records a run's), so the record cannot drift from what runs.
     """
     from edaq_jax.search import sweeps
-    from edaq_jax.search.strategy_setup import strategy_settings as settings_of
+    from edaq_jax.search.strategy_setup import static_settings
 
+    # No Params (they are JAX arrays): the plan is written before a multi-process
+    # sweep's jax.distributed.initialize, which must precede any JAX computation.
     strategy = sweeps.make_strategy(name, paper_problem(), 16, 4, 20)
-    recorded = settings_of(strategy, strategy.default_params())
+    recorded = static_settings(strategy)
     out = {k: v for k, v in recorded["settings"].items() if k not in SIZE_FIELDS}
     if "reading" in recorded:
         out["reading"] = recorded["reading"]

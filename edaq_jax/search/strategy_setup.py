@@ -25,6 +25,7 @@ __all__ = [
     "build_strategy",
     "check_settings_used",
     "strategy_settings",
+    "static_settings",
 ]
 
 
@@ -103,13 +104,22 @@ def strategy_settings(strategy: Any, params: Any) -> dict[str, Any]:
     reading's fields (``EDAQReading``, docs/edaq.md); EDA_Q's epsilon and the Gaussian EDA's
     init_std and std_floor appear here although no flag sets them.
     """
+    parameters = {f.name: float(getattr(params, f.name)) for f in dataclasses.fields(params)}
+    static = static_settings(strategy)
+    out = {"settings": static.pop("settings"), "parameters": parameters}
+    return out | static
+
+
+def static_settings(strategy: Any) -> dict[str, Any]:
+    """``strategy_settings`` without the Params: ``{"settings": ...}`` and, for EDA_Q
+    and EDA_Q chain, ``"reading"``. Plain Python, no JAX computation, so a sweep can
+    record it before ``jax.distributed.initialize`` (which must come first)."""
     settings = {
         f.name: getattr(strategy, f.name)
         for f in dataclasses.fields(strategy)
         if isinstance(getattr(strategy, f.name), (bool, int, float, str))
     }
-    parameters = {f.name: float(getattr(params, f.name)) for f in dataclasses.fields(params)}
-    out = {"settings": settings, "parameters": parameters}
+    out: dict[str, Any] = {"settings": settings}
     reading = getattr(strategy, "reading", None)
     if dataclasses.is_dataclass(reading):
         # EDA_Q's reading by name is in settings; its four choices spelled out here,
