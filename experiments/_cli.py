@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import argparse
 import shlex
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from edaq_jax.cli.common import OneLineParser
@@ -110,6 +110,22 @@ def write_out(out: Path | None, name: str, markdown: str, figures: Sequence[Path
             write_bytes_atomic(out / Path(f).name, Path(f).read_bytes())
 
 
+def name_list(kind: str, allowed: Sequence[str]) -> Callable[[str], list[str]]:
+    """argparse type: a comma list of names from ``allowed`` (``kind`` names the field
+    in argparse's messages)."""
+
+    def parse(text: str) -> list[str]:
+        items = [t.strip() for t in text.split(",") if t.strip()]
+        if not items or any(t not in allowed for t in items):
+            raise argparse.ArgumentTypeError(
+                f"{text!r}; allowed: a comma list of names from {', '.join(allowed)}"
+            )
+        return items
+
+    parse.__name__ = kind
+    return parse
+
+
 def write_rows_csv(path: Path, rows: Sequence[dict]) -> None:
     """``rows`` (dicts) as a CSV file, one column per key any row has, sorted."""
     import csv
@@ -120,3 +136,17 @@ def write_rows_csv(path: Path, rows: Sequence[dict]) -> None:
     writer.writeheader()
     writer.writerows(rows)
     write_text_atomic(Path(path), buf.getvalue())
+
+
+def write_table_outputs(
+    out: Path, stem: str, result: dict, rows: Sequence[dict], block: str
+) -> None:
+    """A comparison's three files in ``out``: ``stem``.json (``result``), ``stem``.csv
+    (``rows``) and ``stem``.md (the markdown ``block`` the docs get)."""
+    import json
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(out / f"{stem}.json", json.dumps(result, indent=1))
+    write_rows_csv(out / f"{stem}.csv", rows)
+    write_text_atomic(out / f"{stem}.md", block)

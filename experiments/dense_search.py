@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import sys
 import time
@@ -39,7 +38,6 @@ import jax.numpy as jnp
 import numpy as np
 
 import edaq_jax as e
-from edaq_jax.io.export import write_text_atomic
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _cli  # noqa: E402
@@ -178,28 +176,12 @@ def run_dense_search(
         "load_average": load,
     }
     if out is not None:
-        out = Path(out)
-        out.mkdir(parents=True, exist_ok=True)
-        write_text_atomic(out / "dense_search.json", json.dumps(result, indent=1))
-        _cli.write_rows_csv(out / "dense_search.csv", rows)
-        write_text_atomic(out / "dense_search.md", block)
+        _cli.write_table_outputs(out, "dense_search", result, rows, block)
     if update_docs is not None:
         write_block(Path(update_docs), START, END, block, "Dense-feasible searches: results")
     if out is None and update_docs is None:
         log(block)
     return result
-
-
-def _names(allowed: Sequence[str]) -> Callable[[str], list[str]]:
-    def parse(text: str) -> list[str]:
-        items = [t.strip() for t in text.split(",") if t.strip()]
-        if not items or any(t not in allowed for t in items):
-            raise argparse.ArgumentTypeError(
-                f"{text!r}: must be a comma list of names from {', '.join(allowed)}"
-            )
-        return items
-
-    return parse
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -224,13 +206,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--strategies",
-        type=_names(tuple(STRATEGIES)),
+        type=_cli.name_list("strategies", tuple(STRATEGIES)),
         default=list(STRATEGIES),
         help=f"comma list from {', '.join(STRATEGIES)} (default all)",
     )
     p.add_argument(
         "--arms",
-        type=_names(tuple(ARMS)),
+        type=_cli.name_list("arms", tuple(ARMS)),
         default=list(ARMS),
         help=f"comma list from {', '.join(ARMS)} (default all)",
     )

@@ -11,7 +11,6 @@ docs/figures/edaq_diagnosis.png (docs/edaq.md shows and explains it).
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -203,17 +202,6 @@ def run_diagnosis(
     return results
 
 
-def _names(allowed):
-    def parse(text: str) -> list[str]:
-        items = [t.strip() for t in text.split(",") if t.strip()]
-        bad = [t for t in items if t not in allowed]
-        if not items or bad:
-            raise argparse.ArgumentTypeError(f"{text!r}; allowed: names from {', '.join(allowed)}")
-        return items
-
-    return parse
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     parser = OneLineParser(
         prog="edaq_diagnosis.py", description="Diagnose EDA_Q's table updates on the gait problem."
@@ -221,12 +209,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     _cli.add_version(parser)
     parser.add_argument(
         "--variants",
-        type=_names(tuple(READINGS)),
+        type=_cli.name_list("readings", tuple(READINGS)),
         default=["literal", e.strategies.edaq.DEFAULT_VARIANT],
         help="comma list of readings (default: literal and the default reading)",
     )
     parser.add_argument(
-        "--budgets", type=_names(tuple(BUDGETS)), default=list(BUDGETS), help="paper, large"
+        "--budgets",
+        type=_cli.name_list("budgets", tuple(BUDGETS)),
+        default=list(BUDGETS),
+        help="paper, large",
     )
     parser.add_argument("--seeds", type=integer, default=10, help="seeds 0..N-1 (default 10)")
     parser.add_argument("--out", type=Path, default=Path("runs/edaq_diagnosis"))

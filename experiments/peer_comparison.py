@@ -16,7 +16,6 @@ without either it prints the block. ``--help`` lists the sizes.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -29,7 +28,6 @@ import jax.numpy as jnp
 import numpy as np
 
 import edaq_jax as e
-from edaq_jax.io.export import write_text_atomic
 from edaq_jax.search.fused import init_run, run_generations
 from edaq_jax.strategies import CMAES, SNES, UMDA, EDAQChain
 from edaq_jax.strategies.edaq import READINGS
@@ -266,30 +264,12 @@ def run_comparison(
         "load_average": load,
     }
     if out is not None:
-        out = Path(out)
-        out.mkdir(parents=True, exist_ok=True)
-        write_text_atomic(out / "peers.json", json.dumps(result, indent=1))
-        _cli.write_rows_csv(out / "peers.csv", result["rows"])
-        write_text_atomic(out / "peers.md", block)
+        _cli.write_table_outputs(out, "peers", result, result["rows"], block)
     if update_docs is not None:
         write_block(Path(update_docs), START, END, block, "EDA_Q against CMA-ES: results")
     if out is None and update_docs is None:
         log(block)
     return result
-
-
-def _names(kind: str, allowed: Sequence[str]) -> Callable[[str], list[str]]:
-    def parse(text: str) -> list[str]:
-        items = [t.strip() for t in text.split(",") if t.strip()]
-        bad = [t for t in items if t not in allowed]
-        if not items or bad:
-            raise argparse.ArgumentTypeError(
-                f"{text!r}; allowed: a comma list of names from {', '.join(allowed)}"
-            )
-        return items
-
-    parse.__name__ = kind
-    return parse
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -301,19 +281,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=_cli.positive_int, default=30, help="seeds (default 30)")
     p.add_argument(
         "--problems",
-        type=_names("problems", PROBLEMS),
+        type=_cli.name_list("problems", PROBLEMS),
         default=list(PROBLEMS),
         help=f"comma list from {', '.join(PROBLEMS)} (default all)",
     )
     p.add_argument(
         "--strategies",
-        type=_names("strategies", STRATEGIES),
+        type=_cli.name_list("strategies", STRATEGIES),
         default=list(STRATEGIES),
         help="comma list of strategies (default all)",
     )
     p.add_argument(
         "--budgets",
-        type=_names("budgets", tuple(BUDGETS)),
+        type=_cli.name_list("budgets", tuple(BUDGETS)),
         default=list(BUDGETS),
         help="comma list from B1 (16 x 100), B2 (1024 x 200), B3 (204,800 at the best "
         "split) (default all)",

@@ -286,24 +286,6 @@ class GaitClock:
         self.period, self.strike = period_s, strike_phase
         self.tau = 0.0
 
-    @staticmethod
-    def check_config(model: BipedModel, config: Any) -> None:
-        """The checks of a replay's controller settings that need the robot (its sole):
-        ``ValueError`` naming the field; run before a replay starts (the tools check
-        all input before they print or write anything)."""
-        la, lb = float(model.heel_length_m), float(model.toe_length_m)
-        if config.ankle_cop_margin_m is not None and config.ankle_cop_margin_m >= min(la, lb):
-            raise ValueError(
-                f"ReplayConfig.ankle_cop_margin_m = {config.ankle_cop_margin_m!r}: must be "
-                f"below the sole's shorter half, {min(la, lb):g} m"
-            )
-        toe = config.ankle_toe_margin_m
-        if toe is not None and toe >= lb:
-            raise ValueError(
-                f"ReplayConfig.ankle_toe_margin_m = {toe!r}: must be below the sole's "
-                f"toe half, {lb:g} m"
-            )
-
     @classmethod
     def for_replay(cls, model: BipedModel, gait: GaitSpec, config: Any) -> GaitClock | None:
         """The clock of a replay, or None when re-timing is off (tau = t)."""
