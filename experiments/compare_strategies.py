@@ -3,7 +3,7 @@
     python experiments/compare_strategies.py --update-docs
 
 runs EDA_Q, UMDA (the paper's "classic EDA"), random search, the diagonal
-Gaussian EDA and CMA-ES (evosax) on the paper's gait problem, each with
+Gaussian EDA and CMA-ES (``edaq_jax.strategies.CMAES``) on the paper's gait problem, each with
 population 16 for 100 generations (1,600 cost evaluations) over 30 seeds, and,
 when ``edaq_jax.search.hybrid`` is present, "edaq+refine" (EDA_Q then gradient
 refinement, at the same budget in evaluation equivalents). It prints the
@@ -35,20 +35,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from edaq_jax._pytree import pytree_dataclass
 from edaq_jax.biped.problem import GaitProblem
 from edaq_jax.io.export import save_figure, write_text_atomic
 from edaq_jax.io.plotting import MAX_BANDS, integer_ticks
 from edaq_jax.search import sweeps
-from edaq_jax.strategies.base import (
-    BoxStrategy,
-    float_dtype,
-    gaussian_entropy,
-    generation_metrics,
-    problem_bounds,
-    sanitize_fitness,
-    update_best,
-)
 from edaq_jax.strategies.edaq import DEFAULT_VARIANT
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -65,123 +55,9 @@ LABELS = {
     "umda": "UMDA (classic EDA)",
     "random": "random search",
     "gaussian": "Gaussian EDA",
-    "cmaes": "CMA-ES (evosax)",
+    "cmaes": "CMA-ES",
     "edaq+refine": f"EDA_Q ({DEFAULT_VARIANT}) + gradient refine",
 }
-
-
-# CMA-ES as an edaq_jax strategy ----------------------------------------------
-
-
-@pytree_dataclass
-class CMAESParams:
-    """Attributes:
-    std_init: initial step size in the unit box (a fraction of each joint's range).
-    """
-
-    std_init: jax.Array
-
-
-@pytree_dataclass
-class CMAESState:
-    """Attributes:
-    es_state: evosax's CMA-ES state (in the unit box [0, 1]^(Nm Nq)).
-    unit_population: (N, Nm Nq) the last ``ask``'s samples before clipping.
-    best_cost, best_key_poses (Nm, Nq), generation: as in ``EDAQState``.
-    """
-
-    es_state: Any
-    unit_population: jax.Array
-    best_cost: jax.Array
-    best_key_poses: jax.Array
-    generation: jax.Array
-
-
-@dataclasses.dataclass(frozen=True)
-class CMAES(BoxStrategy):
-    """evosax 0.3.2's ``CMA_ES`` behind the edaq_jax init/ask/tell shape.
-
-    CMA-ES searches u in the unit box (mean 0.5, step ``std_init``); a sample
-    is evaluated at x = lower + (upper - lower) clip(u, 0, 1), and CMA-ES is
-    told the fitness of its unclipped u (clipping for evaluation only, as the
-    Gaussian EDA clips). A non-finite fitness is told as the largest float.
-    evosax is imported here, not at module import (an experiments extra).
-    """
-
-    es: Any = dataclasses.field(default=None, compare=False, repr=False)
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        from evosax.algorithms import CMA_ES
-
-        nm, nq = self.shape
-        es = CMA_ES(population_size=self.population_size, solution=jnp.zeros(nm * nq))
-        object.__setattr__(self, "es", es)
-
-    @classmethod
-    def from_problem(cls, problem: Any, population_size: int = 16) -> CMAES:
-        lower, upper = problem_bounds(problem)
-        return cls(lower, upper, population_size)
-
-    def default_params(self) -> CMAESParams:
-        return CMAESParams(std_init=jnp.asarray(0.25, dtype=float_dtype()))
-
-    def _es_params(self, params: CMAESParams) -> Any:
-        return self.es.default_params.replace(std_init=jnp.asarray(params.std_init))
-
-    def init(self, key: jax.Array, params: CMAESParams) -> CMAESState:
-        nm, nq = self.shape
-        lower, upper = self.bounds()
-        mean = jnp.full((nm * nq,), 0.5, dtype=lower.dtype)
-        return CMAESState(
-            es_state=self.es.init(key, mean, self._es_params(params)),
-            unit_population=jnp.zeros((self.population_size, nm * nq), dtype=lower.dtype),
-            best_cost=jnp.asarray(jnp.inf, dtype=lower.dtype),
-            best_key_poses=0.5 * (lower + upper),
-            generation=jnp.asarray(0, dtype=jnp.int32),
-        )
-
-    def ask(
-        self, key: jax.Array, state: CMAESState, params: CMAESParams
-    ) -> tuple[jax.Array, CMAESState]:
-        u, es_state = self.es.ask(key, state.es_state, self._es_params(params))
-        lower, upper = self.bounds()
-        unit = jnp.clip(u.reshape(self.population_size, *self.shape), 0.0, 1.0)
-        population = lower + (upper - lower) * unit.astype(lower.dtype)
-        return population, dataclasses.replace(state, es_state=es_state, unit_population=u)
-
-    def tell(
-        self,
-        key: jax.Array,
-        population: jax.Array,
-        fitness: jax.Array,
-        state: CMAESState,
-        params: CMAESParams,
-        *,
-        aux: Mapping[str, jax.Array] | None = None,
-    ) -> tuple[CMAESState, dict[str, jax.Array]]:
-        fitness, finite = sanitize_fitness(fitness, self.population_size)
-        told = jnp.where(finite, fitness, jnp.finfo(fitness.dtype).max)
-        es_state, _ = self.es.tell(
-            key, state.unit_population, told, state.es_state, self._es_params(params)
-        )
-        best_cost, best_key_poses, _, gen_best = update_best(
-            state.best_cost, state.best_key_poses, population, fitness, finite
-        )
-        lower, upper = self.bounds()
-        # Per-variable std in radians: step x sqrt(diag C) x joint range.
-        std = es_state.std * jnp.sqrt(jnp.diag(es_state.C)).reshape(self.shape) * (upper - lower)
-        metrics = generation_metrics(
-            fitness, finite, aux, best_cost, gen_best, gaussian_entropy(std)
-        )
-        new_state = CMAESState(
-            es_state=es_state,
-            unit_population=state.unit_population,
-            best_cost=best_cost,
-            best_key_poses=best_key_poses,
-            generation=state.generation + 1,
-        )
-        return new_state, metrics
 
 
 # Runners ------------------------------------------------------------------------
@@ -212,10 +88,7 @@ class StrategyOutcome:
 
 def _sweep_runner(name: str) -> Callable[..., StrategyOutcome]:
     def run(problem: Any, seeds: Sequence[int], population_size: int, num_generations: int):
-        if name == "cmaes":
-            strategy = CMAES.from_problem(problem, population_size)
-        else:
-            strategy = sweeps.make_strategy(name, problem, population_size)
+        strategy = sweeps.make_strategy(name, problem, population_size)
         result = sweeps.optimize_sweep(strategy, problem, list(seeds), None, num_generations)
         return StrategyOutcome(
             best_cost=result.best_cost.astype(np.float64),
@@ -448,11 +321,11 @@ def markdown_table(
     notes = [f"{LABELS.get(n, n)}: {s['note']}." for n, s in stats.items() if s["note"]]
     if "cmaes" in stats:
         notes.append(
-            "CMA-ES (evosax 0.3.2 `CMA_ES`, default weights and rates) searches the unit box, "
-            "mean 0.5, initial step 0.25 of each joint's range; samples are clipped to the "
-            "joint limits for evaluation, and CMA-ES is told the fitness of the unclipped "
-            "sample. Its first generation is the Gaussian EDA's (same key, same initial "
-            "distribution N(middle, (0.25 range)^2), clipped)."
+            "CMA-ES (`edaq_jax.strategies.CMAES`, Hansen's default weights and rates) "
+            "searches the unit box, mean 0.5, initial step 0.25 of each joint's range; "
+            "samples are clipped to the joint limits for evaluation, and CMA-ES ranks by "
+            "the clipped sample's cost plus its boundary penalty (weight 100, docs/edaq.md "
+            "'The peers')."
         )
     if notes:
         lines += [""] + notes

@@ -83,3 +83,24 @@ def test_bad_repeats_is_one_line_exit_2(tmp_path, bad):
     assert len(proc.stderr.strip().splitlines()) == 1
     assert f"repeats: '{bad}'; allowed: an integer >= 1" in proc.stderr
     assert not out.exists()
+
+
+@pytest.mark.parametrize("disable", [False, True], ids=["bar", "quiet"])
+def test_case_counter_counts_without_asking_the_bar(disable):
+    """CI, stop 34: under --quiet the bench died at its second measurement,
+    asking a disabled tqdm for the postfix it never has."""
+    import io
+
+    from tqdm import tqdm
+
+    from edaq_jax.cli.bench_tool import BENCH_CASES, case_counter
+
+    stream = io.StringIO()
+    bar = tqdm(total=len(BENCH_CASES), file=stream, disable=disable)
+    case = case_counter(bar, BENCH_CASES)
+    for _ in BENCH_CASES:
+        case()
+    bar.update(1)
+    bar.close()
+    assert bar.n == (0 if disable else len(BENCH_CASES))
+    assert (stream.getvalue() == "") == disable

@@ -84,11 +84,12 @@ def test_compare_table_and_figures(compare, tmp_path):
     )
 
 
-def test_cmaes_adapter_is_reproducible():
+def test_comparison_cmaes_is_reproducible():
     """CMA-ES through optimize_sweep: the same seed gives the same run; samples in bounds."""
+    from edaq_jax.search import sweeps
     from edaq_jax.search.sweeps import optimize_sweep
 
-    s = compare_strategies.CMAES.from_problem(TOY)
+    s = sweeps.make_strategy("cmaes", TOY, 16)
     # optimize_sweep refuses a repeated seed: the same seed in two sweeps.
     a, b = (optimize_sweep(s, TOY, [3], None, 10) for _ in range(2))
     np.testing.assert_array_equal(a.best_cost, b.best_cost)

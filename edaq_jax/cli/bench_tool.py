@@ -20,7 +20,7 @@ import os
 import platform
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -425,6 +425,22 @@ BENCH_CASES = (
 )
 
 
+def case_counter(bar: Any, names: Sequence[str]) -> Callable[[], None]:
+    """A callable to call as each measurement begins: it counts the last one on
+    ``bar`` and names the new one. Counted by itself, not by asking the bar:
+    a disabled tqdm (``--quiet``) has no ``postfix``."""
+    cases = iter(names)
+    begun = [False]
+
+    def case() -> None:
+        if begun[0]:
+            bar.update(1)
+        begun[0] = True
+        bar.set_postfix_str(next(cases))
+
+    return case
+
+
 def _run_bench(quick, repeats, populations, sweep_sizes, grad_populations, progress) -> dict:
     import sys
 
@@ -444,13 +460,7 @@ def _run_bench(quick, repeats, populations, sweep_sizes, grad_populations, progr
         disable=not progress,
         dynamic_ncols=True,
     )
-    cases = iter(BENCH_CASES)
-
-    def case() -> None:
-        """The next measurement begins: the last one counted, this one named."""
-        if bar.n or bar.postfix:
-            bar.update(1)
-        bar.set_postfix_str(next(cases))
+    case = case_counter(bar, BENCH_CASES)
 
     with bar:
         _median_loop_check()
