@@ -29,11 +29,18 @@ from tiers import DURATIONS_FILE, function_of, long_tests, read_durations
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    """CLIs run in-process or as subprocesses keep their persistent compilation
-    cache in a folder of this session, not in the user's ~/.cache."""
+    """The session's persistent compilation cache, in a folder of this session
+    (not the user's ~/.cache): the CLIs, in-process or as subprocesses, use it,
+    and so do the tests' own computations, so a program that several tests
+    build (the same cost under a new closure) compiles once per session.
+    tests/test_dense_check.py and tests/test_polish.py on one worker: 348 s
+    without it, 321 s with it (load about 1.7)."""
     if "EDAQ_JAX_COMPILE_CACHE" not in os.environ:
         folder = tempfile.mkdtemp(prefix="edaq-test-xla-cache-")
         os.environ["EDAQ_JAX_COMPILE_CACHE"] = config.edaq_cache_folder = folder
+    from edaq_jax.io.compile_cache import enable_compile_cache
+
+    enable_compile_cache()
 
 
 def pytest_unconfigure(config: pytest.Config) -> None:
