@@ -256,6 +256,7 @@ def _main(argv: Sequence[str] | None) -> int:
     from edaq_jax.cli.summary import format_summary  # imports JAX (seconds)
     from edaq_jax.io import compile_cache
     from edaq_jax.io.config import ConfigError
+    from edaq_jax.io.progress import phase
     from edaq_jax.search import checkpointed, preflight
 
     _cli.check_stop()
@@ -273,9 +274,15 @@ def _main(argv: Sequence[str] | None) -> int:
             return 2
     compile_cache.configure(enabled=not values.pop("no_compile_cache", False))
     try:
-        plan = preflight.prepare_run(
-            values, config_file=config_file, resume=resume, overwrite=overwrite
-        )
+        # The first thing a run does after JAX's import: the input's checks (at
+        # once) and the memory estimate, which traces the gait report (seconds).
+        # On a terminal only: a refusal after the estimate is then still the one
+        # line a pipe or a log receives.
+        ticking = not values.get("quiet") and sys.stderr.isatty()
+        with phase("checking the run's input and size", "checking", ticking, 2.0):
+            plan = preflight.prepare_run(
+                values, config_file=config_file, resume=resume, overwrite=overwrite
+            )
     except ValueError as exc:  # ConfigError, or a library check naming its field
         parser.error(str(exc))
     _cli.check_stop()

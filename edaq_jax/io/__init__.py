@@ -8,7 +8,8 @@ checked), ``results`` (result.json and a run's files), ``atomic`` (the one
 atomic writer), ``export`` (CSV, MJCF), ``figures`` (the paper's Figs. 4-7
 of a run), ``gait_figure`` (stick figures), ``plotting`` (the drawing pieces
 they share), ``replay_files`` (the MuJoCo replay's inputs and outputs),
-``compile_cache`` and ``stop`` (the safe points a signal waits for).  This
+``compile_cache``, ``stop`` (the safe points a signal waits for) and
+``progress`` (the ticking line of a phase without a count).  This
 layer may import ``biped`` and ``strategies``; ``search`` and the command
 line use it, never the other way round.
 """

@@ -40,11 +40,12 @@ from edaq_jax.io.checkpoints import (
     restore_newest,
 )
 from edaq_jax.io.config import ConfigError
+from edaq_jax.io.progress import phase
 from edaq_jax.io.results import ExperimentResult, RunOutcome, numpy_report, write_outputs
 from edaq_jax.io.run_settings import COMPARE_STRATEGY, STRATEGY_NAMES, RunConfig
 from edaq_jax.io.rundir import CHECKPOINT_SUBDIR, MANIFEST_FILE, lock_out_dir, remove_recorded
 from edaq_jax.io.stop import check_stop
-from edaq_jax.search.finishing import phase, polish_phase, refine_phase
+from edaq_jax.search.finishing import polish_phase, refine_phase
 from edaq_jax.search.fused import RunCarry, _ByIdentity, init_run, step
 from edaq_jax.search.preflight import RunPlan
 from edaq_jax.search.strategy_setup import RunSetup, build_runs, strategy_settings

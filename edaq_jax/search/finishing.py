@@ -9,13 +9,10 @@ record (``refine``, ``polish``) and, when it found a better gait, that gait.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import logging
 import sys
-import threading
 import time
-from collections.abc import Iterator
 from typing import Any
 
 import jax
@@ -24,45 +21,14 @@ import numpy as np
 
 from edaq_jax.biped.cost import DENSE_CONSTRAINTS
 from edaq_jax.biped.problem import GaitProblem
+from edaq_jax.io.progress import phase
 from edaq_jax.io.results import RunOutcome, numpy_report
 from edaq_jax.io.run_settings import RunConfig
 from edaq_jax.search.strategy_setup import RunSetup
 
-__all__ = ["phase", "polish_phase", "refine_phase"]
+__all__ = ["polish_phase", "refine_phase"]
 
 logger = logging.getLogger(__name__)
-
-# Seconds between the ticks of a phase's elapsed-time line (``phase``).
-TICK_S = 1.0
-
-
-@contextlib.contextmanager
-def phase(message: str, desc: str, progress: bool) -> Iterator[None]:
-    """A phase with no count (tracing, compiling, a compiled loop): its line, then
-    with ``progress`` an elapsed-time line on stderr ticking every ``TICK_S``
-    (a thread refreshes it; XLA and tracing let it run), gone when the phase ends,
-    so a long compile never looks like a hang."""
-    logger.info(message)
-    if not progress:
-        yield
-        return
-    from tqdm import tqdm
-
-    bar = tqdm(desc=desc, bar_format="{desc}: {elapsed}", file=sys.stderr, leave=False)
-    done = threading.Event()
-
-    def tick() -> None:
-        while not done.wait(TICK_S):
-            bar.refresh()
-
-    thread = threading.Thread(target=tick, name="edaq_jax-phase-tick", daemon=True)
-    thread.start()
-    try:
-        yield
-    finally:
-        done.set()
-        thread.join()
-        bar.close()
 
 
 def refine_phase(
