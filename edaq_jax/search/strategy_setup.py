@@ -1,9 +1,11 @@
 """The strategies of a run, built from its ``RunConfig``, and the settings they use.
 
-``build_runs`` gives the main strategy and, with ``compare``, UMDA, all on one
-problem object; ``strategy_settings`` lists every setting a strategy runs with
-(result.json records it); ``check_settings_used`` refuses a setting given
-explicitly that no strategy of the run uses.
+``make_strategy`` is the one constructor of a strategy by name (the run, the
+sweep and the experiments use it); ``build_runs`` gives the main strategy
+and, with ``compare``, UMDA, all on one problem object; ``strategy_settings``
+lists every setting a strategy runs with (result.json records it);
+``check_settings_used`` refuses a setting given explicitly that no strategy
+of the run uses.
 """
 
 from __future__ import annotations
@@ -23,49 +25,80 @@ __all__ = [
     "RunSetup",
     "build_runs",
     "build_strategy",
+    "make_strategy",
     "check_settings_used",
     "strategy_settings",
     "static_settings",
 ]
 
 
+def make_strategy(
+    name: str,
+    problem: Any,
+    population_size: int = 16,
+    num_elites: int = 4,
+    num_levels: int = 20,
+    *,
+    variant: str | None = None,
+    constraint_handling: str | None = None,
+    regrid_every: int | None = None,
+) -> Any:
+    """The strategy ``name`` (one of ``STRATEGIES``, or ``"edaq:<variant>"``): the
+    one constructor behind the run, the sweep and the experiments.
+
+    Sizes and settings a strategy does not have are ignored (random search,
+    CMA-ES and SNES: elites and levels; the Gaussian EDA and EDAQChain:
+    levels; random search: constraint handling; only EDA_Q and UMDA regrid).
+    None leaves a setting at the strategy's default.
+
+    Raises:
+      ValueError: an unknown name, or sizes the strategy refuses.
+    """
+    base, colon, named = name.partition(":")
+    if colon and base != "edaq":
+        raise ValueError(f"strategy = {name!r}: must be one of {', '.join(STRATEGIES)}")
+    handling = {} if constraint_handling is None else {"constraint_handling": constraint_handling}
+    grid = {} if regrid_every is None else {"regrid_every": regrid_every}
+    n, nb, nd = population_size, num_elites, num_levels
+    if base == "edaq":
+        reading = named if colon else variant
+        reading = {} if reading is None else {"variant": reading}
+        return EDAQ.from_problem(problem, n, nb, nd, **reading, **handling, **grid)
+    if base == "umda":
+        return UMDA.from_problem(problem, n, nb, nd, **handling, **grid)
+    if base == "gaussian":
+        return GaussianEDA.from_problem(problem, n, nb, **handling)
+    if base == "random":
+        return RandomSearch.from_problem(problem, n)
+    if base == "edaq_chain":
+        return EDAQChain.from_problem(problem, n, nb, **handling)
+    if base == "cmaes":
+        return CMAES.from_problem(problem, n, **handling)
+    if base == "snes":
+        return SNES.from_problem(problem, n, **handling)
+    raise ValueError(f"strategy = {name!r}: must be one of {', '.join(STRATEGIES)}")
+
+
 def build_strategy(name: str, problem: GaitProblem, config: RunConfig) -> tuple[Any, Any]:
-    """(strategy, params) for ``name`` with the config's sizes and hyperparameters.
+    """(strategy, params) for ``name`` with the config's sizes and hyperparameters
+    (``make_strategy``; a refusal as the ``ConfigError`` of the field ``strategy``).
 
     ``alpha`` sets every strategy's learning rate that has one; ``gamma``,
     ``w_f`` and ``w_g`` are EDA_Q's.
     """
-    n, nb, nd = config.population_size, config.num_elites, config.num_levels
-    ch = config.constraint_handling
+    if name not in STRATEGIES:
+        raise ConfigError("strategy", name, f"one of {', '.join(STRATEGIES)}")
     try:
-        if name == "edaq":
-            strategy = EDAQ.from_problem(
-                problem,
-                n,
-                nb,
-                nd,
-                variant=config.edaq_variant,
-                constraint_handling=ch,
-                regrid_every=config.regrid_every,
-            )
-        elif name == "umda":
-            strategy = UMDA.from_problem(
-                problem, n, nb, nd, constraint_handling=ch, regrid_every=config.regrid_every
-            )
-        elif name == "gaussian":
-            strategy = GaussianEDA.from_problem(problem, n, nb, constraint_handling=ch)
-        elif name == "random":
-            strategy = RandomSearch.from_problem(problem, n)
-        elif name == "edaq_chain":
-            strategy = EDAQChain.from_problem(problem, n, nb, constraint_handling=ch)
-        elif name == "cmaes":
-            strategy = CMAES.from_problem(problem, n, constraint_handling=ch)
-        elif name == "snes":
-            strategy = SNES.from_problem(problem, n, constraint_handling=ch)
-        else:
-            raise ConfigError("strategy", name, f"one of {', '.join(STRATEGIES)}")
-    except ConfigError:
-        raise
+        strategy = make_strategy(
+            name,
+            problem,
+            config.population_size,
+            config.num_elites,
+            config.num_levels,
+            variant=config.edaq_variant,
+            constraint_handling=config.constraint_handling,
+            regrid_every=config.regrid_every,
+        )
     except ValueError as exc:
         raise ConfigError("strategy", name, "valid sizes", reason=str(exc)) from None
     params = strategy.default_params()

@@ -20,17 +20,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from edaq_jax._checks import FieldTypeError, describe, is_traced
-from edaq_jax.strategies import CMAES, EDAQ, SNES, UMDA, EDAQChain, GaussianEDA, RandomSearch
 
 __all__ = [
     "HYPERPARAMETER_RANGES",
-    "STRATEGY_NAMES",
     "RunTable",
     "check_hyperparameter",
     "check_params",
     "hyperparameter_names",
     "make_run_table",
-    "make_strategy",
 ]
 
 # Allowed values of every known Params field: (low, high, low_closed, high_closed).
@@ -50,41 +47,7 @@ HYPERPARAMETER_RANGES: dict[str, tuple[float, float, bool, bool]] = {
 # The order of hyperparameter columns in tables; others follow alphabetically.
 _FIELD_ORDER = tuple(HYPERPARAMETER_RANGES)
 
-STRATEGY_NAMES = ("edaq", "umda", "random", "gaussian", "cmaes", "snes", "edaq_chain")
-
 _SEED_LIMIT = 2**32
-
-
-def make_strategy(
-    name: str,
-    problem: Any,
-    population_size: int = 16,
-    num_elites: int = 4,
-    num_levels: int = 20,
-) -> Any:
-    """The strategy ``name`` (one of ``STRATEGY_NAMES``, or ``"edaq:<variant>"``).
-
-    Sizes a strategy does not have (random search, CMA-ES and SNES: elites
-    and levels; the Gaussian EDA: levels) are ignored.
-    """
-    base, colon, variant = name.partition(":")
-    if base == "edaq":
-        if colon:  # "edaq:<variant>", an EDA_Q reading by name
-            return EDAQ.from_problem(problem, population_size, num_elites, num_levels, variant)
-        return EDAQ.from_problem(problem, population_size, num_elites, num_levels)
-    if name == "umda":
-        return UMDA.from_problem(problem, population_size, num_elites, num_levels)
-    if name == "gaussian":
-        return GaussianEDA.from_problem(problem, population_size, num_elites)
-    if name == "random":
-        return RandomSearch.from_problem(problem, population_size)
-    if name == "edaq_chain":
-        return EDAQChain.from_problem(problem, population_size, num_elites)
-    if name == "cmaes":
-        return CMAES.from_problem(problem, population_size)
-    if name == "snes":
-        return SNES.from_problem(problem, population_size)
-    raise ValueError(f"strategy = {name!r}: must be one of {', '.join(STRATEGY_NAMES)}")
 
 
 # Hyperparameters -----------------------------------------------------------

@@ -56,6 +56,7 @@ from edaq_jax.search.fused import (
     init_run,
     run_generations,
 )
+from edaq_jax.search.strategy_setup import make_strategy
 from edaq_jax.search.sweep_results import (
     DamagedFileError,
     SweepResult,
@@ -64,7 +65,6 @@ from edaq_jax.search.sweep_results import (
 )
 from edaq_jax.search.sweep_table import (
     HYPERPARAMETER_RANGES,
-    STRATEGY_NAMES,
     RunTable,
     _check_seeds,
     _grid_points,
@@ -73,13 +73,11 @@ from edaq_jax.search.sweep_table import (
     check_hyperparameter,
     hyperparameter_names,
     make_run_table,
-    make_strategy,
 )
 
 __all__ = [
     "HYPERPARAMETER_RANGES",
     "RUN_AXIS",
-    "STRATEGY_NAMES",
     "DamagedFileError",
     "MemoryEstimate",
     "RunTable",
