@@ -7,19 +7,27 @@ anything runs), then:
   into DIR;
 - ``--update-docs`` (off by default) replaces the script's block in its doc
   (docs/results.md, docs/edaq.md) and its figures in docs/figures/; the
-  block records ``command_line(...)``, the command that actually made it.
+  block records ``command_line(...)``, the command that actually made it;
+- ``--quiet`` turns off the progress on stderr: ``bar`` over the work where
+  it has a count (cells, seeds, strategies, ...), ``phase`` (a ticking
+  elapsed-time line) or ``stage`` (one line) where it has none.  stdout (the
+  markdown) is the same with or without it; under ``--quiet`` only errors
+  reach stderr.
 
-Without either, a script prints its markdown and writes nothing.
+Without --out or --update-docs, a script prints its markdown and writes nothing.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import shlex
-from collections.abc import Callable, Sequence
+import sys
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
+from typing import Any
 
-from edaq_jax.cli.common import OneLineParser
+from edaq_jax.cli.common import OneLineParser, stage_messages
 from edaq_jax.io.export import write_bytes_atomic, write_text_atomic
 
 REPO = Path(__file__).resolve().parent.parent
@@ -32,13 +40,15 @@ Parser = OneLineParser
 
 
 def parser(script: str, description: str, doc: str | None) -> Parser:
-    """A parser for ``experiments/<script>`` with --out (and --update-docs when it has a doc)."""
+    """A parser for ``experiments/<script>`` with --version, --quiet, --out (and
+    --update-docs when it has a doc)."""
     p = Parser(
         prog=f"experiments/{script}",
         description=description,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_version(p)
+    add_quiet(p)
     p.add_argument(
         "--out",
         metavar="DIR",
@@ -61,6 +71,53 @@ def add_version(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
     p.add_argument("--version", action="version", version=f"%(prog)s (edaq_jax {__version__})")
     return p
+
+
+def add_quiet(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """``--quiet``: no progress on stderr (``parser()`` adds it; a script that builds
+    its own parser calls this, so every script has the same flag)."""
+    p.add_argument(
+        "--quiet",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="no progress bar or stage line on stderr, only errors (stdout is the same)",
+    )
+    return p
+
+
+def bar(work: Iterable[Any] | int, desc: str, quiet: bool, unit: str = "it") -> Any:
+    """A tqdm bar on stderr over ``work`` (an iterable, or a count to ``update``),
+    named ``desc``; disabled (nothing written) when ``quiet``.
+
+    Write to it (``update``, ``set_postfix_str``), never read it to decide
+    anything: a disabled tqdm lacks some attributes (``postfix``)."""
+    from tqdm import tqdm
+
+    options = dict(desc=desc, unit=unit, file=sys.stderr, disable=quiet, dynamic_ncols=True)
+    if isinstance(work, int) and not isinstance(work, bool):
+        return tqdm(total=work, **options)
+    return tqdm(work, **options)
+
+
+def phase(message: str, desc: str, quiet: bool) -> contextlib.AbstractContextManager[None]:
+    """A phase without a count: an elapsed-time line ticking on stderr while it
+    runs, gone when it ends (``edaq_jax.io.progress.phase``); none when ``quiet``."""
+    from edaq_jax.io.progress import phase as progress_phase
+
+    return progress_phase(message, desc, progress=not quiet)
+
+
+def stage(quiet: bool) -> Callable[[str], None]:
+    """A function that prints one stage line on stderr (nothing when ``quiet``)."""
+    return stage_messages(quiet=quiet)
+
+
+def echo(text: str) -> None:
+    """``print(text)`` to stdout, with any bar on stderr cleared around it (so a
+    terminal shows the line whole); stdout gets exactly what print writes."""
+    from tqdm import tqdm
+
+    tqdm.write(text, file=sys.stdout)
 
 
 def positive_int(text: str) -> int:

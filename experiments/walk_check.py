@@ -31,8 +31,6 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from tqdm import tqdm
-
 from edaq_jax.biped import simulate as sim
 from edaq_jax.cli import replay_tool
 from edaq_jax.cli.common import OneLineParser, integer, one_of
@@ -123,9 +121,7 @@ def run_walk_check(
     balance = balance_settings(sim.ReplayConfig(**dict(balance or {})))
     out_root = Path(out_dir)
     rows = []
-    bar = tqdm(
-        total=num_seeds, unit="seed", desc="walk_check", file=sys.stderr, disable=not progress
-    )
+    bar = _cli.bar(num_seeds, "walk_check", quiet=not progress, unit="seed")
     for seed in range(first_seed, first_seed + num_seeds):
         out = out_root / f"seed_{seed}"
         bar.set_postfix_str(f"seed {seed}: run")
@@ -380,12 +376,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="write the table into docs/results.md and the frame strip into docs/figures/",
     )
     _cli.add_version(p)
-    p.add_argument(
-        "--quiet",
-        action=argparse.BooleanOptionalAction,
-        default=False,
-        help="no progress bar over the seeds",
-    )
+    _cli.add_quiet(p)  # the bar over the seeds
     return p
 
 

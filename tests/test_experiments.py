@@ -15,6 +15,7 @@ import pytest
 TESTS = Path(__file__).parent
 sys.path.insert(0, str(TESTS))
 sys.path.insert(0, str(TESTS.parent / "experiments"))
+import _cli  # noqa: E402
 import compare_strategies  # noqa: E402
 import sensitivity  # noqa: E402
 from toy_problem import ToyProblem  # noqa: E402
@@ -211,3 +212,29 @@ def test_sensitivity_cli_small_out_records_its_command(tmp_path, capsys):
     assert err.value.code == 2
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and "w_f:w_g pairs" in lines[0]
+
+
+@pytest.mark.parametrize("quiet", [False, True], ids=["bar", "quiet"])
+def test_cli_progress_helpers_write_stderr_only_without_quiet(quiet, capsys):
+    """experiments/_cli's bar (over a count and over an iterable), stage and phase
+    write to stderr, and nothing at all under --quiet; echo writes exactly what
+    print does to stdout either way; every script's parser has --quiet."""
+    bar = _cli.bar(3, "cells", quiet)
+    bar.set_postfix_str("cell 1")
+    bar.update(1)
+    _cli.echo("a line of the table")
+    bar.update(2)
+    bar.close()
+    assert list(_cli.bar(["a", "b"], "seeds", quiet, unit="seed")) == ["a", "b"]
+    _cli.stage(quiet)("drawing the figure ...")
+    with _cli.phase("refining", "refine", quiet):
+        pass
+    captured = capsys.readouterr()
+    assert captured.out == "a line of the table\n"
+    if quiet:
+        assert captured.err == ""
+    else:
+        assert "cells" in captured.err and "3/3" in captured.err and "cell 1" in captured.err
+        assert "2/2" in captured.err and "drawing the figure ...\n" in captured.err
+    p = _cli.parser("x.py", "x", None)
+    assert p.parse_args(["--quiet"]).quiet and not p.parse_args([]).quiet
