@@ -30,6 +30,9 @@ from edaq_jax.biped.problem import GaitProblem
 from edaq_jax.search.fused import init_run, step
 from edaq_jax.strategies import CMAES, SNES
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _cli  # noqa: E402
+
 STRATEGIES = {"cmaes": CMAES, "snes": SNES}
 
 
@@ -47,8 +50,11 @@ def run_boundary(
     num_generations: int = 4,
     num_seeds: int = 2,
     problem: Any = None,
+    progress: bool = False,
 ) -> list[dict[str, Any]]:
     """One row per (strategy, population, weight): medians over the seeds.
+
+    ``progress``: a bar on stderr over the rows (off by default: tests).
 
     Returns:
       rows with ``strategy, population_size, boundary_weight``, and the
@@ -58,6 +64,8 @@ def run_boundary(
     """
     problem = GaitProblem.paper() if problem is None else problem
     rows = []
+    total = len(strategies) * len(populations) * len(weights)
+    bar = _cli.bar(total, "cmaes_boundary", quiet=not progress, unit="row")
     for name in strategies:
         for n in populations:
             strategy = STRATEGIES[name].from_problem(problem, n)
@@ -79,6 +87,7 @@ def run_boundary(
             run = jax.jit(jax.vmap(one, in_axes=(0, None)))
             keys = jax.vmap(jax.random.key)(jnp.arange(num_seeds, dtype=jnp.uint32))
             for w in weights:
+                bar.set_postfix_str(f"{name} N={n} w={w:g}")
                 steps, outside, best = (
                     np.asarray(a, dtype=np.float64)
                     for a in run(keys, jnp.asarray(w, dtype=base.boundary_weight.dtype))
@@ -95,6 +104,8 @@ def run_boundary(
                         "finite": bool(np.all(np.isfinite(steps))),
                     }
                 )
+                bar.update(1)
+    bar.close()
     return rows
 
 
@@ -118,7 +129,6 @@ def markdown(rows: Sequence[dict[str, Any]], num_generations: int, num_seeds: in
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    sys.path.insert(0, str(Path(__file__).parent))
     from _cli import float_list, parser, positive_int
 
     p = parser("cmaes_boundary.py", "CMA-ES and SNES step sizes against the box.", None)
@@ -136,6 +146,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.weights,
         num_generations=args.generations,
         num_seeds=args.seeds,
+        progress=not args.quiet,
     )
     print(markdown(rows, args.generations, args.seeds), end="")
     return 0
