@@ -404,6 +404,7 @@ def run_compare(
     problem: Any = None,
     results_md: str | Path | None = None,
     command: str | None = None,
+    progress: bool = False,
 ) -> CompareResult:
     """Run every strategy on seeds 0 .. num_seeds - 1 at the same budget.
 
@@ -417,6 +418,8 @@ def run_compare(
       results_md: the markdown file whose compare block is replaced (None:
         none is written).
       command: the command line shown above the table.
+      progress: a bar on stderr over the strategies, naming the one running
+        (off by default: tests).
 
     Returns:
       ``CompareResult``.
@@ -437,10 +440,14 @@ def run_compare(
     problem = GaitProblem.paper() if problem is None else problem
     seeds = list(range(num_seeds))
     t0 = time.perf_counter()
-    outcomes = {
-        name: STRATEGY_RUNNERS[name](problem, seeds, population_size, num_generations)
-        for name in strategies
-    }
+    outcomes = {}
+    with _cli.bar(len(strategies), "compare", quiet=not progress, unit="strategy") as bar:
+        for name in strategies:
+            bar.set_postfix_str(name)
+            outcomes[name] = STRATEGY_RUNNERS[name](
+                problem, seeds, population_size, num_generations
+            )
+            bar.update(1)
     seconds = time.perf_counter() - t0
     stats = statistics(outcomes)
     if command is None:
@@ -457,7 +464,10 @@ def run_compare(
         command=command,
         seconds=seconds,
     )
-    figures = [] if out_dir is None else draw_figures(Path(out_dir), outcomes, population_size)
+    figures = []
+    if out_dir is not None:
+        _cli.stage(quiet=not progress)(f"compare: drawing the figures in {out_dir} ...")
+        figures = draw_figures(Path(out_dir), outcomes, population_size)
     if figures and results_md is not None:
         rel = [Path(_relative(f, Path(results_md).parent)) for f in figures]
         block += "\n" + " ".join(f"![{f.stem}]({f.as_posix()})" for f in rel) + "\n"
@@ -500,6 +510,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             strategies=tuple(s.strip() for s in args.strategies.split(",")),
             results_md=RESULTS_MD if args.update_docs else None,
             command=_cli.command_line("compare_strategies.py", argv),
+            progress=not args.quiet,
         )
     except ValueError as exc:
         parser.error(str(exc))
