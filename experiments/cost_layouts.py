@@ -82,13 +82,19 @@ def _variants(problem):
     }
 
 
-def measure(population: int = 4096, repeats: int = 15, seed: int = 0) -> list[dict]:
+def measure(
+    population: int = 4096, repeats: int = 15, seed: int = 0, progress: bool = False
+) -> list[dict]:
+    """One row per layout; ``progress``: a bar on stderr over the compiles and the
+    rounds of timed calls (off by default)."""
     problem = GaitProblem.paper()
     rng = np.random.default_rng(seed)
     x = jnp.asarray(rng.uniform(problem.lower, problem.upper, (population, 3, 6)), jnp.float32)
     fns = {name: jax.jit(f) for name, f in _variants(problem).items()}
     rows = []
+    bar = _cli.bar(len(fns) + repeats, "cost_layouts", quiet=not progress, unit="step")
     for name, fn in fns.items():
+        bar.set_postfix_str(f"compile: {name}")
         compiled = fn.lower(x).compile()
         analysis = compiled.cost_analysis()
         analysis = analysis[0] if isinstance(analysis, list) else analysis
@@ -106,11 +112,15 @@ def measure(population: int = 4096, repeats: int = 15, seed: int = 0) -> list[di
                 "times": [],
             }
         )
+        bar.update(1)
+    bar.set_postfix_str("timing")
     for _ in range(repeats):  # interleaved, so load changes hit every variant alike
         for row in rows:
             t = time.perf_counter()
             jax.block_until_ready(row["fn"](x))
             row["times"].append(time.perf_counter() - t)
+        bar.update(1)
+    bar.close()
     for row in rows:
         row["gaits_per_s"] = population / float(np.median(row.pop("times")))
         del row["fn"]
@@ -138,7 +148,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=_cli.positive_int, default=15, help="(15)")
     args = parser.parse_args(argv)
     out = _cli.check_out(parser, args.out)
-    text = markdown(measure(args.population, args.repeats), args.population)
+    rows = measure(args.population, args.repeats, progress=not args.quiet)
+    text = markdown(rows, args.population)
     _cli.write_out(out, "cost_layouts", text, [])
     print(text, end="")
     return 0
