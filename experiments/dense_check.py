@@ -47,8 +47,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _cli  # noqa: E402
 
 
-def run_throughput(population_size: int = 256, repeats: int = 3) -> dict[str, Any]:
+def run_throughput(
+    population_size: int = 256, repeats: int = 3, progress: bool = False
+) -> dict[str, Any]:
     """gaits/s of the paper (20-sample) and dense population costs, float32.
+
+    ``progress``: a bar on stderr over the compiles and the rounds of timed
+    calls (off by default).
 
     Returns:
       ``{"population_size", "check_points_per_step", "paper_gaits_per_s",
@@ -56,14 +61,20 @@ def run_throughput(population_size: int = 256, repeats: int = 3) -> dict[str, An
     """
     problems = {"paper": GaitProblem.paper(), "dense": GaitProblem.dense()}
     x = _gaits(problems["paper"], population_size, jnp.float32)
-    for p in problems.values():
+    bar = _cli.bar(len(problems) + repeats, "throughput", quiet=not progress, unit="step")
+    for name, p in problems.items():
+        bar.set_postfix_str(f"compile: {name}")
         jax.block_until_ready(p.population_cost(x))  # compile + warm-up
+        bar.update(1)
+    bar.set_postfix_str("timing")
     times: dict[str, list[float]] = {k: [] for k in problems}
     for _ in range(repeats):  # alternated: both see the same load
         for name, p in problems.items():
             times[name].append(
                 _median_time(lambda p=p: jax.block_until_ready(p.population_cost(x)), 1, 0.3)
             )
+        bar.update(1)
+    bar.close()
     rate = {k: population_size / float(np.median(v)) for k, v in times.items()}
     return {
         "population_size": int(population_size),
@@ -81,12 +92,15 @@ def run_search(
     refine_steps: int = 3,
     seed: int = 0,
     out: str | Path | None = None,
+    progress: bool = False,
 ) -> dict[str, Any]:
     """UMDA then refine, on the paper cost and on the dense cost.
 
     Args:
       out: where the two runs write their outputs (``paper/``, ``dense/``);
         default a temporary folder, removed after.
+      progress: a bar on stderr over the two runs, naming the one running
+        (off by default).
 
     Returns:
       per cost (``"paper"``, ``"dense"``): the best cost, ``feasible`` (at the
@@ -100,9 +114,12 @@ def run_search(
         "refine_steps": int(refine_steps),
         "seed": int(seed),
     }
-    with tempfile.TemporaryDirectory() as tmp:
+    costs = (("paper", False), ("dense", True))
+    bar = _cli.bar(len(costs), "search", quiet=not progress, unit="run")
+    with tempfile.TemporaryDirectory() as tmp, bar:
         root = Path(tmp) if out is None else Path(out)
-        for name, dense in (("paper", False), ("dense", True)):
+        for name, dense in costs:
+            bar.set_postfix_str(f"{name} cost: UMDA + refine")
             config = run_settings.RunConfig(
                 strategy="umda",
                 population_size=population_size,
@@ -125,6 +142,7 @@ def run_search(
                 "refine": run.refine,
                 "wall_s": wall_s,
             }
+            bar.update(1)
     return results
 
 
@@ -161,6 +179,7 @@ def markdown(throughput: dict[str, Any], search: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> int:
     p = OneLineParser(prog="experiments/dense_check.py", description=__doc__.splitlines()[0])
     _cli.add_version(p)
+    _cli.add_quiet(p)
     p.add_argument("--population-size", type=integer, default=1024)
     p.add_argument("--num-elites", type=integer, default=64)
     p.add_argument("--generations", type=integer, default=200)
@@ -171,9 +190,15 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    throughput = run_throughput(a.throughput_population)
+    throughput = run_throughput(a.throughput_population, progress=not a.quiet)
     search = run_search(
-        a.population_size, a.num_elites, a.generations, a.refine_steps, a.seed, out / "runs"
+        a.population_size,
+        a.num_elites,
+        a.generations,
+        a.refine_steps,
+        a.seed,
+        out / "runs",
+        progress=not a.quiet,
     )
     result = {"machine": machine(), "throughput": throughput, "search": search}
     # Numpy arrays and scalars (the refinement's per-step history) as lists and numbers.
