@@ -118,7 +118,8 @@ def run_dense_search(
     out: Path | None = None,
     update_docs: Path | None = None,
     command: str = "python experiments/dense_search.py",
-    log: Callable[[str], None] = print,
+    log: Callable[[str], None] = _cli.echo,
+    progress: bool = False,
 ) -> dict:
     """Run every (strategy, arm) cell, judge the search bests and write the outputs.
 
@@ -128,7 +129,9 @@ def run_dense_search(
     first ``dense_seeds`` of them (default ``seeds``: the dense cost costs
     about 20 times the paper cost per gait). With ``out``, each cell is stored
     under ``out/cells/`` as it finishes and a later call with the same ``out``
-    takes it from there.
+    takes it from there. ``log`` gets a line per cell on stdout (``print``'s text,
+    clear of the bar); ``progress``: a bar on stderr over the cells, naming the
+    one running (off by default: tests).
     """
     dense_seeds = seeds if dense_seeds is None else min(dense_seeds, seeds)
     all_keys = jax.random.split(jax.random.key(SEED_KEY), max(seeds, PROTOCOL_SEEDS))
@@ -136,6 +139,7 @@ def run_dense_search(
     n, g = population_size, generations
     t0 = time.perf_counter()
     rows = []
+    bar = _cli.bar(len(arms) * len(strategies), "dense_search", quiet=not progress, unit="cell")
     for arm in arms:
         cost, handling = ARMS[arm]
         problem = make_problem(cost)
@@ -145,6 +149,7 @@ def run_dense_search(
             stem = f"{name}__{arm}__{n}x{g}__{arm_seeds}seeds"
             path = None if store is None else store / f"{stem}.npz"
             cell = None if path is None else _load_cell(path)
+            bar.set_postfix_str(f"{name} {arm}")
             if cell is None:
                 strategy = make_strategy(STRATEGIES[name], problem, n)
                 strategy = dataclasses.replace(strategy, constraint_handling=handling)
@@ -159,6 +164,8 @@ def run_dense_search(
                 f"cost {row['median']:.4g}, {row['s_per_generation']:.3g} s/gen "
                 f"(compile {row['compile_s']:.0f} s)"
             )
+            bar.update(1)
+    bar.close()
     seconds = time.perf_counter() - t0
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     size = f"{n} x {g}, {seeds} seeds"
@@ -235,6 +242,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         out=out,
         update_docs=RESULTS_MD if args.update_docs else None,
         command=_cli.command_line("dense_search.py", sys.argv[1:] if argv is None else argv),
+        progress=not args.quiet,
     )
     return 0
 
