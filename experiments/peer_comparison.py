@@ -211,7 +211,8 @@ def run_comparison(
     out: Path | None = None,
     update_docs: Path | None = None,
     command: str = "python experiments/peer_comparison.py",
-    log: Callable[[str], None] = print,
+    log: Callable[[str], None] = _cli.echo,
+    progress: bool = False,
 ) -> dict:
     """Run the cells, compute the statistics, write the outputs (small defaults for tests).
 
@@ -220,7 +221,9 @@ def run_comparison(
     With ``out``, each cell is stored under ``out/cells/`` as it finishes and
     a later call with the same ``out`` takes it from there instead of running
     it again (an interrupted comparison resumes; the seeds' keys depend only
-    on their number, which the file name carries).
+    on their number, which the file name carries). ``log`` gets a line per cell on
+    stdout (``print``'s text, clear of the bar); ``progress``: a bar on stderr over
+    the cells, naming the one running (off by default: tests).
     """
     budgets = {"B1": ((8, 3),)} if budgets is None else budgets
     keys = jax.random.split(jax.random.key(SEED_KEY), seeds)
@@ -228,12 +231,15 @@ def run_comparison(
     t0 = time.perf_counter()
     done: dict[tuple, dict] = {}
     cells = {}
+    total = len(problems) * sum(len(splits) for splits in budgets.values()) * len(strategies)
+    bar = _cli.bar(total, "peer_comparison", quiet=not progress, unit="cell")
     for problem_name in problems:
         problem = make_problem(problem_name)
         for budget, splits in budgets.items():
             for n, g in splits:
                 for name in strategies:
                     where = (problem_name, name, n, g)
+                    bar.set_postfix_str(f"{problem_name} {budget} {n}x{g} {name}")
                     path = None if store is None else _cell_path(store, *where, seeds)
                     cell = done.get(where)
                     if cell is None and path is not None:
@@ -251,6 +257,8 @@ def run_comparison(
                         f"{problem_name:18s} {budget} {n:5d}x{g:<5d} {name:20s} median "
                         f"{np.median(cell['best_cost']):.4g} (compile {cell['compile_s']:.1f} s)"
                     )
+                    bar.update(1)
+    bar.close()
     stats = statistics(cells)
     seconds = time.perf_counter() - t0
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
@@ -313,6 +321,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         out=out,
         update_docs=RESULTS_MD if args.update_docs else None,
         command=_cli.command_line("peer_comparison.py", sys.argv[1:] if argv is None else argv),
+        progress=not args.quiet,
     )
     return 0
 
