@@ -211,17 +211,25 @@ def run_readings(
     out: Path | None = None,
     update_docs: Path | None = None,
     command: str = "python experiments/edaq_readings.py",
-    log=print,
+    log=_cli.echo,
+    progress: bool = False,
 ) -> dict:
-    """Run the cells, compute the statistics, write outputs; small defaults for tests."""
+    """Run the cells, compute the statistics, write outputs; small defaults for tests.
+
+    ``log`` gets a line per cell on stdout (``print``'s text, clear of the bar);
+    ``progress``: a bar on stderr over the cells, naming the one running (off
+    by default: tests)."""
     seeds = [int(s) for s in seeds]
     t0 = time.perf_counter()
     cells = {}
+    total = len(problems) * len(budgets) * len(strategies)
+    bar = _cli.bar(total, "edaq_readings", quiet=not progress, unit="cell")
     for problem_name in problems:
         problem = make_problem(problem_name)
         for budget in budgets:
             n, nb, g = BUDGETS[budget]
             for name in strategies:
+                bar.set_postfix_str(f"{problem_name} {budget} {name}")
                 cell = run_cell(make_strategy(name, problem, n, nb), problem, seeds, g)
                 cells[(problem_name, budget, name)] = cell
                 log(
@@ -229,6 +237,8 @@ def run_readings(
                     f"{np.median(cell['best_cost'][:, -1]):.4g} "
                     f"(compile {cell['compile_s']:.1f} s)"
                 )
+                bar.update(1)
+    bar.close()
     rows = statistics(cells)
     winner, score = choose_default(rows)
     seconds = time.perf_counter() - t0
@@ -272,6 +282,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         description="Run the pre-registered comparison of EDA_Q readings (docs/results.md).",
     )
     _cli.add_version(parser)
+    _cli.add_quiet(parser)
     parser.add_argument("--seeds", type=integer, default=30, help="seeds 0..N-1 (default 30)")
     parser.add_argument(
         "--budgets",
@@ -311,6 +322,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         out=args.out,
         update_docs=RESULTS_MD if args.update_docs else None,
         command=command.strip(),
+        progress=not args.quiet,
     )
     print(f"default reading by the protocol's rule: {result['winner']}")
     return 0
