@@ -167,16 +167,24 @@ def run_diagnosis(
     generations: int | None = None,
     out: Path | None = None,
     figure: Path | None = None,
+    progress: bool = False,
 ) -> dict:
-    """Diagnostics per (budget, reading); small defaults for tests."""
+    """Diagnostics per (budget, reading); small defaults for tests.
+
+    ``progress``: a bar on stderr over the (budget, reading) cells and a stage
+    line before the figure (off by default)."""
     problem = e.GaitProblem.paper()
     results = {}
+    bar = _cli.bar(len(budgets) * len(variants), "edaq_diagnosis", quiet=not progress, unit="cell")
     for budget in budgets:
         n, nb, g = BUDGETS[budget]
         for variant in variants:
+            bar.set_postfix_str(f"{budget} {variant}")
             results[(budget, variant)] = diagnose(
                 variant, problem, n, nb, generations or g, list(seeds)
             )
+            bar.update(1)
+    bar.close()
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
@@ -198,6 +206,7 @@ def run_diagnosis(
         }
         write_text_atomic(out / "diagnosis.json", json.dumps(summary, indent=1))
     if figure is not None:
+        _cli.stage(quiet=not progress)(f"edaq_diagnosis: drawing {figure} ...")
         draw(results, Path(figure))
     return results
 
@@ -207,6 +216,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         prog="edaq_diagnosis.py", description="Diagnose EDA_Q's table updates on the gait problem."
     )
     _cli.add_version(parser)
+    _cli.add_quiet(parser)
     parser.add_argument(
         "--variants",
         type=_cli.name_list("readings", tuple(READINGS)),
@@ -235,6 +245,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         range(args.seeds),
         out=args.out,
         figure=FIGURE if args.update_docs else args.out / "edaq_diagnosis.png",
+        progress=not args.quiet,
     )
     print((args.out / "diagnosis.json").read_text())
     print(f"{time.perf_counter() - t0:.0f} s")
