@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _cli import parser as script_parser  # noqa: E402
+import _cli  # noqa: E402
 
 from edaq_jax import GaitProblem  # noqa: E402
 from edaq_jax.biped.closed_chain import TRAJECTORIES  # noqa: E402
@@ -48,17 +48,22 @@ def depth_table(
     starts: Sequence[np.ndarray],
     limits: Sequence[float],
     max_iterations: int | None = None,
+    progress: bool = False,
 ) -> list[dict[str, Any]]:
     """One row per (limit, start): depth, polished cost, its dense check, torso range.
 
     ``max_iterations`` caps both SLSQP solves (None: their defaults, 200 for
-    the depth and 100 for the polish)."""
+    the depth and 100 for the polish); ``progress``: a bar on stderr over the
+    rows, naming the solve running (off by default)."""
     cap = {} if max_iterations is None else {"max_iterations": int(max_iterations)}
     rows = []
+    bar = _cli.bar(len(limits) * len(starts), "feasible_depth", quiet=not progress, unit="row")
     for limit in limits:
         p = problem.replace(gait=dataclasses.replace(problem.gait, torso_pitch_limit_rad=limit))
         for i, start in enumerate(starts):
+            bar.set_postfix_str(f"limit {limit:g}, start {i}: depth")
             depth, deepest, message = polish.feasible_depth(p, start, **cap)
+            bar.set_postfix_str(f"limit {limit:g}, start {i}: polish")
             res = polish.polish(p, deepest, **cap)
             report = p.evaluate(jnp.asarray(res.key_poses, dtype=jnp.float32))
             torso = np.asarray(report.theta)[:, 2]
@@ -74,11 +79,13 @@ def depth_table(
                     "torso_pitch_max_rad": float(torso.max()),
                 }
             )
+            bar.update(1)
+    bar.close()
     return rows
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = script_parser("feasible_depth.py", __doc__.splitlines()[0], None)
+    p = _cli.parser("feasible_depth.py", __doc__.splitlines()[0], None)
     p.add_argument(
         "--start",
         action="append",
@@ -128,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--start = {path!r}: not a run's result.json ({exc})")
     problem = GaitProblem.paper()
     problem = problem.replace(gait=dataclasses.replace(problem.gait, trajectory=args.trajectory))
-    rows = depth_table(problem, starts, limits, args.max_iterations)
+    rows = depth_table(problem, starts, limits, args.max_iterations, progress=not args.quiet)
     print(
         "| torso limit (rad) | start | depth (scale units) | polished cost "
         "| dense feasible | torso range (rad) |"
