@@ -28,8 +28,13 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _cli  # noqa: E402
 
 
-def run_paper_experiment(num_seeds: int = 3, num_generations: int = 100) -> dict:
-    """Best-so-far histories of EDA_Q and UMDA, (seeds, G) each, plus feasibility."""
+def run_paper_experiment(
+    num_seeds: int = 3, num_generations: int = 100, progress: bool = False
+) -> dict:
+    """Best-so-far histories of EDA_Q and UMDA, (seeds, G) each, plus feasibility.
+
+    ``progress``: a bar on stderr over the runs (strategies x seeds), naming the
+    one running (off by default)."""
     problem = e.GaitProblem.paper()
     out = {}
     # The paper's experiment: EDA_Q as the paper's text reads (the "literal"
@@ -38,13 +43,17 @@ def run_paper_experiment(num_seeds: int = 3, num_generations: int = 100) -> dict
         "EDA_Q (literal)": e.EDAQ.from_problem(problem, variant="literal"),
         "UMDA": e.UMDA.from_problem(problem),
     }
+    bar = _cli.bar(len(strategies) * num_seeds, "paper_experiment", quiet=not progress, unit="run")
     for name, strategy in strategies.items():
         hist, feasible = [], []
         for seed in range(num_seeds):
+            bar.set_postfix_str(f"{name}, seed {seed}")
             r = e.optimize(strategy, problem, jax.random.key(seed), None, num_generations)
             hist.append(np.asarray(r.history["best_cost"], dtype=np.float64))
             feasible.append(bool(r.report.feasible))
+            bar.update(1)
         out[name] = {"best_cost": np.stack(hist), "feasible": np.asarray(feasible)}
+    bar.close()
     return out
 
 
@@ -86,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--generations", type=_cli.positive_int, default=100, help="per run (100)")
     args = parser.parse_args(argv)
     out = _cli.check_out(parser, args.out)
-    results = run_paper_experiment(args.seeds, args.generations)
+    results = run_paper_experiment(args.seeds, args.generations, progress=not args.quiet)
     table = summary_table(results)
     block = f"Made by `{_cli.command_line('paper_experiment.py', argv)}`:\n\n{table}"
     if args.update_docs:
