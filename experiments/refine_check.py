@@ -61,6 +61,7 @@ def run_refine_check(
     seed: int = 0,
     problem: GaitProblem | None = None,
     ratio: float | None = None,
+    progress: bool = False,
 ) -> dict[str, Any]:
     """EDA_Q then refinement of its best gait, over ``num_seeds`` seeds.
 
@@ -70,6 +71,8 @@ def run_refine_check(
       refine_steps: gradient steps on each run's best gait.
       problem: default ``GaitProblem.paper()``.
       ratio: gradient-to-cost ratio for the budget (default: measured).
+      progress: an elapsed-time line on stderr while it runs (one compiled
+        call, no count; off by default).
 
     Returns:
       a JSON-ready dict: per seed ``eda_cost`` (EDA_Q's best),
@@ -80,9 +83,11 @@ def run_refine_check(
     """
     problem = GaitProblem.paper() if problem is None else problem
     keys = jax.random.split(jax.random.key(seed), num_seeds)
-    result = hybrid(
-        problem, keys, num_generations=num_generations, refine_steps=refine_steps, ratio=ratio
-    )
+    message = f"refine_check: EDA_Q then {refine_steps} refine steps, {num_seeds} seeds"
+    with _cli.phase(message, "EDA_Q + refine", quiet=not progress):
+        result = hybrid(
+            problem, keys, num_generations=num_generations, refine_steps=refine_steps, ratio=ratio
+        )
     eda_cost = np.asarray(result.eda.best_cost, dtype=np.float64)
     refined_cost = np.asarray(result.refined.cost[:, 0], dtype=np.float64)
     hybrid_cost = np.asarray(result.best_cost, dtype=np.float64)
@@ -108,6 +113,17 @@ def run_refine_check(
     }
 
 
+def _eda_starts(
+    problem: GaitProblem, num_seeds: int, num_generations: int, seed: int, progress: bool
+) -> Any:
+    """The EDA_Q best gaits of ``num_seeds`` seeds (no refinement), under a phase line."""
+    keys = jax.random.split(jax.random.key(seed), num_seeds)
+    message = f"refine_check: EDA_Q, {num_seeds} seeds (the starts)"
+    with _cli.phase(message, "EDA_Q", quiet=not progress):
+        eda = hybrid(problem, keys, num_generations=num_generations, refine_steps=0, num_refine=0)
+    return eda.eda.best_key_poses
+
+
 def run_choice_table(
     num_seeds: int = 4,
     num_generations: int = 100,
@@ -116,12 +132,15 @@ def run_choice_table(
     problem: GaitProblem | None = None,
     schedules: tuple = CHOICE_SCHEDULES,
     starts: Any = None,
+    progress: bool = False,
 ) -> list[dict[str, Any]]:
     """``refine`` of the EDA_Q best gaits of ``num_seeds`` seeds under each
     parameterisation x penalty schedule (default Adam, ``refine_steps`` steps).
 
     Args:
       starts: (S, 3, 6) gaits to refine instead of running EDA_Q.
+      progress: a bar on stderr over the choices (and a phase line while EDA_Q
+        finds the starts); off by default.
 
     Returns:
       one JSON-ready row per choice: median / mean / max refined cost, the
@@ -129,13 +148,14 @@ def run_choice_table(
     """
     problem = GaitProblem.paper() if problem is None else problem
     if starts is None:
-        keys = jax.random.split(jax.random.key(seed), num_seeds)
-        eda = hybrid(problem, keys, num_generations=num_generations, refine_steps=0, num_refine=0)
-        starts = eda.eda.best_key_poses
+        starts = _eda_starts(problem, num_seeds, num_generations, seed, progress)
     feasible = jax.jit(jax.vmap(lambda x: gait_report(problem, x).feasible))
     rows = []
+    total = len(PARAMETERIZATIONS) * len(schedules)
+    bar = _cli.bar(total, "refine choices", quiet=not progress, unit="choice")
     for parameterization in PARAMETERIZATIONS:
         for schedule in schedules:
+            bar.set_postfix_str(f"{parameterization}, schedule {schedule}")
             out = refine(
                 problem,
                 starts,
@@ -155,6 +175,8 @@ def run_choice_table(
                     "num_feasible": int(np.sum(feasible(out.key_poses))),
                 }
             )
+            bar.update(1)
+    bar.close()
     return rows
 
 
@@ -172,6 +194,7 @@ def run_optimizer_table(
     seed: int = 0,
     problem: GaitProblem | None = None,
     starts: Any = None,
+    progress: bool = False,
 ) -> list[dict[str, Any]]:
     """``refine`` of the EDA_Q best gaits of ``num_seeds`` seeds with Adam and with L-BFGS.
 
@@ -179,7 +202,8 @@ def run_optimizer_table(
     continuation (the defaults) for both; L-BFGS's zoom line search evaluates
     the objective and its gradient again at each trial step, which the row
     counts (``value_and_grads_per_start``: refine steps plus line-search
-    trials, median over the starts).
+    trials, median over the starts). ``progress``: a bar on stderr over the
+    optimisers (and a phase line while EDA_Q finds the starts); off by default.
 
     Returns:
       one JSON-ready row per optimiser: median / mean / max refined cost,
@@ -187,12 +211,13 @@ def run_optimizer_table(
     """
     problem = GaitProblem.paper() if problem is None else problem
     if starts is None:
-        keys = jax.random.split(jax.random.key(seed), num_seeds)
-        eda = hybrid(problem, keys, num_generations=num_generations, refine_steps=0, num_refine=0)
-        starts = eda.eda.best_key_poses
+        starts = _eda_starts(problem, num_seeds, num_generations, seed, progress)
     feasible = jax.jit(jax.vmap(lambda x: gait_report(problem, x).feasible))
     rows = []
-    for name, optimizer in _optimizers().items():
+    optimizers = _optimizers()
+    bar = _cli.bar(len(optimizers), "refine optimisers", quiet=not progress, unit="optimiser")
+    for name, optimizer in optimizers.items():
+        bar.set_postfix_str(name)
         t0 = time.perf_counter()
         out = refine(problem, starts, optimizer, steps=refine_steps)
         cost = np.asarray(out.cost, dtype=np.float64)
@@ -211,6 +236,8 @@ def run_optimizer_table(
                 "costs": cost.tolist(),
             }
         )
+        bar.update(1)
+    bar.close()
     return rows
 
 
@@ -226,7 +253,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     out_dir = _cli.check_out(parser, args.out)
     t0 = time.perf_counter()
-    out = run_refine_check(args.num_seeds, args.num_generations, args.refine_steps, args.seed)
+    progress = not args.quiet
+    out = run_refine_check(
+        args.num_seeds, args.num_generations, args.refine_steps, args.seed, progress=progress
+    )
     out["wall_s"] = time.perf_counter() - t0
     out["backend"] = jax.default_backend()
     rows = zip(out["eda_cost"], out["refined_cost"], out["hybrid_cost"], strict=True)
@@ -244,7 +274,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     if args.choices:
         out["choices"] = run_choice_table(
-            args.num_seeds, args.num_generations, args.refine_steps, args.seed
+            args.num_seeds, args.num_generations, args.refine_steps, args.seed, progress=progress
         )
         print("parameterization  s0      median     mean       max  lowered feasible")
         for r in out["choices"]:
@@ -255,7 +285,7 @@ def main(argv: list[str] | None = None) -> int:
             )
     if args.optimizers:
         out["optimizers"] = run_optimizer_table(
-            args.num_seeds, args.num_generations, args.refine_steps, args.seed
+            args.num_seeds, args.num_generations, args.refine_steps, args.seed, progress=progress
         )
         print("optimizer      median       mean        max  lowered feasible  v&g/start  wall")
         for r in out["optimizers"]:
