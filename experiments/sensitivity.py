@@ -280,7 +280,8 @@ def run_sensitivity(
       out_dir: where the heat map goes (None: no figure).
       results_md: the markdown file whose sensitivity block is replaced
         (None: none is written).
-      progress: print a line per finished chunk to stderr.
+      progress: a bar on stderr over the chunks (compiled calls), and a stage
+        line before the heat map; off by default (tests).
     """
     problem = GaitProblem.paper() if problem is None else problem
     strategy = sweeps.make_strategy("edaq", problem, population_size)
@@ -301,17 +302,8 @@ def run_sensitivity(
         strategy, problem, num_seeds, configurations, num_generations, chunk_size
     )
     t0 = time.perf_counter()
-
-    def report(i: int, _: Any) -> None:
-        if progress:
-            print(
-                f"sensitivity: chunk {i + 1}/{plan.num_chunks} done, "
-                f"{time.perf_counter() - t0:.0f} s",
-                file=sys.stderr,
-                flush=True,
-            )
-
-    result = plan.run(report)
+    with _cli.bar(plan.num_chunks, "sensitivity", quiet=not progress, unit="chunk") as bar:
+        result = plan.run(lambda i, _: bar.update(1))
     seconds = time.perf_counter() - t0
     cells, stats = cell_statistics(result)
     if command is None:
@@ -329,7 +321,10 @@ def run_sensitivity(
         command=command,
         seconds=seconds,
     )
-    figures = [] if out_dir is None else [draw_heatmap(Path(out_dir), cells)]
+    figures = []
+    if out_dir is not None:
+        _cli.stage(quiet=not progress)(f"sensitivity: drawing the heat map in {out_dir} ...")
+        figures = [draw_heatmap(Path(out_dir), cells)]
     if figures and results_md is not None:
         rel = [Path(_relative(f, Path(results_md).parent)) for f in figures]
         block += "\n" + " ".join(f"![{f.stem}]({f.as_posix()})" for f in rel) + "\n"
@@ -402,7 +397,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             results_md=RESULTS_MD if args.update_docs else None,
             command=_cli.command_line("sensitivity.py", argv),
             chunk_size=args.chunk_size,
-            progress=True,
+            progress=not args.quiet,
         )
     except ValueError as exc:
         parser.error(str(exc))
