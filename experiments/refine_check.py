@@ -88,10 +88,16 @@ def run_refine_check(
         result = hybrid(
             problem, keys, num_generations=num_generations, refine_steps=refine_steps, ratio=ratio
         )
+        feasible = jax.jit(jax.vmap(lambda x: gait_report(problem, x).feasible))
+        gaits = {
+            "eda": result.eda.best_key_poses,
+            "refined": result.refined.key_poses[:, 0],
+            "hybrid": result.best_key_poses,
+        }
+        num_feasible = {k: int(np.sum(feasible(x))) for k, x in gaits.items()}
     eda_cost = np.asarray(result.eda.best_cost, dtype=np.float64)
     refined_cost = np.asarray(result.refined.cost[:, 0], dtype=np.float64)
     hybrid_cost = np.asarray(result.best_cost, dtype=np.float64)
-    feasible = jax.jit(jax.vmap(lambda x: gait_report(problem, x).feasible))
     lowered = refined_cost < eda_cost
     return {
         "num_seeds": int(num_seeds),
@@ -106,9 +112,9 @@ def run_refine_check(
         "eda_median_cost": float(np.median(eda_cost)),
         "refined_median_cost": float(np.median(refined_cost)),
         "hybrid_median_cost": float(np.median(hybrid_cost)),
-        "eda_num_feasible": int(np.sum(feasible(result.eda.best_key_poses))),
-        "refined_num_feasible": int(np.sum(feasible(result.refined.key_poses[:, 0]))),
-        "hybrid_num_feasible": int(np.sum(feasible(result.best_key_poses))),
+        "eda_num_feasible": num_feasible["eda"],
+        "refined_num_feasible": num_feasible["refined"],
+        "hybrid_num_feasible": num_feasible["hybrid"],
         "budget_per_seed": result.budget.as_dict(),
     }
 
