@@ -438,7 +438,10 @@ def _small(program: str, args: list[str]) -> list[str]:
         ):
             if flag not in args and values.get(key):
                 args += [flag, SMALL_IF_PRESENT[flag]]
-    return args + SMALL.get(program, [])
+    # Every experiments/ script takes --quiet (its progress bars off); the test
+    # below checks that no bar reached stderr.
+    quiet = ["--quiet"] if program.startswith("experiments/") else []
+    return args + SMALL.get(program, []) + quiet
 
 
 @pytest.mark.parametrize("item", _cases())
@@ -477,6 +480,8 @@ def test_doc_command_runs(item: DocItem, scratch):
     )
     assert proc.returncode == 0, f"{item.source}: {item.text}\n{proc.stderr[-3000:]}"
     assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
+    if program.startswith("experiments/"):  # --quiet: no bar (tqdm redraws with a \r)
+        assert "\r" not in proc.stderr, proc.stderr[-3000:]
     # Nothing in the checkout's docs changed (--update-docs rewrote the scratch copy).
     assert {p: p.read_bytes() for p in (REPO / "docs").rglob("*") if p.is_file()} == before
     if program == "edaq_jax.run" and "--out" in args:

@@ -56,15 +56,15 @@ def test_every_test_file_keeps_a_test_in_the_fast_tier() -> None:
     assert all_long == [], f"every test of these files is long: {all_long}"
 
 
-def test_long_tests_keep_each_file_s_cheapest_function() -> None:
+def test_long_tests_keep_each_file_s_cheapest_function_then_fill_the_budget() -> None:
     times = {"tests/a.py::t1": 30.0, "tests/a.py::t2": 20.0, "tests/a.py::t3": 1.0}
     times |= {"tests/b.py::t1": 50.0, "tests/b.py::t2": 40.0}
-    assert long_tests(times, threshold=10.0) == {
-        "tests/a.py::t1",
-        "tests/a.py::t2",
-        "tests/b.py::t1",
-    }
-    assert long_tests(times, threshold=35.0) == {"tests/b.py::t1"}
+    # The cheapest of each file (a::t3, b::t2: 41 s) always stays.
+    assert long_tests(times, budget=0.0) == {"tests/a.py::t1", "tests/a.py::t2", "tests/b.py::t1"}
+    # Then the rest from the cheapest up: a::t2 (61 s), a::t1 (91 s), b::t1 (141 s).
+    assert long_tests(times, budget=61.0) == {"tests/a.py::t1", "tests/b.py::t1"}
+    assert long_tests(times, budget=100.0) == {"tests/b.py::t1"}
+    assert long_tests(times, budget=141.0) == set()
 
 
 def test_times_add_up_per_function_and_round_trip(tmp_path: Path) -> None:

@@ -1,13 +1,15 @@
 """The fast tier of the test suite (``make test``) and its record of test times.
 
-A test is ``long`` when its function (all its parameters, setup to teardown) took at
-least LONG_SECONDS in the full run recorded in tests/durations.tsv, except the
-cheapest function of each file, which stays, so that every file is still exercised
-by make test.  A test written after the record is in the fast tier until the record
-is made again (``make test-times``); ``@pytest.mark.long`` marks one by hand.  The
-record is of this 2-core machine under load (its header says); the threshold was
-chosen so that the fast tier's recorded time, spread over two workers, is under
-eight minutes (docs/performance.md, "The test tiers").
+The fast tier is chosen from the full run recorded in tests/durations.tsv (each test
+function's seconds, all its parameters, setup to teardown): the cheapest function of
+each file, so that every file is still exercised by make test, then the other
+functions from the cheapest up while their recorded seconds add up to no more than
+FAST_BUDGET_S; every function left over is ``long``.  A test written after the
+record is in the fast tier until the record is made again (``make test-times``);
+``@pytest.mark.long`` marks one by hand.  The budget is worker seconds of the
+record (two workers share them, less evenly than half each, since a file runs
+whole on one worker), chosen so that ``make test`` on a clean clone, its install
+included, stays under eight minutes here (docs/performance.md, "The test tiers").
 
 ``python tests/tiers.py TIMES`` writes tests/durations.tsv from an ``EDAQ_TEST_TIMES``
 file of a full run (``make test-times`` runs the suite and does it).
@@ -20,7 +22,7 @@ import sys
 from pathlib import Path
 
 DURATIONS_FILE = Path(__file__).with_name("durations.tsv")
-LONG_SECONDS = 10.0
+FAST_BUDGET_S = 360.0
 
 
 def function_of(nodeid: str) -> str:
@@ -40,15 +42,20 @@ def read_durations(path: Path) -> dict[str, float]:
     return times
 
 
-def long_tests(times: dict[str, float], threshold: float = LONG_SECONDS) -> set[str]:
-    """The functions at or above ``threshold`` seconds, less each file's cheapest."""
+def long_tests(times: dict[str, float], budget: float = FAST_BUDGET_S) -> set[str]:
+    """The functions left out of the fast tier: each file's cheapest stays, then the
+    others from the cheapest up while the kept seconds total at most ``budget``."""
     by_file: dict[str, list[tuple[float, str]]] = {}
     for name, seconds in times.items():
         by_file.setdefault(name.split("::", 1)[0], []).append((seconds, name))
+    cheapest = {min(entries)[1] for entries in by_file.values()}
+    kept = sum(times[name] for name in cheapest)
     long = set()
-    for entries in by_file.values():
-        cheapest = min(entries)[1]
-        long |= {name for seconds, name in entries if seconds >= threshold and name != cheapest}
+    for seconds, name in sorted((s, n) for n, s in times.items() if n not in cheapest):
+        if kept + seconds <= budget:
+            kept += seconds
+        else:
+            long.add(name)
     return long
 
 
