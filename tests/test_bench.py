@@ -26,7 +26,6 @@ KEYS = (
 )
 
 
-@pytest.mark.long  # not in the last recorded run (tests/durations.tsv): marked by hand
 def test_small_bench_writes_all_keys(tmp_path, monkeypatch, capsys):
     from bench import run_bench_small  # experiments/bench.py
 

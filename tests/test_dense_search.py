@@ -20,7 +20,6 @@ import dense_search  # noqa: E402
 _COST_RTOL = 1e-5
 
 
-@pytest.mark.long  # not in the last recorded run (tests/durations.tsv): marked by hand
 def test_run_dense_search_small(tmp_path):
     """Every arm runs; a cell's judgement is the paper cost and the dense check of
     the stored search best; the paper arms' search best cost is that paper cost."""

@@ -23,7 +23,6 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 from test_gradients import GOOD_GAIT, _kink_signature  # tests/test_gradients.py
 
 import edaq_jax as e
@@ -115,7 +114,6 @@ def _perturbed(problem: e.GaitProblem, steps: np.ndarray) -> e.GaitProblem:
     return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(c) for c in rows.T])
 
 
-@pytest.mark.long  # not in the last recorded run (tests/durations.tsv): marked by hand
 def test_grad_with_respect_to_every_problem_field_matches_central_differences(x64):
     problem = _problem()
     grad, batch_probe = _compiled()
@@ -162,7 +160,6 @@ HVP_STEP = 1e-5
 HVP_RTOL = 1e-5
 
 
-@pytest.mark.long  # not in the last recorded run (tests/durations.tsv): marked by hand
 def test_hessian_vector_product_matches_differences_of_the_gradient(x64):
     from edaq_jax.search.gradient import hessian_vector_product
 

@@ -11,8 +11,11 @@ record (two workers share them, less evenly than half each, since a file runs
 whole on one worker), chosen so that ``make test`` on a clean clone, its install
 included, stays under eight minutes here (docs/performance.md, "The test tiers").
 
-``python tests/tiers.py TIMES`` writes tests/durations.tsv from an ``EDAQ_TEST_TIMES``
-file of a full run (``make test-times`` runs the suite and does it).
+``python tests/tiers.py TIMES [TIMES ...]`` writes tests/durations.tsv from
+``EDAQ_TEST_TIMES`` files (``make test-times`` runs the whole suite and does it), a
+function's time being its largest over the files: a fast tier's own record adds
+what its tests paid for the fixtures and compiles a long test used to pay first,
+which a full run charges to that long test.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ import sys
 from pathlib import Path
 
 DURATIONS_FILE = Path(__file__).with_name("durations.tsv")
-FAST_BUDGET_S = 360.0
+FAST_BUDGET_S = 250.0
 
 
 def function_of(nodeid: str) -> str:
@@ -79,10 +82,17 @@ def write_durations(times: dict[str, float], path: Path, note: str) -> None:
 
 
 def main(argv: list[str]) -> int:
-    if len(argv) != 1:
-        print("usage: python tests/tiers.py TIMES (an EDAQ_TEST_TIMES file)", file=sys.stderr)
+    if not argv:
+        print(
+            "usage: python tests/tiers.py TIMES [TIMES ...] (EDAQ_TEST_TIMES files; "
+            "a function's time is its largest over them)",
+            file=sys.stderr,
+        )
         return 2
-    times = aggregate_times(Path(argv[0]).read_text().splitlines())
+    times: dict[str, float] = {}
+    for path in argv:
+        for name, seconds in aggregate_times(Path(path).read_text().splitlines()).items():
+            times[name] = max(seconds, times.get(name, 0.0))
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     note = f"{len(times)} test functions; recorded with load average {load} at the end"
     write_durations(times, DURATIONS_FILE, note)
