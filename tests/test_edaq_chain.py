@@ -175,3 +175,24 @@ def test_constructor_checks_num_elites():
     with pytest.raises(ValueError, match=r"EDAQChain\.num_elites = 'a'"):
         EDAQChain(np.zeros((3, 6)), np.ones((3, 6)), 16, "a")
     assert EDAQChain(np.zeros((3, 6)), np.ones((3, 6)), 16).elites == 8
+
+
+def test_feasibility_first_orders_the_elite_by_feasibility_before_q():
+    """Under feasibility-first the feasible elites weigh more than the infeasible
+    ones, whatever the rewards say. Here the 4 samples of 16 with the largest
+    first coordinate are feasible; below them the violation and the cost both
+    fall with that coordinate, so the elite (8) is the 4 feasible samples and
+    the 4 with the smallest first coordinate, and the rewards (which read the
+    cost) favour the infeasible four. Only feasibility-first inside the elite
+    moves the mean up; ordered by Q alone it moved down (measured)."""
+    lower, upper = np.zeros((3, 2)), np.ones((3, 2))
+    s = EDAQChain.from_bounds(lower, upper, 16, constraint_handling="feasibility_first")
+    params = s.default_params()
+    state = s.init(jax.random.key(3), params)
+    population, state = s.ask(jax.random.key(4), state, params)
+    first = population[:, 0, 0]
+    threshold = jnp.sort(first)[-4]
+    violation = jnp.where(first < threshold, 1.0 + first, 0.0)
+    aux = {"violation": violation}
+    new, _ = s.tell(jax.random.key(5), population, first, state, params, aux=aux)
+    assert float(new.mean[0, 0]) > float(state.mean[0, 0])

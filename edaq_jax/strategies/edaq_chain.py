@@ -287,6 +287,17 @@ class EDAQChain(BoxStrategy):
 
         _, q = jax.lax.scan(back, jnp.zeros((nb,), dtype), pose_reward.T, reverse=True)
         q = jnp.where(valid[:, None], jnp.maximum(q.T, 0.0), 0.0)  # (Nb, Nm)
+        violation = self.selection_violation(aux)
+        if violation is not None:
+            # Feasibility-first (Deb 2000) inside the elite as well: the Q
+            # values (>= 0) order the feasible elites, the infeasible ones come
+            # after them, least violated first. The rewards read the cost's
+            # parts, not the violation, so ordering by Q alone gives the most
+            # weight to infeasible elites that cost less (measured on the
+            # gait's dense cost: 0 of 10 seeds ever dense-feasible).
+            excess = violation + boundary_penalty(unit, weight)
+            excess = jnp.where(jnp.isnan(excess), jnp.inf, jnp.maximum(excess, 0.0))[elite]
+            q = jnp.where(excess[:, None] > 0, -excess[:, None], q)
         # The Q values order the elites at each pose; CMA-ES's recombination
         # weights (log ranks) turn the order into amounts (measured: the
         # rewards' own magnitudes, rank- or min-max-normalised, move the mean
