@@ -89,6 +89,8 @@ def test_population_path_equals_vmap_of_single_gait(x64, name):
         aux["key_pose_zmp_error_m"], want_aux["key_pose_zmp_error_m"], rtol=0, atol=AUX_ATOL
     )
     np.testing.assert_array_equal(aux["feasible"], want_aux["feasible"])
+    # Feasibility-first's measure, stored in the cost's buffer (biped/cost.py).
+    np.testing.assert_allclose(aux["violation"], want_aux["violation"], rtol=F64_RTOL)
     np.testing.assert_allclose(problem.population_cost(x), cost, rtol=F64_RTOL)
 
 
