@@ -19,6 +19,7 @@ KEYS = (
     "compile_s",
     "sweep_runs_per_s",
     "edaq_vs_cmaes_overhead_ratio",
+    "violation_ratio",
     "grad_populations",
     "grad_compile_s",
     "grad_ratio",

@@ -195,6 +195,37 @@ def bench_gradient(problem, populations, repeats: int) -> dict:
     return out
 
 
+def bench_violation(population: int, repeats: int) -> dict:
+    """Feasibility-first's price: the dense cost with its violation read, over the cost alone.
+
+    ``GaitProblem.dense()`` at one population, float32, the two programs
+    interleaved (medians); the violation is what feasibility-first selection
+    reads from ``population_cost_and_aux``'s aux.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    import edaq_jax as e
+    from edaq_jax.search import hybrid
+
+    problem = e.GaitProblem.dense()
+    x = _gaits(problem, population, jnp.float32)
+    cost = jax.jit(lambda x: problem.population_cost_and_aux(x)[0])
+    both = jax.jit(
+        lambda x: (lambda c, aux: (c, aux["violation"]))(*problem.population_cost_and_aux(x))
+    )
+    jax.block_until_ready((cost(x), both(x)))
+    cost_s, both_s = hybrid.interleaved_medians(
+        (functools.partial(cost, x), functools.partial(both, x)), repeats, min_time_s=0.5
+    )
+    return {
+        "violation_population": int(population),
+        "dense_cost_s": cost_s,
+        "dense_cost_violation_s": both_s,
+        "violation_ratio": both_s / cost_s,
+    }
+
+
 def bench_numpy(problem, jax_rate: float, num: int) -> dict:
     from edaq_jax.biped.reference_numpy import reference_cost
 
@@ -422,6 +453,7 @@ BENCH_CASES = (
     "gradient",
     "sweep",
     "EDA_Q against CMA-ES",
+    "dense cost: violation",
 )
 
 
@@ -486,6 +518,8 @@ def _run_bench(quick, repeats, populations, sweep_sizes, grad_populations, progr
         result["sweep_ask_tell_share"] = largest["ask_tell_share"]
         case()
         result.update(bench_edaq_vs_cmaes(problem, repeats))
+        case()
+        result.update(bench_violation(256 if quick else 1024, repeats))
         bar.update(1)
         _median_loop_check()
     return result
@@ -590,6 +624,11 @@ def markdown_table(result: dict) -> str:
             f"{result['cmaes_ask_tell_s_per_gen'] * 1e6:.1f} us |"
         )
         lines.append(f"| EDA_Q / CMA-ES ask+tell time | {ratio:.2f} |")
+    if "violation_ratio" in result:
+        lines.append(
+            f"| dense cost with the violation (feasibility-first) / without, population "
+            f"{result['violation_population']} | {result['violation_ratio']:.2f} |"
+        )
     return "\n".join(lines) + "\n"
 
 
