@@ -88,7 +88,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = OneLineParser(
         prog=PROG,
         description="EDA_Q biped gait optimisation (Hu, Zhou, Sun, IROS 2006):\n"
-        "by default the walking preset (docs/edaq.md; EDA_Q's default pooled reading);\n"
+        "by default the walking preset (docs/walking.md; the continuous EDA_Q, edaq_chain,\n"
+        "its rewards EDA_Q's default pooled reading; cmaes and snes are the peers);\n"
         "--preset paper runs the paper's experiment (EDA_Q's literal reading).",
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -100,7 +101,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--preset",
         type=one_of(tuple(run_settings.PRESETS)),
         help=f"starting values of every setting below (default {run_settings.DEFAULT_PRESET}: "
-        f"EDA_Q's {run_settings.WALKING_VARIANT} reading, the library's default; paper: the "
+        f"the continuous EDA_Q ({run_settings.WALKING_STRATEGY}, its rewards EDA_Q's "
+        f"{run_settings.WALKING_VARIANT} reading), 1024 x 200, refined and polished; paper: the "
         "paper's 16 x 100 experiment with EDA_Q's literal reading of eq. (12)-(17), the "
         "paper's text as written)",
     )

@@ -27,7 +27,7 @@ from edaq_jax import run
 from edaq_jax.biped.cost import CONSTRAINTS, DENSE_CONSTRAINTS
 from edaq_jax.biped.model import JOINT_NAMES
 from edaq_jax.io import checkpoints, run_settings, rundir
-from edaq_jax.io.config import ConfigError
+from edaq_jax.io.config import ConfigError, strategy_label
 from edaq_jax.search import checkpointed, preflight
 
 # The paper preset: small populations (the default walking preset is 1024 x 200).
@@ -242,9 +242,10 @@ def test_dense_cost_model_file_and_summary(
     gait = "polished gait" if polish["accepted"] else None
     shown = gait or titles["zmp.png"][0].partition("ZMP of the ")[2].partition(" (cost")[0]
     assert shown in story[3]
-    assert titles["zmp.png"][0].startswith(f"EDA_Q (pooled): ZMP of the {shown} (cost ")
+    label = strategy_label(run_settings.WALKING_STRATEGY)  # the walking preset's search
+    assert titles["zmp.png"][0].startswith(f"{label}: ZMP of the {shown} (cost ")
     assert f"reported best is the {shown}" in titles["convergence.png"][0]
-    assert titles["gait.png"][0].startswith(f"EDA_Q (pooled): {shown} (cost ")
+    assert titles["gait.png"][0].startswith(f"{label}: {shown} (cost ")
 
 
 # Bad input -----------------------------------------------------------------
@@ -586,6 +587,8 @@ def test_presets(tmp_path: Path) -> None:
     assert walking.preset == "walking" and walking == run_settings.preset_config("walking")
     assert (walking.population_size, walking.num_elites, walking.generations) == (1024, 64, 200)
     assert walking.edaq_variant == run_settings.WALKING_VARIANT
+    # The pre-registered comparison's best EDA_Q form (docs/results.md).
+    assert walking.strategy == run_settings.WALKING_STRATEGY == "edaq_chain"
     paper = preflight.prepare_run({"preset": "paper", "out": str(tmp_path / "p")}).config
     assert paper == run_settings.RunConfig(), "the paper preset is the paper's values"
     assert paper.edaq_variant == "literal" and paper.population_size == 16

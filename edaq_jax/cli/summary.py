@@ -13,6 +13,7 @@ import jax
 import numpy as np
 
 from edaq_jax.biped.cost import CONSTRAINTS, dense_summary
+from edaq_jax.io import run_settings
 from edaq_jax.io.config import strategy_label
 from edaq_jax.io.results import NO_FINITE, ExperimentResult, best_gait_name
 from edaq_jax.strategies.edaq import DEFAULT_VARIANT
@@ -149,6 +150,9 @@ def format_summary(result: ExperimentResult) -> str:
         f"(preset {c.preset}: {c.generations} generations x {c.population_size} samples"
         f"{variant}, seed {c.seed}; '!' marks a violated constraint)"
     )
+    peer_line = walking_peer_line(c.preset, c.strategy)
+    if peer_line:
+        lines.append(peer_line)
     for r in runs:
         if r.found and (r.refine is not None or r.polish is not None):
             prefix = f"{names[r.name]}, " if len(runs) > 1 else ""
@@ -166,6 +170,24 @@ def format_summary(result: ExperimentResult) -> str:
         f"{result.checkpoint_time_s:.2f} s waited for"
     )
     return "\n".join(lines)
+
+
+def walking_peer_line(preset: str, strategy: str) -> str | None:
+    """The walking preset's search against the peer ahead of it, or None.
+
+    The numbers are the pre-registered comparison's (docs/results.md,
+    "EDA_Q against CMA-ES"): the line says by how much the peer was ahead
+    and how to pick it, on a run of the preset's own search.
+    """
+    if preset != "walking" or strategy != run_settings.WALKING_STRATEGY:
+        return None
+    name, label, peer, ours = run_settings.WALKING_PEER
+    return (
+        f"search: {strategy_label(strategy)}, the best EDA_Q form of the pre-registered "
+        f"comparison; {label} was {100 * (ours / peer - 1):.0f} % ahead of it there "
+        f"(median best cost {peer:.4g} against {ours:.4g} on the gait at 1024 x 200, "
+        f"30 seeds; docs/results.md): --strategy {name} runs it"
+    )
 
 
 def _violation(name: str, value: float) -> str:

@@ -45,6 +45,8 @@ __all__ = [
     "ROBOT_TABLES",
     "STRATEGIES",
     "STRATEGY_NAMES",
+    "WALKING_PEER",
+    "WALKING_STRATEGY",
     "WALKING_VARIANT",
     "RunConfig",
     "build_problem",
@@ -56,6 +58,14 @@ __all__ = [
 
 # EDA_Q's reading in the walking preset (the pre-registered comparison's winner).
 WALKING_VARIANT = DEFAULT_VARIANT
+# The walking preset's search: the best EDA_Q form of the pre-registered
+# comparison (the lowest median best cost on the gait at 1024 x 200), the
+# continuous EDA_Q (docs/results.md, "EDA_Q against CMA-ES").
+WALKING_STRATEGY = "edaq_chain"
+# What that comparison measured for the walking preset's search against the
+# peer ahead of it (median best cost on the gait, 1024 x 200, 30 seeds): the
+# run's summary says it and how to pick the peer.
+WALKING_PEER = ("cmaes", "CMA-ES", 0.1132, 0.1261)
 
 
 COMPARE_STRATEGY = "umda"
@@ -204,13 +214,15 @@ RESULT_NEUTRAL = ("model", "checkpoint_seconds")
 # 16 x 100 and EDA_Q's "literal" reading of eq. (12)-(17), kept so that the
 # paper's own run can be repeated (every output names the reading: result.json's
 # settings.variant and label, the summary, the figure titles); "walking" (the
-# CLI's default) runs the library's default reading (DEFAULT_VARIANT, pooled,
-# as the sweep, the notebooks and EDAQ.from_problem do) and is what
-# docs/results.md ("A gait that walks") measured to give gaits that walk.
+# CLI's default) searches with WALKING_STRATEGY, the EDA_Q form that won the
+# pre-registered comparison (docs/results.md, "EDA_Q against CMA-ES"), and
+# then refines and polishes (docs/walking.md); its edaq_variant is the
+# library's default reading (DEFAULT_VARIANT, pooled), which `--strategy edaq`
+# runs there, as the sweep, the notebooks and EDAQ.from_problem do.
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "walking": {
-        "strategy": "edaq",
+        "strategy": WALKING_STRATEGY,
         "edaq_variant": WALKING_VARIANT,
         "population_size": 1024,
         "num_elites": 64,
