@@ -153,10 +153,18 @@ def statistics(cells: Mapping[tuple, Mapping[str, Any]]) -> dict:
     return {"rows": rows, "best_form": best_form}
 
 
-def markdown(stats: Mapping[str, Any], command: str, seconds: float, load: str) -> str:
+def markdown(
+    stats: Mapping[str, Any], command: str, seconds: float, load: str, stored: int = 0
+) -> str:
     rows = stats["rows"]
+    earlier = (
+        f"; {stored} of its cells taken from earlier runs stored in its --out, whose "
+        "compute time this does not count"
+        if stored
+        else ""
+    )
     lines = [
-        f"Made by `{command}` ({seconds:.0f} s; load average {load}). Best cost median "
+        f"Made by `{command}` ({seconds:.0f} s{earlier}; load average {load}). Best cost median "
         "[IQR] at each budget's chosen split; `p` is the one-sided Mann-Whitney p that the "
         f"row is below CMA-ES (Holm-corrected for the best EDA_Q form, "
         f"`{stats['best_form']}`, marked *); dense: seeds whose search best passes the "
@@ -231,6 +239,7 @@ def run_comparison(
     t0 = time.perf_counter()
     done: dict[tuple, dict] = {}
     cells = {}
+    stored = 0  # cells taken from an earlier run's store
     total = len(problems) * sum(len(splits) for splits in budgets.values()) * len(strategies)
     bar = _cli.bar(total, "peer_comparison", quiet=not progress, unit="cell")
     for problem_name in problems:
@@ -244,6 +253,7 @@ def run_comparison(
                     cell = done.get(where)
                     if cell is None and path is not None:
                         cell = _load_cell(path)
+                        stored += cell is not None
                     if cell is None:
                         cell = run_cell(make_strategy(name, problem, n), problem, keys, g)
                         if problem_name == "gait":
@@ -262,7 +272,7 @@ def run_comparison(
     stats = statistics(cells)
     seconds = time.perf_counter() - t0
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
-    block = markdown(stats, command, seconds, load)
+    block = markdown(stats, command, seconds, load, stored)
     result = {
         "rows": list(stats["rows"].values()),
         "best_form": stats["best_form"],
