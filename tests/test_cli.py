@@ -427,7 +427,9 @@ def test_one_line_error_in_a_subprocess(tmp_path: Path, cache_env: dict[str, str
 def test_config_merging_and_paths(tmp_path: Path) -> None:
     (tmp_path / "robot.toml").write_text("torso_mass_kg = 1.5\nperiod_s = 0.8\n")
     config = tmp_path / "run.json"
-    config.write_text(json.dumps({"model": "robot.toml", "generations": 7, "alpha": 0.2}))
+    # alpha is the discrete EDA_Q's (the walking preset's continuous EDA_Q has none).
+    fields = {"model": "robot.toml", "generations": 7, "alpha": 0.2, "strategy": "edaq"}
+    config.write_text(json.dumps(fields))
     plan = preflight.prepare_run({"alpha": 0.3, "out": str(tmp_path / "o")}, config_file=config)
     c = plan.config
     assert (c.generations, c.alpha, c.gamma) == (7, 0.3, 0.1)

@@ -589,7 +589,7 @@ def _cli_line(capsys: pytest.CaptureFixture[str], main, argv: list[str], prog: s
 @pytest.mark.parametrize(
     ("argv", "field", "part"),
     [
-        (["--num-levels", "1000000000"], "num_levels", "search states"),
+        (["--strategy", "edaq", "--num-levels", "1000000000"], "num_levels", "search states"),
         (["--population-size", "1000000000", "--num-elites", "4"], "population_size", "reports"),
         (["--generations", "1000000000000"], "generations", "histories"),
         (["--model", "MODEL"], "gait.num_samples", "population reports"),
