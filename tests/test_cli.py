@@ -26,6 +26,7 @@ import pytest
 from edaq_jax import run
 from edaq_jax.biped.cost import CONSTRAINTS, DENSE_CONSTRAINTS
 from edaq_jax.biped.model import JOINT_NAMES
+from edaq_jax.cli import summary
 from edaq_jax.io import checkpoints, run_settings, rundir
 from edaq_jax.io.config import ConfigError, strategy_label
 from edaq_jax.search import checkpointed, preflight
@@ -238,6 +239,10 @@ def test_dense_cost_model_file_and_summary(
         assert polish["dense_violations_start"], "a gait failing the check violates something"
     assert ("becomes the best" in story[2]) == polish["accepted"]
     assert story[3].endswith(f"cost {r['best_cost']:.6g}")
+    # The walking preset's search against the peer the comparison found ahead of it.
+    peer = [line for line in table.splitlines() if line.startswith("search: ")]
+    assert peer == [summary.walking_peer_line("walking", run_settings.WALKING_STRATEGY)]
+    assert "CMA-ES was 11 % ahead" in peer[0] and peer[0].endswith("--strategy cmaes runs it")
     # The figures name the gait the run reports (the polished one when it was accepted).
     gait = "polished gait" if polish["accepted"] else None
     shown = gait or titles["zmp.png"][0].partition("ZMP of the ")[2].partition(" (cost")[0]

@@ -649,17 +649,7 @@ def _population_fused(model: BipedModel, gait: GaitSpec, weights: CostWeights, b
     signed = jnp.broadcast_to(signed, (ns,) + batch.shape[:1])
     # Stored once (with a zero row that adds nothing to either reduction):
     # otherwise XLA computes it again in each of the two reductions.
-    # Feasibility-first selection's measure, the mean normalised violation,
-    # from rows stored in the same buffer: read from its own loop (as it was),
-    # XLA recomputed every sample's chain there, and an ff generation on the
-    # dense cost took 7.5 times a penalty one; now 3.7 (docs/performance.md).
-    # XLA drops its rows' reduction, not their computation, when no strategy
-    # reads it (measured: the cost alone is unchanged).
-    per_sample = normalized_violation(model, gait, t.violations)
-    per_sample = jnp.broadcast_to(per_sample, (ns,) + batch.shape[:1])
-    both = stored_with_zero_row(jnp.concatenate([signed, per_sample], axis=0))
-    stored = both[:ns]
-    violation = jnp.sum(both[ns:], axis=0) / ns
+    stored = stored_with_zero_row(signed)
     summed = jnp.sum(jnp.abs(stored), axis=0)
     feasible = ~jnp.any(jnp.signbit(stored) | jnp.isnan(stored), axis=0)
     # The key-pose torques and ZMP errors (EDA_Q's rewards) from the same
@@ -693,6 +683,8 @@ def _population_fused(model: BipedModel, gait: GaitSpec, weights: CostWeights, b
         lambda k: jnp.zeros(k.shape[2:], dtype),
         key_poses,
     )
+    # Feasibility-first selection's measure; XLA drops it when no strategy reads it.
+    violation = jnp.mean(normalized_violation(model, gait, t.violations), axis=0)
     aux = {
         "key_pose_torque_nm": per_key[:, :6].transpose(2, 0, 1),
         "key_pose_zmp_error_m": per_key[:, 6].T,

@@ -381,6 +381,12 @@ def sanitize_fitness(fitness: jax.Array, population_size: int) -> tuple[jax.Arra
     return fitness, jnp.isfinite(fitness)
 
 
+def violation_excess(violation: jax.Array) -> jax.Array:
+    """Feasibility-first's key: the violation above 0, 0 when feasible, +inf
+    where it is NaN (a NaN violation ranks as the largest)."""
+    return jnp.where(jnp.isnan(violation), jnp.inf, jnp.maximum(violation, 0.0))
+
+
 def select_elites(
     fitness: jax.Array, finite: jax.Array, num_elites: int, violation: jax.Array | None = None
 ) -> tuple[jax.Array, jax.Array]:
@@ -400,7 +406,7 @@ def select_elites(
     if violation is None:
         order = jnp.argsort(ranked, stable=True)[:num_elites]
         return order, finite[order]
-    excess = jnp.where(jnp.isnan(violation), jnp.inf, jnp.maximum(violation, 0.0))
+    excess = violation_excess(violation)
     infeasible = excess > 0
     # lexsort: the last key is the primary one; stable, so ties keep order.
     order = jnp.lexsort((jnp.where(infeasible, 0.0, ranked), excess))[:num_elites]
@@ -444,8 +450,7 @@ def update_best(
         excess = jnp.zeros_like(ranked)
         i = jnp.argmin(ranked)
     else:
-        excess = jnp.where(jnp.isnan(violation), jnp.inf, jnp.maximum(violation, 0.0))
-        excess = jnp.where(finite, excess, jnp.inf).astype(ranked.dtype)
+        excess = jnp.where(finite, violation_excess(violation), jnp.inf).astype(ranked.dtype)
         # Feasible by fitness, infeasible by violation then fitness.
         i = jnp.lexsort((ranked, excess))[0]
     improved = finite[i] & (

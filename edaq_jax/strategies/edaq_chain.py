@@ -47,6 +47,7 @@ from edaq_jax.strategies.base import (
     finite_update,
     float_dtype,
     no_best_yet,
+    violation_excess,
 )
 from edaq_jax.strategies.cmaes import CMAConstants, boundary_penalty, cma_constants, ranking
 from edaq_jax.strategies.edaq import (
@@ -295,8 +296,7 @@ class EDAQChain(BoxStrategy):
             # parts, not the violation, so ordering by Q alone gives the most
             # weight to infeasible elites that cost less (measured on the
             # gait's dense cost: 0 of 10 seeds ever dense-feasible).
-            excess = violation + boundary_penalty(unit, weight)
-            excess = jnp.where(jnp.isnan(excess), jnp.inf, jnp.maximum(excess, 0.0))[elite]
+            excess = violation_excess(violation + boundary_penalty(unit, weight))[elite]
             q = jnp.where(excess[:, None] > 0, -excess[:, None], q)
         # The Q values order the elites at each pose; CMA-ES's recombination
         # weights (log ranks) turn the order into amounts (measured: the
