@@ -45,7 +45,9 @@ SMALL = {
         *("--generations", "2", "--checkpoint-every", "2", "--population-size", "80", "--quiet"),
     ],
     "edaq_jax.sweep": ["--seeds", "2", "--generations", "2", "--quiet"],
-    "edaq_jax.bench": ["--populations", "16", "--sweep-sizes", "4", "--repeats", "1"],
+    # --quick: `edaq-bench` is then `make bench`'s run; the full-size path runs
+    # as experiments/bench.py's case below.
+    "edaq_jax.bench": ["--quick", "--populations", "16", "--sweep-sizes", "4", "--repeats", "1"],
     "experiments/bench.py": ["--populations", "16", "--sweep-sizes", "4", "--repeats", "1"],
     "experiments/sensitivity.py": [
         *("--seeds", "2", "--alpha", "0.1", "--gamma", "0.1", "--weights", "0.5:0.5"),
@@ -249,6 +251,34 @@ def _items() -> list[DocItem]:
     return [item for path in DOC_FILES for item in extract(path)]
 
 
+def _canonical(args: list[str]) -> tuple:
+    """What a small-size command line runs, as argparse reads it: the positional
+    words in order and each flag's last value (so ``--seeds 30 ... --seeds 1`` and
+    ``--seeds 10 ... --seeds 1`` are one run), without ``--out`` (where a command
+    writes changes nothing about what it runs).  A flag followed by a word that is
+    not a flag is read as taking it as its value; a switch read so keeps the word
+    in the key, so two lines are only ever merged when they run the same.  (A merged
+    line's own values of the flags the small sizes override are not parsed.)"""
+    flags: dict[str, str | None] = {}
+    words = []
+    i = 0
+    while i < len(args):
+        word = args[i]
+        if word.startswith("--") and "=" in word:
+            name, value = word.split("=", 1)
+            flags[name] = value
+        elif word.startswith("--") and i + 1 < len(args) and not args[i + 1].startswith("-"):
+            flags[word] = args[i + 1]
+            i += 1
+        elif word.startswith("--"):
+            flags[word] = None
+        else:
+            words.append(word)
+        i += 1
+    flags.pop("--out", None)
+    return tuple(words), tuple(sorted(flags.items()))
+
+
 def _cases() -> list:
     """One pytest param per distinct small-size run (first source shown)."""
     seen: dict[tuple, list[str]] = {}
@@ -270,12 +300,7 @@ def _cases() -> list:
                     )
                 )
                 continue
-            args = list(inv.args)
-            # Where a command writes changes nothing about what it runs.
-            if "--out" in args:
-                i = args.index("--out")
-                del args[i : i + 2]
-            key = (inv.program, tuple(args))
+            key = (inv.program, _canonical(_small(inv.program, list(inv.args))))
         if key in seen:
             seen[key].append(item.source)
             continue

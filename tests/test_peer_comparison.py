@@ -46,10 +46,11 @@ def test_grid_optimum_refuses_the_coupled_problems():
 
 
 def test_run_comparison_small(tmp_path):
-    """Two seeds, one tiny budget with two splits, on the gait and a coupled problem:
+    """Two seeds, a tiny budget with two splits, on the gait and a coupled problem:
     the split with the lower median is kept, the tests against CMA-ES are there, and
-    the gait's rows count dense-feasible seeds."""
-    budgets = {"B1": ((8, 2),), "B3": ((8, 4), (16, 2))}
+    the gait's rows count dense-feasible seeds.  B3's first split is B1's, so its
+    cells come from the store (12 cells run, not 18: each is a compile)."""
+    budgets = {"B1": ((8, 2),), "B3": ((8, 2), (16, 2))}
     result = peer_comparison.run_comparison(
         seeds=2,
         problems=("gait", "chain-ellipsoid"),
@@ -64,7 +65,7 @@ def test_run_comparison_small(tmp_path):
         assert row["q25"] <= row["median"] <= row["q75"]
         assert (key[2] == "cmaes") == ("p_less_than_cmaes" not in row)
         assert ("dense_feasible" in row) == (key[0] == "gait")
-    assert rows[("gait", "B3", "cmaes")]["split"] in ("8x4", "16x2")
+    assert rows[("gait", "B3", "cmaes")]["split"] in ("8x2", "16x2")
     assert result["best_form"] in ("edaq:pooled", "edaq_chain")
     assert any("p_holm" in r for r in result["rows"])
     saved = json.loads((tmp_path / "peers.json").read_text())
