@@ -9,7 +9,14 @@ import ast
 import re
 from pathlib import Path
 
-from tiers import DURATIONS_FILE, aggregate_times, long_tests, read_durations, write_durations
+from tiers import (
+    DURATIONS_FILE,
+    aggregate_times,
+    long_tests,
+    merge_times,
+    read_durations,
+    write_durations,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -65,6 +72,21 @@ def test_long_tests_keep_each_file_s_cheapest_function_then_fill_the_budget() ->
     assert long_tests(times, budget=61.0) == {"tests/a.py::t1", "tests/b.py::t1"}
     assert long_tests(times, budget=100.0) == {"tests/b.py::t1"}
     assert long_tests(times, budget=141.0) == set()
+
+
+def test_a_fast_record_raises_only_the_charges_it_paid() -> None:
+    full = {"tests/a.py::compiles_first": 0.1, "tests/a.py::unit": 0.2, "tests/a.py::long": 90.0}
+    fast = {"tests/a.py::compiles_first": 340.0, "tests/a.py::unit": 0.9, "tests/a.py::new": 3.0}
+    merged = merge_times(full, [fast], charge=20.0)
+    # The first fast test of the file paid the compile the full run charged to `long`;
+    # the unit test's 0.9 s is the loaded machine, not a charge; `new` only the fast run has.
+    assert merged == {
+        "tests/a.py::compiles_first": 340.0,
+        "tests/a.py::unit": 0.2,
+        "tests/a.py::long": 90.0,
+        "tests/a.py::new": 3.0,
+    }
+    assert merge_times(full, []) == full
 
 
 def test_times_add_up_per_function_and_round_trip(tmp_path: Path) -> None:

@@ -11,11 +11,15 @@ record (two workers share them, less evenly than half each, since a file runs
 whole on one worker), chosen so that ``make test`` on a clean clone, its install
 included, stays under eight minutes here (docs/performance.md, "The test tiers").
 
-``python tests/tiers.py TIMES [TIMES ...]`` writes tests/durations.tsv from
-``EDAQ_TEST_TIMES`` files (``make test-times`` runs the whole suite and does it), a
-function's time being its largest over the files: a fast tier's own record adds
-what its tests paid for the fixtures and compiles a long test used to pay first,
-which a full run charges to that long test.
+``python tests/tiers.py FULL [FAST ...]`` writes tests/durations.tsv from
+``EDAQ_TEST_TIMES`` files (``make test-times`` runs the whole suite and does it with
+its own record alone).  FULL is a whole suite's record; each FAST, a fast tier's
+own, raises a function's time to its own where that is at least ``CHARGE_S``
+larger: a fast tier's first test of a file pays the compiles and fixtures that a
+full run charges to the long test that builds them first (measured: 0.1 s in the
+full run, 340 s in the fast tier, for a float64 Jacobian's first user).  A smaller
+difference is the load of the machine, not a charge, and is left out, so that a
+loaded fast run does not push its cheap unit tests out of the tier.
 """
 
 from __future__ import annotations
@@ -25,7 +29,9 @@ import sys
 from pathlib import Path
 
 DURATIONS_FILE = Path(__file__).with_name("durations.tsv")
-FAST_BUDGET_S = 250.0
+FAST_BUDGET_S = 350.0
+# A fast tier's record raises a function's time only by at least this much (above).
+CHARGE_S = 20.0
 
 
 def function_of(nodeid: str) -> str:
@@ -73,6 +79,20 @@ def aggregate_times(lines: list[str]) -> dict[str, float]:
     return totals
 
 
+def merge_times(
+    full: dict[str, float], fast: list[dict[str, float]], charge: float = CHARGE_S
+) -> dict[str, float]:
+    """A whole suite's times, each raised to a fast tier's where that is at least
+    ``charge`` seconds larger (a compile or fixture the full run charged elsewhere);
+    a function only a fast record has takes its time from there."""
+    times = dict(full)
+    for record in fast:
+        for name, seconds in record.items():
+            if name not in times or seconds >= times[name] + charge:
+                times[name] = seconds
+    return times
+
+
 def write_durations(times: dict[str, float], path: Path, note: str) -> None:
     """tests/durations.tsv: a header saying where the times come from, then one
     ``file::function<TAB>seconds`` line per function, sorted by name."""
@@ -84,15 +104,14 @@ def write_durations(times: dict[str, float], path: Path, note: str) -> None:
 def main(argv: list[str]) -> int:
     if not argv:
         print(
-            "usage: python tests/tiers.py TIMES [TIMES ...] (EDAQ_TEST_TIMES files; "
-            "a function's time is its largest over them)",
+            "usage: python tests/tiers.py FULL [FAST ...] (EDAQ_TEST_TIMES files: a whole "
+            "suite's, then fast tiers' that raise a function's time by at least "
+            f"{CHARGE_S:g} s)",
             file=sys.stderr,
         )
         return 2
-    times: dict[str, float] = {}
-    for path in argv:
-        for name, seconds in aggregate_times(Path(path).read_text().splitlines()).items():
-            times[name] = max(seconds, times.get(name, 0.0))
+    records = [aggregate_times(Path(path).read_text().splitlines()) for path in argv]
+    times = merge_times(records[0], records[1:])
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     note = f"{len(times)} test functions; recorded with load average {load} at the end"
     write_durations(times, DURATIONS_FILE, note)
