@@ -23,6 +23,7 @@ from edaq_jax.cli.common import OneLineParser, integer, number, stage_messages
 from edaq_jax.cli.replay_tool import (
     MAX_PHYSICS_STEPS,
     add_balance_flags,
+    add_ground_flag,
     balance_fields,
     replay_run,
     summary_line,
@@ -85,6 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--friction", type=number, default=None, help="ground friction (default: the model's)"
     )
     add_balance_flags(p)
+    add_ground_flag(p)
     p.add_argument(
         "--robustness",
         action=argparse.BooleanOptionalAction,
@@ -126,6 +128,7 @@ def config_from_args(args: argparse.Namespace, run_dir: str) -> ReplayConfig:
         timestep_s=args.timestep,
         torque_limit_nm=args.torque_limit,
         friction=args.friction,
+        ground=args.ground,
         **balance_fields(args),
     )
 

@@ -2,10 +2,13 @@
 
 For each seed 0 .. S-1: ``python -m edaq_jax.run`` with the default preset
 (or the overrides given) into OUT/seed_<k>/, then ``edaq_jax.replay`` of its
-best gait (N steps, with the robustness replays) there.  Reports the share
-of seeds whose gait is feasible (as result.json says; on the dense grid
-where result.json carries that check), the share that walks N steps, the
-median distance, the median largest push survived (forward, backward and
+best gait (N steps, with the robustness replays, on the ground given) there.
+Reports the share of seeds whose gait is feasible (as result.json says; on
+the dense grid where result.json carries that check), the share that walks N
+steps (no fall, at least 80 % of the planned distance, no foot slip over
+2 cm: replay.json's ``walked``) and the share that stays up, the median
+distance, of the whole walk and of its second half (the steady state), the
+median foot slip, the median largest push survived (forward, backward and
 the smaller of the two) and the median time per run.  Writes
 OUT/walk_check.json and prints a Markdown table; with ``--update-docs`` it
 also writes that table into docs/results.md (between the walk_check
@@ -86,6 +89,7 @@ def run_walk_check(
     balance: Mapping[str, Any] | None = None,
     first_seed: int = 0,
     progress: bool = False,
+    ground: str = "flat",
 ) -> dict[str, Any]:
     """Run and replay ``num_seeds`` seeds; the per-seed rows and the summary.
 
@@ -105,6 +109,8 @@ def run_walk_check(
         on seeds 100-104, docs/walking.md, away from the evaluation's 0-29).
       progress: a bar on stderr over the seeds, naming the phase of the
         current one (its run, its replay); off by default (tests).
+      ground: the replays' ground (``ReplayConfig.ground``: flat, slope:DEG,
+        steps:HEIGHT_M).
 
     Returns:
       JSON-ready dict: ``rows`` (one per seed) and ``summary``.
@@ -118,7 +124,7 @@ def run_walk_check(
         if key in run_overrides:
             raise ValueError(f"run_overrides.{key}: set by walk_check itself; leave it out")
     run_settings.load_run_config(run_overrides)  # the preset merged and checked: before any run
-    balance = balance_settings(sim.ReplayConfig(**dict(balance or {})))
+    balance = balance_settings(sim.ReplayConfig(**dict(balance or {}), ground=ground))
     out_root = Path(out_dir)
     rows = []
     bar = _cli.bar(num_seeds, "walk_check", quiet=not progress, unit="seed")
@@ -130,6 +136,7 @@ def run_walk_check(
         config = sim.ReplayConfig(
             num_steps=num_steps,
             servo_hz=float(result["config"]["servo_hz"]),
+            ground=ground,
             **balance,
         )
         t0 = time.perf_counter()
@@ -148,9 +155,14 @@ def run_walk_check(
             "feasible": bool(result["feasible"]),
             "feasible_dense": _dense_feasible(result),
             "walked": rep["walked"],
+            "stayed_up": not rep["fell"],
+            "walk_shortfalls": rep["walk_shortfalls"],
             "fall_reason": rep["fall_reason"],
             "distance_m": rep["distance_m"],
             "distance_ratio": rep["distance_ratio"],
+            "second_half_distance_ratio": rep["second_half_distance_ratio"],
+            "second_half_speed_m_s": rep["second_half_speed_m_s"],
+            "foot_slip_max_m": rep["foot_slip_max_m"],
             "peak_torque_nm": rep["peak_torque_nm"],
             "tracking_rms_deg": rep["tracking_rms_deg"],
             "run_time_s": run_time_s if run_time_s > 0 else None,
@@ -176,6 +188,7 @@ def run_walk_check(
         "run_overrides": run_overrides,
         "num_steps": num_steps,
         "first_seed": first_seed,
+        "ground": ground,
         "balance": balance,
         "impulses_ns": list(impulses_ns),
     }
@@ -252,8 +265,14 @@ def summarise(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         "feasible_share": share("feasible"),
         "feasible_dense_share": share("feasible_dense"),
         "walked_share": share("walked"),
+        "stayed_up_share": share("stayed_up"),
         "median_distance_m": _median([r["distance_m"] for r in rows]),
         "median_distance_ratio": _median([r["distance_ratio"] for r in rows]),
+        "median_second_half_distance_ratio": _median(
+            [r.get("second_half_distance_ratio") for r in rows]
+        ),
+        "median_second_half_speed_m_s": _median([r.get("second_half_speed_m_s") for r in rows]),
+        "median_foot_slip_m": _median([r.get("foot_slip_max_m") for r in rows]),
         "median_push_forward_ns": _median([r.get("push_forward_ns") for r in rows]),
         "median_push_backward_ns": _median([r.get("push_backward_ns") for r in rows]),
         "median_push_both_ns": _median([r.get("push_both_ns") for r in rows]),
@@ -272,6 +291,10 @@ def _fmt(value: Any, spec: str) -> str:
 def markdown_table(check: Mapping[str, Any], command: str) -> str:
     """The summary as a Markdown table, with the command that produced it."""
     s = check["summary"]
+    n = check["num_steps"]
+    ground = check.get("ground", "flat")
+    where = f"{balance_label(check['balance'])}" + ("" if ground == "flat" else f", {ground}")
+    slip = s.get("median_foot_slip_m")
     rows = [
         (
             "seeds",
@@ -281,11 +304,23 @@ def markdown_table(check: Mapping[str, Any], command: str) -> str:
         ("feasible (result.json, 20 samples per step)", _fmt(s["feasible_share"], ".0%")),
         ("feasible on the dense grid", _fmt(s["feasible_dense_share"], ".0%")),
         (
-            f"walks {check['num_steps']} steps in MuJoCo ({balance_label(check['balance'])})",
+            f"walks {n} steps in MuJoCo ({where}; no fall, >= "
+            f"{sim.WALK_MIN_DISTANCE_RATIO:.0%} of the planned distance, foot slip <= "
+            f"{sim.WALK_MAX_FOOT_SLIP_M * 100:g} cm)",
             _fmt(s["walked_share"], ".0%"),
         ),
+        (f"stays up {n} steps (no fall)", _fmt(s.get("stayed_up_share"), ".0%")),
         ("median distance (m)", _fmt(s["median_distance_m"], ".3f")),
         ("median distance / planned", _fmt(s["median_distance_ratio"], ".2f")),
+        (
+            f"median distance / planned over the second half (steps {n // 2 + 1}-{n})",
+            _fmt(s.get("median_second_half_distance_ratio"), ".2f"),
+        ),
+        (
+            "median speed over the second half (m/s)",
+            _fmt(s.get("median_second_half_speed_m_s"), ".3f"),
+        ),
+        ("median largest foot slip (cm)", _fmt(None if slip is None else slip * 100, ".1f")),
         ("median largest push survived, forward (N s)", _fmt(s["median_push_forward_ns"], ".1f")),
         (
             "median largest push survived, backward (N s)",
@@ -302,6 +337,21 @@ def markdown_table(check: Mapping[str, Any], command: str) -> str:
     lines += [f"| {a} | {b} |" for a, b in rows]
     lines += ["", f"Command: `{command}`"]
     return "\n".join(lines)
+
+
+def docs_tag(check: Mapping[str, Any]) -> str:
+    """The results.md markers' tag of a check: ``walk_check``, ``_open_loop`` after
+    it when open loop, then ``_<N>_steps`` for other than 10 steps and the ground
+    (``_slope_2``, ``_steps_0.01``) when not flat, so each table has its own place."""
+    tag = "walk_check"
+    if balance_label(check["balance"]) == "open loop":
+        tag += "_open_loop"
+    if check["num_steps"] != 10:
+        tag += f"_{check['num_steps']}_steps"
+    ground = check.get("ground", "flat")
+    if ground != "flat":
+        tag += "_" + ground.replace(":", "_")
+    return tag
 
 
 def update_docs(table: str, results_md: Path, tag: str = "walk_check") -> None:
@@ -358,6 +408,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="a --model file of the runs (robot, gait and weights fields, docs/model.md)",
     )
     replay_tool.add_balance_flags(p)  # the replay's controller flags, as edaq_jax.replay has them
+    replay_tool.add_ground_flag(p)
     p.add_argument("--steps", type=integer, default=10, help="replay steps (default 10)")
     p.add_argument(
         "--pushes",
@@ -411,7 +462,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--first-seed = {args.first_seed}: must be an integer >= 0")
     try:
         balance = replay_tool.balance_fields(args)
-        sim.ReplayConfig(num_steps=args.steps, **balance)
+        sim.ReplayConfig(num_steps=args.steps, ground=args.ground, **balance)
         check = run_walk_check(
             args.seeds,
             args.out,
@@ -422,6 +473,7 @@ def main(argv: list[str] | None = None) -> int:
             balance=balance,
             first_seed=args.first_seed,
             progress=not args.quiet,
+            ground=args.ground,
         )
     except ValueError as exc:
         parser.error(str(exc))
@@ -429,9 +481,11 @@ def main(argv: list[str] | None = None) -> int:
     table = markdown_table(check, command.strip())
     print(table)
     if args.update_docs:
-        open_loop = balance_label(check["balance"]) == "open loop"
-        tag = "walk_check_open_loop" if open_loop else "walk_check"
+        tag = docs_tag(check)
         update_docs(table, ROOT / "docs" / "results.md", tag)
+        if args.ground != "flat":  # the figure shows the flat walk
+            print("frame strip: not redrawn (it shows a walk on flat ground)")
+            return 0
         os.environ.setdefault("MUJOCO_GL", "egl")
         model, gait, key_poses, _ = replay_files.load_run(
             Path(args.out) / f"seed_{args.first_seed}"

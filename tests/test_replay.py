@@ -24,7 +24,7 @@ from edaq_jax import replay, run
 from edaq_jax.biped import planned
 from edaq_jax.biped import simulate as sim
 from edaq_jax.biped.gait import GaitSpec, joint_trajectory
-from edaq_jax.biped.mjcf import SERVO_NAMES, walking_mjcf
+from edaq_jax.biped.mjcf import SERVO_NAMES, Ground, walking_mjcf
 from edaq_jax.biped.model import JOINT_NAMES, BipedModel
 from edaq_jax.cli import replay_tool
 from edaq_jax.io import export
@@ -160,6 +160,157 @@ def test_standing_robot_carries_its_weight_at_its_centre_of_mass():
     np.testing.assert_allclose(moment / fz, com_x, rtol=0, atol=_COP_ATOL)
 
 
+# The ground options (ReplayConfig.ground, docs/walking.md "Longer walks and harder
+# ground").  Ray casts against the MJCF's geoms: exact geometry, so 1e-9 m is
+# float round-off on the XML's 17-digit numbers.
+_GROUND_ATOL_M = 1e-9
+_STANDING = np.zeros((3, 6))  # straight legs, feet side by side: a robot standing still
+
+
+def _ground_height(m, d, x: float) -> float:
+    """z of the first geom a ray straight down at x meets (the ground under x),
+    at y = 0.5 m, beside the robot (its feet are 2 cm wide; the ground 2 m)."""
+    geom = np.zeros((1, 1), np.int32)
+    top = 1.0
+    dist = mujoco.mj_ray(
+        m, d, np.array([x, 0.5, top]), np.array([0.0, 0.0, -1.0]), None, 1, -1, geom
+    )
+    assert dist >= 0.0, f"no ground under x = {x}"
+    return top - dist
+
+
+@pytest.mark.parametrize("slope_deg", [2.0, -2.0, 10.0])
+def test_slope_ground_is_the_tilted_plane(slope_deg: float):
+    ground = Ground.from_text(f"slope:{slope_deg:g}")
+    m = mujoco.MjModel.from_xml_string(walking_mjcf(MODEL, ground=ground))
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    a = np.radians(slope_deg)
+    for x in (-0.4, -0.05, 0.0, 0.1, 0.75, 3.0):
+        np.testing.assert_allclose(_ground_height(m, d, x), x * np.tan(a), atol=_GROUND_ATOL_M)
+        np.testing.assert_allclose(ground.height_at(x), x * np.tan(a), atol=_GROUND_ATOL_M)
+    # The plane's normal leans back uphill: (-sin a, 0, cos a).
+    g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "ground")
+    normal = d.geom_xmat[g].reshape(3, 3)[:, 2]
+    np.testing.assert_allclose(normal, [-np.sin(a), 0.0, np.cos(a)], atol=1e-12)
+    # A foot flat on it: the base's pitch turns the sole onto the plane.
+    d.qpos[2] = ground.foot_pitch_rad
+    mujoco.mj_forward(m, d)
+    foot = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "stance_foot")
+    np.testing.assert_allclose(
+        d.xmat[foot].reshape(3, 3)[:, 0], [np.cos(a), 0, np.sin(a)], atol=1e-12
+    )
+
+
+@pytest.mark.parametrize("height_m", [0.01, -0.01])
+def test_steps_ground_has_a_riser_half_way_between_footholds(height_m: float):
+    tread = float(GAIT.step_length_m)
+    ground = Ground.from_text(f"steps:{height_m:g}", tread_m=tread, num_treads=4)
+    m = mujoco.MjModel.from_xml_string(walking_mjcf(MODEL, ground=ground))
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    edge = 1e-4  # m either side of a riser
+    for i in range(5):  # the planned footholds i x step, and either side of the risers
+        for x, level in (
+            (i * tread, i),
+            ((i + 0.5) * tread - edge, i),
+            ((i + 0.5) * tread + edge, min(i + 1, 4)),
+        ):
+            np.testing.assert_allclose(
+                _ground_height(m, d, x), level * height_m, atol=_GROUND_ATOL_M
+            )
+            np.testing.assert_allclose(ground.height_at(x), level * height_m, atol=_GROUND_ATOL_M)
+    # Behind the start and beyond the last tread: flat, at the first and last levels.
+    for x, level in ((-2.0, 0), (-0.3, 0), (6.0, 4), (20.0, 4)):
+        np.testing.assert_allclose(_ground_height(m, d, x), level * height_m, atol=_GROUND_ATOL_M)
+    # The replay's staircase: a tread a step, for the walk and 5 steps more.
+    assert sim.ground_of(sim.ReplayConfig(num_steps=3, ground="steps:0.01"), GAIT) == Ground(
+        "steps", step_height_m=0.01, tread_m=tread, num_treads=8
+    )
+
+
+# A standing robot on a slope: the soft contact's creep in 2 s, 1 mm at most.
+_CREEP_M = 1e-3
+# The frictionless slide against its closed form: MuJoCo's soft contact and its
+# 0.5 ms step against the exact 0.66 m; measured 0.03 %.
+_SLIDE_RTOL = 2e-3
+
+
+def test_a_robot_standing_on_a_slope_holds_with_friction_and_slides_without():
+    """Servos holding straight legs on a 2 deg slope: friction 0.6 (> tan 2 deg)
+    holds it; friction 0.001 lets it slide downhill as a block slides,
+    x(t) = -g (sin a - mu cos a) cos a t^2 / 2, and the slip measure reads the slide."""
+    a = np.radians(2.0)
+    cfg = sim.ReplayConfig(num_steps=2, ground="slope:2", **sim.OPEN_LOOP)
+    held = sim.simulate(MODEL, GAIT, _STANDING, cfg)
+    mt = held["metrics"]
+    assert not mt["fell"] and mt["ground"] == {"kind": "slope", "slope_deg": 2.0}
+    assert abs(mt["distance_m"]) < _CREEP_M and mt["foot_slip_max_m"] < _CREEP_M
+    # It stands tilted with its feet, flat on the slope: torso pitch -2 deg, no rock.
+    np.testing.assert_allclose(held["series"]["torso_pitch_rad"][0], -a, atol=1e-12)
+    assert mt["stance_foot_rock_max_deg"] < 0.1
+    # Standing still is not walking.
+    assert not mt["walked"] and mt["walk_shortfalls"][0].startswith("distance ")
+    mu, g, t_end = 0.001, float(MODEL.gravity_m_s2), 2.0 * float(GAIT.period_s)
+    accel = g * (np.sin(a) - mu * np.cos(a)) * np.cos(a)
+    for sign in (+1.0, -1.0):  # uphill to +x: it slides back; downhill: forward
+        slid = sim.simulate(
+            MODEL,
+            GAIT,
+            _STANDING,
+            dataclasses.replace(cfg, ground=f"slope:{2 * sign:g}", friction=mu),
+        )["metrics"]
+        assert not slid["fell"]
+        np.testing.assert_allclose(
+            slid["distance_m"], -sign * accel * t_end**2 / 2, rtol=_SLIDE_RTOL
+        )
+        # The slip of foot B's contact span: from its planned heel strike in step 0
+        # to the last servo tick's start, where the replay reads the feet last.
+        t_strike = GAIT.strike_sample / GAIT.num_samples * float(GAIT.period_s)
+        t_last = t_end - 1.0 / cfg.servo_hz
+        slip = accel * (t_last**2 - t_strike**2) / 2
+        np.testing.assert_allclose(slid["foot_slip_max_m"], slip, rtol=_SLIDE_RTOL)
+        assert not slid["walked"] and any("foot slip" in r for r in slid["walk_shortfalls"])
+
+
+def test_walked_means_no_fall_the_distance_and_no_slip():
+    """issue 29: walking is no fall, >= 80 % of the planned distance and no
+    stance foot sliding over 2 cm; each shortfall is named."""
+    assert sim.WALK_MIN_DISTANCE_RATIO == 0.8 and sim.WALK_MAX_FOOT_SLIP_M == 0.02
+    assert sim.walk_shortfalls(None, 0.8, 0.02) == []
+    assert sim.walk_shortfalls(None, 0.79, 0.0) == ["distance 0.79 of planned (< 0.8)"]
+    assert sim.walk_shortfalls(None, 1.0, 0.021) == ["foot slip 2.1 cm (> 2 cm)"]
+    assert sim.walk_shortfalls(None, float("nan"), 0.0) == ["distance nan of planned (< 0.8)"]
+    assert sim.walk_shortfalls("torso pitch 50 deg", 0.3, 0.05) == [
+        "fell (torso pitch 50 deg)",
+        "distance 0.30 of planned (< 0.8)",
+        "foot slip 5.0 cm (> 2 cm)",
+    ]
+    # A robot that stays up but stands still (0 of the planned distance) does not walk.
+    mt = sim.simulate(MODEL, GAIT, _STANDING, sim.ReplayConfig(num_steps=1))["metrics"]
+    assert not mt["fell"] and mt["steps_completed"] == 1
+    assert abs(mt["distance_ratio"]) < 0.01 and mt["foot_slip_max_m"] < _CREEP_M
+    (why,) = mt["walk_shortfalls"]
+    assert not mt["walked"] and why.startswith("distance ") and why.endswith(" (< 0.8)")
+    report = {**mt, "config": {"num_steps": 1, "ground": "flat"}}
+    assert replay_tool.summary_line(report).startswith(
+        f"stayed up 1 steps but did not walk ({why}): "
+    )
+
+
+def test_the_gait_on_harder_ground_is_another_walk():
+    """The ground is wired into the walk: each option changes it, and a staircase
+    whose risers are 0 is the flat walk."""
+    base = sim.ReplayConfig(num_steps=2, **sim.OPEN_LOOP)
+    ref = sim.simulate(MODEL, GAIT, WALKS, base)
+    for ground in ("slope:2", "slope:-2", "steps:0.01", "steps:-0.01"):
+        out = sim.simulate(MODEL, GAIT, WALKS, dataclasses.replace(base, ground=ground))
+        a, b = out["series"]["torso_pitch_rad"], ref["series"]["torso_pitch_rad"]
+        assert a.shape != b.shape or not np.array_equal(a, b, equal_nan=True), ground
+    zero = sim.simulate(MODEL, GAIT, WALKS, dataclasses.replace(base, ground="steps:0"))
+    assert zero["metrics"]["distance_m"] == pytest.approx(ref["metrics"]["distance_m"], abs=1e-3)
+
+
 # The replay's default (the balance controller, docs/walking.md) and open loop.
 _REPLAYS = {"default": {}, "open_loop": sim.OPEN_LOOP}
 # Every term of the controller on, harder than the default: it must still not
@@ -174,14 +325,24 @@ _EVERY_TERM = dict(
 
 
 @pytest.mark.parametrize("replay", sorted(_REPLAYS))
-def test_feasible_gait_walks_ten_steps(replay: str):
+def test_feasible_gait_stays_up_ten_steps(replay: str):
     out = sim.simulate(MODEL, GAIT, WALKS, sim.ReplayConfig(**_REPLAYS[replay]))
     mt = out["metrics"]
-    assert mt["walked"] and not mt["fell"], mt["fall_reason"]
+    assert not mt["fell"], mt["fall_reason"]
     assert mt["steps_completed"] == 10
     # It advances: at least half the planned 1.5 m (docs/walking.md has
     # the distances of the default's 30-seed evaluation).
     assert mt["distance_ratio"] > 0.5
+    # Walking is more than staying up: this gait (not dense feasible) slides a
+    # stance foot 3.2 cm open loop and 6.7 cm in a stumble at step 6 with the
+    # controller, so it stays up without walking (docs/walking.md).
+    assert mt["walked"] == (
+        mt["distance_ratio"] >= sim.WALK_MIN_DISTANCE_RATIO
+        and mt["foot_slip_max_m"] <= sim.WALK_MAX_FOOT_SLIP_M
+    )
+    assert mt["walked"] == (mt["walk_shortfalls"] == [])
+    assert 0.0 < mt["second_half_distance_ratio"] < 1.5
+    assert 0.0 < mt["second_half_speed_m_s"] < 1.5 * mt["planned_speed_m_s"]
     assert mt["peak_torque_nm"] <= MODEL.torque_limit_nm * (1 + 1e-9)
     assert 0.0 < mt["tracking_rms_deg"] < 5.0
     s = out["series"]
@@ -321,7 +482,15 @@ def test_a_hard_push_fells_it_and_robustness_fields():
     }
     rob = sim.robustness(MODEL, GAIT, WALKS, cfg, impulses_ns=(0.1,))
     for name in ("torso_mass_x1.2", "friction_0.4", "start_from_rest"):
-        assert set(rob[name]) == {"walked", "fall_reason", "steps_completed", "distance_m"}
+        assert set(rob[name]) == {
+            "walked",
+            "fell",
+            "fall_reason",
+            "walk_shortfalls",
+            "steps_completed",
+            "distance_m",
+        }
+        assert rob[name]["walked"] == (rob[name]["walk_shortfalls"] == [])
     assert rob["push_forward"]["tried"][0]["impulse_ns"] == 0.1
 
 
@@ -345,6 +514,12 @@ def test_replay_config_rejects_bad_values():
         (dict(retime_max_rate=0.5), "retime_max_rate"),
         (dict(touchdown_reset=1), "touchdown_reset"),
         (dict(retime_forward_only="yes"), "retime_forward_only"),
+        (dict(ground="hill"), "ground = 'hill'"),
+        (dict(ground="slope:21"), "ground = 'slope:21'"),
+        (dict(ground="slope:nan"), "ground"),
+        (dict(ground="steps:0.06"), "ground = 'steps:0.06'"),
+        (dict(ground="flat:1"), "ground"),
+        (dict(ground=2.0), "ground = 2.0"),
     ]:
         with pytest.raises(ValueError, match=field):
             sim.ReplayConfig(**kwargs)
@@ -406,9 +581,30 @@ def test_cli_writes_outputs_and_refuses_bad_input(
     assert _cli_error(
         [str(out), "--pitch-rate-feedback", "fast", "--overwrite"], capsys
     ).startswith(prefix + "pitch_rate_feedback: 'fast'; allowed: a number")
+    ground_allowed = (
+        "allowed: flat, slope:DEG (|DEG| <= 20, + uphill) or steps:HEIGHT_M "
+        "(|HEIGHT_M| <= 0.05, + up)"
+    )
+    for bad in ("slope:45", "steps:x", "hill"):
+        assert _cli_error([str(out), "--ground", bad, "--overwrite"], capsys).startswith(
+            f"{prefix}ground: {bad!r}; {ground_allowed}"
+        )
     assert (out / "replay.json").read_bytes() == before
-    # --open-loop: the controller off, whatever its other flags say.
+    # --ground: recorded in replay.json (the text, and the ground it built).
     argv = [str(out), "--steps", "1", "--no-robustness", "--no-render", "--overwrite"]
+    assert replay.main([*argv, "--ground", "steps:0.01"]) == 0
+    assert " on steps:0.01" in capsys.readouterr().out
+    report = json.loads((out / "replay.json").read_text())
+    assert report["config"]["ground"] == "steps:0.01"
+    assert report["ground"] == {
+        "kind": "steps",
+        "step_height_m": 0.01,
+        "tread_m": GAIT.step_length_m,
+        "num_treads": 6,
+        "first_edge_x_m": GAIT.step_length_m / 2,
+    }
+    assert report["walk_criteria"] == {"min_distance_ratio": 0.8, "max_foot_slip_m": 0.02}
+    # --open-loop: the controller off, whatever its other flags say.
     assert replay.main([*argv, "--open-loop", "--pitch-feedback", "2"]) == 0
     config = json.loads((out / "replay.json").read_text())["config"]
     assert {k: config[k] for k in sim.OPEN_LOOP} == sim.OPEN_LOOP
@@ -493,6 +689,13 @@ def test_walk_check_at_small_size(tmp_path: Path, capsys: pytest.CaptureFixture[
         assert r["run_time_s"] > 0 and r["push_both_ns"] in (0.0, 0.2)
     assert summary["num_seeds"] == 2
     assert summary["walked_share"] == sum(r["walked"] for r in rows) / 2
+    assert summary["stayed_up_share"] == sum(r["stayed_up"] for r in rows) / 2
+    for r in rows:  # walked: no fall, the distance and no slip (replay.json's own)
+        rep = json.loads((tmp_path / "wc" / f"seed_{r['seed']}" / "replay.json").read_text())
+        assert r["walked"] == rep["walked"] == (rep["walk_shortfalls"] == [])
+        assert (
+            r["stayed_up"] == (not rep["fell"]) and r["foot_slip_max_m"] == rep["foot_slip_max_m"]
+        )
     assert summary["feasible_share"] == sum(r["feasible"] for r in rows) / 2
     stored = json.loads((tmp_path / "wc" / "walk_check.json").read_text())
     assert stored["summary"] == summary
@@ -504,7 +707,12 @@ def test_walk_check_at_small_size(tmp_path: Path, capsys: pytest.CaptureFixture[
         wc.run_walk_check(1, tmp_path / "wc", {**small, "generations": 3}, num_steps=2)
     table = wc.markdown_table(check, "python experiments/walk_check.py --seeds 2")
     label = wc.balance_label(check["balance"])
-    assert f"| walks 2 steps in MuJoCo ({label}) |" in table and "--seeds 2" in table
+    assert (
+        f"| walks 2 steps in MuJoCo ({label}; no fall, >= 80% of the planned distance, "
+        "foot slip <= 2 cm) |" in table
+    )
+    assert "| stays up 2 steps (no fall) |" in table and "--seeds 2" in table
+    assert wc.docs_tag(check) == "walk_check_2_steps"
     assert check["balance"] == wc.balance_settings(sim.ReplayConfig())  # the replay's default
     assert wc.balance_label(wc.balance_settings(sim.ReplayConfig(**sim.OPEN_LOOP))) == "open loop"
     assert wc.balance_label(wc.balance_settings(sim.ReplayConfig(**_EVERY_TERM))) == (
@@ -547,6 +755,7 @@ def test_walk_check_cli(
         ["--generations", "0"],
         ["--first-seed", "-1"],
         ["--ankle-cop-margin", "wide"],
+        ["--ground", "slope:90"],
     ):
         with pytest.raises(SystemExit) as info:
             wc.main([*argv, "--out", str(tmp_path / "x")])
@@ -567,7 +776,8 @@ def test_walk_check_cli(
     assert wc.main([*argv, "--out", str(tmp_path / "y")]) == 0
     printed = capsys.readouterr().out
     assert "| seeds | 1 (0..0) |" in printed
-    assert wc.DOCS_BEGIN in (root / "docs" / "results.md").read_text()
+    # Its own markers: a 1-step table does not replace the 10-step one.
+    assert "<!-- walk_check_1_steps:begin -->" in (root / "docs" / "results.md").read_text()
     stored = json.loads((tmp_path / "y" / "seed_0" / "result.json").read_text())
     assert stored["config"]["strategy"] == "umda" and stored["config"]["population_size"] == 8
     strip = root / "docs" / "figures" / "walk_strip.png"
@@ -575,3 +785,17 @@ def test_walk_check_cli(
         assert not strip.exists()
     else:
         assert strip.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # The same runs on a slope, open loop: their own table, the ground in its row
+    # and in walk_check.json; the flat walk's figure is left as it is.
+    argv += ["--ground", "slope:-2", "--open-loop"]
+    assert wc.main([*argv, "--out", str(tmp_path / "y")]) == 0
+    printed = capsys.readouterr().out
+    assert "| walks 1 steps in MuJoCo (open loop, slope:-2; no fall" in printed
+    assert "frame strip: not redrawn" in printed
+    text = (root / "docs" / "results.md").read_text()
+    assert "<!-- walk_check_1_steps:begin -->" in text
+    assert "<!-- walk_check_open_loop_1_steps_slope_-2:begin -->" in text
+    stored = json.loads((tmp_path / "y" / "walk_check.json").read_text())
+    assert stored["ground"] == "slope:-2"
+    rep = json.loads((tmp_path / "y" / "seed_0" / "replay.json").read_text())
+    assert rep["config"]["ground"] == "slope:-2" and rep["ground"]["slope_deg"] == -2.0

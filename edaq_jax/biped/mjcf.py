@@ -38,6 +38,7 @@ limits are not written (an active limit would add constraint forces to
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -382,6 +383,9 @@ def to_mjcf(
 _ROBOT_CONTYPE, _ROBOT_CONAFFINITY = 2, 1
 _GROUND_CONTYPE, _GROUND_CONAFFINITY = 1, 2
 FOOT_GEOM_NAMES = ("stance_foot_plate", "swing_foot_plate")
+# The ground's geoms are "ground" (flat, slope; a staircase's first tread) and
+# "ground_<i>" (a staircase's tread i): every geom whose name starts so.
+GROUND_GEOM_PREFIX = "ground"
 SOLE_SITE_NAMES = ("stance_foot_sole", "swing_foot_sole")
 SERVO_NAMES = tuple(f"servo_{name}" for name in JOINT_NAMES)
 
@@ -396,6 +400,158 @@ def _positive(field: str, value: Any) -> float:
     return v
 
 
+# The ground (edaq_jax.replay --ground) -------------------------------------
+
+GROUND_KINDS = ("flat", "slope", "steps")
+# Bounds of the ground options: a 2.2 kg robot on 10 cm feet; friction 0.6
+# holds a foot on slopes up to 31 deg, and a 5 cm riser is a quarter of the leg.
+MAX_SLOPE_DEG = 20.0
+MAX_STEP_HEIGHT_M = 0.05
+GROUND_ALLOWED = (
+    f"flat, slope:DEG (|DEG| <= {MAX_SLOPE_DEG:g}, + uphill) or "
+    f"steps:HEIGHT_M (|HEIGHT_M| <= {MAX_STEP_HEIGHT_M:g}, + up)"
+)
+# A staircase's slabs reach this far behind the start and beyond its last tread, m.
+_GROUND_REACH_M = 50.0
+_SLAB_THICKNESS_M = 0.05
+
+
+@dataclasses.dataclass(frozen=True)
+class Ground:
+    """The ground the walking model stands on; the robot starts at the origin.
+
+    Attributes:
+      kind: "flat" (the plane z = 0), "slope" (a plane through the origin
+        rising ``slope_deg`` in +x; negative: downhill) or "steps" (a
+        staircase: tread 0 at z = 0 up to x = tread_m / 2, then treads
+        ``tread_m`` long, each ``step_height_m`` above the one behind (negative:
+        down), ``num_treads`` of them after tread 0, the last one reaching on).
+      tread_m: a tread's length; the replay uses the gait's step length, so
+        that a gait walked as planned puts each foothold mid-tread.
+    """
+
+    kind: str = "flat"
+    slope_deg: float = 0.0
+    step_height_m: float = 0.0
+    tread_m: float = 0.15
+    num_treads: int = 10
+
+    def __post_init__(self) -> None:
+        if self.kind not in GROUND_KINDS:
+            raise ValueError(f"Ground.kind = {self.kind!r}: must be one of {GROUND_KINDS}")
+        if not (math.isfinite(self.slope_deg) and abs(self.slope_deg) <= MAX_SLOPE_DEG):
+            raise ValueError(
+                f"Ground.slope_deg = {self.slope_deg!r}: must be in "
+                f"[-{MAX_SLOPE_DEG:g}, {MAX_SLOPE_DEG:g}]"
+            )
+        h = self.step_height_m
+        if not (math.isfinite(h) and abs(h) <= MAX_STEP_HEIGHT_M):
+            raise ValueError(
+                f"Ground.step_height_m = {h!r}: must be in "
+                f"[-{MAX_STEP_HEIGHT_M:g}, {MAX_STEP_HEIGHT_M:g}]"
+            )
+        _positive("Ground.tread_m", self.tread_m)
+        n = self.num_treads
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
+            raise ValueError(f"Ground.num_treads = {n!r}: must be an integer >= 0")
+
+    @classmethod
+    def from_text(cls, text: str, *, tread_m: float = 0.15, num_treads: int = 10) -> Ground:
+        """``flat``, ``slope:DEG`` or ``steps:HEIGHT_M`` (the replay's ``--ground``);
+        a ``ValueError`` naming ``ground``, the text and what is allowed otherwise."""
+        kind, value = parse_ground(text)
+        if kind == "slope":
+            return cls("slope", slope_deg=value, tread_m=tread_m, num_treads=num_treads)
+        if kind == "steps":
+            return cls("steps", step_height_m=value, tread_m=tread_m, num_treads=num_treads)
+        return cls("flat", tread_m=tread_m, num_treads=num_treads)
+
+    @property
+    def foot_pitch_rad(self) -> float:
+        """The MuJoCo pitch (rotation about +y) of a foot lying flat on the ground
+        at the origin: a rotation about +y turns +x downward, so -slope."""
+        return -math.radians(self.slope_deg) if self.kind == "slope" else 0.0
+
+    def height_at(self, x_m: Any) -> Any:
+        """The ground's height z (m) at horizontal position x (m); arrays too."""
+        x = np.asarray(x_m, dtype=np.float64)
+        if self.kind == "slope":
+            z = x * math.tan(math.radians(self.slope_deg))
+        elif self.kind == "steps":
+            tread = np.clip(np.floor(x / self.tread_m + 0.5), 0, self.num_treads)
+            z = tread * self.step_height_m
+        else:
+            z = np.zeros_like(x)
+        return float(z) if z.ndim == 0 else z
+
+    def as_dict(self) -> dict[str, Any]:
+        """The fields replay.json records (only those that shape this kind)."""
+        out: dict[str, Any] = {"kind": self.kind}
+        if self.kind == "slope":
+            out["slope_deg"] = float(self.slope_deg)
+        if self.kind == "steps":
+            out.update(
+                step_height_m=float(self.step_height_m),
+                tread_m=float(self.tread_m),
+                num_treads=int(self.num_treads),
+                first_edge_x_m=float(self.tread_m / 2.0),
+            )
+        return out
+
+
+def parse_ground(text: Any) -> tuple[str, float]:
+    """(kind, value) of a ground text: ("flat", 0), ("slope", DEG) or ("steps", HEIGHT_M).
+
+    A ``ValueError`` in the library's form (``ground = 'x': must be ...``) names
+    the text and what is allowed.
+    """
+    bad = ValueError(f"ground = {text!r}: must be {GROUND_ALLOWED}")
+    if not isinstance(text, str):
+        raise bad
+    kind, _, value = text.strip().lower().partition(":")
+    if kind == "flat" and not value:
+        return "flat", 0.0
+    if kind not in ("slope", "steps"):
+        raise bad
+    try:
+        v = float(value)
+    except ValueError:
+        raise bad from None
+    bound = MAX_SLOPE_DEG if kind == "slope" else MAX_STEP_HEIGHT_M
+    if not (math.isfinite(v) and abs(v) <= bound):
+        raise bad
+    return kind, v
+
+
+def _ground_lines(ground: Ground, friction: str) -> list[str]:
+    """The ground's geoms, in ``<worldbody>``: a plane (flat, slope) or one box a tread."""
+    common = (
+        f' contype="{_GROUND_CONTYPE}" conaffinity="{_GROUND_CONAFFINITY}"'
+        f' friction="{friction}" rgba="0.85 0.85 0.85 1"/>'
+    )
+    if ground.kind == "flat":  # the plane of every replay before the ground option
+        return [f'    <geom name="ground" type="plane" size="{_fmt(50.0, 1.0, 0.01)}"' + common]
+    if ground.kind == "slope":
+        a = math.radians(ground.slope_deg)
+        # zaxis: the plane's normal; MuJoCo turns z onto it about y (the minimal rotation).
+        return [
+            f'    <geom name="ground" type="plane" size="{_fmt(50.0, 1.0, 0.01)}"'
+            f' zaxis="{_fmt(-math.sin(a), 0.0, math.cos(a))}"' + common
+        ]
+    t, h, n = ground.tread_m, ground.step_height_m, ground.num_treads
+    bottom = min(0.0, n * h) - _SLAB_THICKNESS_M
+    lines = []
+    for i in range(n + 1):
+        x0 = -_GROUND_REACH_M if i == 0 else (i - 0.5) * t
+        x1 = (i + 0.5) * t if i < n else (n + 0.5) * t + _GROUND_REACH_M
+        top = i * h
+        name = "ground" if i == 0 else f"ground_{i}"
+        centre = _fmt((x0 + x1) / 2.0, 0.0, (top + bottom) / 2.0)
+        size = _fmt((x1 - x0) / 2.0, 1.0, (top - bottom) / 2.0)
+        lines.append(f'    <geom name="{name}" type="box" pos="{centre}" size="{size}"' + common)
+    return lines
+
+
 def walking_mjcf(
     model: BipedModel,
     *,
@@ -404,8 +560,9 @@ def walking_mjcf(
     timestep_s: float = 0.0005,
     friction: float | None = None,
     armature_kg_m2: float = 0.0,
+    ground: Ground | None = None,
 ) -> str:
-    """MJCF of the planar biped walking freely on a ground plane.
+    """MJCF of the planar biped walking freely on the ground (default a plane).
 
     The chain of ``to_mjcf(model, floating_base=True)`` (slide x, slide z and
     a pitch hinge at the first foot's sole point, masses and inertias
@@ -427,6 +584,9 @@ def walking_mjcf(
       kp_nm_rad: servo stiffness, N m/rad.  kv_nm_s_rad: servo damping, N m s/rad.
       timestep_s: physics step, s.  friction: sliding friction coefficient.
       armature_kg_m2: rotor inertia added to each joint (0: the planning model).
+      ground: the ground (``Ground``; default flat, the plane z = 0); its geoms
+        are named ``GROUND_GEOM_PREFIX``, ``GROUND_GEOM_PREFIX_<i>``.  The robot's
+        start pose on it is the caller's (``Ground.foot_pitch_rad``).
 
     Returns:
       The XML text (nq = nv = 9: base x, z, pitch, then the six joints; nu = 6).
@@ -460,9 +620,7 @@ def walking_mjcf(
         "  </default>",
         "  <worldbody>",
         '    <light name="sun" pos="0 -1 2" dir="0 1 -2" directional="true"/>',
-        f'    <geom name="ground" type="plane" size="{_fmt(50.0, 1.0, 0.01)}"'
-        f' contype="{_GROUND_CONTYPE}" conaffinity="{_GROUND_CONAFFINITY}"'
-        f' friction="{geom_friction}" rgba="0.85 0.85 0.85 1"/>',
+        *_ground_lines(ground or Ground(), geom_friction),
     ]
     chain = _chain(p, _base_joint_lines(), walking=True)
     # The tracking camera sits in the base body: trackcom follows the whole robot.

@@ -1,7 +1,8 @@
 """A gait played on a floating-base MuJoCo biped, and the walk measured.
 
 ``simulate`` builds ``mjcf.walking_mjcf`` of the robot (free in the plane,
-contacts against a ground plane, position servos clamped at the model's
+contacts against the ground: a plane, a slope or a staircase,
+``ReplayConfig.ground``; position servos clamped at the model's
 torque limit) and plays the gait through the balance controller of
 ``biped.balance`` (by default torso-pitch feedback, the sole-bounded
 ankle with its toe side released and the gait clock; ``OPEN_LOOP`` plays
@@ -42,8 +43,11 @@ from edaq_jax.biped.mjcf import (
     BASE_JOINT_NAMES,
     BODY_NAMES,
     FOOT_GEOM_NAMES,
+    GROUND_GEOM_PREFIX,
     MUJOCO_JOINT_SIGN,
     SOLE_SITE_NAMES,
+    Ground,
+    parse_ground,
     walking_mjcf,
 )
 from edaq_jax.biped.model import NUM_JOINTS, BipedModel
@@ -52,16 +56,29 @@ from edaq_jax.biped.planned import _THETA_FROM_Q, planned_zmp_x, spline_derivati
 __all__ = [
     "DEFAULT_PUSHES_NS",
     "OPEN_LOOP",
+    "WALK_MAX_FOOT_SLIP_M",
+    "WALK_MIN_DISTANCE_RATIO",
     "ReplayConfig",
+    "ground_of",
     "largest_push",
     "robustness",
     "simulate",
+    "walk_shortfalls",
 ]
 
 _NB = len(BASE_JOINT_NAMES)
 _SIGN = np.asarray(MUJOCO_JOINT_SIGN)
 _SWAP = np.asarray(LEG_SWAP)
 _ROBOT = 1  # MuJoCo body id of foot A, the chain's root: its subtree is the robot
+
+# What "walked" means (issue 29): no fall, at least this share of the planned
+# distance, and no stance foot sliding more than this while on the ground.
+WALK_MIN_DISTANCE_RATIO = 0.8
+WALK_MAX_FOOT_SLIP_M = 0.02
+# A staircase has treads for this many steps beyond the walk's (then it is flat
+# at the top): a gait that walks further than planned stays on the stairs' last
+# level, not past a ledge.
+_EXTRA_TREADS = 5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,6 +126,10 @@ class ReplayConfig:
       push_impulse_ns: horizontal impulse on the torso (N s, + forward),
         applied as a constant force over push_duration_s from
         push_step + push_phase of a period.
+      ground: "flat" (default), "slope:DEG" (a plane rising DEG degrees in +x;
+        negative: downhill) or "steps:HEIGHT_M" (a staircase, a riser of
+        HEIGHT_M half way between the planned footholds; negative: down);
+        ``mjcf.Ground``, built by ``ground_of``.
     """
 
     num_steps: int = 10
@@ -145,6 +166,7 @@ class ReplayConfig:
     push_step: int = 2
     push_phase: float = 0.3
     push_duration_s: float = 0.05
+    ground: str = "flat"
 
     def __post_init__(self) -> None:
         name = type(self).__name__
@@ -204,6 +226,10 @@ class ReplayConfig:
         ps = self.push_step
         if isinstance(ps, bool) or not isinstance(ps, (int, np.integer)) or ps < 0:
             raise ValueError(f"{name}.push_step = {ps!r}: must be an integer >= 0")
+        try:
+            parse_ground(self.ground)
+        except ValueError as exc:
+            raise ValueError(f"{name}.{exc}") from None
         ticks = 1.0 / (self.servo_hz * self.timestep_s)
         if abs(ticks - round(ticks)) > 1e-6 or round(ticks) < 1:
             raise ValueError(
@@ -245,31 +271,42 @@ class _Ids:
             return i
 
         self.torso = obj(mujoco.mjtObj.mjOBJ_BODY, BODY_NAMES[3])
-        self.ground = obj(mujoco.mjtObj.mjOBJ_GEOM, "ground")
+        obj(mujoco.mjtObj.mjOBJ_GEOM, GROUND_GEOM_PREFIX)  # every ground has this one
+        names = (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or "" for g in range(m.ngeom))
+        self.ground = frozenset(
+            g
+            for g, name in enumerate(names)
+            if name == GROUND_GEOM_PREFIX or name.startswith(GROUND_GEOM_PREFIX + "_")
+        )
         self.feet = tuple(obj(mujoco.mjtObj.mjOBJ_GEOM, g) for g in FOOT_GEOM_NAMES)
         self.soles = tuple(obj(mujoco.mjtObj.mjOBJ_SITE, s) for s in SOLE_SITE_NAMES)
 
 
-def _ground_contacts(mujoco: Any, m: Any, d: Any, ids: _Ids, buf: np.ndarray, swing_geom: int = -1):
+def _ground_contacts(mujoco: Any, m: Any, d: Any, ids: _Ids, buf: np.ndarray):
     """(sum of normal forces N, their moment sum(Fn x) N m, name of a non-foot geom
     touching the ground or None, sum of the horizontal forces N, the normal
-    force on ``swing_geom`` N) of the ground contacts now."""
-    fz_sum, moment, other, fx_sum, fz_swing = 0.0, 0.0, None, 0.0, 0.0
+    force on each foot (foot A's plate, foot B's) N) of the ground contacts now."""
+    fz_sum, moment, other, fx_sum, fz_feet = 0.0, 0.0, None, 0.0, [0.0, 0.0]
     for c in range(d.ncon):
         con = d.contact[c]
         g1, g2 = int(con.geom1), int(con.geom2)
-        if ids.ground not in (g1, g2):
+        if g1 in ids.ground:
+            g = g2
+        elif g2 in ids.ground:
+            g = g1
+        else:
             continue
-        g = g2 if g1 == ids.ground else g1
         if g not in ids.feet:
             other = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g)
             continue
         mujoco.mj_contactForce(m, d, c, buf)
-        fz_sum += buf[0]  # the contact frame's first axis is the normal
-        fz_swing += buf[0] if g == swing_geom else 0.0
+        # The contact frame's first axis is the normal (on a slope, tilted with it:
+        # cos 2 deg = 0.9994 of the vertical force).
+        fz_sum += buf[0]
+        fz_feet[ids.feet.index(g)] += buf[0]
         moment += buf[0] * float(con.pos[0])
         fx_sum += float(con.frame[0] * buf[0] + con.frame[3] * buf[1] + con.frame[6] * buf[2])
-    return fz_sum, moment, other, fx_sum, fz_swing
+    return fz_sum, moment, other, fx_sum, fz_feet
 
 
 #: Why a replay cannot run without MuJoCo, and the fix: it is the ``replay``
@@ -294,7 +331,17 @@ def import_mujoco() -> Any:
     return mujoco
 
 
-def _build(model: BipedModel, config: ReplayConfig) -> tuple[Any, Any, Any]:
+def ground_of(config: ReplayConfig, gait: GaitSpec) -> Ground:
+    """The ground ``config.ground`` names, its treads (a staircase's) one step of
+    ``gait`` long, enough of them for the walk."""
+    return Ground.from_text(
+        config.ground,
+        tread_m=float(gait.step_length_m),
+        num_treads=config.num_steps + _EXTRA_TREADS,
+    )
+
+
+def _build(model: BipedModel, config: ReplayConfig, ground: Ground) -> tuple[Any, Any, Any]:
     mujoco = import_mujoco()
 
     sim_model = model
@@ -311,6 +358,7 @@ def _build(model: BipedModel, config: ReplayConfig) -> tuple[Any, Any, Any]:
         timestep_s=config.timestep_s,
         friction=config.friction,
         armature_kg_m2=config.armature_kg_m2,
+        ground=ground,
     )
     m = mujoco.MjModel.from_xml_string(xml)
     return mujoco, m, mujoco.MjData(m)
@@ -387,7 +435,8 @@ def simulate(
     key_poses = np.asarray(key_poses, dtype=np.float64)
     if key_poses.shape != (3, NUM_JOINTS) or not np.all(np.isfinite(key_poses)):
         raise ValueError(f"key_poses: expected finite (3, {NUM_JOINTS}) rad, got {key_poses.shape}")
-    mujoco, m, d = _build(model, config)
+    ground = ground_of(config, gait)
+    mujoco, m, d = _build(model, config, ground)
     ids = _Ids(mujoco, m)
     period = float(gait.period_s)
     step_length = float(gait.step_length_m)
@@ -425,10 +474,12 @@ def simulate(
         model.torque_limit_nm if config.torque_limit_nm is None else config.torque_limit_nm
     )
 
-    # Start: foot A flat with its sole point at the origin, the gait's first pose.
+    # Start: foot A flat on the ground with its sole point at the origin, the
+    # gait's first pose (on a slope the whole robot tilted with the foot).
     q0, dq0, _ = spline_derivatives(key_poses, gait, np.zeros(1), model)
     d.qpos[:] = 0.0
     d.qvel[:] = 0.0
+    d.qpos[2] = ground.foot_pitch_rad
     d.qpos[_NB:] = _SIGN * q0[0]
     if not config.start_from_rest:
         d.qvel[_NB:] = _SIGN * dq0[0]
@@ -455,14 +506,27 @@ def simulate(
     tracking = np.full((n, NUM_JOINTS), np.nan)
     slip = np.zeros(config.num_steps)
     rock = np.zeros(config.num_steps)
+    # Foot slip (per foot): from touchdown to lift-off (from the planned heel
+    # strike that lands it, through the step it stands, to that step's end), the
+    # heel's, sole point's and toe's horizontal travel since the foot's first
+    # tick on the ground, over the ticks it is on the ground; its slip is the
+    # least of the three (a foot rolling on its heel or toe keeps that point still).
+    la, lb = float(model.heel_length_m), float(model.toe_length_m)
+    foot_span = [False, False]  # each foot within its planned contact now
+    foot_x0: list[np.ndarray | None] = [None, None]
+    foot_travel = [np.zeros(3), np.zeros(3)]
+    step_start_x = np.full(config.num_steps + 1, np.nan)  # hip x as each step begins
+    step_start_t = np.full(config.num_steps + 1, np.nan)
     peak_torque = 0.0
     saturated_steps = 0
     physics_steps = 0
     fell, fall_reason, fall_time = False, None, None
-    sole_x0 = None
     frame_every = max(1, int(round(1.0 / (frame_hz * dt_tick))))
     contact_force = np.zeros(6)
     fz_last = fx_last = 0.0  # the last tick's ground force (none before the first)
+    # Which feet touch the ground (a normal force within the last tick): at the
+    # start foot A, placed on it (foot B, lifting, is not yet within its contact).
+    foot_contact = [True, False]
     other_contact = None
     ticks_run = 0
     begun = -1  # the last step step_callback was told of
@@ -480,9 +544,12 @@ def simulate(
             played[k] = row = _plan_at(plan, plan_step, clock.tau / dt_tick, step)
             phases[k] = phase
         ticks_run = k + 1
-        if step_callback is not None and step > begun:
+        if step > begun:
             begun = step
-            step_callback(step)
+            step_start_x[step] = float(d.xpos[ids.torso][0])
+            step_start_t[step] = float(t)
+            if step_callback is not None:
+                step_callback(step)
         q_plan_k = row[:NUM_JOINTS]
         stance = step % 2  # 0: foot A, 1: foot B
         qpos = d.qpos
@@ -492,14 +559,25 @@ def simulate(
         base_pitch = float(qpos[2])
         chain = base_pitch + np.cumsum(u)
         torso_pitch = float(chain[2])
-        hip_z = float(d.xpos[ids.torso][2])
-        foot_pitch = base_pitch if stance == 0 else float(chain[5])
+        hip_x = float(d.xpos[ids.torso][0])
+        hip_z = float(d.xpos[ids.torso][2]) - ground.height_at(hip_x)  # above the ground
+        feet_pitch = (base_pitch, float(chain[5]))
+        foot_pitch = feet_pitch[stance]
         sole_x = float(d.site_xpos[ids.soles[stance]][0])
-        if phase < 1e-9 or sole_x0 is None:
-            sole_x0 = sole_x
-        slip[step] = max(slip[step], abs(sole_x - sole_x0))
+        for f in (0, 1):
+            planned_down = f == stance or phase >= strike_phase
+            if planned_down and not foot_span[f]:  # a new touchdown-to-lift-off span
+                foot_x0[f], foot_travel[f] = None, np.zeros(3)
+            foot_span[f] = planned_down
+            if planned_down and foot_contact[f]:
+                c = math.cos(feet_pitch[f])
+                x = float(d.site_xpos[ids.soles[f]][0]) + np.array([-la * c, 0.0, lb * c])
+                if foot_x0[f] is None:
+                    foot_x0[f] = x
+                foot_travel[f] = np.maximum(foot_travel[f], np.abs(x - foot_x0[f]))
+                slip[step] = max(slip[step], float(foot_travel[f].min()))
         if phase < strike_phase:
-            rock[step] = max(rock[step], abs(foot_pitch))
+            rock[step] = max(rock[step], abs(foot_pitch - ground.foot_pitch_rad))
         tracking[k] = q_meas - q_plan_k
         series["torso_pitch_rad"][k] = torso_pitch
         series["hip_height_m"][k] = hip_z
@@ -542,6 +620,7 @@ def simulate(
             )
         d.ctrl[:] = _SIGN * _to_legs(target, step)
         fz_sum, moment, fx_tick, fz_swing = 0.0, 0.0, 0.0, 0.0
+        fz_feet_tick = [0.0, 0.0]
         for _ in range(per_tick):
             t_now = float(d.time)
             if push_force != 0.0 and push_t0 <= t_now < push_t1:
@@ -554,11 +633,11 @@ def simulate(
             peak_torque = max(peak_torque, peak)
             saturated_steps += int(peak >= limit * (1.0 - 1e-9))
             physics_steps += 1
-            fz, mom, other, fx, fzs = _ground_contacts(
-                mujoco, m, d, ids, contact_force, ids.feet[1 - stance]
-            )
+            fz, mom, other, fx, fz_feet = _ground_contacts(mujoco, m, d, ids, contact_force)
             fx_tick += fx
-            fz_swing += fzs
+            fz_swing += fz_feet[1 - stance]
+            fz_feet_tick[0] += fz_feet[0]
+            fz_feet_tick[1] += fz_feet[1]
             fz_sum += fz
             moment += mom
             other_contact = other_contact or other
@@ -566,6 +645,7 @@ def simulate(
         # read at the servo rate), from the stance sole point at the tick start.
         series["normal_force_n"][k] = fz_last = fz_sum / per_tick
         fx_last = fx_tick / per_tick  # the horizontal ground force, for the next tick
+        foot_contact = [f > 0.0 for f in fz_feet_tick]  # on the ground within the tick
         if fz_sum > 1e-6:
             series["cop_x_m"][k] = moment / fz_sum - sole_x
         if clock is not None:
@@ -587,21 +667,36 @@ def simulate(
     cop_ok = np.isfinite(cop_err)
     pitch_err = series["torso_pitch_rad"] - series["torso_pitch_planned_rad"]
     single = cop_ok & (phases < strike_phase)
+    foot_slip = float(slip[: max(steps_done, 1)].max())
+    ratio = distance / planned_distance
+    shortfalls = walk_shortfalls(fall_reason if fell else None, ratio, foot_slip)
+    # The steady state: the walk's second half (steps N // 2 .. N - 1), unless it fell.
+    half = config.num_steps // 2
+    steady_ratio = steady_speed = None
+    if not fell and np.isfinite(step_start_x[half]):
+        steady_ratio = (hip_x_end - step_start_x[half]) / ((config.num_steps - half) * step_length)
+        steady_speed = (hip_x_end - step_start_x[half]) / (end_time - step_start_t[half])
     metrics = {
         "fell": bool(fell),
         "fall_reason": fall_reason,
         "fall_time_s": fall_time,
         "steps_completed": steps_done if fell else config.num_steps,
-        "walked": bool(not fell),
+        "walked": not shortfalls,
+        "walk_shortfalls": shortfalls,
+        "ground": ground.as_dict(),
         "distance_m": distance,
         "planned_distance_m": planned_distance,
         "distance_ratio": distance / planned_distance,
+        "second_half_from_step": half,
+        "second_half_distance_ratio": steady_ratio,
+        "second_half_speed_m_s": steady_speed,
+        "planned_speed_m_s": step_length / period,
         "tracking_rms_deg": float(np.degrees(np.sqrt(np.mean(tracking[done] ** 2)))),
         "tracking_max_deg": float(np.degrees(np.max(np.abs(tracking[done])))),
         "peak_torque_nm": peak_torque,
         "torque_limit_nm": limit,
         "saturated_fraction": saturated_steps / max(physics_steps, 1),
-        "foot_slip_max_m": float(slip[: max(steps_done, 1)].max()),
+        "foot_slip_max_m": foot_slip,
         "stance_foot_rock_max_deg": float(np.degrees(rock[: max(steps_done, 1)].max())),
         "torso_pitch_error_max_deg": float(np.degrees(np.nanmax(np.abs(pitch_err)))),
         "cop_vs_zmp_rms_m": float(np.sqrt(np.mean(cop_err[cop_ok] ** 2))) if cop_ok.any() else None,
@@ -611,6 +706,27 @@ def simulate(
         ),
     }
     return {"metrics": to_strict_json(metrics), "series": series}
+
+
+def walk_shortfalls(
+    fall_reason: str | None, distance_ratio: float, foot_slip_max_m: float
+) -> list[str]:
+    """Why a replay did not walk, one phrase a reason (empty: it walked).
+
+    Walking (issue 29) is no fall (``fall_reason`` None), at least
+    ``WALK_MIN_DISTANCE_RATIO`` of the planned distance and no stance foot
+    sliding more than ``WALK_MAX_FOOT_SLIP_M`` while on the ground.
+    """
+    out = []
+    if fall_reason is not None:
+        out.append(f"fell ({fall_reason})")
+    if not distance_ratio >= WALK_MIN_DISTANCE_RATIO:  # NaN is short too
+        out.append(f"distance {distance_ratio:.2f} of planned (< {WALK_MIN_DISTANCE_RATIO:g})")
+    if not foot_slip_max_m <= WALK_MAX_FOOT_SLIP_M:
+        out.append(
+            f"foot slip {foot_slip_max_m * 100:.1f} cm (> {WALK_MAX_FOOT_SLIP_M * 100:g} cm)"
+        )
+    return out
 
 
 # N s, increasing: 0.1 steps to 1 N s (the issue's 0.8 N s is a rung), then 0.2 steps.
@@ -663,7 +779,8 @@ def robustness(
     def variant(**changes: Any) -> dict[str, Any]:
         cfg = dataclasses.replace(config, **changes)
         mt = simulate(model, gait, key_poses, cfg, step_callback=step_callback)["metrics"]
-        return {k: mt[k] for k in ("walked", "fall_reason", "steps_completed", "distance_m")}
+        keys = ("walked", "fell", "fall_reason", "walk_shortfalls", "steps_completed", "distance_m")
+        return {k: mt[k] for k in keys}
 
     def ladder(direction: float) -> dict[str, Any]:
         return largest_push(model, gait, key_poses, config, direction, impulses_ns, step_callback)

@@ -17,10 +17,13 @@ from pathlib import Path
 from typing import Any
 
 from edaq_jax.biped.balance import Balance
+from edaq_jax.biped.mjcf import GROUND_ALLOWED
 from edaq_jax.biped.planned import gait_diagnostics
 from edaq_jax.biped.simulate import (
     DEFAULT_PUSHES_NS,
     OPEN_LOOP,
+    WALK_MAX_FOOT_SLIP_M,
+    WALK_MIN_DISTANCE_RATIO,
     ReplayConfig,
     robustness,
     simulate,
@@ -40,6 +43,7 @@ __all__ = [
     "MAX_PHYSICS_STEPS",
     "RUN_REPLAY",
     "add_balance_flags",
+    "add_ground_flag",
     "balance_fields",
     "check_replay_size",
     "replay_run",
@@ -195,6 +199,18 @@ def add_balance_flags(p: argparse.ArgumentParser) -> None:
     )
 
 
+def add_ground_flag(p: argparse.ArgumentParser) -> None:
+    """``--ground`` (``ReplayConfig.ground``; docs/walking.md, "Longer walks and
+    harder ground").  Shared by python -m edaq_jax.replay and experiments/walk_check.py."""
+    p.add_argument(
+        "--ground",
+        default=ReplayConfig().ground,
+        metavar="flat|slope:DEG|steps:HEIGHT_M",
+        help=f"the ground: {GROUND_ALLOWED}; a staircase's treads are one step long, "
+        "its risers half way between the planned footholds (default %(default)s)",
+    )
+
+
 def _cop_text(margin: float | None) -> str:
     return "off" if margin is None else f"{margin:g}"
 
@@ -292,6 +308,11 @@ def replay_run(
         "seed": result.get("seed"),
         "config": dataclasses.asdict(config),
         **sim["metrics"],
+        # What ``walked`` means: no fall and these two (docs/walking.md).
+        "walk_criteria": {
+            "min_distance_ratio": WALK_MIN_DISTANCE_RATIO,
+            "max_foot_slip_m": WALK_MAX_FOOT_SLIP_M,
+        },
         "gait_diagnostics": gait_diagnostics(model, gait, key_poses),
     }
     if with_robustness:
@@ -368,12 +389,18 @@ def _written_by(path: Path) -> str | None:
 
 
 def summary_line(report: dict[str, Any]) -> str:
-    """One line: walked N steps (distance, tracking, torque) or fell."""
+    """One line: walked N steps, stayed up but did not walk (why), or fell; then
+    the distance, tracking and torque (and the pushes survived)."""
     n = report["config"]["num_steps"]
+    ground = report["config"].get("ground", "flat")
+    on = "" if ground == "flat" else f" on {ground}"
     if report["walked"]:
-        head = f"walked {n} steps"
+        head = f"walked {n} steps{on}"
+    elif not report["fell"]:
+        why = "; ".join(report.get("walk_shortfalls") or [])
+        head = f"stayed up {n} steps{on} but did not walk ({why})"
     else:
-        head = f"fell in step {report['steps_completed'] + 1} of {n} ({report['fall_reason']})"
+        head = f"fell in step {report['steps_completed'] + 1} of {n}{on} ({report['fall_reason']})"
     text = (
         f"{head}: {report['distance_m']:.3f} m of {report['planned_distance_m']:.3f} m, "
         f"tracking rms {report['tracking_rms_deg']:.1f} deg, "
