@@ -24,7 +24,8 @@ from edaq_jax import replay, run
 from edaq_jax.biped import planned
 from edaq_jax.biped import simulate as sim
 from edaq_jax.biped.gait import GaitSpec, joint_trajectory
-from edaq_jax.biped.mjcf import SERVO_NAMES, Ground, walking_mjcf
+from edaq_jax.biped.ground import Ground
+from edaq_jax.biped.mjcf import SERVO_NAMES, walking_mjcf
 from edaq_jax.biped.model import JOINT_NAMES, BipedModel
 from edaq_jax.cli import replay_tool
 from edaq_jax.io import export

@@ -39,6 +39,7 @@ import numpy as np
 from edaq_jax._json import to_strict_json
 from edaq_jax.biped.balance import Balance, GaitClock, lip_omega
 from edaq_jax.biped.gait import LEG_SWAP, GaitSpec
+from edaq_jax.biped.ground import Ground, parse_ground
 from edaq_jax.biped.mjcf import (
     BASE_JOINT_NAMES,
     BODY_NAMES,
@@ -46,8 +47,6 @@ from edaq_jax.biped.mjcf import (
     GROUND_GEOM_PREFIX,
     MUJOCO_JOINT_SIGN,
     SOLE_SITE_NAMES,
-    Ground,
-    parse_ground,
     walking_mjcf,
 )
 from edaq_jax.biped.model import NUM_JOINTS, BipedModel
@@ -129,7 +128,7 @@ class ReplayConfig:
       ground: "flat" (default), "slope:DEG" (a plane rising DEG degrees in +x;
         negative: downhill) or "steps:HEIGHT_M" (a staircase, a riser of
         HEIGHT_M half way between the planned footholds; negative: down);
-        ``mjcf.Ground``, built by ``ground_of``.
+        ``ground.Ground``, built by ``ground_of``.
     """
 
     num_steps: int = 10

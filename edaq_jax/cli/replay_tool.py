@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from edaq_jax.biped.balance import Balance
-from edaq_jax.biped.mjcf import GROUND_ALLOWED
+from edaq_jax.biped.ground import GROUND_ALLOWED
 from edaq_jax.biped.planned import gait_diagnostics
 from edaq_jax.biped.simulate import (
     DEFAULT_PUSHES_NS,
