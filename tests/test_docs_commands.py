@@ -81,6 +81,8 @@ SMALL = {
         *("--seeds", "2", "--population-size", "8", "--generations", "2"),
         *("--strategies", "cmaes", "--arms", "paper-ff,dense-ff"),
     ],
+    # It runs the command it is given: here a trivial one (the docs' is `make run`).
+    "experiments/output_gaps.py": ["--command", f"{sys.executable} -c pass"],
     "experiments/edaq_readings.py": [
         *("--seeds", "2", "--budgets", "paper", "--problems", "separable-sphere"),
         *("--strategies", "literal"),

@@ -246,3 +246,38 @@ def test_cli_progress_helpers_write_stderr_only_without_quiet(quiet, capsys):
 # tests/test_docs_commands.py passes --quiet to every documented experiments/
 # command and finds no bar on its stderr (a separate run of every script here
 # added about ten minutes to the whole suite).
+
+
+def test_output_gaps_finds_the_longest_silence_on_a_terminal(tmp_path, capsys):
+    """experiments/output_gaps.py: the command sees a terminal (so bars and ticking
+    lines show as for a user), a bar's redraw counts as a write, and the longest gap
+    is the known sleep after the text written before it; --limit turns it into exit 1."""
+    import output_gaps
+
+    code = (
+        "import os, sys, time; print('tty', os.isatty(1), os.isatty(2), flush=True); "
+        "[(sys.stderr.write(f'\\rbar {i}'), sys.stderr.flush(), time.sleep(0.1))"
+        " for i in range(5)]; "
+        "print('\\nbefore the gap', flush=True); time.sleep(1.0); print('after')"
+    )
+    result = output_gaps.measure([sys.executable, "-c", code])
+    assert result["exit_status"] == 0
+    assert result["writes"] >= 7  # the tty line, five redraws, the two lines (some may merge)
+    assert result["longest_gap_s"] >= 0.95  # the sleep; every other pause is 0.1 s
+    assert result["text_before_gap"] == "before the gap"
+    argv = ["--command", f"{sys.executable} -c {code!r}", "--limit", "0.5", "--out", str(tmp_path)]
+    assert output_gaps.main(argv) == 1
+    assert "over 0.5 s" in capsys.readouterr().out
+    assert "longest silence" in (tmp_path / "output_gaps.md").read_text()
+    code = "import os, time; print(os.isatty(1), os.isatty(2), flush=True); time.sleep(1.0)"
+    tty = output_gaps.measure([sys.executable, "-c", code])
+    assert tty["text_before_gap"] == "True True"
+    # The terminal has a size: tqdm draws nothing into a new pseudo-terminal's 0 columns,
+    # and the run's ticking phase line (one redraw a second) would read as silence.
+    code = (
+        "import time; from edaq_jax.io.progress import phase\n"
+        "with phase('m', 'ticking', True): time.sleep(2.5)"
+    )
+    ticks = output_gaps.measure([sys.executable, "-c", code])
+    assert ticks["exit_status"] == 0 and ticks["writes"] >= 3, ticks
+    assert any(g["text_before"].startswith("ticking: 00:0") for g in ticks["longest_gaps"]), ticks
