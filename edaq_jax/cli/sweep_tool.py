@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -50,7 +51,7 @@ from edaq_jax.cli.sweep_spec import (
 from edaq_jax.io.config import ConfigError
 from edaq_jax.io.rundir import lock_out_dir
 
-__all__ = ["main", "prepare", "run_sweep"]
+__all__ = ["main", "prepare", "run_sweep", "use_every_core"]
 
 PROG = "edaq_jax.sweep"
 
@@ -111,6 +112,35 @@ def run_sweep(spec: SweepSpec, groups: Sequence[Group], out: Path, quiet: bool =
     ]
 
 
+def use_every_core() -> int | None:
+    """One JAX CPU device per core this process may run on; returns that count.
+
+    On CPU a sweep runs its lanes one at a time on each device (``batch_size``
+    1, which keeps every lane bitwise the single run), so on JAX's one CPU
+    device it computes on one core while a vmapped program uses them all.
+    With a device per core the run axis is sharded over them and the lane
+    loops run side by side, with the same bits (docs/sweeps.md).  Does
+    nothing (returns None) where ``XLA_FLAGS`` or ``JAX_NUM_CPU_DEVICES``
+    already set the count, or once JAX's backends have started (a sweep
+    called from a program that used JAX before).
+    """
+    import jax
+
+    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+        return None
+    if jax.config.jax_num_cpu_devices != -1:
+        return None
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # no affinity on this platform
+        cores = os.cpu_count() or 1
+    try:
+        jax.config.update("jax_num_cpu_devices", cores)
+    except RuntimeError:  # the backends are up: their device count stays
+        return None
+    return cores
+
+
 def prepare(
     values: Mapping[str, Any],
     config_file: str | None = None,
@@ -153,6 +183,7 @@ def _main(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> int:
             parser.error(str(exc))
         if processes is not None or (resume is not None and is_split(Path(resume))):
             return main_processes(parser, values, config_file, resume, overwrite, processes)
+        use_every_core()  # before the planning asks JAX for its devices
         try:
             spec, groups, out, quiet = prepare(values, config_file, resume, overwrite)
         except ValueError as exc:
