@@ -13,6 +13,9 @@ Measures in one process, after warm-up, as medians of repeats:
   population (the two interleaved, medians, the same warm-up), and the
   deterministic ratio of XLA's operation counts the hybrid's budget uses;
 - sweep throughput and the share of ask + tell against evaluation;
+- the sweep command (``python -m edaq_jax.sweep --strategies edaq``, the
+  largest sweep size's runs, warm compile cache, in a child process, per
+  phase) over the bare ``jax.vmap`` of ``optimize`` after compile;
 - EDA_Q ask + tell against evosax CMA-ES ask + tell (18 dims, population 16).
 
 Writes bench.json, bench.md and throughput.png into --out.  Speed is shown

@@ -18,6 +18,7 @@ KEYS = (
     "paper_run_s",
     "compile_s",
     "sweep_runs_per_s",
+    "sweep_command_ratio",
     "edaq_vs_cmaes_overhead_ratio",
     "violation_ratio",
     "grad_populations",
@@ -66,6 +67,13 @@ def test_small_bench_writes_all_keys(tmp_path, monkeypatch, capsys):
     assert result["grad_ratio"]["16"] > 0
     assert result["grad_ratio_flops"] > 1  # a value-and-gradient also computes the value
     assert 0 < result["sweep_ask_tell_share"] <= 1
+    # The sweep command against the bare vmap: one row, every phase timed.
+    from edaq_jax.cli.bench_tool import SWEEP_PHASES
+
+    assert result["sweep_command_ratio"] > 0 and result["sweep_command_runs"] == 4
+    assert set(result["sweep_phases_s"]) == {"start", *SWEEP_PHASES, "other"}
+    assert all(v >= 0 for v in result["sweep_phases_s"].values())
+    assert "sweep command (4 paper-size EDA_Q runs" in (tmp_path / "bench.md").read_text()
     assert (tmp_path / "bench.md").read_text().startswith("| measurement |")
     assert (tmp_path / "throughput.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

@@ -2,8 +2,9 @@
 
 Measures in one process, after warm-up, as medians of repeats (the list is
 ``edaq_jax.bench``'s help): population-cost throughput, the sin/cos floor,
-the NumPy reference, a fused paper-size run, value-and-gradient, sweeps, and
-EDA_Q's ask + tell against evosax CMA-ES.  ``run_bench`` returns the
+the NumPy reference, a fused paper-size run, value-and-gradient, sweeps, the
+sweep command against the bare vmap (the command in child processes, as a
+user starts it), and EDA_Q's ask + tell against evosax CMA-ES.  ``run_bench`` returns the
 bench.json dictionary; ``write_outputs`` writes bench.json, bench.md and
 throughput.png.  Speed is shown, never asserted in tests.
 
@@ -30,6 +31,8 @@ __all__ = [
     "POPULATIONS_QUICK",
     "MAX_REPEATS",
     "SWEEP_BATCH",
+    "SWEEP_PHASES",
+    "bench_sweep_command",
     "check_sizes",
     "machine",
     "markdown_table",
@@ -334,6 +337,197 @@ def bench_sweep(problem, sizes, repeats: int) -> dict:
     return out
 
 
+# The phases of bench_sweep_command, in the order a sweep passes through them.
+SWEEP_PHASES = (
+    "planning",
+    "trace and compile (cache load)",
+    "compiled chunks",
+    "host transfer",
+    "gait reports of the best gaits",
+    "checkpoints",
+    "merge",
+    "history.npz",
+    "summary.json and sweep.csv",
+    "figures",
+)
+
+
+def bench_sweep_command(num_runs: int, num_generations: int = 100) -> dict:
+    """``python -m edaq_jax.sweep --strategies edaq --seeds R`` against the bare vmap.
+
+    The bare run, in this process: ``jax.jit(jax.vmap(lambda k:
+    optimize(EDAQ.from_problem(p, 16, 4, 20), p, k, num_generations=G).best_cost))``
+    on ``jax.random.split(key, R)``, timed once after its compile.  The
+    command: a child process (``sweep_command_child``) compiles its chunk
+    programs into the persistent compilation cache, then another runs the
+    command (``--quiet``, into a temporary folder), timed whole from the
+    parent (interpreter start and imports included) and per phase
+    (``SWEEP_PHASES``) inside.
+
+    Returns:
+      ``sweep_command_s``, ``bare_vmap_s``, their ratio
+      ``sweep_command_ratio``, ``sweep_command_runs``, the seconds of each
+      phase in ``sweep_phases_s`` (``start`` before the command's main,
+      ``other`` what no phase covers), ``sweep_compile_s`` (the chunk
+      programs' compile, cold cache or not) and ``sweep_devices``.
+    """
+    import json
+    import subprocess
+    import tempfile
+
+    import jax
+
+    import edaq_jax as e
+    from edaq_jax import sweep
+
+    problem = sweep.paper_problem()
+
+    def bare(k):
+        strategy = e.EDAQ.from_problem(problem, 16, 4, 20)
+        return e.optimize(strategy, problem, k, num_generations=num_generations).best_cost
+
+    keys = jax.random.split(jax.random.key(0), num_runs)
+    compiled = jax.jit(jax.vmap(bare)).lower(keys).compile()
+    t = time.perf_counter()
+    jax.block_until_ready(compiled(keys))
+    bare_s = time.perf_counter() - t
+
+    argv = ["--strategies", "edaq", "--seeds", str(num_runs)]
+    argv += ["--generations", str(num_generations), "--quiet"]
+    code = "import sys; from edaq_jax.cli import bench_tool; bench_tool.sweep_command_child()"
+
+    def child(mode: str, out: str) -> dict:
+        _median_loop_check()
+        proc = subprocess.run(
+            [sys.executable, "-c", code, mode, *argv, "--out", out],
+            capture_output=True,
+            text=True,
+            check=False,
+        )
+        if proc.returncode != 0:
+            tail = " ".join(proc.stderr.split()[-40:])
+            raise RuntimeError(f"the sweep command ({mode}) exited {proc.returncode}: {tail}")
+        return json.loads(proc.stdout.strip().splitlines()[-1])
+
+    with tempfile.TemporaryDirectory() as tmp:
+        compiled_chunks = child("compile", os.path.join(tmp, "plan-only"))
+        t = time.perf_counter()
+        timed = child("time", os.path.join(tmp, "sweep"))
+        command_s = time.perf_counter() - t
+    phases = {"start": max(command_s - timed["main_s"], 0.0), **timed["phases"]}
+    phases["other"] = max(timed["main_s"] - sum(timed["phases"].values()), 0.0)
+    return {
+        "sweep_command_runs": num_runs,
+        "sweep_command_s": command_s,
+        "bare_vmap_s": bare_s,
+        "sweep_command_ratio": command_s / bare_s,
+        "sweep_compile_s": compiled_chunks["compile_s"],
+        "sweep_devices": timed["devices"],
+        "sweep_phases_s": phases,
+    }
+
+
+def sweep_command_child() -> None:
+    """``bench_sweep_command``'s child: ``sys.argv[1]`` is ``compile`` or ``time``,
+    the rest the sweep's flags.  Prints one JSON line and leaves with
+    ``os._exit`` (as ``cli.common.run_command``: no interpreter teardown)."""
+    mode, argv = sys.argv[1], sys.argv[2:]
+    result = _compile_sweep(argv) if mode == "compile" else _time_sweep(argv)
+    print(__import__("json").dumps(result), flush=True)
+    sys.stderr.flush()
+    os._exit(0)
+
+
+def _compile_sweep(argv: list[str]) -> dict:
+    """Compile every chunk program of the sweep ``argv`` into the persistent cache."""
+    from edaq_jax import sweep
+    from edaq_jax.cli import sweep_tool
+    from edaq_jax.io import compile_cache
+    from edaq_jax.search import sweep_results
+
+    sweep_tool.use_every_core()  # the command's devices, so the command's programs
+    compile_cache.configure()
+    values = vars(sweep.build_parser().parse_args(argv))
+    values.pop("quiet", None)
+    _, groups, _, _ = sweep_tool.prepare(values)
+    t = time.perf_counter()
+    for g in groups:
+        for ci in range(g.plan.num_chunks):
+            g.plan.lower_chunk(ci).compile()
+        sweep_results.best_gait_summary(g.plan.problem, np.asarray(g.plan.problem.lower)[None])
+    return {"compile_s": time.perf_counter() - t}
+
+
+def _time_sweep(argv: list[str]) -> dict:
+    """Run ``edaq_jax.sweep.main(argv)`` with a timer around each phase."""
+    import contextlib
+    from unittest import mock
+
+    import jax
+
+    from edaq_jax import sweep
+    from edaq_jax.cli import sweep_outputs, sweep_tool
+    from edaq_jax.search import sweeps
+
+    phases = dict.fromkeys(SWEEP_PHASES, 0.0)
+
+    def timed(owner, name, phase):
+        inner = getattr(owner, name)
+
+        def wrapper(*args, **kwargs):
+            t = time.perf_counter()
+            try:
+                return inner(*args, **kwargs)
+            finally:
+                phases[phase] += time.perf_counter() - t
+
+        return mock.patch.object(owner, name, wrapper)
+
+    chunk, run_chunk = sweeps._sweep_chunk, sweeps.SweepPlan.run_chunk
+
+    def chunk_timed(*args, **kwargs):
+        t = time.perf_counter()
+        out = chunk(*args, **kwargs)  # returns once dispatched
+        phases["trace and compile (cache load)"] += time.perf_counter() - t
+        t = time.perf_counter()
+        jax.block_until_ready(out)
+        phases["compiled chunks"] += time.perf_counter() - t
+        return out
+
+    def run_chunk_timed(self, index):
+        before = sum(phases.values())
+        t = time.perf_counter()
+        out = run_chunk(self, index)
+        inside = sum(phases.values()) - before
+        phases["host transfer"] += time.perf_counter() - t - inside
+        return out
+
+    patches = [
+        timed(sweep_tool, "prepare", "planning"),
+        mock.patch.object(sweeps, "_sweep_chunk", chunk_timed),
+        mock.patch.object(sweeps.SweepPlan, "run_chunk", run_chunk_timed),
+        timed(sweeps, "best_gait_summary", "gait reports of the best gaits"),
+        timed(sweeps.SweepResult, "save", "checkpoints"),
+        timed(sweep_tool, "sealed_chunk", "checkpoints"),
+        timed(sweeps, "merge_results", "merge"),
+        timed(sweep_outputs, "write_npz_atomic", "history.npz"),
+        timed(sweep_outputs, "summary", "summary.json and sweep.csv"),
+        timed(sweep_outputs, "sweep_rows", "summary.json and sweep.csv"),
+        timed(sweep_outputs, "write_atomic", "summary.json and sweep.csv"),
+        timed(sweep_outputs, "draw_convergence", "figures"),
+        timed(sweep_outputs, "draw_heatmap", "figures"),
+    ]
+    with contextlib.ExitStack() as stack:
+        for p in patches:
+            stack.enter_context(p)
+        t = time.perf_counter()
+        status = sweep.main(argv)
+        main_s = time.perf_counter() - t
+    if status != 0:
+        raise SystemExit(status)
+    return {"main_s": main_s, "phases": phases, "devices": len(jax.devices())}
+
+
 def _checksum(tree):
     """Sum of every float leaf: keeps all of a scanned state live (no dead-code removal)."""
     import jax
@@ -452,6 +646,7 @@ BENCH_CASES = (
     "paper run",
     "gradient",
     "sweep",
+    "sweep command against bare vmap",
     "EDA_Q against CMA-ES",
     "dense cost: violation",
 )
@@ -516,6 +711,8 @@ def _run_bench(quick, repeats, populations, sweep_sizes, grad_populations, progr
         largest = sweep[max(sweep, key=int)]
         result["sweep_runs_per_s"] = largest["runs_per_s"]
         result["sweep_ask_tell_share"] = largest["ask_tell_share"]
+        case()
+        result.update(bench_sweep_command(max(sizes)))
         case()
         result.update(bench_edaq_vs_cmaes(problem, repeats))
         case()
@@ -613,6 +810,13 @@ def markdown_table(result: dict) -> str:
             f"| sweep of {n} paper-size runs | {s['seconds']:.2f} s, "
             f"{s['runs_per_s']:,.0f} runs/s, {s['evals_per_s']:,.0f} evals/s, "
             f"ask+tell {s['ask_tell_share']:.0%} |"
+        )
+    if "sweep_command_ratio" in result:
+        lines.append(
+            f"| sweep command ({result['sweep_command_runs']} paper-size EDA_Q runs, "
+            f"{result['sweep_devices']} CPU device(s), warm compile cache) / bare vmapped "
+            f"optimize after compile | {result['sweep_command_s']:.2f} s / "
+            f"{result['bare_vmap_s']:.2f} s = {result['sweep_command_ratio']:.2f} |"
         )
     ratio = result.get("edaq_vs_cmaes_overhead_ratio")
     lines.append(

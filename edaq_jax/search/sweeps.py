@@ -277,8 +277,8 @@ class SweepPlan:
             return None
         return _mesh(self.devices)
 
-    def run_chunk(self, index: int) -> SweepResult:
-        """Compute chunk ``index``: one compiled call (compiled once per padded size)."""
+    def _chunk_call(self, index: int) -> tuple[RunTable, tuple, dict]:
+        """Chunk ``index``'s table and the arguments of its ``_sweep_chunk`` call."""
         table = self.table.take(self.chunk_slice(index))
         n = len(table)
         # Pad to a multiple of (devices x batch); padded lanes repeat the last run.
@@ -296,15 +296,25 @@ class SweepPlan:
             put = functools.partial(jax.device_put, device=sharding)
         seeds, params = jax.tree.map(put, (seeds, params))
         lanes_per_device = padded // len(self.devices)
-        out = _sweep_chunk(
-            self.strategy,
-            _ByIdentity(self.problem),
-            seeds,
-            params,
-            num_generations=self.num_generations,
-            batch_size=min(self.batch_size, lanes_per_device),
-            mesh=mesh,
-        )
+        args = (self.strategy, _ByIdentity(self.problem), seeds, params)
+        static = {
+            "num_generations": self.num_generations,
+            "batch_size": min(self.batch_size, lanes_per_device),
+            "mesh": mesh,
+        }
+        return table, args, static
+
+    def lower_chunk(self, index: int) -> jax.stages.Lowered:
+        """Chunk ``index``'s program, lowered and not run (``.compile()`` compiles it,
+        filling the persistent compilation cache where it is on)."""
+        _, args, static = self._chunk_call(index)
+        return _sweep_chunk.lower(*args, **static)
+
+    def run_chunk(self, index: int) -> SweepResult:
+        """Compute chunk ``index``: one compiled call (compiled once per padded size)."""
+        table, args, static = self._chunk_call(index)
+        n = len(table)
+        out = _sweep_chunk(*args, **static)
         out = jax.tree.map(lambda x: np.asarray(x)[:n], out)
         best_cost = out["best_cost"]
         summary = best_gait_summary(self.problem, out["best_key_poses"])
