@@ -404,13 +404,30 @@ def select_elites(
     """
     ranked = jnp.where(finite, fitness, jnp.inf)
     if violation is None:
-        order = jnp.argsort(ranked, stable=True)[:num_elites]
+        order = stable_order(ranked, num_elites)
         return order, finite[order]
     excess = violation_excess(violation)
     infeasible = excess > 0
     # lexsort: the last key is the primary one; stable, so ties keep order.
     order = jnp.lexsort((jnp.where(infeasible, 0.0, ranked), excess))[:num_elites]
     return order, finite[order]
+
+
+def stable_order(x: jax.Array, count: int) -> jax.Array:
+    """``jnp.argsort(x, stable=True)[:count]`` for a NaN-free (N,) ``x``, by comparisons.
+
+    Each entry's rank is the number of entries below it plus the equal ones
+    before it; the k-th index is the one of rank k.  N^2 comparisons and no
+    sort: XLA:CPU runs a vmapped sort of a short row as a comparator call per
+    step, which cost EDA_Q and UMDA more than the rest of their selection.
+    """
+    n = x.shape[0]
+    index = jnp.arange(n, dtype=jnp.int32)
+    before = index[None, :] < index[:, None]  # [b, c]: c comes before b
+    below = (x[None, :] < x[:, None]) | ((x[None, :] == x[:, None]) & before)
+    rank = jnp.sum(below, axis=1, dtype=jnp.int32)  # (N,) a permutation of 0..N-1
+    picked = rank[None, :] == jnp.arange(count, dtype=jnp.int32)[:, None]  # (count, N)
+    return jnp.sum(jnp.where(picked, index[None, :], 0), axis=1, dtype=jnp.int32)
 
 
 def update_best(

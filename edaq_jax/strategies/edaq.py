@@ -21,6 +21,7 @@ file and a reading's switches sit beside the updates they change.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Mapping
 
 import jax
@@ -519,9 +520,11 @@ def _pbil_step(
     unchanged.
     """
     dtype = p.dtype
-    onehot = jax.nn.one_hot(levels, nd, dtype=dtype)  # (Nb, Nq, Nd)
-    weighted = jnp.sum(reward[:, :, None] * onehot, axis=0)
-    counts = jnp.sum(valid.astype(dtype)[:, None, None] * onehot, axis=0)
+    hit = levels[:, :, None] == jnp.arange(
+        nd, dtype=levels.dtype
+    )  # (Nb, Nq, Nd), the one-hot as a mask
+    weighted = jnp.sum(jnp.where(hit, reward[:, :, None], 0.0), axis=0)
+    counts = jnp.sum(jnp.where(hit & valid[:, None, None], 1.0, 0.0).astype(dtype), axis=0)
     w_total = jnp.sum(weighted, axis=-1, keepdims=True)
     c_total = jnp.sum(counts, axis=-1, keepdims=True)
     hist = jnp.where(w_total > 0, weighted, counts)
@@ -542,11 +545,12 @@ def _bootstrap_value(state: EDAQState, action: jax.Array, bootstrap: str) -> jax
     if bootstrap == "marginal":
         max_next = jnp.max(state.marginals[1:], axis=-1)  # (Nm - 1, Nq)
         return jnp.broadcast_to(max_next, (nb, nt, nq))
-    row_max = jnp.max(state.transfer_table, axis=-1)  # (Nm - 1, Nq, Nd)
     pose = jnp.arange(nt - 1)[None, :, None]
     joint = jnp.arange(nq)[None, None, :]
-    inner = row_max[1:][pose, joint, action[:, :-1]]  # (Nb, Nm - 2, Nq)
-    terminal = jnp.zeros((nb, 1, nq), dtype=row_max.dtype)
+    # The max of the reached rows only, not of every row of the table.
+    rows = state.transfer_table[1:][pose, joint, action[:, :-1]]  # (Nb, Nm - 2, Nq, Nd)
+    inner = jnp.max(rows, axis=-1)
+    terminal = jnp.zeros((nb, 1, nq), dtype=inner.dtype)
     return jnp.concatenate([inner, terminal], axis=1)
 
 
@@ -604,9 +608,20 @@ def _pooled_update(
     nd = table.shape[-1]
     weight = jnp.where(valid[:, None, None] & jnp.isfinite(target), target, 0.0)
     weight = jnp.maximum(weight, 0.0).astype(dtype)
-    onehot_s = jax.nn.one_hot(s, nd, dtype=dtype)  # (Nb, Nm - 1, Nq, Nd)
-    onehot_a = jax.nn.one_hot(a, nd, dtype=dtype)
-    counts = jnp.einsum("bijs,bija->ijsa", weight[..., None] * onehot_s, onehot_a)
+    # C[s, a] by comparisons, one elite after the other (the order of the
+    # one-hot product's sum), with no one-hot or table-sized intermediate.
+    level = jnp.arange(nd, dtype=s.dtype)
+    counts = functools.reduce(
+        jnp.add,
+        (
+            jnp.where(
+                (s[b, ..., None, None] == level[:, None]) & (a[b, ..., None, None] == level),
+                weight[b, ..., None, None],
+                jnp.zeros((), dtype),
+            )
+            for b in range(s.shape[0])
+        ),
+    )  # (Nm - 1, Nq, Nd, Nd)
     row_total = jnp.sum(counts, axis=-1, keepdims=True)  # (Nm - 1, Nq, Nd, 1)
     col = jnp.sum(counts, axis=-2, keepdims=True)  # (Nm - 1, Nq, 1, Nd)
     col_total = jnp.sum(col, axis=-1, keepdims=True)

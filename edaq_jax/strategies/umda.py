@@ -140,8 +140,14 @@ class UMDA(BoxStrategy):
         elite, valid = select_elites(
             fitness, finite, self.num_elites, self.selection_violation(aux)
         )
-        onehot = jax.nn.one_hot(state.levels[elite], self.num_levels, dtype=dtype)
-        counts = jnp.sum(valid.astype(dtype)[:, None, None, None] * onehot, axis=0)
+        # The elites' histogram by comparisons, no one-hot array; summed as
+        # floats like the one-hot product was (an integer sum converted after
+        # let XLA fuse the update differently: marginals off by 1 ulp).
+        levels = state.levels[elite]
+        hit = levels[..., None] == jnp.arange(self.num_levels, dtype=levels.dtype)
+        counts = jnp.sum(
+            jnp.where(hit & valid[:, None, None, None], 1.0, 0.0).astype(dtype), axis=0
+        )
         total = jnp.sum(counts, axis=-1, keepdims=True)
         hist = counts / jnp.where(total > 0, total, 1.0)
         marginals = jnp.where(
