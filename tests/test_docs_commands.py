@@ -59,6 +59,9 @@ SMALL = {
         *("--num-seeds", "2", "--num-generations", "2", "--refine-steps", "2"),
     ],
     "experiments/cost_layouts.py": ["--population", "16", "--repeats", "1"],
+    "experiments/search_overhead.py": [
+        *("--lanes", "8", "--repeats", "1", "--generations", "1", "--strategies", "umda"),
+    ],
     "experiments/cmaes_boundary.py": ["--populations", "8", "--generations", "2", "--seeds", "2"],
     "experiments/peer_comparison.py": [
         *("--seeds", "2", "--problems", "chain-shift", "--strategies", "cmaes,edaq_chain"),
