@@ -642,3 +642,24 @@ def test_mean_entropy_matches_scipy_with_zero_entries():
     # float32 logs and sums of 20 terms: a few ulp of log(20) ~ 3.
     np.testing.assert_allclose(float(mean_entropy(jnp.asarray(p))), expected, rtol=1e-6)
     assert float(mean_entropy(jnp.full((3, 20), 0.05))) == pytest.approx(np.log(20), rel=1e-6)
+
+
+@pytest.mark.parametrize("n", [16, 300])
+def test_elite_order_is_the_stable_sort_at_every_population(n):
+    """select_elites orders by comparisons up to STABLE_ORDER_MAX and by a sort above
+    it: both are jnp.argsort(stable=True), ties (repeated values, several infs from
+    failed samples) kept in population order."""
+    from edaq_jax.strategies.base import STABLE_ORDER_MAX, select_elites, stable_order
+
+    rng = np.random.default_rng(n)
+    fitness = rng.integers(0, n // 4, size=n).astype(np.float32)  # many ties
+    finite = rng.random(n) > 0.2
+    ranked = np.where(finite, fitness, np.inf)
+    want = np.argsort(ranked, kind="stable")
+    count = n // 2
+    order, valid = select_elites(jnp.asarray(fitness), jnp.asarray(finite), count)
+    np.testing.assert_array_equal(np.asarray(order), want[:count])
+    np.testing.assert_array_equal(np.asarray(valid), finite[want[:count]])
+    compared = stable_order(jnp.asarray(ranked), count)  # the comparisons at any size
+    np.testing.assert_array_equal(np.asarray(compared), want[:count])
+    assert (n <= STABLE_ORDER_MAX) == (n == 16)

@@ -404,13 +404,23 @@ def select_elites(
     """
     ranked = jnp.where(finite, fitness, jnp.inf)
     if violation is None:
-        order = stable_order(ranked, num_elites)
+        # The same order either way; the comparisons' N^2 outgrow a sort of a
+        # long row (CMA-ES ranks its whole population: 4096^2 at the largest split).
+        if ranked.shape[0] <= STABLE_ORDER_MAX:
+            order = stable_order(ranked, num_elites)
+        else:
+            order = jnp.argsort(ranked, stable=True)[:num_elites]
         return order, finite[order]
     excess = violation_excess(violation)
     infeasible = excess > 0
     # lexsort: the last key is the primary one; stable, so ties keep order.
     order = jnp.lexsort((jnp.where(infeasible, 0.0, ranked), excess))[:num_elites]
     return order, finite[order]
+
+
+# Populations up to this size are ordered by ``stable_order``'s comparisons, larger
+# ones by a stable sort (select_elites).
+STABLE_ORDER_MAX = 128
 
 
 def stable_order(x: jax.Array, count: int) -> jax.Array:
