@@ -431,9 +431,11 @@ def sweep_command_child() -> None:
     """``bench_sweep_command``'s child: ``sys.argv[1]`` is ``compile`` or ``time``,
     the rest the sweep's flags.  Prints one JSON line and leaves with
     ``os._exit`` (as ``cli.common.run_command``: no interpreter teardown)."""
+    import json
+
     mode, argv = sys.argv[1], sys.argv[2:]
     result = _compile_sweep(argv) if mode == "compile" else _time_sweep(argv)
-    print(__import__("json").dumps(result), flush=True)
+    print(json.dumps(result), flush=True)
     sys.stderr.flush()
     os._exit(0)
 

@@ -520,9 +520,8 @@ def _pbil_step(
     unchanged.
     """
     dtype = p.dtype
-    hit = levels[:, :, None] == jnp.arange(
-        nd, dtype=levels.dtype
-    )  # (Nb, Nq, Nd), the one-hot as a mask
+    # (Nb, Nq, Nd): the one-hot of the levels, as a mask
+    hit = levels[:, :, None] == jnp.arange(nd, dtype=levels.dtype)
     weighted = jnp.sum(jnp.where(hit, reward[:, :, None], 0.0), axis=0)
     counts = jnp.sum(jnp.where(hit & valid[:, None, None], 1.0, 0.0).astype(dtype), axis=0)
     w_total = jnp.sum(weighted, axis=-1, keepdims=True)
