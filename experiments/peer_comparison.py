@@ -10,6 +10,14 @@ budgets, 30 seeds a cell, and writes the table between
 block). ``--out DIR`` writes peers.json, peers.csv and peers.md into DIR;
 without either it prints the block. ``--help`` lists the sizes.
 
+The full run does not fit one session of a 2-core machine, so it resumes:
+every finished cell is kept in ``DIR/cells/``, and ``--stored-only --out DIR``
+reports the cells stored there without running the rest.  Its block lists
+the cells not run yet, reports B3 only where all four splits have run (the
+best split is a choice among them), and Holm-corrects over the protocol's
+whole family (8 problems x 3 budgets), a test not yet run counting as p = 1,
+so a partial report is never less conservative than the full one.
+
 ``run_comparison`` is the importable entry point (small defaults for tests).
 """
 
@@ -115,9 +123,12 @@ def summarise(cell: Mapping[str, Any]) -> dict:
     return row
 
 
-def statistics(cells: Mapping[tuple, Mapping[str, Any]]) -> dict:
+def statistics(cells: Mapping[tuple, Mapping[str, Any]], family: int = 0) -> dict:
     """Rows per (problem, budget, strategy) at each budget's chosen split, the
-    best EDA_Q form (lowest gait median at B2) and its Holm-corrected tests."""
+    best EDA_Q form (lowest gait median at B2) and its Holm-corrected tests.
+
+    ``family``: the size of the Holm family; tests not among ``cells`` (a
+    partial report) count as p = 1, which only raises the corrected p-values."""
     from scipy.stats import mannwhitneyu
 
     chosen: dict[tuple, tuple] = {}
@@ -148,13 +159,20 @@ def statistics(cells: Mapping[tuple, Mapping[str, Any]]) -> dict:
         rows[(problem, budget, strategy)]["p_less_than_cmaes"] = p
         if strategy == best_form:
             raw[(problem, budget)] = p
-    for (problem, budget), p in _holm(raw).items():
-        rows[(problem, budget, best_form)]["p_holm"] = p
+    padded = {**{("not run", i): 1.0 for i in range(family - len(raw))}, **raw}
+    for (problem, budget), p in _holm(padded).items():
+        if (problem, budget, best_form) in rows:
+            rows[(problem, budget, best_form)]["p_holm"] = p
     return {"rows": rows, "best_form": best_form}
 
 
 def markdown(
-    stats: Mapping[str, Any], command: str, seconds: float, load: str, stored: int = 0
+    stats: Mapping[str, Any],
+    command: str,
+    seconds: float,
+    load: str,
+    stored: int = 0,
+    missing: Sequence[tuple[str, str, int, int]] = (),
 ) -> str:
     rows = stats["rows"]
     earlier = (
@@ -173,6 +191,12 @@ def markdown(
         "| problem | budget | strategy | split | median [IQR] | p vs CMA-ES | dense | s / gen |",
         "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
+    if missing:
+        lines[0] += (
+            f" A partial report (`--stored-only`; cells not run yet: {len(missing)}, listed "
+            "below), so B3 is reported only where all its splits have run, and the Holm correction "
+            "counts each test not yet run as p = 1."
+        )
     for key in sorted(rows, key=lambda k: (PROBLEMS.index(k[0]), k[1], STRATEGIES.index(k[2]))):
         r = rows[key]
         p = r.get("p_holm", r.get("p_less_than_cmaes"))
@@ -183,7 +207,21 @@ def markdown(
             f"{'-' if p is None else f'{p:.2g}'} | {r.get('dense_feasible', '-')} | "
             f"{r['s_per_generation']:.3g} |"
         )
+    if missing:
+        lines += ["", "Not run yet: " + _missing_text(missing) + "."]
     return "\n".join(lines) + "\n"
+
+
+def _missing_text(missing: Sequence[tuple[str, str, int, int]]) -> str:
+    """The cells not run, one entry per problem and split: its strategies or "all"."""
+    groups: dict[tuple[str, int, int], list[str]] = {}
+    for problem, strategy, n, g in missing:
+        groups.setdefault((problem, n, g), []).append(strategy)
+    parts = []
+    for (problem, n, g), names in groups.items():
+        which = "every strategy" if len(names) == len(STRATEGIES) else ", ".join(names)
+        parts.append(f"{problem} {n}x{g} ({which})")
+    return "; ".join(parts)
 
 
 def _cell_path(store: Path, problem: str, strategy: str, n: int, g: int, seeds: int) -> Path:
@@ -221,6 +259,7 @@ def run_comparison(
     command: str = "python experiments/peer_comparison.py",
     log: Callable[[str], None] = _cli.echo,
     progress: bool = False,
+    stored_only: bool = False,
 ) -> dict:
     """Run the cells, compute the statistics, write the outputs (small defaults for tests).
 
@@ -231,8 +270,12 @@ def run_comparison(
     it again (an interrupted comparison resumes; the seeds' keys depend only
     on their number, which the file name carries). ``log`` gets a line per cell on
     stdout (``print``'s text, clear of the bar); ``progress``: a bar on stderr over
-    the cells, naming the one running (off by default: tests).
+    the cells, naming the one running (off by default: tests).  ``stored_only``
+    (needs ``out``) runs nothing: the report is made of the stored cells, with
+    the rest listed as not run (the module's docstring says how).
     """
+    if stored_only and out is None:
+        raise ValueError("stored_only = True: needs out, the folder whose cells/ it reports")
     budgets = {"B1": ((8, 3),)} if budgets is None else budgets
     keys = jax.random.split(jax.random.key(SEED_KEY), seeds)
     store = None if out is None else Path(out) / "cells"
@@ -240,6 +283,7 @@ def run_comparison(
     done: dict[tuple, dict] = {}
     cells = {}
     stored = 0  # cells taken from an earlier run's store
+    missing: list[tuple] = []  # with stored_only, the cells not run yet
     total = len(problems) * sum(len(splits) for splits in budgets.values()) * len(strategies)
     bar = _cli.bar(total, "peer_comparison", quiet=not progress, unit="cell")
     for problem_name in problems:
@@ -254,6 +298,11 @@ def run_comparison(
                     if cell is None and path is not None:
                         cell = _load_cell(path)
                         stored += cell is not None
+                    if cell is None and stored_only:
+                        if where not in missing:  # a split two budgets share: once
+                            missing.append(where)
+                        bar.update(1)
+                        continue
                     if cell is None:
                         cell = run_cell(make_strategy(name, problem, n), problem, keys, g)
                         if problem_name == "gait":
@@ -269,10 +318,19 @@ def run_comparison(
                     )
                     bar.update(1)
     bar.close()
-    stats = statistics(cells)
+    if missing:  # B3 is a choice among its splits: only where all of them ran
+        for problem_name in problems:
+            for budget, splits in budgets.items():
+                for name in strategies:
+                    ran = [s for s in splits if (problem_name, budget, name, s) in cells]
+                    if len(ran) < len(splits):
+                        for s in ran:
+                            del cells[(problem_name, budget, name, s)]
+    family = len(problems) * len(budgets) if stored_only else 0
+    stats = statistics(cells, family)
     seconds = time.perf_counter() - t0
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
-    block = markdown(stats, command, seconds, load, stored)
+    block = markdown(stats, command, seconds, load, stored, missing)
     result = {
         "rows": list(stats["rows"].values()),
         "best_form": stats["best_form"],
@@ -280,6 +338,7 @@ def run_comparison(
         "seconds": seconds,
         "command": command,
         "load_average": load,
+        "not_run": missing,
     }
     if out is not None:
         _cli.write_table_outputs(out, "peers", result, result["rows"], block)
@@ -316,6 +375,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="comma list from B1 (16 x 100), B2 (1024 x 200), B3 (204,800 at the best "
         "split) (default all)",
     )
+    p.add_argument(
+        "--stored-only",
+        action="store_true",
+        help="run nothing: report the cells stored in --out DIR/cells, list the rest as "
+        "not run (B3 only where all its splits ran; needs --out)",
+    )
     return p
 
 
@@ -323,6 +388,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = build_parser()
     args = p.parse_args(argv)
     out = _cli.check_out(p, args.out)
+    if args.stored_only and out is None:
+        p.error("--stored-only: needs --out DIR, the folder whose cells/ it reports")
     run_comparison(
         seeds=args.seeds,
         problems=args.problems,
@@ -332,6 +399,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         update_docs=RESULTS_MD if args.update_docs else None,
         command=_cli.command_line("peer_comparison.py", sys.argv[1:] if argv is None else argv),
         progress=not args.quiet,
+        stored_only=args.stored_only,
     )
     return 0
 

@@ -94,3 +94,34 @@ def test_cells_are_stored_shared_and_resumed(tmp_path, monkeypatch):
     again = peer_comparison.run_comparison(budgets=budgets, out=tmp_path, **kwargs)
     assert calls == []
     assert [r["median"] for r in again["rows"]] == [r["median"] for r in first["rows"]]
+
+
+def test_stored_only_reports_what_ran_and_runs_nothing(tmp_path, monkeypatch):
+    """``stored_only`` reads out/cells and runs no cell: a budget with a split not
+    yet run is left out (B3 is a choice among its splits), the cells not run are
+    listed, and the Holm correction counts each test not run as p = 1."""
+    kwargs = dict(seeds=2, problems=("chain-ellipsoid",), log=lambda _: None)
+    kwargs["strategies"] = ("edaq_chain", "cmaes")
+    budgets = {"B2": ((8, 2),), "B3": ((8, 2), (4, 4))}
+    full = peer_comparison.run_comparison(budgets=budgets, out=tmp_path, **kwargs)
+    (tmp_path / "cells" / "chain-ellipsoid__cmaes__4x4__2seeds.npz").unlink()
+
+    def refuse(*args):
+        raise AssertionError("stored_only ran a cell")
+
+    monkeypatch.setattr(peer_comparison, "run_cell", refuse)
+    part = peer_comparison.run_comparison(budgets=budgets, out=tmp_path, stored_only=True, **kwargs)
+    assert part["not_run"] == [("chain-ellipsoid", "cmaes", 4, 4)]
+    rows = {(r["problem"], r["budget"], r["strategy"]): r for r in part["rows"]}
+    assert ("chain-ellipsoid", "B3", "cmaes") not in rows
+    b3 = rows[("chain-ellipsoid", "B3", "edaq_chain")]  # its splits ran; CMA-ES's did not
+    assert "p_less_than_cmaes" not in b3 and "p_holm" not in b3
+    before = {(r["budget"], r["strategy"]): r["median"] for r in full["rows"]}
+    assert rows[("chain-ellipsoid", "B2", "cmaes")]["median"] == before[("B2", "cmaes")]
+    b2 = rows[("chain-ellipsoid", "B2", "edaq_chain")]
+    assert b2["p_holm"] == pytest.approx(min(1.0, 2 * b2["p_less_than_cmaes"]))
+    block = (tmp_path / "peers.md").read_text()
+    assert "cells not run yet: 1, listed below" in block
+    assert "Not run yet: chain-ellipsoid 4x4 (cmaes)." in block
+    with pytest.raises(ValueError, match="stored_only = True: needs out"):
+        peer_comparison.run_comparison(budgets=budgets, stored_only=True, **kwargs)
