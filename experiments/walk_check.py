@@ -9,7 +9,9 @@ steps (no fall, at least 80 % of the planned distance, no foot slip over
 2 cm: replay.json's ``walked``) and the share that stays up, the median
 distance, of the whole walk and of its second half (the steady state), the
 median foot slip, the median largest push survived (forward, backward and
-the smaller of the two) and the median time per run.  Writes
+the smaller of the two), how different the seeds' final gaits are (the
+largest key-pose distance between two of them, and the number of distinct
+gaits: ``gait_spread``) and the median time per run.  Writes
 OUT/walk_check.json and prints a Markdown table; with ``--update-docs`` it
 also writes that table into docs/results.md (between the walk_check
 markers) and a strip of frames of seed 0's walk to
@@ -25,6 +27,7 @@ Importable: ``run_walk_check(num_seeds=2, ...)``.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import statistics
@@ -33,6 +36,8 @@ import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from edaq_jax.biped import simulate as sim
 from edaq_jax.cli import replay_tool
@@ -43,6 +48,11 @@ from edaq_jax.search import checkpointed, preflight
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _cli  # noqa: E402
+
+# Two seeds' gaits within this (max |difference| over key poses and joints)
+# count as one gait: the float32 round-off of one optimum is ~1e-5 rad, and
+# 1e-3 rad (0.06 deg) moves a foot by well under a millimetre.
+SAME_GAIT_RAD = 1e-3
 
 DOCS_BEGIN = "<!-- walk_check:begin -->"
 DOCS_END = "<!-- walk_check:end -->"
@@ -165,6 +175,7 @@ def run_walk_check(
             "foot_slip_max_m": rep["foot_slip_max_m"],
             "peak_torque_nm": rep["peak_torque_nm"],
             "tracking_rms_deg": rep["tracking_rms_deg"],
+            "key_poses_rad": result.get("best_key_poses_rad"),
             "run_time_s": run_time_s if run_time_s > 0 else None,
             "replay_time_s": replay_time_s,
         }
@@ -247,6 +258,30 @@ def balance_label(balance: Mapping[str, Any]) -> str:
     return "balance controller: " + ", ".join(terms) if terms else "open loop"
 
 
+def gait_spread(key_poses: Sequence[Any], same_rad: float = SAME_GAIT_RAD) -> dict[str, Any]:
+    """How different the seeds' final gaits are: the largest key-pose distance
+    between two of them (max |difference| over key poses and joints, rad) and the
+    number of distinct gaits, gaits within ``same_rad`` of each other (directly
+    or through a chain of such gaits) counted as one.  Seeds without a gait
+    (None) are left out; with fewer than two gaits the distance is None."""
+    gaits = [np.asarray(k, dtype=np.float64) for k in key_poses if k is not None]
+    parent = list(range(len(gaits)))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            i = parent[i]
+        return i
+
+    largest = None
+    for i, j in itertools.combinations(range(len(gaits)), 2):
+        d = float(np.max(np.abs(gaits[i] - gaits[j])))
+        largest = d if largest is None else max(largest, d)
+        if d <= same_rad:
+            parent[root(j)] = root(i)
+    distinct = len({root(i) for i in range(len(gaits))})
+    return {"gait_spread_rad": largest, "distinct_gaits": distinct}
+
+
 def _median(values: Sequence[Any]) -> float | None:
     vals = [v for v in values if v is not None]
     return statistics.median(vals) if vals else None
@@ -281,6 +316,7 @@ def summarise(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         "from_rest_walked_share": share("from_rest_walked"),
         "median_run_time_s": _median([r["run_time_s"] for r in rows]),
         "median_replay_time_s": _median([r["replay_time_s"] for r in rows]),
+        **gait_spread([r.get("key_poses_rad") for r in rows]),
     }
 
 
@@ -330,6 +366,14 @@ def markdown_table(check: Mapping[str, Any], command: str) -> str:
         ("walks with the torso 20 % heavier", _fmt(s["heavier_torso_walked_share"], ".0%")),
         ("walks on friction 0.4", _fmt(s["friction_0_4_walked_share"], ".0%")),
         ("walks from rest", _fmt(s["from_rest_walked_share"], ".0%")),
+        (
+            "largest key-pose distance between two seeds' gaits (rad)",
+            _fmt(s.get("gait_spread_rad"), ".2g"),
+        ),
+        (
+            f"distinct gaits (within {SAME_GAIT_RAD:g} rad counted as one)",
+            _fmt(s.get("distinct_gaits"), "d"),
+        ),
         ("median time per run (s, noisy shared CPU)", _fmt(s["median_run_time_s"], ".1f")),
         ("median time per replay (s)", _fmt(s["median_replay_time_s"], ".1f")),
     ]

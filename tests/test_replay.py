@@ -679,6 +679,20 @@ def _load_walk_check():
     return module
 
 
+def test_gait_spread_counts_gaits_within_the_tolerance_as_one():
+    """Chains of near gaits are one gait; the spread is the largest pair's distance;
+    seeds without a gait are left out."""
+    wc = _load_walk_check()
+    base = np.zeros((3, 6))
+    near = base + 0.6e-3  # within 1e-3 of base
+    chained = base + 1.2e-3  # within 1e-3 of near only: one gait through the chain
+    far = base + 0.5
+    spread = wc.gait_spread([base, near, chained, far, None])
+    assert spread == {"gait_spread_rad": pytest.approx(0.5), "distinct_gaits": 2}
+    assert wc.gait_spread([base.tolist()]) == {"gait_spread_rad": None, "distinct_gaits": 1}
+    assert wc.gait_spread([base, base + 2e-3])["distinct_gaits"] == 2
+
+
 def test_walk_check_at_small_size(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
     wc = _load_walk_check()
     small = {"preset": "paper", "generations": 2, "checkpoint_every": 2}
@@ -698,6 +712,9 @@ def test_walk_check_at_small_size(tmp_path: Path, capsys: pytest.CaptureFixture[
             r["stayed_up"] == (not rep["fell"]) and r["foot_slip_max_m"] == rep["foot_slip_max_m"]
         )
     assert summary["feasible_share"] == sum(r["feasible"] for r in rows) / 2
+    a, b = (np.asarray(r["key_poses_rad"]) for r in rows)  # the runs' final gaits
+    assert summary["gait_spread_rad"] == pytest.approx(float(np.max(np.abs(a - b))))
+    assert summary["distinct_gaits"] == (1 if summary["gait_spread_rad"] <= 1e-3 else 2)
     stored = json.loads((tmp_path / "wc" / "walk_check.json").read_text())
     assert stored["summary"] == summary
     # A second call reuses the runs (no run time) and refuses other settings.
