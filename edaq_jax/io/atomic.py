@@ -35,6 +35,7 @@ from edaq_jax.io.config import ConfigError
 
 __all__ = [
     "TEMP_SUFFIX",
+    "atomic_file",
     "guarded_folder",
     "link_error",
     "open_folder",
@@ -131,6 +132,21 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> str:
     file keeps its mode.  Inside a ``guarded_folder`` a symbolic link on the
     way (a folder or the file itself) is refused with ``ConfigError``.
     """
+    with atomic_file(path) as f:
+        f.write(data)
+    return os.fspath(path)
+
+
+@contextlib.contextmanager
+def atomic_file(path: str | os.PathLike) -> Iterator[io.BufferedWriter]:
+    """A binary file that becomes ``path`` atomically when the block ends without error.
+
+    ``write_bytes_atomic`` for a file written piece by piece (a large .npz
+    streamed from disk, a CSV row by row), so it need not be in memory
+    whole: the same temporary file, fsync, rename and link rules.  The file
+    is seekable (``zipfile`` writes into it).  On an error in the block the
+    temporary file is removed and ``path`` is left as it was.
+    """
     path = os.fspath(path)
     absolute = os.path.abspath(path)
     root = _guard_of(absolute)
@@ -152,9 +168,9 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> str:
             mode = st.st_mode & 0o777
         tmp = _create_temp(fd, name)
         try:
-            tmp_fd = os.open(tmp, os.O_WRONLY | _NOFOLLOW, dir_fd=fd)
-            with os.fdopen(tmp_fd, "wb") as f:
-                f.write(data)
+            tmp_fd = os.open(tmp, os.O_RDWR | _NOFOLLOW, dir_fd=fd)
+            with os.fdopen(tmp_fd, "w+b") as f:
+                yield f
                 f.flush()
                 os.fchmod(f.fileno(), mode)
                 os.fsync(f.fileno())
@@ -165,7 +181,6 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> str:
             raise
     finally:
         os.close(fd)
-    return path
 
 
 def _create_temp(fd: int, name: str) -> str:
@@ -194,10 +209,14 @@ def save_figure(fig: Any, path: str | os.PathLike, **savefig: Any) -> str:
 
 
 def write_npz_atomic(path: str | os.PathLike, arrays: Mapping[str, Any]) -> str:
-    """``np.savez`` of ``arrays`` through ``write_bytes_atomic``; returns the path."""
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    return write_bytes_atomic(path, buf.getvalue())
+    """``np.savez`` of ``arrays`` into an ``atomic_file``; returns the path.
+
+    Written straight to the temporary file (the bytes ``np.savez`` gives a
+    buffer), so the archive is never held in memory beside its arrays.
+    """
+    with atomic_file(path) as f:
+        np.savez(f, **arrays)
+    return os.fspath(path)
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> str:
