@@ -38,8 +38,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
-import os
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
@@ -57,6 +55,15 @@ from edaq_jax.search.fused import (
     run_generations,
 )
 from edaq_jax.search.strategy_setup import make_strategy
+from edaq_jax.search.sweep_memory import (
+    _STREAMED_CHUNK_COPIES,
+    OUTPUT_BYTES_PER_RUN,
+    MemoryEstimate,
+    _gib,
+    _host_memory_limit,
+    _tree_bytes,
+    default_memory_limit,
+)
 from edaq_jax.search.sweep_results import (
     DamagedFileError,
     SweepResult,
@@ -80,6 +87,7 @@ __all__ = [
     "RUN_AXIS",
     "DamagedFileError",
     "MemoryEstimate",
+    "OUTPUT_BYTES_PER_RUN",
     "RunTable",
     "SweepPlan",
     "SweepResult",
@@ -102,33 +110,7 @@ RUN_AXIS = "runs"
 # Memory ----------------------------------------------------------------------
 
 
-@dataclasses.dataclass(frozen=True)
-class MemoryEstimate:
-    """Bytes a sweep needs, estimated from shapes (``jax.eval_shape``).
-
-    Attributes:
-      per_run_bytes: what every run keeps until its chunk returns: its
-        inputs, history (G x metrics), best gait and cost.
-      per_lane_bytes: working memory of one lane while it runs: its state
-        and, twice over, the full report of every sample of a population
-        (the cost's intermediates); counted once per vmapped lane.
-    """
-
-    per_run_bytes: int
-    per_lane_bytes: int
-
-    def device_bytes(self, runs_per_device: int, batch_size: int) -> int:
-        return runs_per_device * self.per_run_bytes + batch_size * self.per_lane_bytes
-
-
-def _tree_bytes(tree: Any) -> int:
-    total = 0
-    for x in jax.tree.leaves(tree):
-        if hasattr(x, "shape"):
-            # PRNG key arrays: count their key data (two uint32 for threefry).
-            itemsize = 8 if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x.dtype.itemsize
-            total += math.prod(x.shape) * itemsize
-    return total
+# The estimate's parts (MemoryEstimate, the limits) are edaq_jax.search.sweep_memory.
 
 
 def _lane(strategy: Any, problem: Any, num_generations: int, seed: jax.Array, params: Any) -> dict:
@@ -158,34 +140,20 @@ def _estimate(strategy: Any, problem_ref: _ByIdentity, num_generations: int) -> 
         report = 0
     per_run = _tree_bytes(out) + _tree_bytes(params) + 8
     per_lane = 4 * _tree_bytes(state) + 2 * strategy.population_size * (report + lower.nbytes)
-    return MemoryEstimate(per_run_bytes=int(per_run), per_lane_bytes=int(per_lane))
+    # Kept per run: best cost and gait; hyperparameters as the table's float64;
+    # seed, configuration and run index; the report columns (bool, 2 x float32).
+    fields = len(jax.tree.leaves(params))
+    kept = _tree_bytes(out) - _tree_bytes(out["history"]) + 8 * fields + 4 + 16 + 9
+    return MemoryEstimate(
+        per_run_bytes=int(per_run),
+        per_lane_bytes=int(per_lane),
+        per_run_summary_bytes=int(kept + OUTPUT_BYTES_PER_RUN),
+    )
 
 
 def estimate_memory(strategy: Any, problem: Any, num_generations: int) -> MemoryEstimate:
     """Per-run and per-lane bytes of a sweep of ``strategy`` on ``problem``."""
     return _estimate(strategy, _ByIdentity(problem), int(num_generations))
-
-
-def default_memory_limit(device: Any) -> int:
-    """Bytes a sweep may use on ``device``: 3/4 of its memory, or half the host's RAM."""
-    try:
-        stats = device.memory_stats()
-    except Exception:  # backends without memory statistics
-        stats = None
-    if stats and stats.get("bytes_limit"):
-        return int(0.75 * stats["bytes_limit"])
-    return _host_memory_limit()
-
-
-def _host_memory_limit() -> int:
-    try:
-        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") // 2
-    except (ValueError, OSError, AttributeError):
-        return 4 * 2**30
-
-
-def _gib(n: float) -> str:
-    return f"{n / 2**30:.3g} GiB"
 
 
 # The compiled chunk ---------------------------------------------------------
@@ -373,10 +341,17 @@ def plan_sweep(
     batch_size: int | None = None,
     max_memory_bytes: int | None = None,
     runs: slice | None = None,
+    keep_histories: bool = True,
 ) -> SweepPlan:
     """Validate a sweep and cut it into chunks; computes nothing (but traces shapes).
 
-    Arguments as ``optimize_sweep``.
+    Arguments as ``optimize_sweep``, and ``keep_histories``: True (what
+    ``SweepPlan.run`` does) checks the memory of every run's results held
+    at once, histories included; False is for a caller that saves each
+    chunk and keeps only its per-run results (``SweepResult`` without
+    ``history``), as the sweep command does: the check then counts every
+    run's ``per_run_summary_bytes`` and one chunk's histories, so the
+    number of runs no longer multiplies the histories.
 
     Raises:
       FieldTypeError: a strategy, problem, params or size of the wrong type.
@@ -417,10 +392,16 @@ def plan_sweep(
             default_memory_limit(devices[0]) if max_memory_bytes is None else int(max_memory_bytes)
         )
 
-    host_need = total * memory.per_run_bytes
-    if host_need > host_limit:
+    def host_need(chunk: int) -> int:
+        """Bytes the results need on the host, with chunks of ``chunk`` runs."""
+        if keep_histories:
+            return total * memory.per_run_bytes
+        streamed = _STREAMED_CHUNK_COPIES * chunk * memory.per_run_bytes
+        return total * memory.per_run_summary_bytes + streamed
+
+    if host_need(1) > host_limit:
         raise ValueError(
-            f"sweep of {total} runs: the results need about {_gib(host_need)} of host "
+            f"sweep of {total} runs: the results need about {_gib(host_need(1))} of host "
             f"memory, above the limit {_gib(host_limit)}; split it (runs=slice, or fewer "
             "seeds or values)"
         )
@@ -431,9 +412,18 @@ def plan_sweep(
         per_device = -(-chunk // d)
         lanes = per_device if batch_size == 0 else min(batch_size, per_device)
         one = memory.device_bytes(per_device, lanes)
-        return host_need + d * one if shared else one
+        return host_need(chunk) + d * one if shared else one
 
     chunk = total if chunk_size is None else min(chunk_size, total)
+    if not shared and host_need(chunk) > host_limit:
+        fits = (host_limit - total * memory.per_run_summary_bytes) // (
+            _STREAMED_CHUNK_COPIES * memory.per_run_bytes
+        )
+        raise ValueError(
+            f"sweep of {total} runs with chunk_size = {chunk}: the results need about "
+            f"{_gib(host_need(chunk))} of host memory, above the limit {_gib(host_limit)}: "
+            f"pass chunk_size <= {max(int(fits), 1)}"
+        )
     if need(chunk) > device_limit:
         fits = 0
         lo, hi = 1, chunk
