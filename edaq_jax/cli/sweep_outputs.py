@@ -3,15 +3,19 @@
 ``write_outputs`` writes the tables first, then ``convergence.png`` and
 ``heatmap.png``; a figure that cannot be drawn is reported and skipped, never
 fatal (the tables hold every number). ``format_summary`` is the closing table.
+The histories are streamed from the chunk files (``cli.sweep_history``), and
+sweep.csv is written row by row, so the memory the outputs need grows with
+the runs only by their per-run numbers (docs/sweeps.md, "Chunks and memory").
 """
 
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -29,15 +33,15 @@ from edaq_jax.cli.sweep_folder import (
     record,
     write_atomic,
 )
+from edaq_jax.cli.sweep_history import ConvergenceCurves, configurations, write_history
 from edaq_jax.cli.sweep_spec import (
-    METRICS,
     SIZE_FIELDS,
     Group,
     SweepSpec,
     hyperparameter_columns,
     strategy_settings,
 )
-from edaq_jax.io.atomic import save_figure, write_npz_atomic
+from edaq_jax.io.atomic import atomic_file, save_figure
 from edaq_jax.io.config import strategy_label
 
 __all__ = [
@@ -47,6 +51,7 @@ __all__ = [
     "heatmap_axes",
     "summary",
     "sweep_rows",
+    "write_csv",
     "write_outputs",
 ]
 
@@ -66,14 +71,18 @@ def _num(x: Any) -> str:
 
 def sweep_rows(
     spec: SweepSpec, groups: Sequence[Group], results: Sequence[Any]
-) -> tuple[list[str], list[list[str]]]:
-    """Header and rows of sweep.csv, one row per run."""
+) -> tuple[list[str], Iterator[list[str]]]:
+    """Header and rows of sweep.csv, one row per run (made as they are read)."""
     hp = hyperparameter_columns(groups)
     # "reading": EDA_Q's reading, named also for plain "edaq" (its default); '' for others.
     header = ["run", "strategy", "reading", "seed", *SIZE_FIELDS, "generations", *hp]
     header += ["best_cost", "feasible", "zmp_margin_min_m", "peak_torque_nm", "evaluations"]
     header.append("best_gait")
-    rows = []
+    return header, _rows(groups, results, hp)
+
+
+def _rows(groups: Sequence[Group], results: Sequence[Any], hp: Sequence[str]) -> Iterator[list]:
+    i = 0
     for g, res in zip(groups, results, strict=True):
         t = res.table
         for r in range(len(res)):
@@ -90,21 +99,10 @@ def sweep_rows(
                 _num(res.peak_torque_nm[r]),
                 str(res.evaluations),
                 # Where the run's best key poses are: history.npz rows follow sweep.csv rows.
-                f"{HISTORY_FILE}:best_key_poses[{len(rows)}]",
+                f"{HISTORY_FILE}:best_key_poses[{i}]",
             ]
-            rows.append(row)
-    return header, rows
-
-
-def _configurations(groups: Sequence[Group], results: Sequence[Any]) -> list[dict[str, Any]]:
-    """One entry per (group, grid point): the rows it covers and its labels."""
-    out = []
-    for g, res in zip(groups, results, strict=True):
-        for c in np.unique(res.table.configuration):
-            idx = np.flatnonzero(res.table.configuration == c)
-            values = {f: float(res.table.values[f][idx[0]]) for f in res.table.fields}
-            out.append({"group": g, "result": res, "index": idx, "hyperparameters": values})
-    return out
+            i += 1
+            yield row
 
 
 def _finite_or_none(x: float) -> float | None:
@@ -114,7 +112,7 @@ def _finite_or_none(x: float) -> float | None:
 def summary(spec: SweepSpec, groups: Sequence[Group], results: Sequence[Any]) -> dict[str, Any]:
     """summary.json: per configuration the median, quartiles, IQR and feasible fraction."""
     entries = []
-    for c in _configurations(groups, results):
+    for c in configurations(groups, results):
         res, idx, g = c["result"], c["index"], c["group"]
         cost = res.best_cost[idx].astype(np.float64)
         q25, med, q75 = (
@@ -158,13 +156,19 @@ def _label(c: Mapping[str, Any], swept: Sequence[str], show_sizes: bool) -> str:
 
 
 def draw_convergence(
-    path: Path, spec: SweepSpec, groups: Sequence[Group], results: Sequence[Any]
+    path: Path,
+    spec: SweepSpec,
+    groups: Sequence[Group],
+    results: Sequence[Any],
+    curves: ConvergenceCurves | None = None,
 ) -> None:
     """convergence.png: median best-so-far across seeds, per configuration.
 
     A panel per strategy, all on one y axis (they minimise the same cost). The
     IQR band is drawn when a panel has at most ``plotting.MAX_BANDS`` lines;
     with more, the medians only (the quartiles are in summary.json).
+    ``curves``: the quartiles (``write_history`` computes them as it writes
+    history.npz); None computes them from the results' ``history``.
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -173,19 +177,20 @@ def draw_convergence(
 
     swept = [k for k, vs in spec.grid.items() if len(vs) > 1]
     show_sizes = any(len(vs) > 1 for vs in spec.sizes.values())
-    configs = _configurations(groups, results)
+    configs = configurations(groups, results)
+    if curves is None:
+        curves = ConvergenceCurves.in_memory(groups, results)
     names = list(dict.fromkeys(g.strategy_name for g in groups))
     fig = Figure(figsize=(5.0 * len(names), 4.0), constrained_layout=True)
     FigureCanvasAgg(fig)
     axes = fig.subplots(1, len(names), squeeze=False, sharey=True)[0]
     gens = np.arange(1, spec.generations + 1)
     for ax, name in zip(axes, names, strict=True):
-        mine = [c for c in configs if c["group"].strategy_name == name]
+        mine = [i for i, c in enumerate(configs) if c["group"].strategy_name == name]
         bands = len(mine) <= MAX_BANDS
-        for c in mine:
-            h = c["result"].history["best_cost"][c["index"]].astype(np.float64)
-            h = np.where(np.isfinite(h), h, np.nan)
-            q25, med, q75 = np.nanpercentile(h, [25, 50, 75], axis=0)
+        for i in mine:
+            c = configs[i]
+            q25, med, q75 = curves[i]
             label = _label(c, swept, show_sizes) or strategy_label(name)
             (line,) = ax.plot(gens, med, lw=1.5, label=label)
             if bands:
@@ -308,8 +313,14 @@ def write_outputs(
     groups: Sequence[Group],
     results: Sequence[Any],
     warn: Any = None,
+    history: Sequence[Any] | None = None,
 ) -> dict[str, Path]:
     """The tables first (history.npz, summary.json, sweep.csv), then the figures.
+
+    ``results`` are each group's per-run results; ``history`` says where each
+    group's histories are, in run order: a list of its chunk files (what the
+    sweep command passes: they are read one at a time), or None for the
+    results' own ``history``.
 
     A figure that cannot be drawn is reported through ``warn(message)``
     (default: a line on stderr) and skipped: the tables hold every number,
@@ -324,52 +335,30 @@ def write_outputs(
             print(f"{PROG}: warning: {message}", file=sys.stderr)
 
     written = {}
-    header, rows = sweep_rows(spec, groups, results)
-    strategy_col = np.concatenate(
-        [np.full(len(r), g.strategy_name) for g, r in zip(groups, results, strict=True)]
-    )
-    history = {
-        "run": np.concatenate(
-            [g.offset + r.table.run_index for g, r in zip(groups, results, strict=True)]
+    pairs = list(zip(groups, results, strict=True))
+    per_run = {
+        "run": np.concatenate([g.offset + r.table.run_index for g, r in pairs]),
+        "strategy": np.concatenate([np.full(len(r), g.strategy_name) for g, r in pairs]).astype(
+            str
         ),
-        "strategy": strategy_col.astype(str),
         "seed": np.concatenate([r.table.seeds for r in results]).astype(np.int64),
+        "best_key_poses": np.concatenate([np.asarray(r.best_key_poses) for r in results]),
     }
-    # Every metric any strategy's tell returns (EDA_Q adds transfer_entropy);
-    # NaN in the rows of a strategy that does not return it.
-    names = list(METRICS) + sorted({m for r in results for m in r.history} - set(METRICS))
-    for m in names:
-        history[m] = np.concatenate(
-            [
-                r.history[m]
-                if m in r.history
-                else np.full((len(r), r.num_generations), np.nan, np.float32)
-                for r in results
-            ]
-        )
-    history["best_key_poses"] = np.concatenate([np.asarray(r.best_key_poses) for r in results])
+    sources = list(results) if history is None else list(history)
     with naming(out / HISTORY_FILE):  # a full disk's write names no file
-        write_npz_atomic(out / HISTORY_FILE, history)
+        curves = write_history(out / HISTORY_FILE, groups, results, sources, per_run)
+    del per_run
     written["history"] = out / HISTORY_FILE
     with naming(out / SUMMARY_FILE):
         write_atomic(
             out / SUMMARY_FILE, json.dumps(summary(spec, groups, results), indent=2) + "\n"
         )
     written["summary"] = out / SUMMARY_FILE
-    lines = []
-
-    class _Sink:
-        def write(self, s: str) -> None:
-            lines.append(s)
-
-    writer = csv.writer(_Sink(), lineterminator="\n")
-    writer.writerow(header)
-    writer.writerows(rows)
     with naming(out / CSV_FILE):
-        write_atomic(out / CSV_FILE, "".join(lines))
+        write_csv(out / CSV_FILE, *sweep_rows(spec, groups, results))
     written["csv"] = out / CSV_FILE
     figures = (
-        ("convergence", CONVERGENCE_FILE, draw_convergence),
+        ("convergence", CONVERGENCE_FILE, lambda *a: draw_convergence(*a, curves=curves)),
         ("heatmap", HEATMAP_FILE, draw_heatmap),
     )
     for key, name, draw in figures:
@@ -384,6 +373,17 @@ def write_outputs(
         if drawn is not False:
             written[key] = out / name
     return written
+
+
+def write_csv(path: Path, header: Sequence[str], rows: Iterator[Sequence[str]]) -> None:
+    """sweep.csv, atomically, a row at a time (UTF-8, Unix newlines)."""
+    with atomic_file(path) as f:
+        text = io.TextIOWrapper(f, encoding="utf-8", newline="")
+        writer = csv.writer(text, lineterminator="\n")
+        writer.writerow(header)
+        writer.writerows(rows)
+        text.flush()
+        text.detach()  # the atomic file flushes, syncs and renames it
 
 
 def format_summary(summary_json: Mapping[str, Any], shown: Sequence[str] = ()) -> str:

@@ -50,6 +50,7 @@ __all__ = [
     "is_split",
     "main_processes",
     "merge_parts",
+    "part_files",
     "process_options",
     "process_share",
     "run_part",
@@ -217,8 +218,21 @@ def run_part(
     return len(todo)
 
 
+def part_files(out: Path, groups: Sequence[Group], count: int) -> list[list[Path]]:
+    """Each group's chunk files over ``count`` processes, in run order (process
+    shares are contiguous and in process order)."""
+    files: list[list[Path]] = [[] for _ in groups]
+    for process in range(count):
+        for gi, plan in process_share(groups, process, count):
+            files[gi] += [_part_path(out, process, gi, ci) for ci in range(plan.num_chunks)]
+    return files
+
+
 def merge_parts(out: Path, groups: Sequence[Group], count: int) -> list[Any]:
-    """Each group's result joined from the parts of ``count`` processes.
+    """Each group's per-run results joined from the parts of ``count`` processes.
+
+    Without histories, as ``sweep_tool.run_sweep``'s: they stay in the part
+    files (``part_files``), read one at a time by ``write_outputs``.
 
     Raises:
       PartsMissing: naming every process whose part has a chunk missing,
@@ -238,7 +252,8 @@ def merge_parts(out: Path, groups: Sequence[Group], count: int) -> list[Any]:
                 if part is None:
                     missing.setdefault(process, [0, chunks])[0] += 1
                 else:
-                    pieces[gi].append(part)
+                    pieces[gi].append(dataclasses.replace(part, history={}, provenance={}))
+                del part
     if missing:
         names = ", ".join(str(p) for p in sorted(missing))
         detail = "; ".join(
@@ -321,14 +336,19 @@ def _finish_here(spec: SweepSpec, groups: Sequence[Group], out: Path, quiet: boo
         )
         return 130
     results = merge_parts(out, groups, count)
-    _report(out, spec, groups, results, quiet)
+    _report(out, spec, groups, results, quiet, count)
     return 0
 
 
 def _report(
-    out: Path, spec: SweepSpec, groups: Sequence[Group], results: Sequence[Any], quiet: bool
+    out: Path,
+    spec: SweepSpec,
+    groups: Sequence[Group],
+    results: Sequence[Any],
+    quiet: bool,
+    count: int,
 ) -> None:
-    write_outputs(out, spec, groups, results)
+    write_outputs(out, spec, groups, results, history=part_files(out, groups, count))
     if not quiet:
         print(format_summary(summary(spec, groups, results), list(spec.grid)))
         print(f"outputs in {out}")
@@ -462,7 +482,7 @@ def main_processes(
     if group.is_leader:
         try:
             results = merge_parts(out, groups, count)
-            _report(out, spec, groups, results, quiet)
+            _report(out, spec, groups, results, quiet, count)
         except Exception as exc:  # tell the others before leaving
             outcome = {"error": " ".join(str(exc).split())}
         group.publish("finished", json.dumps(outcome))

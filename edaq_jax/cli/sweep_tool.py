@@ -9,6 +9,7 @@ with its parser.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -51,13 +52,18 @@ from edaq_jax.cli.sweep_spec import (
 from edaq_jax.io.config import ConfigError
 from edaq_jax.io.rundir import lock_out_dir
 
-__all__ = ["main", "prepare", "run_sweep", "use_every_core"]
+__all__ = ["chunk_files", "main", "per_run", "prepare", "run_sweep", "use_every_core"]
 
 PROG = "edaq_jax.sweep"
 
 
 def run_sweep(spec: SweepSpec, groups: Sequence[Group], out: Path, quiet: bool = True) -> list[Any]:
-    """Run every chunk not yet checkpointed in ``out``; return each group's result.
+    """Run every chunk not yet checkpointed in ``out``; return each group's per-run results.
+
+    The results hold every run's numbers (best cost and gait, the report
+    columns, its seed and hyperparameters) and no history: the histories stay
+    in the chunk files (``chunk_files``), which ``write_outputs`` reads one at
+    a time, so the sweep holds at most one chunk's histories in memory.
 
     A chunk's results are written to checkpoints/ atomically (temporary file,
     fsync, rename) as soon as it finishes, recording the sweep's plan
@@ -77,7 +83,7 @@ def run_sweep(spec: SweepSpec, groups: Sequence[Group], out: Path, quiet: bool =
         for ci in range(g.plan.num_chunks):
             part = sealed_chunk(chunk_path(out, gi, ci), g.plan, ci, chunk_provenance(g, gi, ci))
             if part is not None:
-                parts[gi, ci] = part
+                parts[gi, ci] = per_run(part)
     todo = [
         (gi, ci)
         for gi, g in enumerate(groups)
@@ -103,12 +109,25 @@ def run_sweep(spec: SweepSpec, groups: Sequence[Group], out: Path, quiet: bool =
             part = g.plan.run_chunk(ci)
             part.provenance = chunk_provenance(g, gi, ci)
             part.save(chunk_path(out, gi, ci))
-            parts[gi, ci] = part
+            parts[gi, ci] = per_run(part)
+            del part
             bar.update(1)
     check_stop()
     return [
         sweeps.merge_results([parts[gi, ci] for ci in range(g.plan.num_chunks)])
         for gi, g in enumerate(groups)
+    ]
+
+
+def per_run(result: Any) -> Any:
+    """``result`` without its histories: what a sweep keeps of a chunk once it is saved."""
+    return dataclasses.replace(result, history={}, provenance={})
+
+
+def chunk_files(out: Path, groups: Sequence[Group]) -> list[list[Path]]:
+    """Each group's chunk files in run order: where ``run_sweep`` left its histories."""
+    return [
+        [chunk_path(out, gi, ci) for ci in range(g.plan.num_chunks)] for gi, g in enumerate(groups)
     ]
 
 
@@ -209,6 +228,15 @@ def _locked(parser, spec, groups, out: Path, quiet: bool, resume, overwrite: boo
     except ConfigError as exc:
         parser.error(str(exc))
     except Exception as exc:
+        from edaq_jax.search.sweep_results import DamagedFileError
+
+        if isinstance(exc, DamagedFileError):  # a chunk file changed after its chunk ran
+            print(
+                f"{PROG}: error: {' '.join(str(exc).split())}; continue with --resume {out} "
+                "(it moves the file aside and runs its chunk again)",
+                file=sys.stderr,
+            )
+            return 1
         err = os_error_of(exc)
         if err is None:
             raise
@@ -236,7 +264,7 @@ def _execute(parser, spec, groups, out: Path, quiet: bool, resume, overwrite: bo
         parser.error(str(exc))
     stage_messages(quiet=quiet)("writing sweep.csv, history.npz, summary.json and the figures ...")
     with stop_deferred():  # the outputs are written whole; a signal now is dropped below
-        write_outputs(out, spec, groups, results)
+        write_outputs(out, spec, groups, results, history=chunk_files(out, groups))
         clear_stop()
     if not quiet:
         print(format_summary(summary(spec, groups, results), list(spec.grid)))
