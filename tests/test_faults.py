@@ -858,13 +858,15 @@ def test_every_sweep_file_goes_through_the_atomic_writer(
     from edaq_jax import sweep
     from edaq_jax.io import atomic as atomic_module
 
-    written, atomic = [], atomic_module.write_bytes_atomic
+    # atomic_file: the writer under write_bytes_atomic, and what the streamed
+    # outputs (history.npz, sweep.csv) and the chunk files write through.
+    written, atomic = [], atomic_module.atomic_file
 
-    def recording(path, data):
+    def recording(path):
         written.append(Path(path).resolve())
-        return atomic(path, data)
+        return atomic(path)
 
-    monkeypatch.setattr(atomic_module, "write_bytes_atomic", recording)
+    monkeypatch.setattr(atomic_module, "atomic_file", recording)
     out = tmp_path / "sweep"
     assert sweep.main([*SWEEP_ARGS, "--out", str(out)]) == 0
     files = {p.resolve() for p in out.rglob("*") if p.is_file()}

@@ -395,14 +395,14 @@ def _enospc_on(monkeypatch: pytest.MonkeyPatch, name: str) -> None:
     names no file, as the real one: the tool must name it)."""
     from edaq_jax.io import atomic
 
-    original = atomic.write_bytes_atomic
+    original = atomic.atomic_file  # under write_bytes_atomic and the streamed outputs
 
-    def full(path, data):
+    def full(path):
         if os.path.basename(os.fspath(path)) == name:
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-        return original(path, data)
+        return original(path)
 
-    monkeypatch.setattr(atomic, "write_bytes_atomic", full)
+    monkeypatch.setattr(atomic, "atomic_file", full)
 
 
 @pytest.mark.parametrize("name", ["convergence.png", "history.npz", "sweep.csv"])

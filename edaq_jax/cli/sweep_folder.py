@@ -10,6 +10,7 @@ locked while a sweep runs in it. Every file goes through the atomic writer
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import datetime
 import os
 import sys
@@ -41,6 +42,7 @@ __all__ = [
     "check_out",
     "chunk_path",
     "clear_recorded",
+    "per_run",
     "chunk_mismatch",
     "chunk_provenance",
     "sealed_chunk",
@@ -149,6 +151,12 @@ def record(out: Path, *paths: Path) -> None:
 def write_atomic(path: Path, text: str) -> None:
     """``edaq_jax.io.atomic.write_text_atomic``: the one atomic writer."""
     write_text_atomic(path, text)
+
+
+def per_run(result: Any) -> Any:
+    """A chunk's ``SweepResult`` without its histories (nor its record): what a
+    sweep keeps of a chunk once its file holds them."""
+    return dataclasses.replace(result, history={}, provenance={})
 
 
 def chunk_path(out: Path, group: int, chunk: int) -> Path:

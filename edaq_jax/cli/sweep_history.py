@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from edaq_jax.cli.sweep_spec import METRICS, Group
-from edaq_jax.io.atomic import atomic_file
+from edaq_jax.io import atomic
 
 __all__ = ["ConvergenceCurves", "configurations", "history_metrics", "write_history"]
 
@@ -255,7 +255,7 @@ def write_history(
         curves = ConvergenceCurves.by_generation(columns(), groups, results)
         first = ("run", "strategy", "seed")
         with (
-            atomic_file(path) as out,
+            atomic.atomic_file(path) as out,
             zipfile.ZipFile(out, mode="w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf,
         ):
             for name in first:

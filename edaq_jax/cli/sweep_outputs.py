@@ -41,7 +41,8 @@ from edaq_jax.cli.sweep_spec import (
     hyperparameter_columns,
     strategy_settings,
 )
-from edaq_jax.io.atomic import atomic_file, save_figure
+from edaq_jax.io import atomic
+from edaq_jax.io.atomic import save_figure
 from edaq_jax.io.config import strategy_label
 
 __all__ = [
@@ -377,7 +378,7 @@ def write_outputs(
 
 def write_csv(path: Path, header: Sequence[str], rows: Iterator[Sequence[str]]) -> None:
     """sweep.csv, atomically, a row at a time (UTF-8, Unix newlines)."""
-    with atomic_file(path) as f:
+    with atomic.atomic_file(path) as f:
         text = io.TextIOWrapper(f, encoding="utf-8", newline="")
         writer = csv.writer(text, lineterminator="\n")
         writer.writerow(header)

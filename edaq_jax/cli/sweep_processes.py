@@ -26,6 +26,7 @@ from edaq_jax.cli.sweep_folder import (
     chunk_mismatch,
     chunk_provenance,
     clear_recorded,
+    per_run,
     record,
     report_cleared,
     write_atomic,
@@ -252,7 +253,7 @@ def merge_parts(out: Path, groups: Sequence[Group], count: int) -> list[Any]:
                 if part is None:
                     missing.setdefault(process, [0, chunks])[0] += 1
                 else:
-                    pieces[gi].append(dataclasses.replace(part, history={}, provenance={}))
+                    pieces[gi].append(per_run(part))
                 del part
     if missing:
         names = ", ".join(str(p) for p in sorted(missing))

@@ -9,7 +9,6 @@ with its parser.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import sys
@@ -35,6 +34,7 @@ from edaq_jax.cli.sweep_folder import (
     chunk_path,
     chunk_provenance,
     clear_recorded,
+    per_run,
     record,
     report_cleared,
     sealed_chunk,
@@ -52,7 +52,7 @@ from edaq_jax.cli.sweep_spec import (
 from edaq_jax.io.config import ConfigError
 from edaq_jax.io.rundir import lock_out_dir
 
-__all__ = ["chunk_files", "main", "per_run", "prepare", "run_sweep", "use_every_core"]
+__all__ = ["chunk_files", "main", "prepare", "run_sweep", "use_every_core"]
 
 PROG = "edaq_jax.sweep"
 
@@ -117,11 +117,6 @@ def run_sweep(spec: SweepSpec, groups: Sequence[Group], out: Path, quiet: bool =
         sweeps.merge_results([parts[gi, ci] for ci in range(g.plan.num_chunks)])
         for gi, g in enumerate(groups)
     ]
-
-
-def per_run(result: Any) -> Any:
-    """``result`` without its histories: what a sweep keeps of a chunk once it is saved."""
-    return dataclasses.replace(result, history={}, provenance={})
 
 
 def chunk_files(out: Path, groups: Sequence[Group]) -> list[list[Path]]:
