@@ -1,10 +1,13 @@
 """Atomic file writes: the one helper every writer of the package goes through.
 
-``write_bytes_atomic`` writes to a temporary file in the target's folder,
-flushes it to disk and renames it over the target (``os.replace``), so a
-reader sees the old file or the new one, never a part, and a crash never
-leaves a half-written file under the target's name.  The others are
-conveniences on top of it (text, strict JSON, ``.npz``, a Matplotlib figure).
+``atomic_file`` opens a temporary file in the target's folder and, when its
+block ends, flushes it to disk and renames it over the target
+(``os.replace``), so a reader sees the old file or the new one, never a
+part, and a crash never leaves a half-written file under the target's name.
+``write_bytes_atomic`` writes bytes through it; the others are conveniences
+on top (text, strict JSON, ``.npz`` streamed into the file, a Matplotlib
+figure); a large file written piece by piece (a sweep's history.npz and
+sweep.csv) uses ``atomic_file`` itself.
 
 Inside a tool's output folder (``guarded_folder``: the folder a tool holds
 the lock of, ``edaq_jax.io.rundir.lock_out_dir``) no symbolic link is
