@@ -528,8 +528,7 @@ def build_groups(spec: SweepSpec) -> list[Group]:
                 spec.chunk_size,
                 batch_size=spec.batch_size,
                 max_memory_bytes=limit,
-                # The command keeps per-run results; histories stay in the chunk files.
-                keep_histories=False,
+                keep_histories=False,  # the command's histories stay in its chunk files
             )
         except ValueError as exc:
             raise _library_error(
