@@ -216,3 +216,14 @@ def test_the_command_plans_with_streamed_histories(tmp_path):
     (group,) = build_groups(big)
     assert group.plan.num_runs * group.plan.memory.per_run_bytes > 0.2 * 2**30
     assert group.plan.num_chunks == 400
+
+
+def test_temporary_files_are_named_as_the_atomic_writers(tmp_path):
+    """So those a killed sweep leaves are removed when its folder is next locked."""
+    from edaq_jax.io import rundir
+
+    with sweep_history._temp_files(tmp_path / "history.npz", ["best_cost", "gen_best"]):
+        names = [p.name for p in tmp_path.iterdir()]
+    assert len(names) == 2
+    assert all(rundir._TEMP.match(n)["name"] == "history.npz" for n in names), names
+    assert not list(tmp_path.iterdir())

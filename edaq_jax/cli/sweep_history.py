@@ -155,17 +155,19 @@ def _source_headers(source: Any) -> dict[str, tuple[np.dtype, tuple[int, ...]]]:
 
 
 @contextlib.contextmanager
-def _temp_files(folder: Path, names: Sequence[str]) -> Iterator[dict[str, Any]]:
-    """A temporary binary file per name beside history.npz, removed at the end.
+def _temp_files(target: Path, names: Sequence[str]) -> Iterator[dict[str, Any]]:
+    """A temporary binary file per name beside ``target``, removed at the end.
 
-    Named ``.history.npz.<name>.<8 characters>.tmp``, the pattern of the atomic
-    writer's temporary files (``edaq_jax.io.rundir`` knows it).
+    Named ``.<target name>.<8 characters>.tmp``, as the atomic writer's own
+    temporary files, so that those a killed process left are removed when
+    the folder's lock is next taken (``edaq_jax.io.rundir``: ``target`` is
+    recorded in the folder's manifest before it is written).
     """
     files: dict[str, Any] = {}
     paths: list[str] = []
     try:
         for name in names:
-            fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".history.npz.{name}.", suffix=".tmp")
+            fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
             paths.append(tmp)
             files[name] = os.fdopen(fd, "w+b")
         yield files
@@ -214,7 +216,7 @@ def write_history(
         kinds = [h[m][0] if m in h else np.dtype(np.float32) for h in headers]
         dtypes[m] = np.result_type(*kinds)
     shape = (num_runs, num_generations)
-    with _temp_files(path.parent, [*names, "best_cost.by_generation"]) as files:
+    with _temp_files(path, [*names, "best_cost.by_generation"]) as files:
         for m in names:
             files[m].write(_npy_header(dtypes[m], shape))
         by_gen = files["best_cost.by_generation"]
