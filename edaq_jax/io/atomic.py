@@ -1,10 +1,13 @@
 """Atomic file writes: the one helper every writer of the package goes through.
 
-``write_bytes_atomic`` writes to a temporary file in the target's folder,
-flushes it to disk and renames it over the target (``os.replace``), so a
-reader sees the old file or the new one, never a part, and a crash never
-leaves a half-written file under the target's name.  The others are
-conveniences on top of it (text, strict JSON, ``.npz``, a Matplotlib figure).
+``atomic_file`` opens a temporary file in the target's folder and, when its
+block ends, flushes it to disk and renames it over the target
+(``os.replace``), so a reader sees the old file or the new one, never a
+part, and a crash never leaves a half-written file under the target's name.
+``write_bytes_atomic`` writes bytes through it; the others are conveniences
+on top (text, strict JSON, ``.npz`` streamed into the file, a Matplotlib
+figure); a large file written piece by piece (a sweep's history.npz and
+sweep.csv) uses ``atomic_file`` itself.
 
 Inside a tool's output folder (``guarded_folder``: the folder a tool holds
 the lock of, ``edaq_jax.io.rundir.lock_out_dir``) no symbolic link is
@@ -35,6 +38,7 @@ from edaq_jax.io.config import ConfigError
 
 __all__ = [
     "TEMP_SUFFIX",
+    "atomic_file",
     "guarded_folder",
     "link_error",
     "open_folder",
@@ -131,6 +135,21 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> str:
     file keeps its mode.  Inside a ``guarded_folder`` a symbolic link on the
     way (a folder or the file itself) is refused with ``ConfigError``.
     """
+    with atomic_file(path) as f:
+        f.write(data)
+    return os.fspath(path)
+
+
+@contextlib.contextmanager
+def atomic_file(path: str | os.PathLike) -> Iterator[io.BufferedWriter]:
+    """A binary file that becomes ``path`` atomically when the block ends without error.
+
+    ``write_bytes_atomic`` for a file written piece by piece (a large .npz
+    streamed from disk, a CSV row by row), so it need not be in memory
+    whole: the same temporary file, fsync, rename and link rules.  The file
+    is seekable (``zipfile`` writes into it).  On an error in the block the
+    temporary file is removed and ``path`` is left as it was.
+    """
     path = os.fspath(path)
     absolute = os.path.abspath(path)
     root = _guard_of(absolute)
@@ -152,9 +171,9 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> str:
             mode = st.st_mode & 0o777
         tmp = _create_temp(fd, name)
         try:
-            tmp_fd = os.open(tmp, os.O_WRONLY | _NOFOLLOW, dir_fd=fd)
-            with os.fdopen(tmp_fd, "wb") as f:
-                f.write(data)
+            tmp_fd = os.open(tmp, os.O_RDWR | _NOFOLLOW, dir_fd=fd)
+            with os.fdopen(tmp_fd, "w+b") as f:
+                yield f
                 f.flush()
                 os.fchmod(f.fileno(), mode)
                 os.fsync(f.fileno())
@@ -165,7 +184,6 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> str:
             raise
     finally:
         os.close(fd)
-    return path
 
 
 def _create_temp(fd: int, name: str) -> str:
@@ -194,10 +212,14 @@ def save_figure(fig: Any, path: str | os.PathLike, **savefig: Any) -> str:
 
 
 def write_npz_atomic(path: str | os.PathLike, arrays: Mapping[str, Any]) -> str:
-    """``np.savez`` of ``arrays`` through ``write_bytes_atomic``; returns the path."""
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    return write_bytes_atomic(path, buf.getvalue())
+    """``np.savez`` of ``arrays`` into an ``atomic_file``; returns the path.
+
+    Written straight to the temporary file (the bytes ``np.savez`` gives a
+    buffer), so the archive is never held in memory beside its arrays.
+    """
+    with atomic_file(path) as f:
+        np.savez(f, **arrays)
+    return os.fspath(path)
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> str:
