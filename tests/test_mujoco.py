@@ -220,8 +220,24 @@ def test_keyframes_roundtrip(floating_base):
     np.testing.assert_allclose(qpos_to_joint(data.qpos, floating_base=floating_base), q[2])
 
 
+def test_keyframes_carry_their_names():
+    """Named keys (the gait library's key poses) load and are found by name."""
+    names = ["step_0.150m_lift_off", "step_0.150m_apex", "step_0.150m_heel_strike"]
+    xml = to_mjcf(_MODELS["paper"], keyframes=np.zeros((3, 6)), key_names=names)
+    mj_model = mujoco.MjModel.from_xml_string(xml)
+    assert [mj_model.key(k).name for k in range(mj_model.nkey)] == names
+    assert mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_KEY, names[2]) == 2
+    default = mujoco.MjModel.from_xml_string(to_mjcf(_MODELS["paper"], keyframes=np.zeros((2, 6))))
+    assert [default.key(k).name for k in range(2)] == ["key_0", "key_1"]
+
+
 def test_to_mjcf_rejects_bad_input():
     model = _MODELS["paper"]
+    for bad in (["a", "a", "b"], ["a", "b"], ["a", 'b"/>', "c"], ["a", "", "c"]):
+        with pytest.raises(ValueError, match="key_names"):
+            to_mjcf(model, keyframes=np.zeros((3, 6)), key_names=bad)
+    with pytest.raises(ValueError, match="key_names"):
+        to_mjcf(model, key_names=["a"])
     with pytest.raises(ValueError, match="keyframes"):
         to_mjcf(model, keyframes=np.zeros((3, 5)))
     with pytest.raises(ValueError, match="key_times"):

@@ -39,6 +39,7 @@ limits are not written (an active limit would add constraint forces to
 from __future__ import annotations
 
 import math
+import re
 from typing import Any
 
 import numpy as np
@@ -66,6 +67,9 @@ MUJOCO_JOINT_SIGN = (1.0, -1.0, 1.0, -1.0, 1.0, -1.0)
 # Visual sizes (m): they do not enter the dynamics.
 _LIMB_RADIUS_M = 0.008
 _PLATE_HALF_THICKNESS_M = 0.003
+
+# What a keyframe name may hold (an XML attribute, and a name a user types).
+_KEY_NAME = re.compile(r"[A-Za-z0-9_.-]+")
 
 # The geometry, the masses and gravity: every positive field of the model
 # except the servo's ratings and the friction, which need no check here.
@@ -218,10 +222,14 @@ def _hinge(name: str) -> str:
     return f'<joint name="{name}" type="hinge" axis="0 1 0" limited="false"/>'
 
 
-def _keyframe_block(keyframes: Any, key_times: Any, floating_base: bool, indent: str) -> list[str]:
+def _keyframe_block(
+    keyframes: Any, key_times: Any, floating_base: bool, indent: str, key_names: Any = None
+) -> list[str]:
     if keyframes is None:
         if key_times is not None:
             raise ValueError("key_times: given without keyframes")
+        if key_names is not None:
+            raise ValueError("key_names: given without keyframes")
         return []
     q = np.asarray(keyframes, dtype=np.float64)
     if q.ndim != 2 or q.shape[1] != NUM_JOINTS or q.shape[0] < 1:
@@ -238,11 +246,21 @@ def _keyframe_block(keyframes: Any, key_times: Any, floating_base: bool, indent:
             )
         if not np.all(np.isfinite(times)):
             raise ValueError("key_times: times must be finite")
+    names = [f"key_{k}" for k in range(q.shape[0])] if key_names is None else list(key_names)
+    if len(names) != q.shape[0]:
+        raise ValueError(f"key_names: expected {q.shape[0]} names to match keyframes, got {names}")
+    # MJCF names are XML attributes and must be unique within the keyframes.
+    if len(set(names)) != len(names) or not all(
+        isinstance(n, str) and _KEY_NAME.fullmatch(n) for n in names
+    ):
+        raise ValueError(
+            f"key_names: {names!r}; allowed: distinct names of letters, digits, '_', '.', '-'"
+        )
     qpos = joint_to_qpos(q, floating_base=floating_base)
     lines = [f"{indent}<keyframe>"]
     for k in range(q.shape[0]):
         lines.append(
-            f'{indent}  <key name="key_{k}" time="{_fmt(times[k])}" qpos="{_fmt(*qpos[k])}"/>'
+            f'{indent}  <key name="{names[k]}" time="{_fmt(times[k])}" qpos="{_fmt(*qpos[k])}"/>'
         )
     lines.append(f"{indent}</keyframe>")
     return lines
@@ -340,6 +358,7 @@ def to_mjcf(
     floating_base: bool = False,
     keyframes: Any = None,
     key_times: Any = None,
+    key_names: Any = None,
 ) -> str:
     """MJCF text of the planar chain of ``model`` (loads with ``MjModel.from_xml_string``).
 
@@ -350,6 +369,8 @@ def to_mjcf(
       keyframes: optional (K, 6) joint angles q in rad (``JOINT_NAMES`` order),
         written as ``<key qpos=...>`` (the base, if floating, at 0).
       key_times: optional (K,) key times in s; default 0.
+      key_names: optional K distinct names of the keys (letters, digits,
+        ``_ . -``); default ``key_0`` .. ``key_{K-1}``.
 
     Returns:
       The XML text.  nq = nv = 6 (9 with the floating base, base first).
@@ -371,7 +392,7 @@ def to_mjcf(
     ]
     lines += _chain(p, base_joints, walking=False)
     lines.append("  </worldbody>")
-    lines += _keyframe_block(keyframes, key_times, floating_base, "  ")
+    lines += _keyframe_block(keyframes, key_times, floating_base, "  ", key_names)
     lines.append("</mujoco>")
     return "\n".join(lines) + "\n"
 
