@@ -48,7 +48,7 @@ from typing import Any
 
 from edaq_jax.biped import simulate as sim
 from edaq_jax.cli import replay_tool
-from edaq_jax.cli.common import integer
+from edaq_jax.cli.common import integer, one_of
 from edaq_jax.io import export, replay_files, run_settings, rundir
 from edaq_jax.io import results as run_results
 from edaq_jax.io.config import ConfigError
@@ -686,6 +686,8 @@ def plot_library(library: Mapping[str, Any], path: Path) -> None:
         ax[2].annotate(
             text, (g["speed_m_s"], 0), textcoords="offset points", xytext=(2, 4), fontsize=6
         )
+    top = max([p.get(k, 0.0) for p in pushes for k in ("forward_ns", "backward_ns")] + [0.0])
+    ax[2].set_ylim(-0.1, top + 0.4)  # room for the walk labels at the bottom
     ax[2].set_ylabel("largest push survived (N s)")
     ax[2].set_xlabel("speed (m/s)")
     ax[2].legend(fontsize=7)
@@ -769,6 +771,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--period-rule",
+        type=one_of(PERIOD_RULES),
         choices=PERIOD_RULES,
         default="constant",
         help="constant: the preset's period at every step (speed = step / period); walk-ratio: "

@@ -79,6 +79,14 @@ SMALL = {
     # A tiny run is made in DIR first, as for the replay; one torso limit and
     # 3 SLSQP iterations (each iteration is a dense-grid pass with its Jacobian).
     "experiments/feasible_depth.py": ["--limits", "0.35", "--max-iterations", "3"],
+    # One searched step length and one beyond the legs' reach (not searched), the
+    # walk_check sizes, 3-step replays and one push; --overwrite, since the docs
+    # show the command with and without --update-docs on one --out.
+    "experiments/gait_library.py": [
+        *("--step-lengths", "0.15,0.4", "--generations", "2", "--population-size", "80"),
+        *("--refine-steps", "2", "--polish-iterations", "3", "--steps", "3", "--pushes", "0.5"),
+        "--overwrite",
+    ],
     # One strategy, two arms (paper and dense cost), the tiny size of tests/test_dense_search.py.
     "experiments/dense_search.py": [
         *("--seeds", "2", "--population-size", "8", "--generations", "2"),
