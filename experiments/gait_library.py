@@ -479,6 +479,7 @@ def run_gait_library(
     bar = _cli.bar(len(steps_m), "gait_library", quiet=not progress, unit="gait")
     gaits = []
     t_start = time.perf_counter()
+    commit = run_results.git_commit()  # the code the runs ran, not the one at the end
     with rundir.lock_out_dir(out):
         for s, t in zip(steps_m, periods, strict=True):
 
@@ -498,7 +499,7 @@ def run_gait_library(
             "what": "edaq_jax gait library (experiments/gait_library.py, docs/walking.md)",
             "command": command,
             "created_utc": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
-            "commit": run_results.git_commit(),
+            "commit": commit,
             "wall_time_s": time.perf_counter() - t_start,
             "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
             "period_rule": {

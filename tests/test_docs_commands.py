@@ -81,11 +81,12 @@ SMALL = {
     "experiments/feasible_depth.py": ["--limits", "0.35", "--max-iterations", "3"],
     # One searched step length and one beyond the legs' reach (not searched), the
     # walk_check sizes, 3-step replays and one push; --overwrite, since the docs
-    # show the command with and without --update-docs on one --out.
+    # show the command with and without --update-docs on one --out; --quiet, so
+    # the measured command (with it) and the plain one are one case.
     "experiments/gait_library.py": [
         *("--step-lengths", "0.15,0.4", "--generations", "2", "--population-size", "80"),
         *("--refine-steps", "2", "--polish-iterations", "3", "--steps", "3", "--pushes", "0.5"),
-        "--overwrite",
+        *("--overwrite", "--quiet"),
     ],
     # One strategy, two arms (paper and dense cost), the tiny size of tests/test_dense_search.py.
     "experiments/dense_search.py": [
