@@ -189,9 +189,17 @@ def test_key_pose_samples_out_of_order_or_range(samples, why):
 
 
 def test_key_pose_samples_count_and_type():
-    _raises(lambda: GaitSpec(key_pose_samples=(0, 15)), "key_pose_samples", "(0, 15)", "3 integer")
     _raises(
-        lambda: GaitSpec(key_pose_samples=(0, 15.0, 17)), "key_pose_samples", "15.0", "3 integer"
+        lambda: GaitSpec(key_pose_samples=(0, 15)),
+        "key_pose_samples",
+        "(0, 15)",
+        "3 or more integer",
+    )
+    _raises(
+        lambda: GaitSpec(key_pose_samples=(0, 15.0, 17)),
+        "key_pose_samples",
+        "15.0",
+        "3 or more integer",
     )
 
 

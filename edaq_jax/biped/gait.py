@@ -1,10 +1,14 @@
 """Key poses to joint trajectories: the leg-swap-periodic C2 cubic spline.
 
 A gait cycle (one step, period T) is sampled at ``num_samples`` instants
-t_k = k T / Ns, k = 0 .. Ns - 1.  Three key poses sit at samples
-``key_pose_samples`` (paper: the 1st, 16th and 18th sample, i.e. 0, 15, 17):
-key pose 1 = the rear foot lifts, 2 = the swing foot at its highest point,
-3 = heel strike.  Between key poses every joint follows a cubic spline of
+t_k = k T / Ns, k = 0 .. Ns - 1.  K key poses sit at samples
+``key_pose_samples`` (paper: K = 3, the 1st, 16th and 18th sample, i.e. 0,
+15, 17): key pose 1 = the rear foot lifts, 2 = the swing foot at its
+highest point, 3 = heel strike.  With more key poses
+(``GaitSpec.apex_key_pose`` and ``strike_key_pose`` say which are the apex
+and the heel strike; docs/model.md) the others are knots of the spline with
+no event of their own: a mid-swing or a mid-double-support pose.  Between
+key poses every joint follows a cubic spline of
 class C2 (paper section II-B) that closes on itself up to the leg swap:
 q(T) = S q(0), q'(T) = S q'(0), q''(T) = S q''(0), with S the permutation
 that relabels stance and swing leg.  For fixed timing the map from key poses
@@ -44,7 +48,7 @@ from edaq_jax.biped.model import (
     _is_concrete,
 )
 
-NUM_KEY_POSES = 3
+NUM_KEY_POSES = 3  # the paper's Nm; GaitSpec.num_key_poses is a gait's own
 
 # Stance <-> swing relabelling of the joint vector (JOINT_NAMES order is
 # symmetric: ankle, knee, hip of the stance leg, then hip, knee, ankle of the
@@ -56,8 +60,11 @@ LEG_SWAP = (5, 4, 3, 2, 1, 0)
 class GaitSpec(FieldTable):
     """Timing and geometry of one step (paper section II-B, VI).
 
-    ``num_samples`` and ``key_pose_samples`` are static: they fix array shapes
-    and the spline operator.
+    ``num_samples``, ``key_pose_samples`` (K >= 3 of them) and the indices
+    ``apex_key_pose`` and ``strike_key_pose`` into it are static: they fix
+    array shapes and the spline operator.  The apex and strike default to
+    the last two key poses (the paper's 2 and 3 of 3); -1 asks for the
+    default.
     """
 
     period_s: float = 1.0
@@ -71,6 +78,8 @@ class GaitSpec(FieldTable):
     torso_pitch_limit_rad: float = 0.35  # |torso pitch| at most this (docs/model.md)
     num_samples: int = static_field(default=20)
     key_pose_samples: tuple[int, ...] = static_field(default=(0, 15, 17))
+    apex_key_pose: int = static_field(default=-1)  # swing foot at Dh; -1: strike_key_pose - 1
+    strike_key_pose: int = static_field(default=-1)  # heel strike; -1: the last key pose
     checks_per_sample: int = static_field(default=10)  # dense check points per sample interval
     dense_cost: bool = static_field(default=False)  # optimise against the dense check
     # How key poses become joint angles: "spline", the paper's joint spline;
@@ -93,7 +102,7 @@ class GaitSpec(FieldTable):
     def __post_init__(self) -> None:
         name = type(self).__name__
         ns = check_count(f"{name}.num_samples", self.num_samples, 4)
-        what = f"{NUM_KEY_POSES} integer sample indices"
+        what = "3 or more integer sample indices"
         try:
             ks = tuple(self.key_pose_samples)
         except TypeError:  # None, a number: not a sequence
@@ -102,8 +111,10 @@ class GaitSpec(FieldTable):
             ) from None
         if not all(isinstance(k, (int, np.integer)) and not isinstance(k, bool) for k in ks):
             raise FieldTypeError(f"{name}.key_pose_samples = {ks!r}: must be {what}")
-        if len(ks) != NUM_KEY_POSES:
-            raise ValueError(f"{name}.key_pose_samples = {ks!r}: must be {what}")
+        if len(ks) < NUM_KEY_POSES:
+            raise ValueError(
+                f"{name}.key_pose_samples = {ks!r}: must be {what} (lift-off, apex, heel strike)"
+            )
         increasing = all(a < b for a, b in zip(ks[:-1], ks[1:], strict=True))
         if ks[0] != 0 or not increasing or ks[-1] >= ns:
             raise ValueError(
@@ -111,6 +122,7 @@ class GaitSpec(FieldTable):
                 f"at key pose 1), increase strictly and stay below num_samples = {ns}"
             )
         object.__setattr__(self, "key_pose_samples", tuple(int(k) for k in ks))
+        self._resolve_events(name, len(ks))
         # dense check points per sample interval; 1 checks at the samples only
         cs = check_count(f"{name}.checks_per_sample", self.checks_per_sample, 1)
         object.__setattr__(self, "checks_per_sample", cs)
@@ -147,6 +159,50 @@ class GaitSpec(FieldTable):
                 elif not v > 0.0:
                     raise ValueError(f"{name}.{field} = {v!r}: must be > 0")
 
+    def _resolve_events(self, name: str, nk: int) -> None:
+        """Check and store ``strike_key_pose`` and ``apex_key_pose`` (-1: their defaults)."""
+        values = {}
+        for field in ("strike_key_pose", "apex_key_pose"):
+            v = getattr(self, field)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+                raise FieldTypeError(f"{name}.{field} = {v!r}: must be an integer")
+            values[field] = int(v)
+        strike = nk - 1 if values["strike_key_pose"] == -1 else values["strike_key_pose"]
+        if not 2 <= strike < nk:
+            raise ValueError(
+                f"{name}.strike_key_pose = {values['strike_key_pose']!r}: must be -1 (the last "
+                f"key pose) or an index in [2, {nk - 1}] of key_pose_samples (key pose 0 is "
+                "the lift-off, and the apex comes between)"
+            )
+        apex = strike - 1 if values["apex_key_pose"] == -1 else values["apex_key_pose"]
+        if not 1 <= apex < strike:
+            raise ValueError(
+                f"{name}.apex_key_pose = {values['apex_key_pose']!r}: must be -1 (the key pose "
+                f"before the strike) or an index in [1, {strike - 1}] of key_pose_samples "
+                f"(after the lift-off, before strike_key_pose = {strike})"
+            )
+        # Stored as given (-1 stays -1), so that dataclasses.replace of the
+        # key poses alone keeps the defaults following them.
+        object.__setattr__(self, "strike_key_pose", values["strike_key_pose"])
+        object.__setattr__(self, "apex_key_pose", values["apex_key_pose"])
+
+    @property
+    def strike_pose(self) -> int:
+        """Index into ``key_pose_samples`` of the heel strike (-1 resolved)."""
+        k = self.strike_key_pose
+        return self.num_key_poses - 1 if k == -1 else k
+
+    @property
+    def apex_pose(self) -> int:
+        """Index into ``key_pose_samples`` of the apex (-1 resolved)."""
+        k = self.apex_key_pose
+        return self.strike_pose - 1 if k == -1 else k
+
+    @property
+    def num_key_poses(self) -> int:
+        """K, the number of key poses: ``len(key_pose_samples)`` (the paper's Nm = 3)."""
+        return len(self.key_pose_samples)
+
     @classmethod
     def from_dict(cls, fields: dict[str, Any]) -> GaitSpec:
         if not isinstance(fields, dict):  # as _from_dict does for the other tables
@@ -155,7 +211,7 @@ class GaitSpec(FieldTable):
             )
         fields = dict(fields)
         static = {}
-        for key in ("num_samples", "key_pose_samples"):
+        for key in ("num_samples", "key_pose_samples", "apex_key_pose", "strike_key_pose"):
             if key in fields:
                 static[key] = fields.pop(key)
         base = cls.paper()
@@ -163,20 +219,25 @@ class GaitSpec(FieldTable):
             ks = static.get("key_pose_samples", base.key_pose_samples)
             if isinstance(ks, list):
                 ks = tuple(ks)
+            # The event indices follow the key poses unless given (-1: the defaults).
             base = dataclasses.replace(
-                base, num_samples=static.get("num_samples", base.num_samples), key_pose_samples=ks
+                base,
+                num_samples=static.get("num_samples", base.num_samples),
+                key_pose_samples=ks,
+                apex_key_pose=static.get("apex_key_pose", -1),
+                strike_key_pose=static.get("strike_key_pose", -1),
             )
         return _from_dict(cls, base, fields)
 
     @property
     def strike_sample(self) -> int:
-        """First double-support sample: heel strike, key pose 3."""
-        return self.key_pose_samples[-1]
+        """First double-support sample: heel strike (the paper's key pose 3)."""
+        return self.key_pose_samples[self.strike_pose]
 
     @property
     def apex_sample(self) -> int:
-        """Swing foot at its highest point, key pose 2."""
-        return self.key_pose_samples[1]
+        """Swing foot at its highest point (the paper's key pose 2)."""
+        return self.key_pose_samples[self.apex_pose]
 
     @property
     def check_points_per_step(self) -> int:
@@ -309,7 +370,7 @@ def spline_pairs(
     ``LEG_SWAP[j]``, and a trajectory row is six multiply-adds per sample.
 
     Returns:
-      (own, partner), each (3, Ns, 6, 3) (or (3, num_points, 6, 3)):
+      (own, partner), each (3, Ns, 6, K) (or (3, num_points, 6, K)):
       derivative order, sample, joint, key pose.
     """
     op = spline_operator(num_samples, key_pose_samples, num_points)
@@ -427,8 +488,8 @@ def joint_rows(
     """Joint angles, velocities and accelerations at the samples, one array per joint.
 
     Args:
-      key_poses: (3, 6) joint angles in radians at the key poses, or
-        (3, 6) + batch for many gaits at once.
+      key_poses: (K, 6) joint angles in radians at the K key poses, or
+        (K, 6) + batch for many gaits at once.
       gait: timing; ``gait.trajectory`` says spline or closed chain.
       at: one sample index instead of all Ns: the arrays then have shape batch.
       samples: sample indices instead of all Ns: the arrays then have shape
@@ -453,7 +514,7 @@ def joint_trajectory(key_poses: Any, gait: GaitSpec, model: Any = None) -> tuple
     """Joint angles, velocities and accelerations at the samples.
 
     Args:
-      key_poses: (3, 6) joint angles in radians at the key poses.
+      key_poses: (K, 6) joint angles in radians at the key poses.
       gait: timing.
       model: the robot, for ``gait.trajectory = "closed_chain"``.
 
@@ -512,34 +573,11 @@ def spline_eval(
 ) -> np.ndarray:
     """Joint angles (len(times), 6) at arbitrary instants in [0, T), NumPy float64.
 
-    Used for servo-rate trajectories and smooth plots; same trajectory as
-    ``joint_trajectory`` (the closed chain needs ``model``).
+    Used for servo-rate trajectories and smooth plots; ``trajectory_eval``'s
+    angles (the same elementwise float64 arithmetic as the loop this was, so
+    the same bits; the closed chain needs ``model``).
     """
-    if gait.trajectory != "spline":
-        return trajectory_eval(key_poses, gait, times_s, model)[0]
-    ks = np.asarray(gait.key_pose_samples, dtype=np.float64)
-    period = float(gait.period_s)
-    knots = np.concatenate([ks / gait.num_samples, [1.0]]) * period
-    op = spline_operator(gait.num_samples, gait.key_pose_samples)
-    y = np.asarray(key_poses, dtype=np.float64)
-    # Recover knot second derivatives from the operator at the key samples.
-    acc = np.einsum("sjkl,kl->sj", op[2], y) / period**2
-    m = acc[list(gait.key_pose_samples)]
-    s = leg_swap_matrix()
-    ys = np.concatenate([y, (s @ y[0])[None]])
-    ms = np.concatenate([m, (s @ m[0])[None]])
-    h = np.diff(knots)
-    out = np.zeros((len(times_s), NUM_JOINTS))
-    for r, tk in enumerate(np.mod(np.asarray(times_s, dtype=np.float64), period)):
-        i = min(int(np.searchsorted(knots, tk, side="right") - 1), len(ks) - 1)
-        a, b, hi = knots[i + 1] - tk, tk - knots[i], h[i]
-        out[r] = (
-            ms[i] * a**3 / (6 * hi)
-            + ms[i + 1] * b**3 / (6 * hi)
-            + (ys[i] / hi - ms[i] * hi / 6) * a
-            + (ys[i + 1] / hi - ms[i + 1] * hi / 6) * b
-        )
-    return out
+    return trajectory_eval(key_poses, gait, times_s, model)[0]
 
 
 __all__ = [

@@ -25,20 +25,31 @@ from edaq_jax.biped.cost import CostWeights, GaitReport, evaluate_gait
 from edaq_jax.biped.gait import NUM_KEY_POSES, GaitSpec
 from edaq_jax.biped.model import NUM_JOINTS, BipedModel, _is_concrete
 
-KEY_POSES_SHAPE = (NUM_KEY_POSES, NUM_JOINTS)
+KEY_POSES_SHAPE = (NUM_KEY_POSES, NUM_JOINTS)  # the paper's; a problem's own: key_poses_shape
 # Key-pose angles beyond this (one full turn either way) are refused for concrete
 # input: no joint of the robot turns that far (its limits lie within
 # [-pi/2, pi/2 + 1] rad), and at 1e30 rad sin and cos have lost every digit.
 MAX_ABS_ANGLE_RAD = 2 * math.pi
 
 
-def _bounds_of(model: BipedModel) -> tuple:
-    lo = np.broadcast_to(model.joint_lower_rad, KEY_POSES_SHAPE)
-    hi = np.broadcast_to(model.joint_upper_rad, KEY_POSES_SHAPE)
+def key_poses_shape(gait: GaitSpec) -> tuple[int, int]:
+    """(K, 6): a gait's key poses x joints (K = ``gait.num_key_poses``; the paper's 3)."""
+    return (gait.num_key_poses, NUM_JOINTS)
+
+
+def _bounds_of(model: BipedModel, shape: tuple[int, int]) -> tuple:
+    lo = np.broadcast_to(model.joint_lower_rad, shape)
+    hi = np.broadcast_to(model.joint_upper_rad, shape)
     return tuple(map(tuple, lo.tolist())), tuple(map(tuple, hi.tolist()))
 
 
-def check_key_poses(key_poses: Any, *, batched: bool, finite: bool = True) -> jax.Array:
+def check_key_poses(
+    key_poses: Any,
+    *,
+    batched: bool,
+    finite: bool = True,
+    shape: tuple[int, int] = KEY_POSES_SHAPE,
+) -> jax.Array:
     """Shape, dtype and (for concrete values) range check; returns a JAX array.
 
     Integer input is converted to the default float dtype, and so is float16
@@ -48,15 +59,17 @@ def check_key_poses(key_poses: Any, *, batched: bool, finite: bool = True) -> ja
     be finite and within +-``MAX_ABS_ANGLE_RAD``; traced ones are not looked
     at (no check runs inside jit). ``finite=False`` leaves the range check to
     the caller (the ``GaitProblem`` methods take it from the same compiled
-    call).
+    call).  ``shape``: the problem's (K, 6) (``key_poses_shape``; default the
+    paper's (3, 6)).
     """
-    want = ("N",) + KEY_POSES_SHAPE if batched else KEY_POSES_SHAPE
+    shape = tuple(shape)
+    want = ("N",) + shape if batched else shape
     field = "batch" if batched else "key_poses"
-    shape = tuple(np.shape(key_poses))
-    ok = len(shape) == len(want) and shape[-2:] == KEY_POSES_SHAPE
+    given = tuple(np.shape(key_poses))
+    ok = len(given) == len(want) and given[-2:] == shape
     if not ok:
         raise ValueError(
-            f"{field}: shape {shape} given; expected {want} (key poses x joints, radians)"
+            f"{field}: shape {given} given; expected {want} (key poses x joints, radians)"
         )
     return check_angles(key_poses, field, finite=finite)
 
@@ -114,7 +127,8 @@ class GaitProblem:
 
     Attributes:
       model: the robot; gait: timing and footholds; weights: cost weights.
-      lower, upper: (3, 6) search bounds = joint limits at each key pose, rad.
+      lower, upper: (K, 6) search bounds = joint limits at each of the gait's
+        K key poses, rad.
     """
 
     model: BipedModel
@@ -136,10 +150,14 @@ class GaitProblem:
                 for v in (self.model.ankle_lower_rad, self.model.hip_upper_rad)
             ):
                 return
-            object.__setattr__(self, "bounds", _bounds_of(self.model))
+            object.__setattr__(self, "bounds", _bounds_of(self.model, self.key_poses_shape))
         lo, hi = np.asarray(self.bounds[0]), np.asarray(self.bounds[1])
-        if lo.shape != KEY_POSES_SHAPE or hi.shape != KEY_POSES_SHAPE:
-            raise ValueError(f"GaitProblem.bounds: shapes {lo.shape}, {hi.shape}; expected (3, 6)")
+        want = self.key_poses_shape
+        if lo.shape != want or hi.shape != want:
+            raise ValueError(
+                f"GaitProblem.bounds: shapes {lo.shape}, {hi.shape}; expected {want} "
+                "(the gait's key poses x joints)"
+            )
         if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo < hi)):
             raise ValueError(
                 f"GaitProblem.bounds: lower {lo.tolist()} / upper {hi.tolist()}: "
@@ -181,9 +199,16 @@ class GaitProblem:
         )
 
     def replace(self, **changes: Any) -> GaitProblem:
-        if "model" in changes and "bounds" not in changes:
+        # New bounds with a new robot, or with a gait of another number of key poses.
+        resized = "gait" in changes and key_poses_shape(changes["gait"]) != self.key_poses_shape
+        if ("model" in changes or resized) and "bounds" not in changes:
             changes["bounds"] = None
         return dataclasses.replace(self, **changes)
+
+    @property
+    def key_poses_shape(self) -> tuple[int, int]:
+        """(K, 6): the shape of one gait's key poses in this problem."""
+        return key_poses_shape(self.gait)
 
     @property
     def lower(self) -> np.ndarray:
@@ -195,16 +220,16 @@ class GaitProblem:
 
     @property
     def num_dims(self) -> int:
-        return math.prod(KEY_POSES_SHAPE)
+        return math.prod(self.key_poses_shape)
 
     # Single gait ----------------------------------------------------------
 
     def evaluate(self, key_poses) -> GaitReport:
-        """Full report of one gait; key_poses (3, 6) rad."""
+        """Full report of one gait; key_poses (K, 6) rad."""
         return _checked_call(_evaluate, self, key_poses, batched=False)
 
     def cost(self, key_poses):
-        """Phi (eq. 10 + penalties) of one gait; key_poses (3, 6) rad. Differentiable."""
+        """Phi (eq. 10 + penalties) of one gait; key_poses (K, 6) rad. Differentiable."""
         return _checked_call(_cost, self, key_poses, batched=False)
 
     def cost_and_aux(self, key_poses):
@@ -214,11 +239,11 @@ class GaitProblem:
     # Population: one vmap, one jit ----------------------------------------
 
     def population_cost(self, batch):
-        """(N,) costs of a batch (N, 3, 6) of gaits in one compiled call."""
+        """(N,) costs of a batch (N, K, 6) of gaits in one compiled call."""
         return _checked_call(_population_cost, self, batch, batched=True)
 
     def population_cost_and_aux(self, batch):
-        """((N,), aux with leading axis N) for a batch (N, 3, 6)."""
+        """((N,), aux with leading axis N) for a batch (N, K, 6)."""
         return _checked_call(_population_cost_and_aux, self, batch, batched=True)
 
 
@@ -261,7 +286,8 @@ def _on_device(problem: GaitProblem) -> GaitProblem:
 def _checked_call(fn, problem: GaitProblem, key_poses, *, batched: bool):
     # One dispatch for the check and the work (a separate check cost about
     # 7 % of population_cost at population 4,096).
-    x = check_key_poses(key_poses, batched=batched, finite=False)
+    shape = key_poses_shape(problem.gait)
+    x = check_key_poses(key_poses, batched=batched, finite=False, shape=shape)
     concrete = _is_concrete(x)
     # Inside a trace the floats stay Python floats (inlined as before): device
     # arrays there would be captured as constants of the outer computation.
@@ -269,7 +295,7 @@ def _checked_call(fn, problem: GaitProblem, key_poses, *, batched: bool):
     # Concrete input is always checked: from the flag, or directly should the
     # flag come back traced (an outer transformation of the problem).
     if concrete and not (_is_concrete(finite) and bool(finite)):
-        check_key_poses(x, batched=batched)  # raises, naming the entry and its value
+        check_key_poses(x, batched=batched, shape=shape)  # raises, naming the entry
     return out
 
 
@@ -290,7 +316,7 @@ def problem_cost(problem: GaitProblem, key_poses) -> jax.Array:
 
     Args:
       problem: the gait problem (a pytree: every float field is an input);
-      key_poses: (3, 6) rad.
+      key_poses: (K, 6) rad.
     """
     return gait_report(problem, key_poses).cost
 
@@ -366,7 +392,7 @@ _cost_and_aux = _with_finite_flag(gait_cost_and_aux)
 
 
 def population_cost_and_aux(problem: GaitProblem, batch):
-    """Unjitted, unchecked population cost: the batch (N, 3, 6) as a trailing axis."""
+    """Unjitted, unchecked population cost: the batch (N, K, 6) as a trailing axis."""
     return cost_module.population_cost_and_aux(problem.model, problem.gait, problem.weights, batch)
 
 

@@ -106,7 +106,7 @@ def servo_trajectory(
     flexion (thigh forward of the torso) positive.
 
     Args:
-      key_poses: (3, 6) joint angles in rad, ``JOINT_NAMES`` order.
+      key_poses: (K, 6) joint angles in rad, ``JOINT_NAMES`` order.
       gait: timing (period T = ``gait.period_s``).
       servo_hz: servo update rate in Hz, > 0.
       num_steps: number of steps (paper: one step per gait cycle); default 2,

@@ -42,7 +42,7 @@ ANIMATION_FILE = "replay.gif"
 
 
 def load_run(run_dir: str | os.PathLike) -> tuple[BipedModel, GaitSpec, np.ndarray, dict[str, Any]]:
-    """(model, gait, best key poses (3, 6) rad, result) of a run folder's result.json."""
+    """(model, gait, best key poses (K, 6) rad, result) of a run folder's result.json."""
     path = Path(run_dir) / "result.json"
     if not path.is_file():
         raise ConfigError(
@@ -59,8 +59,12 @@ def load_run(run_dir: str | os.PathLike) -> tuple[BipedModel, GaitSpec, np.ndarr
         key_poses = np.asarray(result["best_key_poses_rad"], dtype=np.float64)
     except (KeyError, TypeError, json.JSONDecodeError) as exc:
         raise ValueError(f"{path}: not a result.json of edaq_jax.run ({exc})") from exc
-    if key_poses.shape != (3, NUM_JOINTS) or not np.all(np.isfinite(key_poses)):
-        raise ValueError(f"{path}: best_key_poses_rad must be finite (3, 6), got {key_poses.shape}")
+    want = (gait.num_key_poses, NUM_JOINTS)
+    if key_poses.shape != want or not np.all(np.isfinite(key_poses)):
+        raise ValueError(
+            f"{path}: best_key_poses_rad must be finite {want} (the gait's key poses x joints), "
+            f"got {key_poses.shape}"
+        )
     return model, gait, key_poses, result
 
 

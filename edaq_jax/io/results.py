@@ -76,8 +76,8 @@ class RunOutcome:
 
     Attributes:
       name: strategy key; history: dict of (G,) numpy arrays (the ``tell``
-        metrics); best_key_poses: (3, 6) rad; best_cost: float;
-      first_best_key_poses: (3, 6) rad, generation 1's best sample;
+        metrics); best_key_poses: (K, 6) rad; best_cost: float;
+      first_best_key_poses: (K, 6) rad, generation 1's best sample;
       report, first_report: ``GaitReport`` of the two;
       evaluations: population size x generations;
       compile_time_s, run_time_s: seconds compiling chunks and running them

@@ -29,7 +29,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from edaq_jax.biped.problem import KEY_POSES_SHAPE
 from edaq_jax.io.checkpoints import (
     CHECKPOINT_FORMAT,
     Checkpointer,
@@ -206,7 +205,7 @@ def run_experiment(
         runners = {n: _Runner(s, carries[n], first_length) for n, s in setups.items()}
     histories = {n: _empty_history(r.metric_shapes, total) for n, r in runners.items()}
     first_best = {
-        n: np.full(KEY_POSES_SHAPE, np.nan, np.asarray(c.state.best_key_poses).dtype)
+        n: np.full(problem.key_poses_shape, np.nan, np.asarray(c.state.best_key_poses).dtype)
         for n, c in carries.items()
     }
     generation, resume_info, checkpointer = 0, None, None

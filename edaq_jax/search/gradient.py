@@ -23,7 +23,6 @@ from edaq_jax.biped import cost as cost_module
 from edaq_jax.biped._linalg import stored_sincos
 from edaq_jax.biped.gait import (
     LEG_SWAP,
-    NUM_KEY_POSES,
     _points,
     hold_feet,
     spline_pairs,
@@ -31,10 +30,10 @@ from edaq_jax.biped.gait import (
 )
 from edaq_jax.biped.model import NUM_JOINTS, _is_concrete
 from edaq_jax.biped.problem import (
-    KEY_POSES_SHAPE,
     GaitProblem,
     _on_device,
     check_key_poses,
+    key_poses_shape,
     problem_cost,
     problem_cost_without_impact,
 )
@@ -115,7 +114,7 @@ def _fused_value_and_grad(
     block: int = GRADIENT_BLOCK,
     impact_branch: bool = True,
 ):
-    """Objective, cost and the objective's gradient of a batch (N, 3, 6), in one fused pass.
+    """Objective, cost and the objective's gradient of a batch (N, K, 6), in one fused pass.
 
     Blocks of ``block`` gaits (the batch padded with copies of its first
     gait to a whole number of blocks; a static size) vmapped over, so that every
@@ -161,7 +160,7 @@ def _fused_block(
     one loop per sum (108 of them in plain reverse mode: docs/performance.md).
 
     Returns:
-      ``(objective, cost, grad)``: (N,), (N,) and (N, 3, 6), grad of the objective.
+      ``(objective, cost, grad)``: (N,), (N,) and (N, K, 6), grad of the objective.
     """
     model, gait, weights = problem.model, problem.gait, problem.weights
     dtype = batch.dtype
@@ -196,7 +195,7 @@ def _fused_block(
     inv_t = 1.0 / gait.period_s
     order_scale = (1.0, inv_t, inv_t**2)
     parts = []
-    for k in range(NUM_KEY_POSES):
+    for k in range(gait.num_key_poses):
         for m in range(NUM_JOINTS):
             acc = jnp.zeros((ns, n), dtype)
             for d in range(3):
@@ -214,7 +213,7 @@ def _fused_block(
         lambda a, b: tuple(x + y for x, y in zip(a, b, strict=True)),
         (0,),
     )
-    grad = jnp.stack(sums[2:]).reshape(KEY_POSES_SHAPE + (n,)) + direct
+    grad = jnp.stack(sums[2:]).reshape(key_poses_shape(gait) + (n,)) + direct
 
     # The impact term (0 in the paper preset) only when weighted, as in the
     # cost; its gradient by forward mode, one jvp per key-pose entry vmapped
@@ -227,7 +226,7 @@ def _fused_block(
             return cost_module._impact_term(model, weights, strike)
 
         basis = jnp.eye(key_poses.shape[0] * key_poses.shape[1], dtype=dtype)
-        basis = basis.reshape((-1,) + KEY_POSES_SHAPE + (1,))
+        basis = basis.reshape((-1,) + key_poses.shape[:2] + (1,))
 
         def along(tangent):
             return jax.jvp(term, (key_poses,), (jnp.broadcast_to(tangent, key_poses.shape),))
@@ -268,15 +267,15 @@ def population_value_and_grad(problem: GaitProblem, batch: Any) -> tuple[jax.Arr
     Args:
       problem: the gait problem (an argument of the compiled call: other
         numbers of the same shapes reuse it).
-      batch: (N, 3, 6) key poses, rad.
+      batch: (N, K, 6) key poses, rad.
 
     Returns:
-      ``(costs, grads)``: (N,) and (N, 3, 6); ``grads[i]`` is the gradient
+      ``(costs, grads)``: (N,) and (N, K, 6); ``grads[i]`` is the gradient
       of ``problem.cost`` at ``batch[i]`` (the fused reverse pass,
       ``_fused_value_and_grad``; the impact branch is compiled only where the
       problem's impact weight is not a concrete 0: ``impact_branch``).
     """
-    x = check_key_poses(batch, batched=True)
+    x = check_key_poses(batch, batched=True, shape=problem.key_poses_shape)
     branch = impact_branch(problem)
     return _population_value_and_grad_jit(
         _on_device(problem) if _is_concrete(x) else problem, x, impact_branch=branch
@@ -298,15 +297,17 @@ def hessian_vector_product(problem: GaitProblem, key_poses: Any, vector: Any) ->
     float64 here: docs/differentiable.md).
 
     Args:
-      key_poses: (3, 6) rad; vector: (3, 6).
+      key_poses: (K, 6) rad; vector: (K, 6).
 
     Returns:
-      (3, 6) = H vector, H the (18, 18) Hessian of the cost in the key poses.
+      (K, 6) = H vector, H the (6 K, 6 K) Hessian of the cost in the key poses
+      (18 x 18 for the paper's K = 3).
     """
-    x = check_key_poses(key_poses, batched=False)
+    shape = problem.key_poses_shape
+    x = check_key_poses(key_poses, batched=False, shape=shape)
     v = jnp.asarray(vector, x.dtype)
-    if v.shape != KEY_POSES_SHAPE:
-        raise ValueError(f"vector: shape {v.shape} given; expected {KEY_POSES_SHAPE}")
+    if v.shape != shape:
+        raise ValueError(f"vector: shape {v.shape} given; expected {shape}")
     return _hvp_jit(
         _on_device(problem) if _is_concrete(x) else problem,
         x,

@@ -23,7 +23,7 @@ import optax
 
 from edaq_jax._checks import FieldTypeError, check_count, describe
 from edaq_jax._pytree import pytree_dataclass, static_field
-from edaq_jax.biped.problem import KEY_POSES_SHAPE, GaitProblem, gait_report
+from edaq_jax.biped.problem import GaitProblem, gait_report
 from edaq_jax.search.fused import OptimizeResult, _ByIdentity, check_run, key_batch, optimize
 from edaq_jax.search.gradient import (
     _population_cost,
@@ -105,7 +105,7 @@ def _count(analysis: Any) -> float:
 def _in_bounds_batch(problem: GaitProblem, batch_size: int, dtype: Any) -> jax.Array:
     lower = jnp.asarray(problem.lower, dtype)
     upper = jnp.asarray(problem.upper, dtype)
-    u = jax.random.uniform(jax.random.key(0), (batch_size,) + KEY_POSES_SHAPE, dtype)
+    u = jax.random.uniform(jax.random.key(0), (batch_size,) + problem.key_poses_shape, dtype)
     return lower + (upper - lower) * u
 
 

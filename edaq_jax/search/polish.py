@@ -43,7 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from edaq_jax.biped import cost as cost_module
-from edaq_jax.biped.problem import KEY_POSES_SHAPE, GaitProblem, check_key_poses
+from edaq_jax.biped.problem import GaitProblem, check_key_poses
 
 DEFAULT_BACKOFF = 0.005  # each constraint >= this fraction of its scale
 DEFAULT_BETA = 200.0  # soft-minimum sharpness, per scale unit
@@ -55,9 +55,9 @@ class PolishResult:
     """What ``polish`` did to one gait.
 
     Attributes:
-      key_poses: (3, 6) rad, the polished gait (the start if SLSQP failed to
+      key_poses: (K, 6) rad, the polished gait (the start if SLSQP failed to
         improve on it).
-      start_key_poses: (3, 6) rad, the gait it started from.
+      start_key_poses: (K, 6) rad, the gait it started from.
       objective, start_objective: f above, at the end and at the start.
       min_margin: the smallest windowed constraint margin at the end, in
         scale units (>= back-off when SLSQP converged).
@@ -144,10 +144,10 @@ def row_names(problem: GaitProblem) -> list[str]:
 
 @functools.partial(jax.jit, static_argnames=("beta",))
 def _pass(problem: GaitProblem, x: jax.Array, beta: float):
-    """f, grad f, margins, d margins / dx at flat key poses x (18,), forward mode."""
+    """f, grad f, margins, d margins / dx at flat key poses x (6 K,), forward mode."""
 
     def fun(y):
-        kp = y.reshape(KEY_POSES_SHAPE)
+        kp = y.reshape(problem.key_poses_shape)
         # One pass of the physics for both: the cost and the constraints.
         # (Leaving the impact solve out where its weight is 0 shortens the
         # compile by about 5 %, but XLA then fuses differently: the polished
@@ -173,7 +173,7 @@ def compile_pass(problem: GaitProblem, dtype: Any, beta: float = DEFAULT_BETA) -
     later ``polish`` of the same problem finds it in jit's in-memory cache
     (and another process in the persistent cache).
     """
-    x = jnp.zeros((math.prod(KEY_POSES_SHAPE),), jnp.dtype(dtype))
+    x = jnp.zeros((math.prod(problem.key_poses_shape),), jnp.dtype(dtype))
     jax.block_until_ready(_pass(problem, x, float(beta)))
 
 
@@ -246,7 +246,7 @@ def polish(
     Args:
       problem: the gait problem (its dense check: ``GaitSpec.checks_per_sample``,
         ``zmp_margin_m``, ``sole_tolerance_m``).
-      key_poses: (3, 6) rad, the start (need not be feasible).
+      key_poses: (K, 6) rad, the start (need not be feasible).
       backoff: every windowed margin >= backoff scale units (0.005: 0.05 mm of
         foothold, 0.125 mm of ZMP), so that float rounding between the solve
         and the check cannot turn a boundary point infeasible.
@@ -283,7 +283,7 @@ def polish(
         or max_iterations < 1
     ):
         raise ValueError(f"polish: max_iterations = {max_iterations!r}; allowed: an integer >= 1")
-    start = check_key_poses(key_poses, batched=False)
+    start = check_key_poses(key_poses, batched=False, shape=problem.key_poses_shape)
     dtype = start.dtype
     if tolerance is None:
         tolerance = 1e-10 if dtype == jnp.float64 else 1e-6
@@ -320,11 +320,11 @@ def polish(
     f, _, g, _ = evaluate(x)
     if not np.all(np.isfinite(g)) or (g.min() < min(g0.min(), backoff) and not res.success):
         x, f, g = x0, f0, g0  # SLSQP went somewhere worse: keep the start
-    kp = x.reshape(KEY_POSES_SHAPE)
+    kp = x.reshape(problem.key_poses_shape)
     report = problem.evaluate(jnp.asarray(kp, dtype=dtype))
     return PolishResult(
         key_poses=kp,
-        start_key_poses=x0.reshape(KEY_POSES_SHAPE),
+        start_key_poses=x0.reshape(problem.key_poses_shape),
         objective=float(f),
         start_objective=float(f0),
         min_margin=float(g.min()),
@@ -353,11 +353,11 @@ def feasible_depth(
     to show how thin the set the joint-space spline leaves is.
 
     Returns:
-      (s, the (3, 6) gait that attains it, SLSQP's message).
+      (s, the (K, 6) gait that attains it, SLSQP's message).
     """
     from scipy.optimize import minimize
 
-    start = check_key_poses(key_poses, batched=False)
+    start = check_key_poses(key_poses, batched=False, shape=problem.key_poses_shape)
     dtype = start.dtype
     lower, upper = problem.lower.reshape(-1), problem.upper.reshape(-1)
     x0 = np.clip(np.asarray(start, dtype=np.float64).reshape(-1), lower, upper)
@@ -386,7 +386,7 @@ def feasible_depth(
     )
     z = np.clip(res.x[:-1], lower, upper)
     g, _ = margins(np.append(z, 0.0))
-    return float(g.min()), z.reshape(KEY_POSES_SHAPE), str(res.message)
+    return float(g.min()), z.reshape(problem.key_poses_shape), str(res.message)
 
 
 __all__ = [

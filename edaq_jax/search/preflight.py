@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from edaq_jax.biped.problem import KEY_POSES_SHAPE
+from edaq_jax.biped.problem import KEY_POSES_SHAPE, key_poses_shape
 from edaq_jax.io.checkpoints import (
     CHECKPOINTS_KEPT,
     check_numerics,
@@ -216,9 +216,14 @@ class SizeEstimate:
     parts: dict[str, int]
 
 
-def _state_bytes(name: str, n: int, nd: int, itemsize: int) -> int:
-    """Bytes of a strategy's search state (its leaves' shapes; tests check it)."""
-    nm, nq = KEY_POSES_SHAPE
+def _state_bytes(
+    name: str, n: int, nd: int, itemsize: int, shape: tuple[int, int] = KEY_POSES_SHAPE
+) -> int:
+    """Bytes of a strategy's search state (its leaves' shapes; tests check it).
+
+    ``shape``: the gait's (K, 6) key poses (default the paper's (3, 6)).
+    """
+    nm, nq = shape
     v = nm * nq
     small = 3 * v * itemsize + 2 * itemsize + 4 + 8  # best gait, bounds, cost, violation, step, key
     if name == "edaq":
@@ -251,7 +256,13 @@ def _report_bytes_per_sample(robot_json: str, itemsize: int) -> tuple[float, flo
     problem = cached_problem(robot_json)
     sizes = []
     for s in _PROXY_SAMPLES:
-        gait = dataclasses.replace(problem.gait, num_samples=s, key_pose_samples=(0, 15, 17))
+        gait = dataclasses.replace(
+            problem.gait,
+            num_samples=s,
+            key_pose_samples=(0, 15, 17),
+            apex_key_pose=-1,
+            strike_key_pose=-1,
+        )
         p = problem.replace(gait=gait)
         x = jax.ShapeDtypeStruct(KEY_POSES_SHAPE, jnp.asarray(p.lower).dtype)
         sizes.append(_leaf_bytes(jax.eval_shape(p.evaluate, x)))
@@ -274,9 +285,9 @@ def estimate_run_size(config: RunConfig) -> SizeEstimate:
     n, nd, g = config.population_size, config.num_levels, config.generations
     gait = build_problem(config).gait
     intercept, slope = _report_bytes_per_sample(json.dumps(config.robot, sort_keys=True), isz)
-    gait_bytes = math.prod(KEY_POSES_SHAPE) * isz
+    gait_bytes = math.prod(key_poses_shape(gait)) * isz
     report = intercept + slope * gait.num_samples + gait_bytes
-    states = sum(_state_bytes(name, n, nd, isz) for name in names)
+    states = sum(_state_bytes(name, n, nd, isz, key_poses_shape(gait)) for name in names)
     values = len(names) * g * len(METRIC_NAMES)  # history values of every run
     parts = {
         "search states": 4 * states,

@@ -24,7 +24,7 @@ import optax
 from edaq_jax._checks import FieldTypeError, check_count, describe
 from edaq_jax._pytree import pytree_dataclass
 from edaq_jax.biped import cost as cost_module
-from edaq_jax.biped.problem import KEY_POSES_SHAPE, GaitProblem, check_angles, problem_cost
+from edaq_jax.biped.problem import GaitProblem, check_angles, problem_cost
 from edaq_jax.search.gradient import _fused_value_and_grad, impact_branch
 
 __all__ = [
@@ -399,16 +399,18 @@ def refine(
     steps = check_count("steps", steps)
     parameterization = _check_parameterization(parameterization)
     shape = tuple(np.shape(key_poses))
-    if len(shape) < 2 or shape[-2:] != KEY_POSES_SHAPE:
+    want = problem.key_poses_shape
+    if len(shape) < 2 or shape[-2:] != want:
+        nk, nq = want
         raise ValueError(
-            f"key_poses: shape {shape} given; expected (3, 6) or (..., 3, 6) "
+            f"key_poses: shape {shape} given; expected ({nk}, {nq}) or (..., {nk}, {nq}) "
             "(key poses x joints, radians)"
         )
     # Integers, float16 and bfloat16 are cast up to the default float dtype;
     # complex, boolean, NaN and infinite starts are refused here, not in optax.
     x = check_angles(key_poses, "key_poses")
     lead = shape[:-2]
-    flat = x.reshape((-1,) + KEY_POSES_SHAPE)
+    flat = x.reshape((-1,) + want)
     if optimizer is None:
         optimizer = default_optimizer()
     scales = _penalty_scales(penalty_schedule, steps, flat.dtype)
