@@ -19,7 +19,7 @@ import pytest
 
 from edaq_jax.biped.gait import GaitSpec, joint_trajectory, spline_eval
 from edaq_jax.biped.problem import GaitProblem
-from edaq_jax.search import gradient, polish
+from edaq_jax.search import gradient
 
 FIXTURES = Path(__file__).parent / "fixtures"
 # A mid-double-support key pose after the heel strike at sample 17.
@@ -103,8 +103,8 @@ def test_an_event_index_must_be_an_integer() -> None:
 
 
 def test_four_key_poses_evaluate_through_every_path() -> None:
-    """The spline passes through all four key poses; one gait's cost, the population
-    pass and the polish's dense margins agree on shapes and values."""
+    """The spline passes through all four key poses; one gait's report and cost and
+    the population pass agree (the polish's K = 4 pass runs in the docs' commands)."""
     problem, kp = _four_pose_problem()
     assert problem.key_poses_shape == (4, 6) and problem.lower.shape == (4, 6)
     q, _, _ = joint_trajectory(jnp.asarray(kp), problem.gait)
@@ -118,7 +118,6 @@ def test_four_key_poses_evaluate_through_every_path() -> None:
     assert problem.cost(x + 0.01) == pytest.approx(costs[1], rel=POPULATION_RTOL)
     with pytest.raises(ValueError, match=r"expected \(4, 6\)"):
         problem.evaluate(_walking_gait())  # a K = 3 gait in a K = 4 space
-    assert polish.window_margins(problem, x).shape == (len(polish.row_names(problem)),)
 
 
 def test_four_key_pose_gradients_match_finite_differences() -> None:
