@@ -212,7 +212,7 @@ def gait_terms(
     """Trajectory, dynamics, ZMP, support and constraint violations per sample.
 
     Args:
-      key_poses: (3, 6) + batch joint angles in radians at the key poses; a
+      key_poses: (K, 6) + batch joint angles in radians at the key poses; a
         trailing batch shape evaluates many gaits elementwise at once.
       with_impact: False leaves ``impact`` None (``strike_impact`` gives it).
       samples: only these sample indices (in this order) instead of all Ns;

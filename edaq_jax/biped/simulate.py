@@ -417,7 +417,7 @@ def simulate(
 
     Args:
       model, gait: the robot and the step timing of the optimisation.
-      key_poses: (3, 6) key poses in rad (``JOINT_NAMES`` order).
+      key_poses: (K, 6) key poses in rad (``JOINT_NAMES`` order), K = ``gait.num_key_poses``.
       config: how to play it (default ``ReplayConfig()``).
       frame_callback: optional f(mujoco, m, data) called at ``frame_hz``
         (rendering).
@@ -432,8 +432,12 @@ def simulate(
     """
     config = config or ReplayConfig()
     key_poses = np.asarray(key_poses, dtype=np.float64)
-    if key_poses.shape != (3, NUM_JOINTS) or not np.all(np.isfinite(key_poses)):
-        raise ValueError(f"key_poses: expected finite (3, {NUM_JOINTS}) rad, got {key_poses.shape}")
+    want = (gait.num_key_poses, NUM_JOINTS)
+    if key_poses.shape != want or not np.all(np.isfinite(key_poses)):
+        raise ValueError(
+            f"key_poses: expected finite {want} rad (the gait's key poses x joints), "
+            f"got {key_poses.shape}"
+        )
     ground = ground_of(config, gait)
     mujoco, m, d = _build(model, config, ground)
     ids = _Ids(mujoco, m)

@@ -355,7 +355,7 @@ def refine(
 
     Args:
       problem: the gait problem; its ``lower``/``upper`` are the joint limits.
-      key_poses: (3, 6) or (..., 3, 6) starting key poses, rad: real and
+      key_poses: (K, 6) or (..., K, 6) starting key poses, rad: real and
         finite, within one turn (2 pi, ``biped.problem.MAX_ABS_ANGLE_RAD``);
         integer, float16 and bfloat16 starts are cast up to the default
         float dtype. A start
