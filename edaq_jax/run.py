@@ -34,6 +34,8 @@ cost weights, each field overriding the paper preset (docs/model.md):
               torque_limit_nm = 4.0, knee_upper_rad = 1.2
   [gait]      GaitSpec fields, e.g. period_s = 0.8, step_length_m = 0.12,
               swing_height_m = 0.03, num_samples = 20, key_pose_samples = [0, 15, 17]
+              (3 or more key poses; apex_key_pose, strike_key_pose index them,
+              e.g. experiments/gait_spaces/four_key_poses.toml)
               dense_cost = true optimises the cost on the dense feasibility check
               (checks_per_sample = 10 points per sample, zmp_margin_m = 0.01,
               sole_tolerance_m = 0.002; docs/model.md); the summary table and

@@ -137,7 +137,7 @@ class GaitSpec(FieldTable):
         blend = self.closed_chain_blend
         # The blends' bound matters only where they are used: a spline gait with
         # many samples (a late strike sample of a fine grid) keeps the default.
-        limit = ks[-1] / ns / 2.0 if self.trajectory == "closed_chain" else 0.5
+        limit = self.strike_sample / ns / 2.0 if self.trajectory == "closed_chain" else 0.5
         if (
             isinstance(blend, bool)
             or not isinstance(blend, (int, float, np.integer, np.floating))
