@@ -447,7 +447,10 @@ def _config(tmp_path: Path, text: str) -> str:
             "gamma: [0.1, 0.5] (not a hyperparameter of any selected strategy)",
         ),
         (["--seeds", "100000000", "--alpha", "0.1,0.2"], "host memory"),
-        (["--seeds", "1000", "--max-memory-gb", "0.0009"], "pass --chunk-size <="),
+        # 10,000 runs: their per-run summaries (kept over every chunk) dominate
+        # the one chunk and the devices' fixed buffers, so the limit sits between
+        # the smallest chunk's need and the whole sweep's on one device or two.
+        (["--seeds", "10000", "--max-memory-gb", "0.0075"], "pass --chunk-size <="),
         (["--heatmap", "alpha"], "heatmap: 'alpha'; allowed: two different"),
         (["--resume", "NOWHERE"], "resume: "),
         (["--config", "CONFIG:beta = [0.1]"], "config.beta"),
