@@ -207,3 +207,17 @@ def write_table_outputs(
     write_text_atomic(out / f"{stem}.json", json.dumps(result, indent=1))
     write_rows_csv(out / f"{stem}.csv", rows)
     write_text_atomic(out / f"{stem}.md", block)
+
+
+def write_block(path: Path, start: str, end: str, block: str, title: str) -> None:
+    """Replace the text between ``start`` and ``end`` in ``path`` (create it if needed)."""
+    path = Path(path)
+    text = path.read_text() if path.exists() else "# Results\n"
+    new = f"{start}\n{block}{end}"
+    if start in text and end in text and text.index(start) < text.index(end):
+        i, j = text.index(start), text.index(end) + len(end)
+        text = text[:i] + new + text[j:]
+    else:
+        text = text.rstrip("\n") + f"\n\n## {title}\n\n{new}\n"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(path, text)

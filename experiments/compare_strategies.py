@@ -36,13 +36,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from edaq_jax.biped.problem import GaitProblem
-from edaq_jax.io.export import save_figure, write_text_atomic
+from edaq_jax.io.export import save_figure
 from edaq_jax.io.plotting import MAX_BANDS, integer_ticks
 from edaq_jax.search import sweeps
 from edaq_jax.strategies.edaq import DEFAULT_VARIANT
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _cli  # noqa: E402
+from _cli import write_block  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 RESULTS_MD = REPO / "docs" / "results.md"
@@ -330,20 +331,6 @@ def markdown_table(
     if notes:
         lines += [""] + notes
     return "\n".join(lines) + "\n"
-
-
-def write_block(path: Path, start: str, end: str, block: str, title: str) -> None:
-    """Replace the text between ``start`` and ``end`` in ``path`` (create it if needed)."""
-    path = Path(path)
-    text = path.read_text() if path.exists() else "# Results\n"
-    new = f"{start}\n{block}{end}"
-    if start in text and end in text and text.index(start) < text.index(end):
-        i, j = text.index(start), text.index(end) + len(end)
-        text = text[:i] + new + text[j:]
-    else:
-        text = text.rstrip("\n") + f"\n\n## {title}\n\n{new}\n"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(path, text)
 
 
 def draw_figures(

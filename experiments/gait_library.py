@@ -703,15 +703,7 @@ def plot_library(library: Mapping[str, Any], path: Path) -> None:
 def update_docs(table: str, figure: Path, doc: Path, figures_dir: Path) -> None:
     """The table between the gait_library markers of ``doc`` (a section appended if
     absent) and the figure into ``figures_dir``."""
-    text = doc.read_text()
-    block = f"{DOCS_BEGIN}\n{table}\n{DOCS_END}"
-    if DOCS_BEGIN in text and DOCS_END in text:
-        head, rest = text.split(DOCS_BEGIN, 1)
-        _, tail = rest.split(DOCS_END, 1)
-        text = head + block + tail
-    else:
-        text = text.rstrip("\n") + "\n\n## A gait library\n\n" + block + "\n"
-    export.write_text_atomic(doc, text)
+    _cli.write_block(doc, DOCS_BEGIN, DOCS_END, table + "\n", "A gait library")
     export.write_bytes_atomic(figures_dir / DOCS_FIGURE, figure.read_bytes())
 
 

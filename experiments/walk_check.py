@@ -401,17 +401,10 @@ def docs_tag(check: Mapping[str, Any]) -> str:
 def update_docs(table: str, results_md: Path, tag: str = "walk_check") -> None:
     """Put ``table`` between the ``tag`` markers of results.md (appended if absent):
     ``walk_check`` (the default replay) or ``walk_check_open_loop``."""
-    text = results_md.read_text()
     begin, end = f"<!-- {tag}:begin -->", f"<!-- {tag}:end -->"
-    block = f"{begin}\n{table}\n{end}"
-    if begin in text and end in text:
-        head, rest = text.split(begin, 1)
-        _, tail = rest.split(end, 1)
-        text = head + block + tail
-    else:
-        text = text.rstrip("\n") + "\n\n## Walking in MuJoCo (experiments/walk_check.py)\n\n"
-        text += block + "\n"
-    export.write_text_atomic(results_md, text)
+    _cli.write_block(
+        results_md, begin, end, table + "\n", "Walking in MuJoCo (experiments/walk_check.py)"
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
