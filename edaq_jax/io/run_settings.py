@@ -66,6 +66,13 @@ WALKING_STRATEGY = "edaq_chain"
 # peer ahead of it (median best cost on the gait, 1024 x 200, 30 seeds): the
 # run's summary says it and how to pick the peer.
 WALKING_PEER = ("cmaes", "CMA-ES", 0.1132, 0.1261)
+# The walking preset's step: 10 cm, not the paper's 15 cm (Ds = 30 cm read as
+# the stride). Its feasible set keeps room at an upright torso (depth +0.0094
+# at 0.2 rad, where 15 cm has none), and its gaits walk by replay.json's
+# definition, open loop and with the controller, where the 15 cm gait stays up
+# but covers 0.76 of the distance and slides 6 cm (docs/walking.md, "The
+# walking preset's step"). The gait library gives other speeds.
+WALKING_STEP_LENGTH_M = 0.10
 
 
 COMPARE_STRATEGY = "umda"
@@ -229,7 +236,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "generations": 200,
         "refine_steps": 100,
         "polish_iterations": 200,
-        "robot": {"model": {}, "gait": {}, "weights": {}},
+        "robot": {"model": {}, "gait": {"step_length_m": WALKING_STEP_LENGTH_M}, "weights": {}},
     },
 }
 
