@@ -438,7 +438,12 @@ def test_config_merging_and_paths(tmp_path: Path) -> None:
     plan = preflight.prepare_run({"alpha": 0.3, "out": str(tmp_path / "o")}, config_file=config)
     c = plan.config
     assert (c.generations, c.alpha, c.gamma) == (7, 0.3, 0.1)
-    assert c.robot["model"] == {"torso_mass_kg": 1.5} and c.robot["gait"] == {"period_s": 0.8}
+    # The model file's fields win over the preset's, table by table: the walking
+    # preset's step stays, the file's period is added.
+    preset_gait = run_settings.PRESETS["walking"]["robot"]["gait"]
+    assert c.robot["model"] == {"torso_mass_kg": 1.5}
+    assert c.robot["gait"] == {**preset_gait, "period_s": 0.8}
+    assert preset_gait == {"step_length_m": run_settings.WALKING_STEP_LENGTH_M}
     assert run_settings.build_problem(c).gait.period_s == 0.8
     assert run_settings.RunConfig.from_dict(c.to_dict()) == c
     assert not (tmp_path / "o").exists()
