@@ -221,3 +221,56 @@ def write_block(path: Path, start: str, end: str, block: str, title: str) -> Non
         text = text.rstrip("\n") + f"\n\n## {title}\n\n{new}\n"
     path.parent.mkdir(parents=True, exist_ok=True)
     write_text_atomic(path, text)
+
+
+def run_or_reuse(
+    values: dict[str, Any], run_dir: Path, *, out: Path, allowed: str, overwrite: bool = False
+) -> tuple[dict[str, Any], float]:
+    """One ``python -m edaq_jax.run`` of ``values`` into ``run_dir``, or its earlier
+    result: (result.json, wall time s of the run; 0 when an earlier result was kept).
+
+    An earlier result.json is kept only if its whole run configuration (the preset
+    merged, the robot tables resolved) equals the one ``values`` give, but for
+    ``run_settings.RESULT_NEUTRAL`` (the model file's path, the checkpoint
+    interval): a preset changed since is a different run.  One of other settings
+    is refused (``ConfigError`` on ``out``, naming the first difference, with
+    ``allowed``) unless ``overwrite``; a run interrupted before its result
+    (checkpoints, no result.json) is resumed.
+    """
+    import json
+    import time
+
+    from edaq_jax.io import results as run_results
+    from edaq_jax.io import run_settings, rundir
+    from edaq_jax.io.config import ConfigError
+    from edaq_jax.search import checkpointed, preflight
+
+    result_path = run_dir / run_results.RESULT_FILE
+    wanted = json.loads(json.dumps(run_settings.load_run_config(values)[0].to_dict()))
+    if result_path.exists():
+        result = json.loads(result_path.read_text())
+        stored = json.loads(json.dumps(result.get("config", {})))
+        diff = next(
+            (
+                f"{key} = {stored.get(key)!r}, not {value!r}"
+                for key, value in wanted.items()
+                if key not in run_settings.RESULT_NEUTRAL and stored.get(key) != value
+            ),
+            None,
+        )
+        if diff is None:
+            return result, 0.0
+        if not overwrite:
+            raise ConfigError("out", str(out), allowed, reason=f"{run_dir} holds a run with {diff}")
+    plan = None
+    if not result_path.exists() and (run_dir / rundir.CHECKPOINT_SUBDIR).is_dir():
+        try:  # an interrupted run of the same settings continues
+            plan = preflight.prepare_run(values, resume=run_dir)
+        except ConfigError:
+            if not overwrite:
+                raise
+    if plan is None:
+        plan = preflight.prepare_run(values, overwrite=overwrite)
+    t0 = time.perf_counter()
+    checkpointed.execute(plan)
+    return json.loads(result_path.read_text()), time.perf_counter() - t0

@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import json
 import math
 import os
 import sys
@@ -52,7 +51,6 @@ from edaq_jax.cli.common import integer, one_of
 from edaq_jax.io import export, replay_files, run_settings, rundir
 from edaq_jax.io import results as run_results
 from edaq_jax.io.config import ConfigError
-from edaq_jax.search import checkpointed, preflight
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _cli  # noqa: E402
@@ -109,55 +107,6 @@ def reach_limit_m(robot: Mapping[str, Mapping[str, Any]]) -> float:
     gait = GaitSpec.from_dict(dict(robot["gait"]))
     legs = float(model.shank_length_m) + float(model.thigh_length_m)
     return 2.0 * legs + 2.0 * float(gait.foothold_tolerance_m)
-
-
-def _normalised(value: Any) -> Any:
-    return json.loads(json.dumps(value))
-
-
-def _config_difference(stored: Mapping[str, Any], wanted: Mapping[str, Any]) -> str | None:
-    """The first setting in which a stored run differs from the wanted one (None: same)."""
-    stored, wanted = _normalised(stored), _normalised(wanted)
-    for key, value in wanted.items():
-        if key in _NEUTRAL:
-            continue
-        if stored.get(key) != value:
-            return f"{key} = {stored.get(key)!r}, not {value!r}"
-    return None
-
-
-def _run_seed(values: Mapping[str, Any], run_dir: Path, overwrite: bool) -> tuple[dict, float]:
-    """(result.json, wall time s; 0 when an earlier result of the same settings was kept).
-
-    A result.json of other settings is refused unless ``overwrite``; a run
-    interrupted before its result (checkpoints, no result.json) is resumed.
-    """
-    result_path = run_dir / run_results.RESULT_FILE
-    wanted = run_settings.load_run_config(values)[0].to_dict()
-    if result_path.exists():
-        result = json.loads(result_path.read_text())
-        diff = _config_difference(result.get("config", {}), wanted)
-        if diff is None:
-            return result, 0.0
-        if not overwrite:
-            raise ConfigError(
-                "out",
-                str(run_dir.parents[2]),
-                "another --out, or --overwrite to run it again",
-                reason=f"{run_dir} holds a run with {diff}",
-            )
-    plan = None
-    if not result_path.exists() and (run_dir / rundir.CHECKPOINT_SUBDIR).is_dir():
-        try:  # an interrupted run of the same settings continues
-            plan = preflight.prepare_run(values, resume=run_dir)
-        except ConfigError:
-            if not overwrite:
-                raise
-    if plan is None:
-        plan = preflight.prepare_run(values, overwrite=overwrite)
-    t0 = time.perf_counter()
-    checkpointed.execute(plan)
-    return json.loads(result_path.read_text()), time.perf_counter() - t0
 
 
 def _walk_fields(metrics: Mapping[str, Any]) -> dict[str, Any]:
@@ -326,7 +275,13 @@ def _gait_entry(
             "out": str(run_dir),
             "quiet": True,
         }
-        result, run_time_s = _run_seed(values, run_dir, overwrite)
+        result, run_time_s = _cli.run_or_reuse(
+            values,
+            run_dir,
+            out=out,
+            allowed="another --out, or --overwrite to run it again",
+            overwrite=overwrite,
+        )
         runs.append((seed, run_dir, result, run_time_s))
 
     def rank(item: tuple) -> tuple:

@@ -19,8 +19,9 @@ docs/figures/walk_strip.png.  Full size (docs/walking.md)::
 
     .venv/bin/python experiments/walk_check.py --seeds 30 --out runs/walk_check
 
-A seed whose OUT/seed_<k>/result.json exists, from the same settings, is
-not run again (the replay is redone): an interrupted check continues.
+A seed whose OUT/seed_<k>/result.json exists, from the same run
+configuration (the preset's values included: ``_cli.run_or_reuse``), is not
+run again (the replay is redone): an interrupted check continues.
 Importable: ``run_walk_check(num_seeds=2, ...)``.
 """
 
@@ -28,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import os
 import statistics
 import sys
@@ -43,8 +43,6 @@ from edaq_jax.biped import simulate as sim
 from edaq_jax.cli import replay_tool
 from edaq_jax.cli.common import OneLineParser, integer, one_of
 from edaq_jax.io import export, replay_files, run_settings
-from edaq_jax.io import results as run_results
-from edaq_jax.search import checkpointed, preflight
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _cli  # noqa: E402
@@ -65,28 +63,6 @@ def _dense_feasible(result: Mapping[str, Any]) -> bool | None:
     if isinstance(dense, Mapping) and "feasible" in dense:
         return bool(dense["feasible"])
     return None
-
-
-def _run_seed(seed: int, out: Path, run_overrides: Mapping[str, Any]) -> tuple[dict, float]:
-    """(result.json, wall time s of the run; 0 if an earlier result was reused)."""
-    result_path = out / run_results.RESULT_FILE
-    if result_path.exists():
-        result = json.loads(result_path.read_text())
-        stored = result.get("config", {})
-        wanted = {**run_overrides, "seed": seed}
-        for key, value in wanted.items():
-            if stored.get(key) != value:
-                raise ValueError(
-                    f"out: {out} holds a run with {key} = {stored.get(key)!r}, not {value!r}; "
-                    "choose another --out"
-                )
-        return result, 0.0
-    values = {**run_overrides, "seed": seed, "out": str(out), "quiet": True}
-    plan = preflight.prepare_run(values)
-    t0 = time.perf_counter()
-    checkpointed.execute(plan)
-    elapsed = time.perf_counter() - t0
-    return json.loads(result_path.read_text()), elapsed
 
 
 def run_walk_check(
@@ -141,7 +117,10 @@ def run_walk_check(
     for seed in range(first_seed, first_seed + num_seeds):
         out = out_root / f"seed_{seed}"
         bar.set_postfix_str(f"seed {seed}: run")
-        result, run_time_s = _run_seed(seed, out, run_overrides)
+        values = {**run_overrides, "seed": seed, "out": str(out), "quiet": True}
+        result, run_time_s = _cli.run_or_reuse(
+            values, out, out=out_root, allowed="another --out (walk_check reruns no seed)"
+        )
         bar.set_postfix_str(f"seed {seed}: replay")
         config = sim.ReplayConfig(
             num_steps=num_steps,
