@@ -16,7 +16,10 @@ Measures in one process, after warm-up, as medians of repeats:
 - the sweep command (``python -m edaq_jax.sweep --strategies edaq``, the
   largest sweep size's runs, warm compile cache, in a child process, per
   phase) over the bare ``jax.vmap`` of ``optimize`` after compile;
-- EDA_Q ask + tell against evosax CMA-ES ask + tell (18 dims, population 16).
+- EDA_Q ask + tell against evosax CMA-ES ask + tell (18 dims, population 16);
+- per strategy, the rate of a whole run (ask, cost, tell, history) over the
+  cost alone's, at population 16 over --search-lanes lanes: the search's own
+  work against the cost's (``edaq_jax.search.overhead``).
 
 Writes bench.json, bench.md and throughput.png into --out.  Speed is shown
 here, never asserted in tests.
@@ -57,6 +60,15 @@ def _repeats(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"{text!r}; allowed: an integer >= 1")
     return value
+
+
+def _names(text: str) -> tuple[str, ...]:
+    """argparse type: a comma list of names (checked against the strategies in
+    ``check_sizes``, which imports them)."""
+    names = tuple(t.strip() for t in text.split(","))
+    if not all(names):
+        raise argparse.ArgumentTypeError(f"{text!r}; allowed: a comma list of strategy names")
+    return names
 
 
 PROG = "edaq_jax.bench"
@@ -105,6 +117,21 @@ def build_parser() -> argparse.ArgumentParser:
         help="runs per sweep of the sweep rows (default: the preset's)",
     )
     parser.add_argument(
+        "--search-lanes",
+        type=_repeats,
+        default=None,
+        metavar="L",
+        help="lanes of the search-work rows (default: 256 with --quick, else 2000)",
+    )
+    parser.add_argument(
+        "--search-strategies",
+        type=_names,
+        default=None,
+        metavar="NAME[,NAME...]",
+        help="strategies of the search-work rows (default: all, "
+        "as experiments/search_overhead.py names them)",
+    )
+    parser.add_argument(
         "--quiet",
         action=argparse.BooleanOptionalAction,
         default=False,
@@ -135,7 +162,13 @@ def _main(argv: list[str] | None) -> int:
             # and that no other run holds, and sizes that fit (cli/bench_tool.check_sizes).
             out = check_out_path(args.out, "out")
             check_unlocked(out, "out")
-            check_sizes(args.quick, args.repeats, args.populations, args.sweep_sizes)
+            check_sizes(
+                args.quick,
+                args.repeats,
+                args.populations,
+                args.sweep_sizes,
+                search_strategies=args.search_strategies,
+            )
         except ValueError as exc:
             parser.error(str(exc))
         check_stop()
@@ -149,6 +182,8 @@ def _main(argv: list[str] | None) -> int:
                     populations=args.populations,
                     sweep_sizes=args.sweep_sizes,
                     progress=not args.quiet,
+                    search_lanes=args.search_lanes,
+                    search_strategies=args.search_strategies,
                 )
                 check_stop()  # the last safe point: from here the outputs are written whole
                 write_outputs(result, str(out))

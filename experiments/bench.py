@@ -23,6 +23,8 @@ def run_bench_small(out_dir: str, progress: bool = False) -> dict:
         sweep_sizes=(4,),
         grad_populations=(16,),
         progress=progress,
+        search_lanes=4,
+        search_strategies=("umda",),
     )
     bench_tool.write_outputs(result, out_dir)
     return result

@@ -19,6 +19,8 @@ KEYS = (
     "compile_s",
     "sweep_runs_per_s",
     "sweep_command_ratio",
+    "search_rate_vs_cost",
+    "search_work",
     "edaq_vs_cmaes_overhead_ratio",
     "violation_ratio",
     "grad_populations",
@@ -74,6 +76,11 @@ def test_small_bench_writes_all_keys(tmp_path, monkeypatch, capsys):
     assert set(result["sweep_phases_s"]) == {"start", *SWEEP_PHASES, "other"}
     assert all(v >= 0 for v in result["sweep_phases_s"].values())
     assert "sweep command (4 paper-size EDA_Q runs" in (tmp_path / "bench.md").read_text()
+    # The search's work against the cost's, a ratio per strategy measured in one process.
+    assert set(result["search_rate_vs_cost"]) == {"umda"}
+    assert all(r > 0 and math.isfinite(r) for r in result["search_rate_vs_cost"].values())
+    assert result["search_work"]["lanes"] == 4
+    assert "umda: rate of a run / the cost alone's (4 lanes" in (tmp_path / "bench.md").read_text()
     assert (tmp_path / "bench.md").read_text().startswith("| measurement |")
     assert (tmp_path / "throughput.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

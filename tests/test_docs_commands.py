@@ -47,8 +47,14 @@ SMALL = {
     "edaq_jax.sweep": ["--seeds", "2", "--generations", "2", "--quiet"],
     # --quick: `edaq-bench` is then `make bench`'s run; the full-size path runs
     # as experiments/bench.py's case below.
-    "edaq_jax.bench": ["--quick", "--populations", "16", "--sweep-sizes", "4", "--repeats", "1"],
-    "experiments/bench.py": ["--populations", "16", "--sweep-sizes", "4", "--repeats", "1"],
+    "edaq_jax.bench": [
+        *("--quick", "--populations", "16", "--sweep-sizes", "4", "--repeats", "1"),
+        *("--search-lanes", "4", "--search-strategies", "umda"),
+    ],
+    "experiments/bench.py": [
+        *("--populations", "16", "--sweep-sizes", "4", "--repeats", "1"),
+        *("--search-lanes", "4", "--search-strategies", "umda"),
+    ],
     "experiments/sensitivity.py": [
         *("--seeds", "2", "--alpha", "0.1", "--gamma", "0.1", "--weights", "0.5:0.5"),
         *("--generations", "2", "--chunk-size", "2"),

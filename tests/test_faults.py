@@ -684,6 +684,7 @@ def test_bench_checks_and_locks_out_before_measuring(
         (["--out", ""], "out: ''; allowed: a folder path"),
         (["--repeats", "0"], "repeats: '0'; allowed: an integer >= 1"),
         (["--populations", "8,x"], "populations: '8,x'; allowed: a comma list"),
+        (["--search-strategies", "nope"], "search_strategies: 'nope'; allowed: one of edaq:"),
         (["--quick", "--bogus"], "unrecognized arguments: --bogus"),
     ]
     for argv, fragment in cases:

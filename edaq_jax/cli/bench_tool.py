@@ -31,7 +31,10 @@ __all__ = [
     "POPULATIONS_QUICK",
     "MAX_REPEATS",
     "SWEEP_BATCH",
+    "SEARCH_WORK_FULL",
+    "SEARCH_WORK_QUICK",
     "SWEEP_PHASES",
+    "bench_search_work",
     "bench_sweep_command",
     "check_sizes",
     "machine",
@@ -52,6 +55,10 @@ SWEEP_BATCH = 100
 # to run noise docs/performance.md reports), while the bench's time grows with
 # them: the full bench's 7 repeats take about 20 minutes on a CPU.
 MAX_REPEATS = 100
+# The search-work rows' sizes (lanes of population 16, generations per scan):
+# the full bench's are docs/performance.md's table's; --quick keeps them cheap.
+SEARCH_WORK_FULL = (2000, 4)
+SEARCH_WORK_QUICK = (256, 2)
 
 
 def _median_loop_check() -> None:
@@ -607,6 +614,41 @@ def bench_edaq_vs_cmaes(problem, repeats: int) -> dict:
     return out
 
 
+def bench_search_work(
+    lanes: int, generations: int, repeats: int, strategies: Sequence[str] | None = None
+) -> dict:
+    """Per strategy, the search's own work against the cost's (issue 32).
+
+    ``edaq_jax.search.overhead.measure`` at population 16 over ``lanes``
+    lanes, every strategy in one process, interleaved rounds: the seconds per
+    generation of the whole run (ask, cost, tell, history returned), of ask +
+    tell alone and of the cost alone, and ``rate_vs_cost`` = t(cost alone) /
+    t(whole), the rate of a run relative to the cost's (the goal: >= 0.5
+    for EDA_Q, the continuous model and the peers, >= 0.8 for UMDA).
+
+    Returns:
+      ``search_work`` (the sizes, the load average at the end and a row per
+      strategy) and ``search_rate_vs_cost`` ({strategy: rate_vs_cost}).
+    """
+    from edaq_jax.search import overhead
+
+    names = tuple(strategies or overhead.STRATEGY_NAMES)
+    result = overhead.measure(names, lanes, 16, generations, repeats)
+    keys = ("whole_s", "search_s", "cost_s", "search_share", "rate_vs_cost")
+    rows = {r["strategy"]: {k: r[k] for k in keys} for r in result["rows"]}
+    return {
+        "search_work": {
+            "lanes": lanes,
+            "population": 16,
+            "generations": generations,
+            "repeats": repeats,
+            "load": list(result["load"]),
+            "strategies": rows,
+        },
+        "search_rate_vs_cost": {name: row["rate_vs_cost"] for name, row in rows.items()},
+    }
+
+
 def machine() -> dict:
     import jax
 
@@ -628,17 +670,22 @@ def run_bench(
     sweep_sizes: tuple[int, ...] | None = None,
     grad_populations: tuple[int, ...] | None = None,
     progress: bool = False,
+    search_lanes: int | None = None,
+    search_strategies: Sequence[str] | None = None,
 ) -> dict:
     """Run every measurement; returns the bench.json dictionary.
 
-    ``populations``, ``sweep_sizes`` and ``grad_populations`` (default: the
-    first three populations) override the preset sizes (tests use tiny ones).
+    ``populations``, ``sweep_sizes``, ``grad_populations`` (default: the
+    first three populations), ``search_lanes`` and ``search_strategies``
+    (default: every strategy ``edaq_jax.search.overhead`` names) override
+    the preset sizes (tests use tiny ones).
     ``progress``: a bar on stderr over the measurements (``BENCH_CASES``),
     the one running named beside it.
     """
     # Everything in the default float32 except the float64 throughput rows,
     # which switch float64 on for themselves and restore the flag.
-    return _run_bench(quick, repeats, populations, sweep_sizes, grad_populations, progress)
+    search = (search_lanes, search_strategies)
+    return _run_bench(quick, repeats, populations, sweep_sizes, grad_populations, progress, search)
 
 
 # The measurements of run_bench, in order: the progress bar's cases.
@@ -651,6 +698,7 @@ BENCH_CASES = (
     "sweep",
     "sweep command against bare vmap",
     "EDA_Q against CMA-ES",
+    "search work against the cost, per strategy",
     "dense cost: violation",
 )
 
@@ -671,7 +719,9 @@ def case_counter(bar: Any, names: Sequence[str]) -> Callable[[], None]:
     return case
 
 
-def _run_bench(quick, repeats, populations, sweep_sizes, grad_populations, progress) -> dict:
+def _run_bench(
+    quick, repeats, populations, sweep_sizes, grad_populations, progress, search=(None, None)
+) -> dict:
     import sys
 
     from tqdm import tqdm
@@ -719,6 +769,9 @@ def _run_bench(quick, repeats, populations, sweep_sizes, grad_populations, progr
         case()
         result.update(bench_edaq_vs_cmaes(problem, repeats))
         case()
+        lanes, generations = SEARCH_WORK_QUICK if quick else SEARCH_WORK_FULL
+        result.update(bench_search_work(search[0] or lanes, generations, repeats, search[1]))
+        case()
         result.update(bench_violation(256 if quick else 1024, repeats))
         bar.update(1)
         _median_loop_check()
@@ -730,8 +783,11 @@ def check_sizes(
     repeats: int | None,
     populations: tuple[int, ...] | None,
     sweep_sizes: tuple[int, ...] | None,
+    search_strategies: Sequence[str] | None = None,
 ) -> None:
     """Refuse (``ConfigError``) sizes the bench could not measure; builds nothing.
+
+    --search-strategies: names ``edaq_jax.search.overhead.STRATEGY_NAMES`` has.
 
     --repeats: at most ``MAX_REPEATS``.  --populations and --sweep-sizes: the
     memory their largest row needs, estimated from shapes as the run and the
@@ -752,8 +808,13 @@ def check_sizes(
     import jax.numpy as jnp
 
     import edaq_jax as e
-    from edaq_jax.search import sweeps
+    from edaq_jax.search import overhead, sweeps
 
+    for name in search_strategies or ():
+        if name not in overhead.STRATEGY_NAMES:
+            raise ConfigError(
+                "search_strategies", name, f"one of {', '.join(overhead.STRATEGY_NAMES)}"
+            )
     problem = e.GaitProblem.paper()
     limit = sweeps.default_memory_limit(jax.devices()[0])
     where = "half the RAM" if jax.devices()[0].platform == "cpu" else "3/4 of the device's memory"
@@ -831,6 +892,14 @@ def markdown_table(result: dict) -> str:
             f"{result['cmaes_ask_tell_s_per_gen'] * 1e6:.1f} us |"
         )
         lines.append(f"| EDA_Q / CMA-ES ask+tell time | {ratio:.2f} |")
+    if "search_work" in result:
+        work = result["search_work"]
+        for name, row in work["strategies"].items():
+            lines.append(
+                f"| {name}: rate of a run / the cost alone's ({work['lanes']} lanes x "
+                f"{work['population']}, search share) | {row['rate_vs_cost']:.2f} "
+                f"({row['search_share']:.0%}) |"
+            )
     if "violation_ratio" in result:
         lines.append(
             f"| dense cost with the violation (feasibility-first) / without, population "
