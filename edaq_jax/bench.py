@@ -128,8 +128,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=_names,
         default=None,
         metavar="NAME[,NAME...]",
-        help="strategies of the search-work rows (default: all, "
-        "as experiments/search_overhead.py names them)",
+        help="strategies of the search-work rows, as experiments/search_overhead.py "
+        "names them (default: all; with --quick edaq:pooled, umda, cmaes)",
     )
     parser.add_argument(
         "--quiet",

@@ -33,6 +33,7 @@ __all__ = [
     "SWEEP_BATCH",
     "SEARCH_WORK_FULL",
     "SEARCH_WORK_QUICK",
+    "SEARCH_WORK_QUICK_STRATEGIES",
     "SWEEP_PHASES",
     "bench_search_work",
     "bench_sweep_command",
@@ -56,9 +57,12 @@ SWEEP_BATCH = 100
 # them: the full bench's 7 repeats take about 20 minutes on a CPU.
 MAX_REPEATS = 100
 # The search-work rows' sizes (lanes of population 16, generations per scan):
-# the full bench's are docs/performance.md's table's; --quick keeps them cheap.
+# the full bench's are docs/performance.md's table's; --quick keeps them cheap,
+# and measures the issue's three (EDA_Q's default reading, UMDA, CMA-ES), as
+# each strategy's programs take tens of seconds to compile.
 SEARCH_WORK_FULL = (2000, 4)
 SEARCH_WORK_QUICK = (256, 2)
+SEARCH_WORK_QUICK_STRATEGIES = ("edaq:pooled", "umda", "cmaes")
 
 
 def _median_loop_check() -> None:
@@ -677,8 +681,9 @@ def run_bench(
 
     ``populations``, ``sweep_sizes``, ``grad_populations`` (default: the
     first three populations), ``search_lanes`` and ``search_strategies``
-    (default: every strategy ``edaq_jax.search.overhead`` names) override
-    the preset sizes (tests use tiny ones).
+    (default: every strategy ``edaq_jax.search.overhead`` names, or with
+    ``quick`` ``SEARCH_WORK_QUICK_STRATEGIES``) override the preset sizes
+    (tests use tiny ones).
     ``progress``: a bar on stderr over the measurements (``BENCH_CASES``),
     the one running named beside it.
     """
@@ -770,7 +775,8 @@ def _run_bench(
         result.update(bench_edaq_vs_cmaes(problem, repeats))
         case()
         lanes, generations = SEARCH_WORK_QUICK if quick else SEARCH_WORK_FULL
-        result.update(bench_search_work(search[0] or lanes, generations, repeats, search[1]))
+        names = search[1] or (SEARCH_WORK_QUICK_STRATEGIES if quick else None)
+        result.update(bench_search_work(search[0] or lanes, generations, repeats, names))
         case()
         result.update(bench_violation(256 if quick else 1024, repeats))
         bar.update(1)
