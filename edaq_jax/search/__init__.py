@@ -11,6 +11,8 @@ constraints); and the run of ``python -m edaq_jax.run``: ``strategy_setup``
 (the run's strategies built from its ``RunConfig``, and the settings they
 use), ``preflight`` (an invocation validated, sizes estimated, before
 anything is written), ``checkpointed`` (the chunked, checkpointed run) and
-``finishing`` (its refinement and polish, after the generations).  This layer may import
+``finishing`` (its refinement and polish, after the generations); and
+``overhead`` (the search's own work against the cost's, per strategy: the
+bench's and experiments/search_overhead.py's measurement).  This layer may import
 ``biped``, ``strategies`` and ``io``; nothing below it imports it.
 """
