@@ -24,11 +24,13 @@ import dataclasses
 import json
 import os
 import re
+import select
 import shlex
 import shutil
 import subprocess
 import sys
 import tomllib
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -125,6 +127,10 @@ FENCE = re.compile(r"^```(\w*)[^\n]*\n(.*?)^```", re.S | re.M)
 # Inline code may wrap onto the next line (not across a blank line).
 INLINE = re.compile(r"(?<!`)`((?:[^`\n]|\n(?!\s*\n))+)`(?!`)")
 PLACEHOLDER = "DIR"  # docs write --out DIR for "a folder of your choice"
+# Programs whose commands each run in a process of their own; every other program's
+# commands run one after another in a runner process of that program (tests/doc_runner.py).
+OWN_PROCESS = ("ruff", "python -c")
+RUNNER = Path(__file__).resolve().with_name("doc_runner.py")
 # The subprocesses' XLA flags (test_doc_command_runs' scratch fixture).
 XLA_FLAGS = "--xla_backend_optimization_level=0"
 
@@ -320,12 +326,28 @@ def _cases() -> list:
             continue
         seen[key] = [item.source]
         case_id = f"{item.source} {item.text[:60]}"
-        # Each case is a work unit of its own under `make test`'s --dist loadgroup
-        # (tests/conftest.py groups every other test by its file), so the cases
-        # spread over both workers instead of bounding the suite on one.
-        marks = [pytest.mark.slow, pytest.mark.xdist_group(f"docs-case {case_id}")]
+        # The cases of one program are a work unit of their own under `make test`'s
+        # --dist loadgroup (tests/conftest.py groups every other test by its file):
+        # they run one after another in that program's runner (_run_in_runner), and
+        # the programs spread over both workers instead of bounding the suite on one.
+        # A one-liner (python -c) or ruff is a unit of its own.
+        program = classify_config(item)[0] if item.kind == "config" else key[0]
+        group = f"docs-case {case_id}" if program in OWN_PROCESS else f"docs-program {program}"
+        marks = [pytest.mark.slow, pytest.mark.xdist_group(group)]
         params.append(pytest.param(item, id=case_id, marks=marks))
-    return params
+    # Each program's cases next to each other (in the docs' order), so that a run
+    # without xdist also keeps each program's runner up for all of its cases.
+    first = {}
+    for p in params:
+        first.setdefault(_param_program(p), len(first))
+    return sorted(params, key=lambda p: first[_param_program(p)])
+
+
+def _param_program(param) -> str:
+    """The program a case runs ("" for a skipped one: those keep their place first)."""
+    if any(m.name == "skip" for m in param.marks):
+        return ""
+    return _program(param.values[0])
 
 
 def test_every_doc_command_has_a_rule():
@@ -349,13 +371,27 @@ def test_every_doc_command_has_a_rule():
     assert sum(i.kind == "config" for i in items) >= 2
 
 
-def test_each_command_case_is_a_work_unit_of_its_own(request):
-    """Under --dist loadgroup the cases spread over the workers (one group each),
-    and a test without a group of its own keeps its file's (tests/conftest.py)."""
+def _program(item: DocItem) -> str:
+    return classify_config(item)[0] if item.kind == "config" else normalise(item.text).program
+
+
+def test_each_program_is_a_work_unit_of_its_own(request):
+    """Under --dist loadgroup the programs spread over the workers: the cases of
+    one program are one group (they share its runner), those of two programs
+    never, a one-liner or ruff is a group of its own, and a test without a group
+    of its own keeps its file's (tests/conftest.py)."""
     params = _cases()
     runnable = [p for p in params if not any(m.name == "skip" for m in p.marks)]
-    groups = [m.args[0] for p in runnable for m in p.marks if m.name == "xdist_group"]
-    assert len(groups) == len(set(groups)) == len(runnable) > 10
+    group_of = {}
+    for p in runnable:
+        (group,) = [m.args[0] for m in p.marks if m.name == "xdist_group"]
+        group_of.setdefault(group, set()).add(_program(p.values[0]))
+    assert all(len(programs) == 1 for programs in group_of.values()), group_of
+    programs = [next(iter(v)) for v in group_of.values()]
+    shared = [p for p in programs if p not in OWN_PROCESS]
+    assert len(shared) == len(set(shared)) > 10
+    own = [p for p in runnable if _program(p.values[0]) in OWN_PROCESS]
+    assert len(programs) - len(shared) == len(own) >= 2
     assert request.node.get_closest_marker("xdist_group").args == ("tests/test_docs_commands.py",)
 
 
@@ -407,7 +443,7 @@ def _session_cache(tmp_path_factory) -> str:
 
 
 @pytest.fixture(scope="session")
-def scratch(tmp_path_factory) -> dict:
+def scratch(tmp_path_factory) -> Iterator[dict]:
     """A scratch copy of docs/ and experiments/ (one per worker: tmp_path_factory's
     base folder is per worker) and the session's compilation cache.
 
@@ -427,7 +463,81 @@ def scratch(tmp_path_factory) -> dict:
     env["JAX_COMPILATION_CACHE_DIR"] = _session_cache(tmp_path_factory)
     env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
     env["MPLBACKEND"] = "Agg"
-    return {"root": root, "env": env, "count": [0], "tiny_run": None}
+    state = {"root": root, "env": env, "count": [0], "tiny_run": None, "runner": None}
+    yield state
+    _close_runner(state)
+
+
+def _close_runner(scratch: dict) -> None:
+    if scratch["runner"] is not None:
+        _, proc = scratch["runner"]
+        scratch["runner"] = None
+        proc.stdin.close()  # the runner's loop ends
+        try:
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        proc.stdout.close()
+
+
+# A runner holding more than this (its compiled programs: walk_check.py's grew to
+# 3.8 GB over 11 commands) is replaced by a fresh one before its next command.
+RUNNER_RSS_LIMIT = 6 << 30
+
+
+def _rss_bytes(pid: int) -> int:
+    """Resident memory of a process (0 where /proc does not say)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return 0
+
+
+def _run_in_runner(scratch: dict, program: str, argv: list[str], cwd: Path, work: str):
+    """Run ``argv`` (``_argv``'s, without the interpreter) in ``program``'s runner
+    (tests/doc_runner.py), started here when another program's (or none) is up:
+    one runner lives at a time, so a worker holds one program's compiled
+    programs at most (a fresh one replaces it past ``RUNNER_RSS_LIMIT``).
+    Returns (exit status, stderr); a runner that died is a failure of the
+    command it ran (its stderr tells why)."""
+    if scratch["runner"] is not None and (
+        scratch["runner"][0] != program or _rss_bytes(scratch["runner"][1].pid) > RUNNER_RSS_LIMIT
+    ):
+        _close_runner(scratch)
+    if scratch["runner"] is None:
+        proc = subprocess.Popen(
+            [sys.executable, str(RUNNER)],
+            cwd=scratch["root"],
+            env=scratch["env"],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        scratch["runner"] = (program, proc)
+    proc = scratch["runner"][1]
+    out, err = (scratch["root"] / f"{work}.{name}" for name in ("stdout", "stderr"))
+    request = {"argv": argv, "cwd": str(cwd), "stdout": str(out), "stderr": str(err)}
+    reply = None
+    try:
+        proc.stdin.write(json.dumps(request) + "\n")
+        proc.stdin.flush()
+        # A loaded 2-core machine compiles the refine scan in minutes.
+        ready = select.select([proc.stdout], [], [], 1800)[0]
+        reply = proc.stdout.readline() if ready else None
+    except BrokenPipeError:
+        pass
+    stderr = err.read_text(errors="replace") if err.exists() else ""
+    if not reply:
+        proc.kill()
+        scratch["runner"] = None
+        proc.stdin.close()
+        proc.stdout.close()
+        return -1, stderr + f"\nthe runner of {program} died or timed out ({proc.wait()})"
+    return json.loads(reply)["rc"], stderr
 
 
 def _tiny_run(scratch: dict) -> Path:
@@ -509,18 +619,16 @@ def test_doc_command_runs(item: DocItem, scratch):
             # It reads a run folder: a copy of a tiny one.
             shutil.copytree(_tiny_run(scratch), root / work)
     before = {p: p.read_bytes() for p in (REPO / "docs").rglob("*") if p.is_file()}
-    proc = subprocess.run(
-        _argv(program, _small(program, args)),
-        cwd=cwd,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=1800,  # a loaded 2-core machine compiles the refine scan in minutes
-    )
-    assert proc.returncode == 0, f"{item.source}: {item.text}\n{proc.stderr[-3000:]}"
-    assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
+    argv = _argv(program, _small(program, args))
+    if program in OWN_PROCESS:
+        proc = subprocess.run(argv, cwd=cwd, env=env, capture_output=True, text=True, timeout=1800)
+        returncode, stderr = proc.returncode, proc.stderr
+    else:
+        returncode, stderr = _run_in_runner(scratch, program, argv[1:], cwd, work)
+    assert returncode == 0, f"{item.source}: {item.text}\n{stderr[-3000:]}"
+    assert "Traceback" not in stderr, stderr[-3000:]
     if program.startswith("experiments/"):  # --quiet: no bar (tqdm redraws with a \r)
-        assert "\r" not in proc.stderr, proc.stderr[-3000:]
+        assert "\r" not in stderr, stderr[-3000:]
     # Nothing in the checkout's docs changed (--update-docs rewrote the scratch copy).
     assert {p: p.read_bytes() for p in (REPO / "docs").rglob("*") if p.is_file()} == before
     if program == "edaq_jax.run" and "--out" in args:
