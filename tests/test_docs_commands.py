@@ -65,8 +65,13 @@ SMALL = {
         *("--lanes", "8", "--repeats", "1", "--generations", "1", "--strategies", "umda"),
     ],
     "experiments/cmaes_boundary.py": ["--populations", "8", "--generations", "2", "--seeds", "2"],
+    # The smallest of the protocol's budgets: B2 and B3 are fixed sizes (up to
+    # 4096 x 50 and 64 x 3200 per cell), not shrinkable by a flag; a split
+    # shared by two budgets, B3's choice among its splits and the Holm
+    # correction over budgets are tests/test_peer_comparison.py's, at tiny budgets.
     "experiments/peer_comparison.py": [
         *("--seeds", "2", "--problems", "chain-shift", "--strategies", "cmaes,edaq_chain"),
+        *("--budgets", "B1"),
     ],
     # Its smallest size: the paper budget (16 x 100), one seed, one reading.
     "experiments/edaq_diagnosis.py": [
