@@ -136,6 +136,16 @@ PLACEHOLDER = "DIR"  # docs write --out DIR for "a folder of your choice"
 # commands run one after another in a runner process of that program (tests/doc_runner.py).
 OWN_PROCESS = ("ruff", "python -c")
 RUNNER = Path(__file__).resolve().with_name("doc_runner.py")
+# Programs that run another program's pipeline share its runner: walk_check.py runs
+# the walking preset's `edaq_jax.run` in process (so `make run` and the first
+# walk_check case compiled the same programs side by side on the two workers).
+SHARES_RUNNER = {"experiments/walk_check.py": "edaq_jax.run"}
+
+
+def _runner_of(program: str) -> str:
+    return SHARES_RUNNER.get(program, program)
+
+
 # The subprocesses' XLA flags (test_doc_command_runs' scratch fixture).
 XLA_FLAGS = "--xla_backend_optimization_level=0"
 
@@ -337,7 +347,8 @@ def _cases() -> list:
         # the programs spread over both workers instead of bounding the suite on one.
         # A one-liner (python -c) or ruff is a unit of its own.
         program = classify_config(item)[0] if item.kind == "config" else key[0]
-        group = f"docs-case {case_id}" if program in OWN_PROCESS else f"docs-program {program}"
+        own = program in OWN_PROCESS
+        group = f"docs-case {case_id}" if own else f"docs-program {_runner_of(program)}"
         marks = [pytest.mark.slow, pytest.mark.xdist_group(group)]
         params.append(pytest.param(item, id=case_id, marks=marks))
     # Each program's cases next to each other (in the docs' order), so that a run
@@ -352,7 +363,7 @@ def _param_program(param) -> str:
     """The program a case runs ("" for a skipped one: those keep their place first)."""
     if any(m.name == "skip" for m in param.marks):
         return ""
-    return _program(param.values[0])
+    return _runner_of(_program(param.values[0]))
 
 
 def test_every_doc_command_has_a_rule():
@@ -382,15 +393,15 @@ def _program(item: DocItem) -> str:
 
 def test_each_program_is_a_work_unit_of_its_own(request):
     """Under --dist loadgroup the programs spread over the workers: the cases of
-    one program are one group (they share its runner), those of two programs
-    never, a one-liner or ruff is a group of its own, and a test without a group
-    of its own keeps its file's (tests/conftest.py)."""
+    one runner (a program, or those of ``SHARES_RUNNER``) are one group, those of
+    two runners never, a one-liner or ruff is a group of its own, and a test
+    without a group of its own keeps its file's (tests/conftest.py)."""
     params = _cases()
     runnable = [p for p in params if not any(m.name == "skip" for m in p.marks)]
     group_of = {}
     for p in runnable:
         (group,) = [m.args[0] for m in p.marks if m.name == "xdist_group"]
-        group_of.setdefault(group, set()).add(_program(p.values[0]))
+        group_of.setdefault(group, set()).add(_runner_of(_program(p.values[0])))
     assert all(len(programs) == 1 for programs in group_of.values()), group_of
     programs = [next(iter(v)) for v in group_of.values()]
     shared = [p for p in programs if p not in OWN_PROCESS]
@@ -629,7 +640,7 @@ def test_doc_command_runs(item: DocItem, scratch):
         proc = subprocess.run(argv, cwd=cwd, env=env, capture_output=True, text=True, timeout=1800)
         returncode, stderr = proc.returncode, proc.stderr
     else:
-        returncode, stderr = _run_in_runner(scratch, program, argv[1:], cwd, work)
+        returncode, stderr = _run_in_runner(scratch, _runner_of(program), argv[1:], cwd, work)
     assert returncode == 0, f"{item.source}: {item.text}\n{stderr[-3000:]}"
     assert "Traceback" not in stderr, stderr[-3000:]
     if program.startswith("experiments/"):  # --quiet: no bar (tqdm redraws with a \r)
