@@ -16,10 +16,10 @@ sizes, load about 8: 68 s for the first command, 8-10 s for each one
 after it).  The first command of each program still starts from a fresh
 interpreter.
 
-Between commands the working directory, ``sys.argv``, ``sys.path``, the
-warning filters, the SIGINT/SIGTERM handlers, the environment variables and
-every ``jax.config`` value a command changed are put back, so no command
-sees another's settings.
+Between commands the working directory, ``sys.argv``, ``sys.path``,
+``sys.stdout`` and ``sys.stderr``, the warning filters, the SIGINT/SIGTERM
+handlers, the environment variables and every ``jax.config`` value a
+command changed are put back, so no command sees another's settings.
 ``os._exit`` (``cli.common.run_command`` leaves with it, skipping the
 interpreter's teardown) ends the command, not the runner: it raises here.
 """
@@ -105,6 +105,7 @@ def serve() -> None:
     for line in sys.stdin:
         request = json.loads(line)
         cwd, path, argv0 = os.getcwd(), list(sys.path), list(sys.argv)
+        streams = sys.stdout, sys.stderr
         environ = dict(os.environ)
         filters = list(warnings.filters)
         handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -117,9 +118,10 @@ def serve() -> None:
                 os.chdir(request["cwd"])
                 rc = run_one(request["argv"])
             finally:
-                for stream in (sys.stdout, sys.stderr):
+                for stream in (sys.stdout, sys.stderr, *streams):
                     with contextlib.suppress(Exception):
                         stream.flush()
+                sys.stdout, sys.stderr = streams
                 os.dup2(saved[0], 1)
                 os.dup2(saved[1], 2)
                 for fd in saved:
