@@ -20,6 +20,7 @@ notebooks and the unit tests run the API).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -550,8 +551,9 @@ def _run_in_runner(scratch: dict, program: str, argv: list[str], cwd: Path, work
     if not reply:
         proc.kill()
         scratch["runner"] = None
-        proc.stdin.close()
-        proc.stdout.close()
+        for pipe in (proc.stdin, proc.stdout):
+            with contextlib.suppress(OSError):  # a broken pipe to a dead runner
+                pipe.close()
         return -1, stderr + f"\nthe runner of {program} died or timed out ({proc.wait()})"
     return json.loads(reply)["rc"], stderr
 
