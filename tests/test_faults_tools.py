@@ -457,7 +457,7 @@ def test_bench_full_disk_is_exit_1_naming_the_file(
     from edaq_jax import bench
 
     monkeypatch.setattr(bench, "run_bench", lambda **kw: {"quick": True})
-    monkeypatch.setattr(bench, "check_sizes", lambda *a: None)
+    monkeypatch.setattr(bench, "check_sizes", lambda *a, **kw: None)
     _enospc_on(monkeypatch, "bench.json")
     out = tmp_path / "bench"
     capsys.readouterr()
