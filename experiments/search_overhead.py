@@ -1,19 +1,9 @@
 """The search's own work against the cost's: ``python experiments/search_overhead.py``.
 
 For each strategy at population N (16) over L lanes (10,000), in one
-process, float32, interleaved rounds (medians):
-
-- ``whole``: G generations (ask, ``population_cost_and_aux``, tell) in one
-  ``lax.scan`` per lane, vmapped over the lanes, with the history returned
-  (what a sweep records);
-- ``bare`` (with ``--bare``): the same, returning only each lane's best
-  cost (the issue's bare ``jax.vmap`` over ``optimize(...).best_cost``);
-- ``search``: ask and tell alone, the cost replaced by a fixed fitness and
-  aux (one real evaluation of the first population), history returned;
-- ``cost``: ``population_cost_and_aux`` alone on the L * N gaits of one
-  generation, one call, returning the fitness and the aux entries the
-  strategy's ``tell`` reads (found by tracing it; the rest, e.g. the
-  violation under penalty selection, XLA drops from ``whole`` too).
+process, float32: the whole generation, ask and tell alone, and the cost
+alone, as ``edaq_jax.search.overhead`` describes them (``--bare`` adds the
+run that returns only each lane's best cost).
 
 The table gives each per generation, the search's share of the whole and
 the rate of the whole relative to the cost alone, t(cost) / t(whole) (the
