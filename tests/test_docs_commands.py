@@ -353,7 +353,7 @@ def _cases() -> list:
         # they run one after another in that program's runner (_run_in_runner), and
         # the programs spread over both workers instead of bounding the suite on one.
         # A one-liner (python -c) or ruff is a unit of its own.
-        program = classify_config(item)[0] if item.kind == "config" else key[0]
+        program = _program(item)
         own = program in OWN_PROCESS
         group = f"docs-case {case_id}" if own else f"docs-program {_runner_of(program)}"
         marks = [pytest.mark.slow, pytest.mark.xdist_group(group)]

@@ -689,8 +689,16 @@ def run_bench(
     """
     # Everything in the default float32 except the float64 throughput rows,
     # which switch float64 on for themselves and restore the flag.
-    search = (search_lanes, search_strategies)
-    return _run_bench(quick, repeats, populations, sweep_sizes, grad_populations, progress, search)
+    return _run_bench(
+        quick,
+        repeats,
+        populations,
+        sweep_sizes,
+        grad_populations,
+        progress,
+        search_lanes,
+        search_strategies,
+    )
 
 
 # The measurements of run_bench, in order: the progress bar's cases.
@@ -725,7 +733,14 @@ def case_counter(bar: Any, names: Sequence[str]) -> Callable[[], None]:
 
 
 def _run_bench(
-    quick, repeats, populations, sweep_sizes, grad_populations, progress, search=(None, None)
+    quick,
+    repeats,
+    populations,
+    sweep_sizes,
+    grad_populations,
+    progress,
+    search_lanes=None,
+    search_strategies=None,
 ) -> dict:
     import sys
 
@@ -775,8 +790,8 @@ def _run_bench(
         result.update(bench_edaq_vs_cmaes(problem, repeats))
         case()
         lanes, generations = SEARCH_WORK_QUICK if quick else SEARCH_WORK_FULL
-        names = search[1] or (SEARCH_WORK_QUICK_STRATEGIES if quick else None)
-        result.update(bench_search_work(search[0] or lanes, generations, repeats, names))
+        names = search_strategies or (SEARCH_WORK_QUICK_STRATEGIES if quick else None)
+        result.update(bench_search_work(search_lanes or lanes, generations, repeats, names))
         case()
         result.update(bench_violation(256 if quick else 1024, repeats))
         bar.update(1)

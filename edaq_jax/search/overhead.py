@@ -158,13 +158,11 @@ def _edaq_parts(strategy, fixed) -> dict:
         if reading.update == "entry":
             t = edaq_module._entry_update(state.transfer_table, s, a, target, valid, alpha)
             t = base.normalize_distribution(t, params.epsilon, sanitize=False)
-        elif reading.update == "pooled":
+        else:  # "pooled" ("independent" has no table update: no such part is timed)
             t = edaq_module._pooled_update(
                 state.transfer_table, s, a, target, valid, alpha, reading.prior
             )
             t = base.normalize_distribution(t, params.epsilon)
-        else:
-            return first, state.transfer_table  # "independent": not split out
         return first, t, edaq_module.propagate_marginals(first, t)
 
     def metrics(state, pop, f, a):
