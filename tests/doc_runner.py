@@ -6,7 +6,10 @@ program's documented commands, each as one JSON line on stdin: ``{"argv":
 [...], "cwd": ..., "stdout": FILE, "stderr": FILE}``.  Each command runs as
 ``python ARGV`` would run it (``runpy``, ``__name__ == "__main__"``), its file
 descriptors 1 and 2 sent to the files named, and its exit status is
-answered as one JSON line ``{"rc": N}`` on the runner's own stdout.
+answered as one JSON line ``{"rc": N}`` on the runner's own stdout.  A
+request with ``"parse_only": true`` stops once the command's arguments are
+parsed (tests/test_docs_parse.py: every documented command's arguments
+checked in seconds, in the fast tier).
 
 Why: a documented command at small size is mostly tracing and lowering
 (the compiles come from the session's persistent cache), and in one
@@ -26,6 +29,7 @@ interpreter's teardown) ends the command, not the runner: it raises here.
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import json
 import os
@@ -74,8 +78,32 @@ def _restore_jax(before: dict) -> None:
                 config.update(name, value)
 
 
-def run_one(argv: list[str]) -> int:
-    """Run ``python *argv`` here (``-m MODULE ARGS`` or ``SCRIPT ARGS``): its exit status."""
+class _Parsed(SystemExit):
+    """The command's arguments were parsed (a parse-only request stops there).
+    An exit with status 0, so that a tool's own wrapper (``cli.common.run_command``
+    catches every exception as a defect) leaves as for ``--help``."""
+
+    def __init__(self) -> None:
+        super().__init__(0)
+
+
+def _stop_after_parse():
+    """Make ``ArgumentParser.parse_args`` raise ``_Parsed`` once it has returned;
+    returns the function that puts it back."""
+    original = argparse.ArgumentParser.parse_args
+
+    def parse_args(self, *args, **kwargs):
+        original(self, *args, **kwargs)
+        raise _Parsed
+
+    argparse.ArgumentParser.parse_args = parse_args
+    return lambda: setattr(argparse.ArgumentParser, "parse_args", original)
+
+
+def run_one(argv: list[str], parse_only: bool = False) -> int:
+    """Run ``python *argv`` here (``-m MODULE ARGS`` or ``SCRIPT ARGS``): its exit
+    status.  ``parse_only``: stop once its arguments are parsed (status 0), so
+    only argparse's checks run and no work."""
     if argv[0] == "-m":
         module, args = argv[1], argv[2:]
         sys.argv = [module, *args]  # run_module puts the module's file in argv[0]
@@ -85,8 +113,11 @@ def run_one(argv: list[str]) -> int:
         sys.argv = [script, *args]
         sys.path.insert(0, os.path.dirname(os.path.abspath(script)))  # as `python SCRIPT` does
         target = lambda: runpy.run_path(script, run_name="__main__")  # noqa: E731
+    restore = _stop_after_parse() if parse_only else lambda: None
     try:
         target()
+    except _Parsed:
+        return 0
     except SystemExit as exc:
         return _status(exc.code)
     except _Exit as exc:
@@ -94,6 +125,8 @@ def run_one(argv: list[str]) -> int:
     except BaseException:  # noqa: BLE001 -- as the interpreter: the traceback, status 1
         traceback.print_exc()
         return 1
+    finally:
+        restore()
     return 0
 
 
@@ -116,7 +149,7 @@ def serve() -> None:
             os.dup2(err.fileno(), 2)
             try:
                 os.chdir(request["cwd"])
-                rc = run_one(request["argv"])
+                rc = run_one(request["argv"], request.get("parse_only", False))
             finally:
                 for stream in (sys.stdout, sys.stderr, *streams):
                     with contextlib.suppress(Exception):
