@@ -12,7 +12,7 @@ In one process, float32, the paper problem, the bench's gaits
   fuse it differently, so the shares need not add up to 1;
 - **XLA's accounting** of each compiled program (``cost_analysis()``:
   flops, transcendentals, bytes per gait) and the histogram of the HLO
-  operations inside the full program's fusions, by kind;
+  operations in the full program's loop over samples and gaits, by kind;
 - **the profiler**: ``jax.profiler`` per-op times of the full program
   (each instruction's wall time per call), by HLO instruction.
 
@@ -221,24 +221,30 @@ def _analysis(compiled, population: int) -> dict:
 
 
 def hlo_histogram(hlo_text: str) -> dict:
-    """HLO opcode -> count of operations inside the fused computations of ``hlo_text``.
+    """HLO opcode -> count of operations in the largest fused computation of ``hlo_text``.
 
-    Every fused computation is counted once (XLA's CPU backend runs each
-    fusion's body per element of its output).
+    The largest fusion is the cost's one loop over samples and gaits (XLA's
+    CPU backend runs its body once per element of its output); the fusions
+    of the impact's branch, which does not run at the paper's weight 0, are
+    left out with every other.
     """
-    counts: collections.Counter = collections.Counter()
-    inside = False
+    per_computation: dict[str, collections.Counter] = {}
+    name = None
     for line in hlo_text.splitlines():
         if line.startswith("%fused") or line.startswith("%wrapped"):
-            inside = True
+            name = line.split()[0]
+            per_computation[name] = collections.Counter()
             continue
         if line.startswith("}"):
-            inside = False
+            name = None
             continue
         match = re.match(r"\s+(?:ROOT )?%\S+ = \S+ ([a-z][a-z\-]*)\(", line)
-        if inside and match and match.group(1) not in _NOT_COUNTED:
-            counts[match.group(1)] += 1
-    return dict(counts.most_common())
+        if name is not None and match and match.group(1) not in _NOT_COUNTED:
+            per_computation[name][match.group(1)] += 1
+    if not per_computation:
+        return {}
+    largest = max(per_computation.values(), key=lambda c: sum(c.values()))
+    return dict(largest.most_common())
 
 
 def histogram_by_kind(histogram: dict) -> dict:
@@ -445,9 +451,8 @@ def markdown(result: dict, argv: list[str]) -> str:
     kinds = result["hlo_by_kind"]
     lines += [
         "",
-        "HLO operations inside the full program's fusions, by kind: "
-        + ", ".join(f"{k} {n}" for k, n in kinds.items())
-        + ".",
+        "HLO operations in the full program's largest fusion (the loop over samples "
+        "and gaits), by kind: " + ", ".join(f"{k} {n}" for k, n in kinds.items()) + ".",
     ]
     return "\n".join(lines) + "\n"
 

@@ -68,6 +68,9 @@ SMALL = {
         *("--num-seeds", "2", "--num-generations", "2", "--refine-steps", "2"),
     ],
     "experiments/cost_layouts.py": ["--population", "16", "--repeats", "1"],
+    "experiments/cost_breakdown.py": [
+        *("--population", "8", "--repeats", "1", "--profile-calls", "1", "--parts", "sincos"),
+    ],
     "experiments/search_overhead.py": [
         *("--lanes", "8", "--repeats", "1", "--generations", "1", "--strategies", "umda"),
     ],
