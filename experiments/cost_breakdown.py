@@ -93,7 +93,8 @@ def vector_sincos(t):
 
     Cody-Waite reduction by pi/2 in three parts and the minimax polynomials of
     Cephes' sinf and cosf on [-pi/4, pi/4]; within 1e-7 absolute of the exact
-    values for |t| <= 20 (``--parts vector-sincos`` reports how far the costs move).
+    values for |t| <= 40 (the body angles reach 38 rad); the table says how far
+    the costs move.
     """
     import jax.numpy as jnp
 
