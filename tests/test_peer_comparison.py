@@ -46,11 +46,14 @@ def test_grid_optimum_refuses_the_coupled_problems():
 
 
 def test_run_comparison_small(tmp_path):
-    """Two seeds, a tiny budget with two splits, on the gait and a coupled problem:
-    the split with the lower median is kept, the tests against CMA-ES are there, and
-    the gait's rows count dense-feasible seeds.  B3's first split is B1's, so its
-    cells come from the store (12 cells run, not 18: each is a compile)."""
-    budgets = {"B1": ((8, 2),), "B3": ((8, 2), (16, 2))}
+    """Two seeds, two budgets of one tiny split, on the gait and a coupled problem:
+    the best EDA_Q form is the one of the lower gait median at B2, the tests against
+    CMA-ES are there, and the gait's rows count dense-feasible seeds.  B2's split is
+    B1's, so its cells come from the store (6 cells run, not 12: each is a compile).
+    The choice among a budget's splits is test_cells_are_stored_shared_and_resumed's,
+    on the coupled problem (a second split here was 6 more compiles, 3 of the gait's:
+    about half of this test's 273 s at load 5-6)."""
+    budgets = {"B1": ((8, 2),), "B2": ((8, 2),)}
     result = peer_comparison.run_comparison(
         seeds=2,
         problems=("gait", "chain-ellipsoid"),
@@ -65,8 +68,9 @@ def test_run_comparison_small(tmp_path):
         assert row["q25"] <= row["median"] <= row["q75"]
         assert (key[2] == "cmaes") == ("p_less_than_cmaes" not in row)
         assert ("dense_feasible" in row) == (key[0] == "gait")
-    assert rows[("gait", "B3", "cmaes")]["split"] in ("8x2", "16x2")
-    assert result["best_form"] in ("edaq:pooled", "edaq_chain")
+    assert {row["split"] for row in rows.values()} == {"8x2"}
+    forms = ("edaq:pooled", "edaq_chain")
+    assert result["best_form"] == min(forms, key=lambda s: rows[("gait", "B2", s)]["median"])
     assert any("p_holm" in r for r in result["rows"])
     saved = json.loads((tmp_path / "peers.json").read_text())
     assert saved["best_form"] == result["best_form"]
@@ -75,8 +79,9 @@ def test_run_comparison_small(tmp_path):
 
 
 def test_cells_are_stored_shared_and_resumed(tmp_path, monkeypatch):
-    """A split two budgets share runs once, and a second call with the same out
-    takes every cell from out/cells/ (an interrupted comparison resumes)."""
+    """A split two budgets share runs once, a budget of two splits keeps the one of
+    the lower median, and a second call with the same out takes every cell from
+    out/cells/ (an interrupted comparison resumes)."""
     calls = []
     real = peer_comparison.run_cell
 
@@ -90,6 +95,12 @@ def test_cells_are_stored_shared_and_resumed(tmp_path, monkeypatch):
     first = peer_comparison.run_comparison(budgets=budgets, out=tmp_path, **kwargs)
     assert calls == [("CMAES", 8, 2), ("CMAES", 4, 4)]
     assert len(list((tmp_path / "cells").glob("*.npz"))) == 2
+    median = {}
+    for split in ("8x2", "4x4"):
+        with np.load(tmp_path / "cells" / f"chain-ellipsoid__cmaes__{split}__2seeds.npz") as cell:
+            median[split] = np.median(cell["best_cost"])
+    (b3,) = [r for r in first["rows"] if r["budget"] == "B3"]
+    assert b3["split"] == ("4x4" if median["4x4"] < median["8x2"] else "8x2")  # a tie: the first
     calls.clear()
     again = peer_comparison.run_comparison(budgets=budgets, out=tmp_path, **kwargs)
     assert calls == []
