@@ -169,20 +169,22 @@ def test_step_counters_enter_the_per_start_update_unbatched():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    "name",
-    ["lbfgs", "adam+reduce_on_plateau", "clip+adam(exponential_decay)"],
-)
+@pytest.mark.parametrize("name", ["lbfgs", "clip+adam(exponential_decay)+reduce_on_plateau"])
 def test_refine_with_extra_args_optimizers(name):
     """The GradientTransformationExtraArgs protocol: line search (value, grad, value_fn),
-    a plateau rule (value), and a chained schedule all run and never worsen a start."""
+    and a chained schedule with a plateau rule (value) run and never worsen a start.
+
+    The schedule and the plateau rule are one chain, so one refine compile (they
+    were two optimisers, 45 and 39 s at load 6, nearly all of it compile); the
+    plateau rule still fails the run if refine does not pass it the value, and
+    the chain is held to what each of the two was (it runs, never worsens a
+    start, moves one downhill)."""
     optimizers = {
         "lbfgs": lambda: optax.lbfgs(),
-        "adam+reduce_on_plateau": lambda: optax.chain(
-            optax.adam(0.02), optax.contrib.reduce_on_plateau(patience=2)
-        ),
-        "clip+adam(exponential_decay)": lambda: optax.chain(
-            optax.clip_by_global_norm(1.0), optax.adam(optax.exponential_decay(0.05, 4, 0.5))
+        "clip+adam(exponential_decay)+reduce_on_plateau": lambda: optax.chain(
+            optax.clip_by_global_norm(1.0),
+            optax.adam(optax.exponential_decay(0.05, 4, 0.5)),
+            optax.contrib.reduce_on_plateau(patience=2),
         ),
     }
     out = refine_module.refine(_problem(), _starts(3), optimizers[name](), REFINE_STEPS)
