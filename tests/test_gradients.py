@@ -121,6 +121,13 @@ def _compiled():
     return forward, jacobian
 
 
+def _terms_at(x: np.ndarray) -> np.ndarray:
+    """The terms at one gait, through the batch-of-two program the differences use
+    (a batch of one would be a compile of its own)."""
+    forward, _ = _compiled()
+    return np.asarray(forward(jnp.asarray(np.stack([x, x])))[0])[0]
+
+
 def _random_gaits(rng: np.random.Generator, num: int) -> list[np.ndarray]:
     p = _problem()
     return [p.lower + (p.upper - p.lower) * rng.uniform(size=(3, 6)) for _ in range(num)]
@@ -149,7 +156,7 @@ def test_every_term_gradient_matches_central_differences(x64):
     for x in points:
         jac = np.asarray(jacobian(jnp.asarray(x)))[: len(TERM_NAMES)]  # forward mode
         assert jac.shape == (len(TERM_NAMES), 3, 6)
-        value = np.asarray(forward(jnp.asarray(x[None]))[0])[0]
+        value = _terms_at(x)
         for d in _clean_directions(x, rng, 3):
             f, _ = forward(jnp.asarray(np.stack([x + FD_STEP * d, x - FD_STEP * d])))
             f = np.asarray(f)
@@ -224,7 +231,7 @@ def test_gradients_finite_at_bounds_phase_boundaries_and_impact(x64):
 @pytest.mark.parametrize("name", SINGULAR_GAITS)
 def test_cost_gradients_finite_at_the_straight_knee_singularity(x64, name):
     x = np.zeros((3, 6)) if name.startswith("zero") else _problem().lower.copy()
-    value = np.asarray(_compiled()[0](jnp.asarray(x[None]))[0])
+    value = _terms_at(x)
     assert np.all(np.isfinite(value)), f"{name}: non-finite terms {value}"
     nb = len(_boundary_samples(_problem()))
     impact_energy_row = len(TERM_NAMES) + 1 + nb + 6 * nb  # after terms, cost, ZMP, torques

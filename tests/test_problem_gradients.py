@@ -11,8 +11,11 @@ sides). The list of non-differentiable fields is docs/differentiable.md's.
 Compiles: one reverse-mode gradient of the cost with respect to the problem
 and the gait together (float64; the field check reads the first, the
 Hessian-vector check the second, so the two tests share one compile), and
-one cost vmapped over a batch of perturbed problems, which evaluates every
-finite difference of one gait in one call.
+one cost and kink signature vmapped over a batch of (problem, gait) pairs,
+which evaluates every finite difference of one gait in one call (a batch of
+perturbed problems) and the kink check of the Hessian-vector directions (the
+same program on a batch of gaits, padded to its size: a program of its own
+compiled in 17 s at load 5).
 """
 
 from __future__ import annotations
@@ -99,8 +102,24 @@ def _compiled():
 
     # With respect to the problem and the key poses in one program.
     grad = jax.jit(jax.grad(lambda q, x: q.cost(x), argnums=(0, 1)))
-    batch_probe = jax.jit(jax.vmap(probe, in_axes=(0, None)))
+    batch_probe = jax.jit(jax.vmap(probe))
     return grad, batch_probe
+
+
+def _batch_size(problem: e.GaitProblem) -> int:
+    """Rows of every ``batch_probe`` call: one field up and down per row pair."""
+    return 2 * len(jax.tree_util.tree_leaves(problem))
+
+
+def _probe_gaits(problem: e.GaitProblem, gaits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(cost, kink signature) of each of ``gaits`` (G, 3, 6) on ``problem``, through
+    the field check's program: the gaits padded to its batch by repeating the last."""
+    _, batch_probe = _compiled()
+    rows = _batch_size(problem)
+    padded = np.concatenate([gaits, np.repeat(gaits[-1:], rows - len(gaits), axis=0)])
+    problems = jax.tree_util.tree_map(lambda v: jnp.asarray(np.full(rows, float(v))), problem)
+    cost, sig = batch_probe(problems, jnp.asarray(padded))
+    return np.asarray(cost)[: len(gaits)], np.asarray(sig)[: len(gaits)]
 
 
 def _perturbed(problem: e.GaitProblem, steps: np.ndarray) -> e.GaitProblem:
@@ -129,7 +148,8 @@ def test_grad_with_respect_to_every_problem_field_matches_central_differences(x6
         assert type(g) is e.GaitProblem
         ad = np.array([float(v) for v in jax.tree_util.tree_leaves(g)])
         assert np.all(np.isfinite(ad)), point
-        cost, sig = (np.asarray(a) for a in batch_probe(moved, x))
+        rows = jnp.broadcast_to(x, (_batch_size(problem), *x.shape))
+        cost, sig = (np.asarray(a) for a in batch_probe(moved, rows))
         fd = (cost[0::2] - cost[1::2]) / (2 * steps)
         value = float(problem.cost(x))
         for i, name in enumerate(names):
@@ -171,13 +191,12 @@ def test_hessian_vector_product_matches_differences_of_the_gradient(x64):
 
     rng = np.random.default_rng(16)
     x = _points()["near-feasible"]
-    forward, _ = _compiled_kinks()
     compared = 0
     for _ in range(4):
         v = rng.normal(size=(3, 6))
         v /= np.linalg.norm(v)
         plus, minus = x + HVP_STEP * v, x - HVP_STEP * v
-        sig = np.asarray(forward(problem, jnp.asarray(np.stack([plus, x, minus]))))
+        _, sig = _probe_gaits(problem, np.stack([plus, x, minus]))
         if not (np.array_equal(sig[0], sig[1]) and np.array_equal(sig[1], sig[2])):
             continue  # a kink of the cost (or of its derivative) inside the difference
         hv = np.asarray(hessian_vector_product(problem, jnp.asarray(x), jnp.asarray(v)))
@@ -190,14 +209,6 @@ def test_hessian_vector_product_matches_differences_of_the_gradient(x64):
         np.testing.assert_allclose(hv, fd, rtol=0, atol=HVP_RTOL * scale)
         compared += 1
     assert compared >= 2, "fewer than two kink-free directions"
-
-
-@functools.cache
-def _compiled_kinks():
-    def probe(problem, x):
-        return _kink_signature(problem, gait_report(problem, x))
-
-    return jax.jit(jax.vmap(probe, in_axes=(None, 0))), None
 
 
 # An energy loss of at least 1 mJ is a real impact (the three gaits with one
