@@ -124,7 +124,9 @@ FEASIBLE_GAIT = np.array(
 def test_population_path_feasible_flag_on_a_feasible_gait(x64):
     """The largest violation is <= 0 exactly when every constraint holds."""
     problem = PROBLEMS["paper"]
-    x = jnp.asarray(np.concatenate([FEASIBLE_GAIT[None], _gaits(problem, 31, 4, 0.3)]))
+    # 16 gaits, the next test's batch: one compile of the float64 population cost
+    # for both (with 32 here, the next test compiled its own: 17 s at load 9, now 0.1 s).
+    x = jnp.asarray(np.concatenate([FEASIBLE_GAIT[None], _gaits(problem, 15, 4, 0.3)]))
     _, aux = problem.population_cost_and_aux(x)
     expected = [bool(problem.evaluate(g).feasible) for g in x]
     assert expected[0] and not all(expected)  # both outcomes are checked
