@@ -242,7 +242,8 @@ def test_dense_cost_model_file_and_summary(
     # The walking preset's search against the peer the comparison found ahead of it.
     peer = [line for line in table.splitlines() if line.startswith("search: ")]
     assert peer == [summary.walking_peer_line("walking", run_settings.WALKING_STRATEGY)]
-    assert "CMA-ES was 11 % ahead" in peer[0] and peer[0].endswith("--strategy cmaes runs it")
+    assert "CMA-ES was 11 % ahead" in peer[0] and "--strategy cmaes runs it" in peer[0]
+    assert peer[0].endswith("walked open loop on 0 of 10 seeds, this search's on 10")
     # The figures name the gait the run reports (the polished one when it was accepted).
     gait = "polished gait" if polish["accepted"] else None
     shown = gait or titles["zmp.png"][0].partition("ZMP of the ")[2].partition(" (cost")[0]

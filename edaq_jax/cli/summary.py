@@ -177,16 +177,21 @@ def walking_peer_line(preset: str, strategy: str) -> str | None:
 
     The numbers are the pre-registered comparison's (docs/results.md,
     "EDA_Q against CMA-ES"): the line says by how much the peer was ahead
-    and how to pick it, on a run of the preset's own search.
+    and how to pick it, on a run of the preset's own search, and how many
+    seeds' final gaits walked with each on the preset itself ("Every
+    strategy on the 10 cm preset").
     """
     if preset != "walking" or strategy != run_settings.WALKING_STRATEGY:
         return None
     name, label, peer, ours = run_settings.WALKING_PEER
+    peer_walks, ours_walk, seeds = run_settings.WALKING_PEER_WALKS
     return (
         f"search: {strategy_label(strategy)}, the best EDA_Q form of the pre-registered "
         f"comparison; {label} was {100 * (ours / peer - 1):.0f} % ahead of it there "
         f"(median best cost {peer:.4g} against {ours:.4g} on the gait at 1024 x 200, "
-        f"30 seeds; docs/results.md): --strategy {name} runs it"
+        f"30 seeds; docs/results.md): --strategy {name} runs it, but on this preset "
+        f"its final gait walked open loop on {peer_walks} of {seeds} seeds, this "
+        f"search's on {ours_walk}"
     )
 
 

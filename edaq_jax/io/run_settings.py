@@ -46,6 +46,7 @@ __all__ = [
     "STRATEGIES",
     "STRATEGY_NAMES",
     "WALKING_PEER",
+    "WALKING_PEER_WALKS",
     "WALKING_STRATEGY",
     "WALKING_VARIANT",
     "RunConfig",
@@ -66,6 +67,10 @@ WALKING_STRATEGY = "edaq_chain"
 # peer ahead of it (median best cost on the gait, 1024 x 200, 30 seeds): the
 # run's summary says it and how to pick the peer.
 WALKING_PEER = ("cmaes", "CMA-ES", 0.1132, 0.1261)
+# On the walking preset itself (issue 28's pipeline question, docs/results.md
+# "Every strategy on the 10 cm preset"): the seeds whose final gait walks 10
+# steps open loop with the peer and with the preset's search, of those run.
+WALKING_PEER_WALKS = (0, 10, 10)
 # The walking preset's step: 10 cm, not the paper's 15 cm (Ds = 30 cm read as
 # the stride). Its feasible set keeps room at an upright torso (depth +0.0094
 # at 0.2 rad, where 15 cm has none), and its gaits walk by replay.json's
