@@ -74,6 +74,106 @@ def plain_sincos(t):
     return jnp.sin(t), jnp.cos(t)
 
 
+# GaitSpec.trig: how the cost computes the sines and cosines of the bodies' angles.
+# "libm", XLA's sin and cos (on the CPU a scalar libm sincosf per value: most of
+# the population cost's time); "polynomial", ``poly_sincos`` (docs/model.md,
+# "Fast trigonometry").
+TRIG = ("libm", "polynomial")
+
+# Cody-Waite reduction: pi/2 in three float32 parts, the first two of 8 and 11
+# significant bits, so that k * part is exact in float32 for |k| < 2**13 (|t|
+# below about 12,000 rad; the bodies' angles stay within 40).
+_PIO2_PARTS = (1.5703125, 4.837512969970703125e-4, 7.54978995489188216e-8)
+# Cephes sinf / cosf minimax polynomials on [-pi/4, pi/4].
+_SIN_COEFS = (-1.6666654611e-1, 8.3321608736e-3, -1.9515295891e-4)
+_COS_COEFS = (4.166664568298827e-2, -1.388731625493765e-3, 2.443315711809948e-5)
+
+
+def _cephes_sincos(t):
+    """(sin t, cos t) of float32 ``t`` in plain vector arithmetic (no libm call)."""
+    k = jnp.round(t * (2.0 / 3.141592653589793))
+    r = t - k * _PIO2_PARTS[0] - k * _PIO2_PARTS[1] - k * _PIO2_PARTS[2]
+    r2 = r * r
+    s1, s2, s3 = _SIN_COEFS
+    c1, c2, c3 = _COS_COEFS
+    s = r + r * r2 * (s1 + r2 * (s2 + r2 * s3))
+    c = 1.0 - 0.5 * r2 + r2 * r2 * (c1 + r2 * (c2 + r2 * c3))
+    # Quadrant q = k mod 4: sin t = (s, c, -s, -c)[q], cos t = (c, -s, -c, s)[q].
+    q = k.astype(jnp.int32)
+    swap = (q & 1) == 1
+    sin, cos = jnp.where(swap, c, s), jnp.where(swap, s, c)
+    return jnp.where((q & 2) == 2, -sin, sin), jnp.where(((q + 1) & 2) == 2, -cos, cos)
+
+
+@jax.custom_jvp
+def _poly_sincos_f32(t):
+    return _cephes_sincos(t)
+
+
+@_poly_sincos_f32.defjvp
+def _poly_sincos_f32_jvp(primals, tangents):
+    (t,), (dt,) = primals, tangents
+    s, c = _poly_sincos_f32(t)
+    return (s, c), (c * dt, -s * dt)
+
+
+@jax.custom_jvp
+def _stored_poly_sincos_f32(t):
+    s, c = _cephes_sincos(t)
+    return stored(s), stored(c)
+
+
+@_stored_poly_sincos_f32.defjvp
+def _stored_poly_sincos_f32_jvp(primals, tangents):
+    (t,), (dt,) = primals, tangents
+    s, c = _stored_poly_sincos_f32(t)
+    return (s, c), (c * dt, -s * dt)
+
+
+def _is_float32(t) -> bool:
+    return jnp.result_type(t) == jnp.float32
+
+
+def poly_sincos(t):
+    """``(sin t, cos t)`` by a vectorisable polynomial in float32; libm otherwise.
+
+    Cody-Waite reduction by pi/2 and Cephes' sinf/cosf minimax polynomials:
+    within 1e-7 absolute of the exact values for |t| <= 40 rad (libm's
+    sincosf: 3e-8; tests/test_fast_trig.py).  XLA's CPU backend calls libm
+    once per value inside its vectorised loops; this is plain arithmetic
+    that the loop vectorises.  Derivatives: d sin = cos dt, d cos = -sin dt
+    from the same polynomial values, so a gradient of the polynomial mode's
+    cost is the gradient of that cost.  In any dtype but float32 (float64)
+    it is ``plain_sincos``: its 1e-7 would throw away float64's digits, and
+    float64 runs are reference computations, not the ones that need speed.
+
+    Args:
+      t: angles, rad, any shape.
+
+    Returns:
+      ``(sin t, cos t)``, each of t's shape and dtype.
+    """
+    return _poly_sincos_f32(t) if _is_float32(t) else plain_sincos(t)
+
+
+def stored_poly_sincos(t):
+    """``poly_sincos`` with each value stored once (``stored_sincos``'s role); float64: that."""
+    return _stored_poly_sincos_f32(t) if _is_float32(t) else stored_sincos(t)
+
+
+def trig_sincos(trig: str, stored_values: bool = False):
+    """The ``t -> (sin t, cos t)`` of ``GaitSpec.trig``; ``stored_values``: the stored variant.
+
+    "libm": ``plain_sincos`` (``stored_sincos``); "polynomial": ``poly_sincos``
+    (``stored_poly_sincos``).
+    """
+    if trig == "libm":
+        return stored_sincos if stored_values else plain_sincos
+    if trig == "polynomial":
+        return stored_poly_sincos if stored_values else poly_sincos
+    raise ValueError(f"GaitSpec.trig = {trig!r}: must be one of {', '.join(TRIG)}")
+
+
 def stored_with_zero_row(x):
     """``x`` with one row of zeros appended along axis 0, computed once and stored.
 

@@ -25,7 +25,7 @@ import numpy as np
 
 from edaq_jax._pytree import pytree_dataclass
 from edaq_jax.biped import dynamics as dyn
-from edaq_jax.biped._linalg import plain_sincos, stored_with_zero_row
+from edaq_jax.biped._linalg import stored_with_zero_row, trig_sincos
 from edaq_jax.biped.gait import GaitSpec, joint_rows
 from edaq_jax.biped.model import (
     JOINT_KIND,
@@ -175,24 +175,26 @@ class GaitTerms(NamedTuple):
     front_sole_slide: jnp.ndarray | None  # dense only: sole x minus its x at heel strike, m
 
 
-def strike_impact(model: BipedModel, gait: GaitSpec, key_poses, sincos=plain_sincos) -> dyn.Impact:
+def strike_impact(model: BipedModel, gait: GaitSpec, key_poses, sincos=None) -> dyn.Impact:
     """The heel-strike impact, from the spline evaluated at the strike sample alone.
 
     (Not a slice of the per-sample arrays: a separate small computation.)
     ``sincos`` as in ``gait_terms``.
     """
+    sincos = trig_sincos(gait.trig) if sincos is None else sincos
     q, dq, _ = joint_rows(key_poses, gait, at=gait.strike_sample, model=model)
     theta, dtheta = dyn.absolute_rows(q), dyn.absolute_rows(dq)
     sin, cos = zip(*(sincos(x) for x in theta), strict=True)
     return dyn.impact_rows(model, list(sin), list(cos), dtheta)
 
 
-def strike_sole_x(model: BipedModel, gait: GaitSpec, key_poses, sincos=plain_sincos):
+def strike_sole_x(model: BipedModel, gait: GaitSpec, key_poses, sincos=None):
     """x of the swing sole point at heel strike (key pose 3), m; shape batch.
 
     A separate one-sample computation (slicing it out of the per-sample
     arrays would cut XLA's loop in two).  ``sincos`` as in ``gait_terms``.
     """
+    sincos = trig_sincos(gait.trig) if sincos is None else sincos
     q, _, _ = joint_rows(key_poses, gait, at=gait.strike_sample, model=model)
     sin = [sincos(t)[0] for t in dyn.absolute_rows(q)]
     _, _, l2, l3, l4, _ = dyn._lengths(model)
@@ -207,7 +209,7 @@ def gait_terms(
     samples: tuple[int, ...] | None = None,
     dense: bool = False,
     rows: tuple[list, list, list] | None = None,
-    sincos=plain_sincos,
+    sincos=None,
 ) -> GaitTerms:
     """Trajectory, dynamics, ZMP, support and constraint violations per sample.
 
@@ -222,10 +224,12 @@ def gait_terms(
         dense check's constraints ZM, GND and SOLE added to the violations.
       rows: ``joint_rows(key_poses, gait, samples=samples, dense=dense, model=model)``
         computed by the caller (the fused gradient differentiates in them).
-      sincos: ``t -> (sin t, cos t)`` of the bodies' angles; the fused
-        gradient passes ``_linalg.stored_sincos`` (computed once and stored
+      sincos: ``t -> (sin t, cos t)`` of the bodies' angles; None, the
+        gait's (``GaitSpec.trig``: ``_linalg.trig_sincos``).  The fused
+        gradient passes the stored variant (computed once and stored
         instead of copied into each loop of its reverse pass).
     """
+    sincos = trig_sincos(gait.trig) if sincos is None else sincos
     dtype = key_poses.dtype
     # On the dense grid sample k is check point k * per; every index below
     # counts points of the grid in use.

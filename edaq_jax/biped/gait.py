@@ -39,6 +39,7 @@ import numpy as np
 from edaq_jax._checks import FieldTypeError, check_count
 from edaq_jax._pytree import pytree_dataclass, static_field
 from edaq_jax.biped import closed_chain
+from edaq_jax.biped._linalg import TRIG
 from edaq_jax.biped.model import (
     NUM_JOINTS,
     FieldTable,
@@ -88,6 +89,11 @@ class GaitSpec(FieldTable):
     # period before heel strike and after lift-off (edaq_jax.closed_chain).
     trajectory: str = static_field(default="spline")
     closed_chain_blend: float = static_field(default=0.1)  # fraction of the period
+    # How the cost computes the bodies' sines and cosines (_linalg.TRIG): "libm",
+    # XLA's; "polynomial", a float32 polynomial, faster, whose costs differ
+    # by rounding (docs/model.md, "Fast trigonometry").  Static: a switch
+    # compiles a new program.
+    trig: str = static_field(default="libm")
 
     _POSITIVE = (
         "period_s",
@@ -134,6 +140,8 @@ class GaitSpec(FieldTable):
                 f"{name}.trajectory = {self.trajectory!r}: must be one of "
                 f"{', '.join(closed_chain.TRAJECTORIES)}"
             )
+        if not isinstance(self.trig, str) or self.trig not in TRIG:
+            raise ValueError(f"{name}.trig = {self.trig!r}: must be one of {', '.join(TRIG)}")
         blend = self.closed_chain_blend
         # The blends' bound matters only where they are used: a spline gait with
         # many samples (a late strike sample of a fine grid) keeps the default.

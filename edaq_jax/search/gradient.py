@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from edaq_jax.biped import cost as cost_module
-from edaq_jax.biped._linalg import stored_sincos
+from edaq_jax.biped._linalg import trig_sincos
 from edaq_jax.biped.gait import (
     LEG_SWAP,
     _points,
@@ -170,6 +170,7 @@ def _fused_block(
     scale = jnp.asarray(penalty_scale, dtype)
     key_poses = jnp.transpose(batch, (1, 2, 0))
     rows = spline_rows(key_poses, gait, dense=dense)
+    sincos = trig_sincos(gait.trig, stored_values=True)  # GaitSpec.trig's, stored
     held = None
     if gait.trajectory != "spline":
         # The closed chain is elementwise in the spline's rows: its pullback
@@ -179,7 +180,7 @@ def _fused_block(
 
     def per_sample(rows, key_poses):
         t = cost_module.gait_terms(
-            model, gait, key_poses, with_impact=False, dense=dense, rows=rows, sincos=stored_sincos
+            model, gait, key_poses, with_impact=False, dense=dense, rows=rows, sincos=sincos
         )
         total, zmp, torque, penalties = cost_module._per_sample_cost(model, gait, weights, t)
         objective = zmp + torque + scale * sum(penalties.values())
@@ -222,7 +223,7 @@ def _fused_block(
     # docs/performance.md).
     def impact(key_poses):
         def term(y):
-            strike = cost_module.strike_impact(model, gait, y, stored_sincos)
+            strike = cost_module.strike_impact(model, gait, y, sincos)
             return cost_module._impact_term(model, weights, strike)
 
         basis = jnp.eye(key_poses.shape[0] * key_poses.shape[1], dtype=dtype)
