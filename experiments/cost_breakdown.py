@@ -23,10 +23,11 @@ rows from one product each instead of the spline's 6 per row),
 add each), ``solve`` (the double-support least-force solve: open-chain
 torques and a scaled wrench), ``constraints`` (the seven violations
 replaced by one subtraction each; the penalties stay), ``check`` (the
-input range check left out); and one candidate, not an ablation:
-``vector-sincos`` (sin and cos by a vectorised polynomial instead of libm,
-``vector_sincos``; its costs are not bitwise the product's, and the table
-says how far they move).  Load average at the start and the end is
+input range check left out); and one option, not an ablation:
+``vector-sincos`` (sin and cos by the vectorised polynomial of
+``GaitSpec.trig = "polynomial"``, ``_linalg.poly_sincos``, instead of libm;
+its costs are not bitwise the default's, and the table says how far they
+move).  Load average at the start and the end is
 recorded beside the numbers.
 """
 
@@ -57,7 +58,7 @@ PART_TEXT = {
     "solve": "the double-support solve (A^T A, 3 x 3 Cholesky, torques)",
     "constraints": "the constraint violations (GC1 ... ZC)",
     "check": "the input range check",
-    "vector-sincos": "not an ablation: sin and cos by a vectorised polynomial (within 1e-7)",
+    "vector-sincos": 'not an ablation: GaitSpec.trig = "polynomial" (poly_sincos, within 1e-7)',
 }
 # HLO opcodes by kind, for the histogram of the fused operations.
 KINDS = {
@@ -86,33 +87,6 @@ def _poly_sincos(t):
     """Stand-in for (sin t, cos t): a cubic and a quadratic, plain vector arithmetic."""
     t2 = t * t
     return t - t * t2 * (1.0 / 6.0), 1.0 - 0.5 * t2
-
-
-def vector_sincos(t):
-    """(sin t, cos t) in plain vector arithmetic: no libm call (a candidate, not the product's).
-
-    Cody-Waite reduction by pi/2 in three parts and the minimax polynomials of
-    Cephes' sinf and cosf on [-pi/4, pi/4]; within 1e-7 absolute of the exact
-    values for |t| <= 40 (the body angles reach 38 rad); the table says how far
-    the costs move.
-    """
-    import jax.numpy as jnp
-
-    k = jnp.round(t * (2.0 / 3.141592653589793))
-    r = t - k * 1.5703125 - k * 4.837512969970703125e-4 - k * 7.54978995489188216e-8
-    r2 = r * r
-    s = r + r * r2 * (-1.6666654611e-1 + r2 * (8.3321608736e-3 + r2 * -1.9515295891e-4))
-    c = (
-        1.0
-        - 0.5 * r2
-        + r2
-        * r2
-        * (4.166664568298827e-2 + r2 * (-1.388731625493765e-3 + r2 * 2.443315711809948e-5))
-    )
-    q = k.astype(jnp.int32)
-    swap = (q & 1) == 1
-    sin, cos = jnp.where(swap, c, s), jnp.where(swap, s, c)
-    return jnp.where((q & 2) == 2, -sin, sin), jnp.where(((q + 1) & 2) == 2, -cos, cos)
 
 
 def _cheap_rows(key_poses, gait, at=None, samples=None, dense=False, model=None):
@@ -174,11 +148,13 @@ def _patched(part: str):
     """Module functions the population cost calls, swapped for a stand-in while it is traced."""
     from edaq_jax.biped import cost
     from edaq_jax.biped import dynamics as dyn
+    from edaq_jax.biped._linalg import poly_sincos
 
     original = cost.gait_terms
     swaps = {
         "sincos": (cost, "gait_terms", functools.partial(original, sincos=_poly_sincos)),
-        "vector-sincos": (cost, "gait_terms", functools.partial(original, sincos=vector_sincos)),
+        # What GaitSpec.trig = "polynomial" does to the population pass.
+        "vector-sincos": (cost, "gait_terms", functools.partial(original, sincos=poly_sincos)),
         "spline": (cost, "joint_rows", _cheap_rows),
         "chain": (dyn, "chain_rows", _cheap_chain),
         "solve": (dyn, "double_support_rows", _cheap_solve),
