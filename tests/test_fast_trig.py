@@ -29,7 +29,6 @@ from edaq_jax.biped.gait import GaitSpec
 from edaq_jax.biped.problem import GaitProblem, gait_report, population_cost_and_aux
 from edaq_jax.cli.bench_tool import _gaits
 from edaq_jax.io.run_settings import RunConfig, build_problem, load_model_file
-from edaq_jax.search import polish as polish_module
 from edaq_jax.search.gradient import _fused_value_and_grad, population_value_and_grad
 
 # The polynomial's error against the exact values over |t| <= 40 rad (the
@@ -44,9 +43,13 @@ SINCOS_ATOL = 1.5e-7  # float32: Cephes' polynomial + reduction rounding
 # (docs/performance.md; 6.5e-7 over 256 here), through cancellations in the
 # double-support solve.  1e-4 leaves room for other gaits.
 COST_RTOL = 1e-4  # float32 rounding, amplified by the double-support solve
-# Gradients, polynomial against libm mode, relative to each gait's largest
-# component: the same amplification as the costs.
-GRAD_RTOL = 1e-3  # float32 rounding; a wrong derivative rule is off by O(1)
+# The polynomial mode's gradient against central differences of its own
+# cost along one random unit direction per gait, step 1e-3 rad: the error
+# relative to |grad| |step| is the costs' float32 rounding over the step
+# (costs up to 1e7, rounding about 1e-6 relative) plus the O(step^2)
+# truncation and the squared hinges' jumps of curvature (C1 cost).
+FD_STEP_RAD = 1e-3
+FD_RTOL = 1e-2  # float32 cost over a 1e-3 rad step; a wrong rule is off by O(1)
 
 POPULATION = 16
 
@@ -145,44 +148,45 @@ def test_polynomial_costs_against_libm(problems, gaits) -> None:
 def test_every_cost_path_honours_the_option(problems, gaits) -> None:
     """No sin or cos primitive is left where the cost is evaluated (traced, not compiled).
 
-    The report (``evaluate_gait``: the single-gait cost and the dense
-    check), the population pass and its derivative rule, the impact, the
-    fused gradient and the polish's pass reach the sines through
-    ``gait_terms``, ``strike_impact`` and ``strike_sole_x``, which read
-    ``GaitSpec.trig``.
+    Every cost path reaches the sines through ``gait_terms``,
+    ``strike_impact`` and ``strike_sole_x``, which read ``GaitSpec.trig``
+    unless given a ``sincos``: the report (``evaluate_gait``: the single-gait
+    cost, the dense check with ``strike_sole_x``, the impact; and so the
+    population pass's derivative rule and the polish, which call it or
+    ``gait_terms`` as it does), the population pass, and the fused gradient,
+    the one caller that passes its own (the stored variant).
     """
     libm, poly = problems
     x, batch = gaits[0], gaits[:2]
 
-    def dense(p):
-        return p.replace(gait=p.gait.replace(dense_cost=True))
-
     paths = {
         "report": lambda p: gait_report(p, x).cost,
-        "dense-cost report": lambda p: gait_report(dense(p), x).cost,
         "population": lambda p: population_cost_and_aux(p, batch),
-        "population derivative": lambda p: jax.jvp(
-            lambda b: population_cost_and_aux(p, b)[0], (batch,), (batch,)
-        ),
         "impact": lambda p: cost_module.strike_impact(p.model, p.gait, x[..., None]),
         "fused gradient": lambda p: _fused_value_and_grad(p, batch),
-        "polish pass": lambda p: polish_module._pass(p, x.reshape(-1), 200.0),
     }
     for name, fn in paths.items():
         assert _trig_primitives(fn, libm) == {"sin", "cos"}, name
         assert _trig_primitives(fn, poly) == set(), name
 
 
-def test_polynomial_gradient(problems, gaits) -> None:
-    libm, poly = problems
-    x = gaits[:4]
-    a_cost, a_grad = population_value_and_grad(libm, x)
-    b_cost, b_grad = population_value_and_grad(poly, x)
-    np.testing.assert_allclose(b_cost, a_cost, rtol=COST_RTOL)
-    scale = np.max(np.abs(np.asarray(a_grad)), axis=(1, 2), keepdims=True)
-    err = np.max(np.abs(np.asarray(b_grad) - np.asarray(a_grad)) / scale)
-    assert err <= GRAD_RTOL, err
-    assert not np.array_equal(np.asarray(b_grad), np.asarray(a_grad))  # the polynomial ran
+def test_polynomial_gradient_against_central_differences(problems, gaits) -> None:
+    """The fused gradient of the polynomial mode along a random direction per gait."""
+    _, poly = problems
+    cost, grad = population_value_and_grad(poly, gaits)
+    np.testing.assert_allclose(cost, poly.population_cost_and_aux(gaits)[0], rtol=COST_RTOL)
+    direction = np.random.default_rng(0).normal(size=gaits.shape).astype(np.float32)
+    step = FD_STEP_RAD * direction / np.linalg.norm(direction, axis=(1, 2), keepdims=True)
+    plus, minus = gaits + step, gaits - step
+    realised = np.asarray(plus, np.float64) - np.asarray(minus, np.float64)  # after rounding
+    # The same compiled program as the cost test's (same shapes).
+    f_plus, f_minus = (
+        np.asarray(poly.population_cost_and_aux(x)[0], np.float64) for x in (plus, minus)
+    )
+    g = np.asarray(grad, np.float64)
+    slope = np.sum(g * realised, axis=(1, 2))
+    err = np.abs((f_plus - f_minus) - slope) / (np.linalg.norm(g, axis=(1, 2)) * FD_STEP_RAD * 2)
+    assert np.max(err) <= FD_RTOL, err
 
 
 @pytest.mark.parametrize("value", ["fast", "LIBM", 1, None])
