@@ -620,31 +620,34 @@ def _small(program: str, args: list[str]) -> list[str]:
     return args + SMALL.get(program, []) + quiet
 
 
+def case_args(item: DocItem, root: Path, work: str) -> tuple[str | None, list[str]]:
+    """The program a documented command or config runs and its arguments as
+    documented: a config is written to ROOT/WORK.LANG and passed by its flag,
+    and a command's DIR (the docs' "folder of your choice") becomes WORK."""
+    if item.kind == "config":
+        program, flag = classify_config(item)
+        path = root / f"{work}.{item.lang}"
+        path.write_text(item.text)
+        return program, [flag, str(path), "--out", work]
+    inv = normalise(item.text)
+    args = [
+        work + a[len(PLACEHOLDER) :] if a == PLACEHOLDER or a.startswith(PLACEHOLDER + "/") else a
+        for a in inv.args
+    ]
+    return inv.program, args
+
+
 @pytest.mark.parametrize("item", _cases())
 def test_doc_command_runs(item: DocItem, scratch):
     root, env = scratch["root"], scratch["env"]
     scratch["count"][0] += 1
     work = f"case{scratch['count'][0]:02d}"
-    if item.kind == "config":
-        program, flag = classify_config(item)
-        path = root / f"{work}.{item.lang}"
-        path.write_text(item.text)
-        args = [flag, str(path), "--out", work]
-        cwd = root
-    else:
-        inv = normalise(item.text)
-        program = inv.program
-        args = [
-            work + a[len(PLACEHOLDER) :]
-            if a == PLACEHOLDER or a.startswith(PLACEHOLDER + "/")
-            else a
-            for a in inv.args
-        ]
-        # Tools that lint or read the checkout run in it; the rest in the scratch copy.
-        cwd = REPO if program == "ruff" else root
-        if program in ("edaq_jax.replay", "experiments/feasible_depth.py"):
-            # It reads a run folder: a copy of a tiny one.
-            shutil.copytree(_tiny_run(scratch), root / work)
+    program, args = case_args(item, root, work)
+    # Tools that lint or read the checkout run in it; the rest in the scratch copy.
+    cwd = REPO if program == "ruff" else root
+    if program in ("edaq_jax.replay", "experiments/feasible_depth.py"):
+        # It reads a run folder: a copy of a tiny one.
+        shutil.copytree(_tiny_run(scratch), root / work)
     before = {p: p.read_bytes() for p in (REPO / "docs").rglob("*") if p.is_file()}
     argv = _argv(program, _small(program, args))
     if program in OWN_PROCESS:

@@ -19,16 +19,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from test_docs_commands import (
-    OWN_PROCESS,
-    PLACEHOLDER,
-    REPO,
-    RUNNER,
-    _argv,
-    _items,
-    classify_config,
-    normalise,
-)
+from test_docs_commands import OWN_PROCESS, REPO, RUNNER, _argv, _items, case_args
 
 
 def _requests(root) -> list[tuple[str, dict]]:
@@ -36,22 +27,9 @@ def _requests(root) -> list[tuple[str, dict]]:
     requests = []
     for n, item in enumerate(_items()):
         work = f"case{n:03d}"
-        if item.kind == "config":
-            program, flag = classify_config(item)
-            path = root / f"{work}.{item.lang}"
-            path.write_text(item.text)
-            args = [flag, str(path), "--out", work]
-        else:
-            inv = normalise(item.text)
-            program = inv.program
-            if program is None or program in OWN_PROCESS:
-                continue  # not run (its reason is test_docs_commands.py's) or not argparse
-            args = [
-                work + a[len(PLACEHOLDER) :]
-                if a == PLACEHOLDER or a.startswith(PLACEHOLDER + "/")
-                else a
-                for a in inv.args
-            ]
+        program, args = case_args(item, root, work)
+        if program is None or program in OWN_PROCESS:
+            continue  # not run (its reason is test_docs_commands.py's) or not argparse
         out, err = (str(root / f"{work}.{name}") for name in ("stdout", "stderr"))
         argv = _argv(program, args)[1:]
         if argv[0] != "-m":  # a script of experiments/, as the docs name it from the checkout
