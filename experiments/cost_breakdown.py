@@ -41,7 +41,6 @@ import gzip
 import json
 import os
 import re
-import subprocess
 import sys
 import tempfile
 import time
@@ -253,19 +252,6 @@ def profile_ops(fn, args, calls: int) -> dict:
     return {k: v / calls for k, v in totals.most_common()}
 
 
-def _commit() -> str:
-    try:
-        out = subprocess.run(
-            ["git", "-C", str(_cli.REPO), "rev-parse", "--short", "HEAD"],
-            capture_output=True,
-            text=True,
-            check=True,
-        )
-        return out.stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def measure(
     population: int = 4096,
     repeats: int = 15,
@@ -279,8 +265,9 @@ def measure(
     import numpy as np
 
     from edaq_jax.biped import problem as problem_module
-    from edaq_jax.biped.problem import GaitProblem, gait_report
-    from edaq_jax.cli.bench_tool import _gaits
+    from edaq_jax.biped.problem import GaitProblem
+    from edaq_jax.cli.bench_tool import _gaits, gait_transcendentals
+    from edaq_jax.io.results import git_commit
 
     load_start = os.getloadavg()
     problem = GaitProblem.paper()
@@ -330,10 +317,7 @@ def measure(
     bar.update(1)
     t_full, t_sincos = medians[0], medians[-1]
     # The floor as the bench defines it (cli/bench_tool.bench_floor).
-    one = jnp.asarray((problem.lower + problem.upper) / 2, jnp.float32)
-    lowered = jax.jit(lambda k: gait_report(problem, k).cost).lower(one).cost_analysis()
-    lowered = lowered[0] if isinstance(lowered, list) else lowered
-    floor_transcendentals = float(lowered.get("transcendentals", 0.0))
+    floor_transcendentals = gait_transcendentals(problem)
     sincos_per_s = 2 * v.size / t_sincos
     floor = sincos_per_s / floor_transcendentals
     for row, t in zip(rows, medians[:-1], strict=True):
@@ -357,7 +341,7 @@ def measure(
     return {
         "population": population,
         "repeats": repeats,
-        "commit": _commit(),
+        "commit": git_commit(_cli.REPO) or "unknown",
         "jax": jax.__version__,
         "load_start": list(load_start),
         "load_end": list(os.getloadavg()),

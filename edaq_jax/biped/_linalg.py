@@ -51,7 +51,21 @@ def stored(x):
     return x / one
 
 
-@jax.custom_jvp
+def _sincos_rule(fn):
+    """``fn`` (t -> (sin t, cos t)) as a ``custom_jvp`` whose derivative reads
+    ``fn``'s own values: d sin = cos dt, d cos = -sin dt."""
+    fn = jax.custom_jvp(fn)
+
+    @fn.defjvp
+    def _jvp(primals, tangents):
+        (t,), (dt,) = primals, tangents
+        s, c = fn(t)
+        return (s, c), (c * dt, -s * dt)
+
+    return fn
+
+
+@_sincos_rule
 def stored_sincos(t):
     """``(sin t, cos t)``, each stored once (``stored``); derivatives reuse the stored pair.
 
@@ -60,13 +74,6 @@ def stored_sincos(t):
     pass).
     """
     return stored(jnp.sin(t)), stored(jnp.cos(t))
-
-
-@stored_sincos.defjvp
-def _stored_sincos_jvp(primals, tangents):
-    (t,), (dt,) = primals, tangents
-    s, c = stored_sincos(t)
-    return (s, c), (c * dt, -s * dt)
 
 
 def plain_sincos(t):
@@ -105,29 +112,13 @@ def _cephes_sincos(t):
     return jnp.where((q & 2) == 2, -sin, sin), jnp.where(((q + 1) & 2) == 2, -cos, cos)
 
 
-@jax.custom_jvp
-def _poly_sincos_f32(t):
-    return _cephes_sincos(t)
+_poly_sincos_f32 = _sincos_rule(_cephes_sincos)
 
 
-@_poly_sincos_f32.defjvp
-def _poly_sincos_f32_jvp(primals, tangents):
-    (t,), (dt,) = primals, tangents
-    s, c = _poly_sincos_f32(t)
-    return (s, c), (c * dt, -s * dt)
-
-
-@jax.custom_jvp
+@_sincos_rule
 def _stored_poly_sincos_f32(t):
     s, c = _cephes_sincos(t)
     return stored(s), stored(c)
-
-
-@_stored_poly_sincos_f32.defjvp
-def _stored_poly_sincos_f32_jvp(primals, tangents):
-    (t,), (dt,) = primals, tangents
-    s, c = _stored_poly_sincos_f32(t)
-    return (s, c), (c * dt, -s * dt)
 
 
 def _is_float32(t) -> bool:

@@ -128,6 +128,20 @@ class _x64:
         jax.config.update("jax_enable_x64", self.previous)
 
 
+def gait_transcendentals(problem) -> float:
+    """XLA's count of transcendentals in one gait's cost (float32): the floor's divisor."""
+    import jax
+    import jax.numpy as jnp
+
+    from edaq_jax.biped.problem import gait_report
+
+    one = jnp.asarray((problem.lower + problem.upper) / 2, jnp.float32)
+    analysis = jax.jit(lambda k: gait_report(problem, k).cost).lower(one).cost_analysis()
+    if isinstance(analysis, list):
+        analysis = analysis[0]
+    return float(analysis.get("transcendentals", 0.0))
+
+
 def bench_floor(problem, population: int, repeats: int) -> dict:
     """sin+cos rate of XLA here, the transcendental count of one gait, and the fraction reached.
 
@@ -140,7 +154,6 @@ def bench_floor(problem, population: int, repeats: int) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from edaq_jax.biped.problem import gait_report
     from edaq_jax.search import hybrid
 
     v = jnp.linspace(-3.0, 3.0, 1 << 22, dtype=jnp.float32)
@@ -152,12 +165,7 @@ def bench_floor(problem, population: int, repeats: int) -> dict:
         (lambda: sincos(v), lambda: problem.population_cost(x)), repeats, min_time_s=1.0
     )
     per_s = 2 * v.size / t_sincos
-    one = jnp.asarray((problem.lower + problem.upper) / 2, jnp.float32)
-    lowered = jax.jit(lambda k: gait_report(problem, k).cost).lower(one)
-    analysis = lowered.cost_analysis()
-    if isinstance(analysis, list):
-        analysis = analysis[0]
-    count = float(analysis.get("transcendentals", 0.0))
+    count = gait_transcendentals(problem)
     floor = per_s / count if count else float("nan")
     return {
         "sincos_per_s": per_s,
@@ -667,40 +675,6 @@ def machine() -> dict:
     }
 
 
-def run_bench(
-    quick: bool = True,
-    repeats: int | None = None,
-    populations: tuple[int, ...] | None = None,
-    sweep_sizes: tuple[int, ...] | None = None,
-    grad_populations: tuple[int, ...] | None = None,
-    progress: bool = False,
-    search_lanes: int | None = None,
-    search_strategies: Sequence[str] | None = None,
-) -> dict:
-    """Run every measurement; returns the bench.json dictionary.
-
-    ``populations``, ``sweep_sizes``, ``grad_populations`` (default: the
-    first three populations), ``search_lanes`` and ``search_strategies``
-    (default: every strategy ``edaq_jax.search.overhead`` names, or with
-    ``quick`` ``SEARCH_WORK_QUICK_STRATEGIES``) override the preset sizes
-    (tests use tiny ones).
-    ``progress``: a bar on stderr over the measurements (``BENCH_CASES``),
-    the one running named beside it.
-    """
-    # Everything in the default float32 except the float64 throughput rows,
-    # which switch float64 on for themselves and restore the flag.
-    return _run_bench(
-        quick,
-        repeats,
-        populations,
-        sweep_sizes,
-        grad_populations,
-        progress,
-        search_lanes,
-        search_strategies,
-    )
-
-
 # The measurements of run_bench, in order: the progress bar's cases.
 BENCH_CASES = (
     "throughput (float32, float64)",
@@ -732,16 +706,28 @@ def case_counter(bar: Any, names: Sequence[str]) -> Callable[[], None]:
     return case
 
 
-def _run_bench(
-    quick,
-    repeats,
-    populations,
-    sweep_sizes,
-    grad_populations,
-    progress,
-    search_lanes=None,
-    search_strategies=None,
+def run_bench(
+    quick: bool = True,
+    repeats: int | None = None,
+    populations: tuple[int, ...] | None = None,
+    sweep_sizes: tuple[int, ...] | None = None,
+    grad_populations: tuple[int, ...] | None = None,
+    progress: bool = False,
+    search_lanes: int | None = None,
+    search_strategies: Sequence[str] | None = None,
 ) -> dict:
+    """Run every measurement; returns the bench.json dictionary.
+
+    ``populations``, ``sweep_sizes``, ``grad_populations`` (default: the
+    first three populations), ``search_lanes`` and ``search_strategies``
+    (default: every strategy ``edaq_jax.search.overhead`` names, or with
+    ``quick`` ``SEARCH_WORK_QUICK_STRATEGIES``) override the preset sizes
+    (tests use tiny ones).
+    ``progress``: a bar on stderr over the measurements (``BENCH_CASES``),
+    the one running named beside it.
+    """
+    # Everything in the default float32 except the float64 throughput rows,
+    # which switch float64 on for themselves and restore the flag.
     import sys
 
     from tqdm import tqdm
